@@ -1,0 +1,305 @@
+"""The batched narrow-road engine: all state in arrays shaped (envs, agents, ...).
+
+>>> eng = NarrowRoadEngine(spec, level=1, num_envs=512, seed=0)
+>>> obs = eng.reset()                      # (E, A, D) float32
+>>> out = eng.step(actions)                # actions (E, A, 2) in [-1, 1]: accel, steer
+>>> out.reward, out.reward_self, out.reward_coop, out.done, out.env_done
+
+One fused numba kernel steps every env (``kernels.step_kernel``); envs whose episode ended
+are reset in place on the next map of their seed stream (masked auto-reset), and the
+observation returned for them is the first of the new episode; the last one is in
+``out.final_obs``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..scenario import RoadMap, box_corners, max_points, sample_map
+from ..spec import Spec
+from . import kernels as K
+
+log = logging.getLogger(__name__)
+
+SPLITS = {"train": 0, "val": 1, "test": 2}
+_SPLIT_SHIFT = 56
+_SEED_SHIFT = 32
+
+
+def map_seed(split: str, seed: int, index: int) -> int:
+    """Seed of the ``index``-th map drawn by an engine seeded ``seed`` in ``split``.
+
+    Splits use disjoint ranges, so train, val and test never share a map.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split: unknown split {split!r}; use one of {sorted(SPLITS)}")
+    if not 0 <= seed < 2 ** (_SPLIT_SHIFT - _SEED_SHIFT):
+        raise ValueError(f"seed: must be in [0, 2**24), got {seed}")
+    return (SPLITS[split] << _SPLIT_SHIFT) + (seed << _SEED_SHIFT) + index
+
+
+def check_seed(seed: object, name: str = "seed") -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{name}: must be an integer, got {type(seed).__name__} {seed!r}")
+    return int(seed)
+
+
+def check_alphas(alphas: object, shape: tuple[int, int], name: str = "alphas") -> np.ndarray:
+    """Broadcast personalities to (E, A) float32, each in [0, 1]."""
+    try:
+        arr = np.asarray(alphas, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be numbers in [0, 1], got {alphas!r}") from None
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0) or np.any(arr > 1):
+        raise ValueError(f"{name}: personality must lie in [0, 1], got {alphas!r}")
+    try:
+        return np.ascontiguousarray(np.broadcast_to(arr, shape), dtype=np.float32)
+    except ValueError:
+        raise ValueError(
+            f"{name}: shape {arr.shape} does not broadcast to (envs, agents) = {shape}"
+        ) from None
+
+
+@dataclass
+class StepOutput:
+    """What one engine step returns. (E, A) arrays unless noted; all views of engine
+    buffers, valid until the next call."""
+
+    obs: np.ndarray  # (E, A, D) float32, after auto-reset
+    reward: np.ndarray  # float32: reward_self + reward_coop
+    reward_self: np.ndarray  # float32: alpha r_d + r_p (r_d + r_p with nobody in range)
+    reward_coop: np.ndarray  # float32: beta * sum of in-range others' r_d
+    reward_dense: np.ndarray  # float32: r_d alone
+    done: np.ndarray  # bool: the agent's episode ended at this step
+    outcome: np.ndarray  # int8 status codes after the step (kernels.IN_PLAY ...), pre-reset
+    env_done: np.ndarray  # (E,) bool: the env's episode ended (and it was reset)
+    final_obs: np.ndarray  # (E, A, D) float32 last observation before the reset
+
+
+class NarrowRoadEngine:
+    def __init__(
+        self,
+        spec: Spec,
+        level: int,
+        num_envs: int,
+        seed: int = 0,
+        split: str = "train",
+        alphas: object = 0.5,
+        autoreset: bool = True,
+        threads: int | None = None,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs: must be a positive integer, got {num_envs!r}")
+        self.spec = spec
+        self.level_spec = spec.level(level)
+        self.level = level
+        self.seed = check_seed(seed)
+        map_seed(split, self.seed, 0)  # validates split and seed range
+        self.split = split
+        self.autoreset = autoreset
+        es = spec.engine
+        self.num_envs = E = int(num_envs)
+        self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
+        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars)
+        self.threads = threads or es.threads
+        numba.set_num_threads(max(1, min(self.threads, numba.config.NUMBA_NUM_THREADS)))
+        P = max_points(self.level_spec)
+        O = max(self.level_spec.obstacles.count[1], 1)
+        f64, f32 = np.float64, np.float32
+        # map buffers (one map per env)
+        self.cl = np.zeros((E, P, 2), f64)
+        self.cs = np.zeros((E, P), f64)
+        self.hw = np.ones((E, P), f64)
+        self.edge_l = np.zeros((E, P, 2), f64)
+        self.edge_r = np.zeros((E, P, 2), f64)
+        self.n_seg = np.ones(E, np.int32)
+        self.obs_c = np.zeros((E, O, 4, 2), f64)
+        self.n_obs = np.zeros(E, np.int32)
+        self.length = np.ones(E, f64)
+        self.goal_r = np.ones(E, f64)
+        self.spawn = np.zeros((E, A, 4), f64)
+        self.start_step = np.zeros((E, A), np.int32)
+        self.present = np.ones((E, A), np.bool_)
+        self.direction = np.zeros((E, A), np.int8)
+        self.alpha = check_alphas(alphas, (E, A))
+        # agent state
+        self.kin = np.zeros((E, A, 4), f64)  # x, y, yaw, speed [m, m, rad, m/s]
+        self.applied = np.zeros((E, A, 2), f32)  # applied accel [m/s^2], steer [rad]
+        self.last_u = np.zeros((E, A, 2), f32)  # last normalised action
+        self.seg = np.zeros((E, A), np.int32)
+        self.route_r = np.zeros((E, A), f64)
+        self.status = np.full((E, A), K.ABSENT, np.int8)
+        self.outcome_step = np.full((E, A), -1, np.int32)
+        self.anchor = np.zeros((E, A, 2), f64)
+        self.anchor_step = np.zeros((E, A), np.int32)
+        self.collided = np.zeros((E, A), np.bool_)
+        self.offroad = np.zeros((E, A), np.bool_)
+        self.t = np.zeros(E, np.int32)
+        # outputs
+        self.obs = np.zeros((E, A, self.obs_dim), f32)
+        self.final_obs = np.zeros_like(self.obs)
+        self.rew = np.zeros((E, A), f32)
+        self.rew_self = np.zeros((E, A), f32)
+        self.rew_coop = np.zeros((E, A), f32)
+        self.rew_dense = np.zeros((E, A), f32)
+        self.env_done = np.zeros(E, np.bool_)
+        self._prev_status = np.zeros((E, A), np.int8)
+        self.prm = self._params()
+        ang = 2 * np.pi * np.arange(es.lidar_rays) / es.lidar_rays
+        self.ray_dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        self.maps: list[RoadMap | None] = [None] * E
+        self.map_seeds = np.full(E, -1, np.int64)
+        self.episodes_started = 0
+        self._mask = np.zeros(E, np.bool_)
+
+    # ------------------------------------------------------------------ setup
+    def _params(self) -> np.ndarray:
+        es, rw, lv = self.spec.engine, self.spec.reward, self.level_spec
+        prm = np.zeros(K.N_PARAMS, np.float64)
+        prm[K.P_DT] = es.dt_s
+        prm[K.P_VMAX] = es.v_max_mps
+        prm[K.P_VMIN] = es.v_min_mps
+        prm[K.P_AMAX] = es.accel_max
+        prm[K.P_SMAX] = es.steer_max_rad
+        prm[K.P_CAR_L] = es.car_length_m
+        prm[K.P_CAR_W] = es.car_width_m
+        prm[K.P_RANGE] = es.lidar_range_m
+        prm[K.P_ROUTE_SP] = es.route_spacing_m
+        prm[K.P_DEAD_STEPS] = 0 if es.deadlock_time_s is None else round(es.deadlock_time_s / es.dt_s)
+        prm[K.P_DEAD_DIST] = es.deadlock_distance_m
+        prm[K.P_HORIZON] = lv.horizon_steps
+        prm[K.P_K1] = rw.k1_progress
+        prm[K.P_K2] = rw.k2_speed
+        prm[K.P_R_GOAL] = rw.goal
+        prm[K.P_R_COLL] = rw.collision
+        prm[K.P_R_OFF] = rw.offroad
+        prm[K.P_R_TIMEOUT] = rw.timeout
+        prm[K.P_R_DEAD] = rw.deadlock
+        prm[K.P_RADIUS] = rw.coop_radius_m
+        return prm
+
+    def load_map(self, env: int, road: RoadMap) -> None:
+        """Write a map into env ``env``'s buffers (takes effect at its next reset)."""
+        n = len(road.s)
+        if n > self.cl.shape[1] or len(road.obstacles) > self.obs_c.shape[1]:
+            raise ValueError(
+                f"map: {n} points / {len(road.obstacles)} obstacles exceed this engine's "
+                f"buffers ({self.cl.shape[1]} / {self.obs_c.shape[1]}): sample it from level "
+                f"{self.level}"
+            )
+        if road.num_agents != self.num_agents:
+            raise ValueError(f"map: {road.num_agents} agents, engine has {self.num_agents}")
+        self.cl[env, :n] = road.centerline
+        self.cl[env, n:] = road.centerline[-1]
+        self.cs[env, :n] = road.s
+        self.cs[env, n:] = road.s[-1]
+        self.hw[env, :n] = road.half_width
+        self.hw[env, n:] = road.half_width[-1]
+        left, right = road.edges()
+        self.edge_l[env, :n] = left
+        self.edge_r[env, :n] = right
+        self.n_seg[env] = n - 1
+        no = len(road.obstacles)
+        self.n_obs[env] = no
+        if no:
+            self.obs_c[env, :no] = box_corners(road.obstacles)
+        self.length[env] = road.length
+        self.goal_r[env] = road.goal_r
+        self.spawn[env] = road.spawn
+        self.start_step[env] = road.start_step
+        self.present[env] = road.present
+        self.direction[env] = road.direction
+        self.maps[env] = road
+        self.map_seeds[env] = road.seed
+
+    def _next_map(self, env: int) -> None:
+        seed = map_seed(self.split, self.seed, self.episodes_started)
+        self.episodes_started += 1
+        self.load_map(env, sample_map(self.level_spec, self.spec.engine, seed))
+
+    def _reset_kernel(self, mask: np.ndarray) -> None:
+        K.reset_kernel(
+            mask, self.cl, self.cs, self.hw, self.edge_l, self.edge_r, self.n_seg, self.obs_c,
+            self.n_obs, self.length, self.goal_r, self.spawn, self.start_step, self.present,
+            self.direction, self.kin, self.applied, self.last_u, self.seg, self.route_r,
+            self.status, self.outcome_step, self.anchor, self.anchor_step, self.collided,
+            self.offroad, self.t, self.prm, self.ray_dirs, self.spec.engine.route_points,
+            self.spec.engine.nearest_cars, self.obs,
+        )
+
+    # ------------------------------------------------------------------ API
+    def reset(self, maps: list[RoadMap] | None = None) -> np.ndarray:
+        """Start a new episode in every env: on ``maps`` if given, else on the next maps of
+        the seed stream. Returns the observations (E, A, D)."""
+        if maps is not None:
+            if len(maps) != self.num_envs:
+                raise ValueError(f"maps: need {self.num_envs} maps, got {len(maps)}")
+            for e, m in enumerate(maps):
+                self.load_map(e, m)
+        else:
+            for e in range(self.num_envs):
+                self._next_map(e)
+        self._reset_kernel(np.ones(self.num_envs, np.bool_))
+        return self.obs
+
+    def set_alphas(self, alphas: object) -> None:
+        self.alpha[...] = check_alphas(alphas, (self.num_envs, self.num_agents))
+
+    def check_actions(self, actions: object) -> np.ndarray:
+        arr = np.asarray(actions)
+        shape = (self.num_envs, self.num_agents, 2)
+        if arr.shape != shape:
+            raise ValueError(f"actions: expected shape {shape} (envs, agents, 2), got {arr.shape}")
+        if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+            raise ValueError(f"actions: expected real numbers, got dtype {arr.dtype}")
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        if not np.isfinite(arr).all():
+            e, a, _ = np.argwhere(~np.isfinite(arr))[0]
+            raise ValueError(f"actions: non-finite value for env {e}, agent {a}")
+        return arr
+
+    def step(self, actions: object) -> StepOutput:
+        acts = self.check_actions(actions)
+        self._prev_status[...] = self.status
+        K.step_kernel(
+            acts, self.cl, self.cs, self.hw, self.edge_l, self.edge_r, self.n_seg, self.obs_c,
+            self.n_obs, self.length, self.goal_r, self.start_step, self.direction, self.alpha,
+            self.kin, self.applied, self.last_u, self.seg, self.route_r, self.status,
+            self.outcome_step, self.anchor, self.anchor_step, self.collided, self.offroad,
+            self.t, self.prm, self.ray_dirs, self.spec.engine.route_points,
+            self.spec.engine.nearest_cars, self.obs, self.rew, self.rew_self, self.rew_coop,
+            self.rew_dense, self.env_done,
+        )
+        done = (self._prev_status == K.IN_PLAY) & (self.status != K.IN_PLAY)
+        outcome = self.status.copy()
+        if self.autoreset and self.env_done.any():
+            ids = np.flatnonzero(self.env_done)
+            self.final_obs[ids] = self.obs[ids]
+            for e in ids:
+                self._next_map(int(e))
+            self._mask[...] = False
+            self._mask[ids] = True
+            self._reset_kernel(self._mask)
+        return StepOutput(
+            obs=self.obs,
+            reward=self.rew,
+            reward_self=self.rew_self,
+            reward_coop=self.rew_coop,
+            reward_dense=self.rew_dense,
+            done=done,
+            outcome=outcome,
+            env_done=self.env_done.copy(),
+            final_obs=self.final_obs,
+        )
+
+    # ------------------------------------------------------------------ views
+    def poses(self) -> np.ndarray:
+        """(E, A, 4) x, y, yaw (wrapped to (-pi, pi]), speed."""
+        out = self.kin.copy()
+        out[..., 2] = (out[..., 2] + math.pi) % (2 * math.pi) - math.pi
+        return out

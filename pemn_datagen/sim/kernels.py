@@ -1,0 +1,660 @@
+"""numba kernels of the batched engine: one fused step over all envs (``prange``).
+
+Shapes: E envs, A agents per env, P centreline points, O obstacles, R lidar rays,
+D observation size. Poses are integrated in float64 (four numbers a car, so that 200-step
+parity with highway-env holds to 1e-4 m); observations and rewards are float32.
+
+Agent status codes (``status``):
+    0 in play, 1 goal, 2 collision, 3 off road, 4 deadlock, 5 timeout,
+    6 absent (left out of a solo episode), 7 pending (not yet entered: start delay).
+A car that reached its goal leaves the road (no longer a body, invisible to sensors). A car
+that crashed or left the road stops where it is and stays a body: an obstacle for the rest.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+IN_PLAY, GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT, ABSENT, PENDING = range(8)
+OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", "absent", "none")
+
+# indices into the float64 parameter vector ``prm``
+(
+    P_DT,
+    P_VMAX,
+    P_VMIN,
+    P_AMAX,
+    P_SMAX,
+    P_CAR_L,
+    P_CAR_W,
+    P_RANGE,
+    P_ROUTE_SP,
+    P_DEAD_STEPS,
+    P_DEAD_DIST,
+    P_HORIZON,
+    P_K1,
+    P_K2,
+    P_R_GOAL,
+    P_R_COLL,
+    P_R_OFF,
+    P_R_TIMEOUT,
+    P_R_DEAD,
+    P_RADIUS,
+    N_PARAMS,
+) = range(21)
+
+EGO_FEATURES = 10
+CAR_FEATURES = 7
+
+
+def obs_size(rays: int, route_points: int, nearest: int) -> int:
+    return rays + EGO_FEATURES + 2 * route_points + CAR_FEATURES * nearest
+
+
+_jit = nb.njit(cache=True, fastmath=False, nogil=True)
+
+
+@_jit
+def _wrap(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@_jit
+def _seg_dist2(px, py, ax, ay, bx, by):
+    ex = bx - ax
+    ey = by - ay
+    l2 = ex * ex + ey * ey
+    t = ((px - ax) * ex + (py - ay) * ey) / l2
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    dx = px - (ax + t * ex)
+    dy = py - (ay + t * ey)
+    return dx * dx + dy * dy
+
+
+@_jit
+def locate(px, py, cl, n_seg, hint):
+    """Index of the centreline segment nearest to (px, py): a window around ``hint``, then
+    hill climbing while a neighbour is nearer."""
+    best = -1
+    bd = 1e300
+    lo = max(hint - 3, 0)
+    hi = min(hint + 3, n_seg - 1)
+    for j in range(lo, hi + 1):
+        d = _seg_dist2(px, py, cl[j, 0], cl[j, 1], cl[j + 1, 0], cl[j + 1, 1])
+        if d < bd:
+            bd = d
+            best = j
+    while best > 0:
+        d = _seg_dist2(px, py, cl[best - 1, 0], cl[best - 1, 1], cl[best, 0], cl[best, 1])
+        if d < bd:
+            bd = d
+            best -= 1
+        else:
+            break
+    while best < n_seg - 1:
+        d = _seg_dist2(px, py, cl[best + 1, 0], cl[best + 1, 1], cl[best + 2, 0], cl[best + 2, 1])
+        if d < bd:
+            bd = d
+            best += 1
+        else:
+            break
+    return best
+
+
+@_jit
+def frenet(px, py, cl, cs, j):
+    """(s, d, half-width interpolation weight t) of a point on segment j (t unclipped)."""
+    ax = cl[j, 0]
+    ay = cl[j, 1]
+    ex = cl[j + 1, 0] - ax
+    ey = cl[j + 1, 1] - ay
+    ln = math.sqrt(ex * ex + ey * ey)
+    rx = px - ax
+    ry = py - ay
+    t = (rx * ex + ry * ey) / (ln * ln)
+    d = (ex * ry - ey * rx) / ln
+    return cs[j] + t * ln, d, t
+
+
+@_jit
+def _half_width_at(hw, j, t):
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    return hw[j] + t * (hw[j + 1] - hw[j])
+
+
+@_jit
+def car_corners(x, y, yaw, length, width, out):
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    hl = 0.5 * length
+    hw = 0.5 * width
+    # counter-clockwise from front-right
+    lx = (hl, hl, -hl, -hl)
+    ly = (-hw, hw, hw, -hw)
+    for k in range(4):
+        out[k, 0] = x + c * lx[k] - s * ly[k]
+        out[k, 1] = y + s * lx[k] + c * ly[k]
+
+
+@_jit
+def boxes_overlap(a, b):
+    """Separating-axis test of two convex quadrilaterals (4, 2): True if they overlap
+    (touching counts as overlap)."""
+    for poly in range(2):
+        p = a if poly == 0 else b
+        for k in range(4):
+            k2 = (k + 1) % 4
+            nx = -(p[k2, 1] - p[k, 1])
+            ny = p[k2, 0] - p[k, 0]
+            amin = 1e300
+            amax = -1e300
+            bmin = 1e300
+            bmax = -1e300
+            for m in range(4):
+                pa = a[m, 0] * nx + a[m, 1] * ny
+                pb = b[m, 0] * nx + b[m, 1] * ny
+                amin = min(amin, pa)
+                amax = max(amax, pa)
+                bmin = min(bmin, pb)
+                bmax = max(bmax, pb)
+            if amax < bmin or bmax < amin:
+                return False
+    return True
+
+
+@_jit
+def fast_atan2(y, x):
+    """atan2 to within 1e-5 rad: only used to pick candidate rays, never for a distance."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.0
+    q = min(ax, ay) / mx
+    s = q * q
+    r = ((((0.0208351 * s - 0.085133) * s + 0.180141) * s - 0.3302995) * s + 0.999866) * q
+    if ay > ax:
+        r = 1.5707963267948966 - r
+    if x < 0.0:
+        r = math.pi - r
+    if y < 0.0:
+        r = -r
+    return r
+
+
+@_jit
+def _rel_angle(fx, fy, wx, wy):
+    """Angle of (wx, wy) from the forward axis (fx, fy), in [0, 2pi)."""
+    th = fast_atan2(fx * wy - fy * wx, fx * wx + fy * wy)
+    if th < 0.0:
+        th += 2.0 * math.pi
+    return th
+
+
+@_jit
+def _cast_segment(fx, fy, wax, way, th0, wbx, wby, th1, ray_dirs, out):
+    """Update ``out`` (R,) ray distances with the segment from a to b, given relative to the
+    ray origin (w = point - origin) with angles th from the forward axis. Only rays within
+    the segment's angular span (plus a small margin) are intersected; each of those exactly."""
+    n_rays = ray_dirs.shape[0]
+    dth = th1 - th0
+    if dth > math.pi:
+        dth -= 2.0 * math.pi
+    elif dth < -math.pi:
+        dth += 2.0 * math.pi
+    lo = th0 if dth >= 0.0 else th1
+    step = 2.0 * math.pi / n_rays
+    k0 = int(math.floor((lo - 1e-3) / step))
+    k1 = int(math.ceil((lo + abs(dth) + 1e-3) / step))
+    if k1 - k0 >= n_rays:
+        k0 = 0
+        k1 = n_rays - 1
+    ex = wbx - wax
+    ey = wby - way
+    for kk in range(k0, k1 + 1):
+        k = kk % n_rays
+        # ray direction in the world frame
+        ux = fx * ray_dirs[k, 0] - fy * ray_dirs[k, 1]
+        uy = fy * ray_dirs[k, 0] + fx * ray_dirs[k, 1]
+        den = ux * ey - uy * ex
+        if abs(den) < 1e-12:
+            continue
+        t = (wax * ey - way * ex) / den
+        tau = (wax * uy - way * ux) / den
+        if t >= 0.0 and tau >= 0.0 and tau <= 1.0 and t < out[k]:
+            out[k] = t
+
+
+@_jit
+def _cast_box(ox, oy, fx, fy, corners, ray_dirs, rng_m, out):
+    cx = 0.25 * (corners[0, 0] + corners[1, 0] + corners[2, 0] + corners[3, 0])
+    cy = 0.25 * (corners[0, 1] + corners[1, 1] + corners[2, 1] + corners[3, 1])
+    rad = math.sqrt((corners[0, 0] - cx) ** 2 + (corners[0, 1] - cy) ** 2)
+    if math.sqrt((cx - ox) ** 2 + (cy - oy) ** 2) - rad > rng_m:
+        return
+    wx0 = corners[3, 0] - ox
+    wy0 = corners[3, 1] - oy
+    th0 = _rel_angle(fx, fy, wx0, wy0)
+    for k in range(4):
+        wx1 = corners[k, 0] - ox
+        wy1 = corners[k, 1] - oy
+        th1 = _rel_angle(fx, fy, wx1, wy1)
+        _cast_segment(fx, fy, wx0, wy0, th0, wx1, wy1, th1, ray_dirs, out)
+        wx0 = wx1
+        wy0 = wy1
+        th0 = th1
+
+
+@_jit
+def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, ray_dirs, rng_m, out):
+    """Cast against the polyline's segments within ``window`` of segment ``j_center``;
+    each point's relative vector and angle is computed once."""
+    lo = max(j_center - window, 0)
+    hi = min(j_center + window, n_seg - 1)
+    wx0 = pts[lo, 0] - ox
+    wy0 = pts[lo, 1] - oy
+    d0 = math.sqrt(wx0 * wx0 + wy0 * wy0)
+    th0 = -1.0  # angle computed lazily
+    for j in range(lo, hi + 1):
+        wx1 = pts[j + 1, 0] - ox
+        wy1 = pts[j + 1, 1] - oy
+        d1 = math.sqrt(wx1 * wx1 + wy1 * wy1)
+        seg = math.sqrt((wx1 - wx0) ** 2 + (wy1 - wy0) ** 2)
+        th1 = -1.0
+        if d0 <= rng_m + seg or d1 <= rng_m + seg:
+            if th0 < 0.0:
+                th0 = _rel_angle(fx, fy, wx0, wy0)
+            th1 = _rel_angle(fx, fy, wx1, wy1)
+            _cast_segment(fx, fy, wx0, wy0, th0, wx1, wy1, th1, ray_dirs, out)
+        wx0 = wx1
+        wy0 = wy1
+        d0 = d1
+        th0 = th1
+
+
+@_jit
+def is_body(status):
+    """Whether a car in this status is on the road as a solid body."""
+    return status == IN_PLAY or status == COLLISION or status == OFFROAD or status == DEADLOCK \
+        or status == TIMEOUT
+
+
+@_jit
+def observe_agent(
+    e, a, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
+    seg, route_r, last_u, t_now, horizon, prm, ray_dirs, route_points, nearest, car_c, out,
+):
+    """Write the observation of agent a of env e into ``out`` (D,)."""
+    n_rays = ray_dirs.shape[0]
+    rng_m = prm[P_RANGE]
+    vmax = prm[P_VMAX]
+    x = kin[e, a, 0]
+    y = kin[e, a, 1]
+    yaw = kin[e, a, 2]
+    fx = math.cos(yaw)
+    fy = math.sin(yaw)
+    n_agents = kin.shape[1]
+    # --- lidar: obstacles, other cars, road edges ---
+    dist = np.empty(n_rays)
+    for k in range(n_rays):
+        dist[k] = rng_m
+    for o in range(n_obs[e]):
+        _cast_box(x, y, fx, fy, obs_c[e, o], ray_dirs, rng_m, dist)
+    for b in range(n_agents):
+        if b != a and is_body(status[e, b]):
+            _cast_box(x, y, fx, fy, car_c[b], ray_dirs, rng_m, dist)
+    spacing = length[e] / n_seg[e]
+    window = int((rng_m + 2.0 * hw[e, seg[e, a]] + 10.0) / spacing) + 2
+    _cast_polyline(x, y, fx, fy, edge_l[e], n_seg[e], seg[e, a], window, ray_dirs, rng_m, dist)
+    _cast_polyline(x, y, fx, fy, edge_r[e], n_seg[e], seg[e, a], window, ray_dirs, rng_m, dist)
+    for k in range(n_rays):
+        out[k] = min(dist[k], rng_m) / rng_m
+    i = n_rays
+    # --- ego state ---
+    j = seg[e, a]
+    s_c, d_c, tt = frenet(x, y, cl[e], cs[e], j)
+    half = _half_width_at(hw[e], j, tt)
+    sgn = float(direction[e, a])
+    road_yaw = math.atan2(cl[e, j + 1, 1] - cl[e, j, 1], cl[e, j + 1, 0] - cl[e, j, 0])
+    if sgn < 0:
+        road_yaw += math.pi
+    herr = _wrap(yaw - road_yaw)
+    d_own = d_c * sgn
+    out[i + 0] = kin[e, a, 3] / vmax
+    out[i + 1] = math.sin(herr)
+    out[i + 2] = math.cos(herr)
+    out[i + 3] = d_own / half
+    out[i + 4] = (half - d_own) / (2.0 * half)
+    out[i + 5] = (half + d_own) / (2.0 * half)
+    out[i + 6] = route_r[e, a] / length[e]
+    out[i + 7] = last_u[e, a, 0]
+    out[i + 8] = last_u[e, a, 1]
+    out[i + 9] = 1.0 - t_now / horizon
+    i += EGO_FEATURES
+    # --- route points ahead, in the ego frame ---
+    sp = prm[P_ROUTE_SP]
+    scale = route_points * sp
+    jj = j
+    for k in range(route_points):
+        target = s_c + sgn * sp * (k + 1)
+        if target < 0.0:
+            target = 0.0
+        elif target > cs[e, n_seg[e]]:
+            target = cs[e, n_seg[e]]
+        while jj < n_seg[e] - 1 and cs[e, jj + 1] < target:
+            jj += 1
+        while jj > 0 and cs[e, jj] > target:
+            jj -= 1
+        w = (target - cs[e, jj]) / (cs[e, jj + 1] - cs[e, jj])
+        px = cl[e, jj, 0] + w * (cl[e, jj + 1, 0] - cl[e, jj, 0]) - x
+        py = cl[e, jj, 1] + w * (cl[e, jj + 1, 1] - cl[e, jj, 1]) - y
+        out[i + 2 * k] = (fx * px + fy * py) / scale
+        out[i + 2 * k + 1] = (-fy * px + fx * py) / scale
+    i += 2 * route_points
+    # --- nearest other cars: relative position, heading and velocity in the ego frame ---
+    used = np.zeros(n_agents, dtype=np.bool_)
+    vx_a = kin[e, a, 3] * fx
+    vy_a = kin[e, a, 3] * fy
+    for m in range(nearest):
+        best = -1
+        bd = rng_m * rng_m
+        for b in range(n_agents):
+            if b == a or used[b] or not is_body(status[e, b]):
+                continue
+            dx = kin[e, b, 0] - x
+            dy = kin[e, b, 1] - y
+            d2 = dx * dx + dy * dy
+            if d2 <= bd:
+                bd = d2
+                best = b
+        base = i + CAR_FEATURES * m
+        if best < 0:
+            for k in range(CAR_FEATURES):
+                out[base + k] = 0.0
+            continue
+        used[best] = True
+        dx = kin[e, best, 0] - x
+        dy = kin[e, best, 1] - y
+        dpsi = kin[e, best, 2] - yaw
+        vbx = kin[e, best, 3] * math.cos(kin[e, best, 2]) - vx_a
+        vby = kin[e, best, 3] * math.sin(kin[e, best, 2]) - vy_a
+        out[base + 0] = 1.0
+        out[base + 1] = (fx * dx + fy * dy) / rng_m
+        out[base + 2] = (-fy * dx + fx * dy) / rng_m
+        out[base + 3] = math.cos(dpsi)
+        out[base + 4] = math.sin(dpsi)
+        out[base + 5] = (fx * vbx + fy * vby) / vmax
+        out[base + 6] = (-fy * vbx + fx * vby) / vmax
+
+
+@_jit
+def _fill_car_corners(e, kin, status, car_l, car_w, car_c):
+    for b in range(kin.shape[1]):
+        if is_body(status[e, b]):
+            car_corners(kin[e, b, 0], kin[e, b, 1], kin[e, b, 2], car_l, car_w, car_c[b])
+
+
+@_jit
+def _observe_env(
+    e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction, seg,
+    route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+):
+    n_agents = kin.shape[1]
+    car_c = np.empty((n_agents, 4, 2))
+    _fill_car_corners(e, kin, status, prm[P_CAR_L], prm[P_CAR_W], car_c)
+    for a in range(n_agents):
+        if status[e, a] == IN_PLAY:
+            observe_agent(
+                e, a, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status,
+                direction, seg, route_r, last_u, float(t[e]), prm[P_HORIZON], prm, ray_dirs,
+                route_points, nearest, car_c, obs[e, a],
+            )
+        else:
+            for k in range(obs.shape[2]):
+                obs[e, a, k] = 0.0
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def reset_kernel(
+    mask, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, goal_r, spawn, start_step,
+    present, direction, kin, applied, last_u, seg, route_r, status, outcome_step, anchor,
+    anchor_step, collided, offroad, t, prm, ray_dirs, route_points, nearest, obs,
+):
+    """Put the envs with ``mask`` at the start of the episode their map arrays describe."""
+    n_env = kin.shape[0]
+    n_agents = kin.shape[1]
+    for e in nb.prange(n_env):
+        if not mask[e]:
+            continue
+        t[e] = 0
+        for a in range(n_agents):
+            for k in range(4):
+                kin[e, a, k] = spawn[e, a, k]
+            applied[e, a, 0] = 0.0
+            applied[e, a, 1] = 0.0
+            last_u[e, a, 0] = 0.0
+            last_u[e, a, 1] = 0.0
+            collided[e, a] = False
+            offroad[e, a] = False
+            outcome_step[e, a] = -1
+            if not present[e, a]:
+                status[e, a] = ABSENT
+            elif start_step[e, a] > 0:
+                status[e, a] = PENDING
+            else:
+                status[e, a] = IN_PLAY
+            # global search once, then the local search keeps track
+            best = 0
+            bd = 1e300
+            for j in range(n_seg[e]):
+                d = _seg_dist2(
+                    kin[e, a, 0], kin[e, a, 1], cl[e, j, 0], cl[e, j, 1], cl[e, j + 1, 0],
+                    cl[e, j + 1, 1],
+                )
+                if d < bd:
+                    bd = d
+                    best = j
+            seg[e, a] = best
+            s_c, d_c, tt = frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], best)
+            route_r[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+            anchor[e, a, 0] = kin[e, a, 0]
+            anchor[e, a, 1] = kin[e, a, 1]
+            anchor_step[e, a] = 0
+        _observe_env(
+            e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
+            seg, route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+        )
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def step_kernel(
+    actions, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, goal_r, start_step,
+    direction, alpha, kin, applied, last_u, seg, route_r, status, outcome_step, anchor,
+    anchor_step, collided, offroad, t, prm, ray_dirs, route_points, nearest, obs, rew,
+    rew_self, rew_coop, rew_dense, env_done,
+):
+    """Advance every env by one step of prm[P_DT] seconds (see module docstring)."""
+    n_env = kin.shape[0]
+    n_agents = kin.shape[1]
+    dt = prm[P_DT]
+    vmax = prm[P_VMAX]
+    vmin = prm[P_VMIN]
+    half_l = 0.5 * prm[P_CAR_L]
+    car_l = prm[P_CAR_L]
+    car_w = prm[P_CAR_W]
+    for e in nb.prange(n_env):
+        t[e] += 1
+        tn = t[e]
+        was = np.zeros(n_agents, dtype=np.bool_)
+        r_old = np.empty(n_agents)
+        rd = np.zeros(n_agents)
+        rp = np.zeros(n_agents)
+        for a in range(n_agents):
+            collided[e, a] = False
+            offroad[e, a] = False
+            if status[e, a] != IN_PLAY:
+                continue
+            was[a] = True
+            r_old[a] = route_r[e, a]
+            # --- highway-env's kinematic bicycle model, speed kept in [vmin, vmax] ---
+            u0 = min(max(actions[e, a, 0], -1.0), 1.0)
+            u1 = min(max(actions[e, a, 1], -1.0), 1.0)
+            last_u[e, a, 0] = u0
+            last_u[e, a, 1] = u1
+            v = kin[e, a, 3]
+            acc = float(u0) * prm[P_AMAX]
+            acc = min(max(acc, (vmin - v) / dt), (vmax - v) / dt)
+            delta = float(u1) * prm[P_SMAX]
+            beta = math.atan(0.5 * math.tan(delta))
+            kin[e, a, 0] += v * math.cos(kin[e, a, 2] + beta) * dt
+            kin[e, a, 1] += v * math.sin(kin[e, a, 2] + beta) * dt
+            kin[e, a, 2] += v * math.sin(beta) / half_l * dt
+            kin[e, a, 3] = v + acc * dt
+            applied[e, a, 0] = acc
+            applied[e, a, 1] = delta
+            j = locate(kin[e, a, 0], kin[e, a, 1], cl[e], n_seg[e], seg[e, a])
+            seg[e, a] = j
+            s_c, d_c, tt = frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], j)
+            route_r[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+        # --- collisions: car-obstacle and car-car (oriented boxes) ---
+        car_c = np.empty((n_agents, 4, 2))
+        _fill_car_corners(e, kin, status, car_l, car_w, car_c)
+        diag = math.sqrt(car_l * car_l + car_w * car_w)
+        for a in range(n_agents):
+            if not was[a]:
+                continue
+            for o in range(n_obs[e]):
+                ob = obs_c[e, o]
+                ocx = 0.25 * (ob[0, 0] + ob[1, 0] + ob[2, 0] + ob[3, 0])
+                ocy = 0.25 * (ob[0, 1] + ob[1, 1] + ob[2, 1] + ob[3, 1])
+                orad = math.sqrt((ob[0, 0] - ocx) ** 2 + (ob[0, 1] - ocy) ** 2)
+                if math.hypot(ocx - kin[e, a, 0], ocy - kin[e, a, 1]) > orad + 0.5 * diag:
+                    continue
+                if boxes_overlap(car_c[a], ob):
+                    collided[e, a] = True
+            for b in range(n_agents):
+                if b == a or not is_body(status[e, b]):
+                    continue
+                if b < a and was[b]:
+                    continue  # pair already tested from b's side
+                if math.hypot(kin[e, b, 0] - kin[e, a, 0], kin[e, b, 1] - kin[e, a, 1]) > diag:
+                    continue
+                if boxes_overlap(car_c[a], car_c[b]):
+                    collided[e, a] = True
+                    if was[b]:
+                        collided[e, b] = True
+        # --- off road: any footprint corner beyond the road edge ---
+        for a in range(n_agents):
+            if not was[a] or collided[e, a]:
+                continue
+            for k in range(4):
+                j = locate(car_c[a, k, 0], car_c[a, k, 1], cl[e], n_seg[e], seg[e, a])
+                s_k, d_k, t_k = frenet(car_c[a, k, 0], car_c[a, k, 1], cl[e], cs[e], j)
+                if abs(d_k) > _half_width_at(hw[e], j, t_k):
+                    offroad[e, a] = True
+                    break
+        # --- outcomes and dense rewards ---
+        for a in range(n_agents):
+            if not was[a]:
+                continue
+            rd[a] = prm[P_K1] * (route_r[e, a] - r_old[a]) + prm[P_K2] * kin[e, a, 3] / vmax
+            if collided[e, a]:
+                status[e, a] = COLLISION
+                rp[a] = prm[P_R_COLL]
+            elif offroad[e, a]:
+                status[e, a] = OFFROAD
+                rp[a] = prm[P_R_OFF]
+            elif route_r[e, a] >= goal_r[e]:
+                status[e, a] = GOAL
+                rp[a] = prm[P_R_GOAL]
+            if status[e, a] != IN_PLAY:
+                outcome_step[e, a] = tn
+                if status[e, a] != GOAL:
+                    kin[e, a, 3] = 0.0  # crashed cars stop where they are
+        # --- deadlock: every car in play moved less than a set distance for a set time ---
+        n_play = 0
+        n_pending = 0
+        all_still = True
+        for a in range(n_agents):
+            if status[e, a] == PENDING:
+                n_pending += 1
+            if status[e, a] != IN_PLAY:
+                continue
+            n_play += 1
+            dx = kin[e, a, 0] - anchor[e, a, 0]
+            dy = kin[e, a, 1] - anchor[e, a, 1]
+            if dx * dx + dy * dy > prm[P_DEAD_DIST] * prm[P_DEAD_DIST]:
+                anchor[e, a, 0] = kin[e, a, 0]
+                anchor[e, a, 1] = kin[e, a, 1]
+                anchor_step[e, a] = tn
+            if tn - anchor_step[e, a] < prm[P_DEAD_STEPS]:
+                all_still = False
+        if prm[P_DEAD_STEPS] > 0 and n_play > 0 and n_pending == 0 and all_still:
+            for a in range(n_agents):
+                if status[e, a] == IN_PLAY:
+                    status[e, a] = DEADLOCK
+                    outcome_step[e, a] = tn
+                    rp[a] += prm[P_R_DEAD]
+        # --- timeout ---
+        if tn >= prm[P_HORIZON]:
+            for a in range(n_agents):
+                if status[e, a] == IN_PLAY or status[e, a] == PENDING:
+                    if status[e, a] == IN_PLAY:
+                        rp[a] += prm[P_R_TIMEOUT]
+                    status[e, a] = TIMEOUT
+                    outcome_step[e, a] = tn
+        # --- personality mixing: r = alpha r_d + beta sum_j r_d,j (within radius) + r_p ---
+        rad2 = prm[P_RADIUS] * prm[P_RADIUS]
+        for a in range(n_agents):
+            if not was[a]:
+                rew[e, a] = 0.0
+                rew_self[e, a] = 0.0
+                rew_coop[e, a] = 0.0
+                rew_dense[e, a] = 0.0
+                continue
+            near = False
+            rc = 0.0
+            for b in range(n_agents):
+                if b == a or not was[b]:
+                    continue
+                dx = kin[e, b, 0] - kin[e, a, 0]
+                dy = kin[e, b, 1] - kin[e, a, 1]
+                if dx * dx + dy * dy <= rad2:
+                    near = True
+                    rc += rd[b]
+            al = alpha[e, a]
+            if near:
+                r_self = al * rd[a] + rp[a]
+                r_coop = (1.0 - al) * rc
+            else:
+                r_self = rd[a] + rp[a]
+                r_coop = 0.0
+            rew_self[e, a] = r_self
+            rew_coop[e, a] = r_coop
+            rew[e, a] = r_self + r_coop
+            rew_dense[e, a] = rd[a]
+        # --- cars whose start delay is over enter the road ---
+        for a in range(n_agents):
+            if status[e, a] == PENDING and tn >= start_step[e, a]:
+                status[e, a] = IN_PLAY
+                anchor[e, a, 0] = kin[e, a, 0]
+                anchor[e, a, 1] = kin[e, a, 1]
+                anchor_step[e, a] = tn
+        done = True
+        for a in range(n_agents):
+            if status[e, a] == IN_PLAY or status[e, a] == PENDING:
+                done = False
+        env_done[e] = done
+        _observe_env(
+            e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
+            seg, route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+        )

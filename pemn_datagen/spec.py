@@ -1,0 +1,340 @@
+"""Typed models of ``specs/*.yaml``.
+
+Every section has defaults in code; a spec file only states what differs. Unknown keys are
+rejected. :func:`load_spec` raises :class:`SpecError` holding *every* problem at once, each
+with its dotted path (``levels[2].road.width_m: ...``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+Geometry = Literal["straight", "arc", "s_bend"]
+Algorithm = Literal["pemn", "ippo", "mappo", "mfpo"]
+Split = Literal["train", "val", "test"]
+
+NonNeg = Annotated[float, Field(ge=0)]
+Pos = Annotated[float, Field(gt=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _ordered(v: tuple[float, float]) -> tuple[float, float]:
+    if v[0] > v[1]:
+        raise ValueError(f"range must be [low, high] with low <= high, got [{v[0]}, {v[1]}]")
+    return v
+
+
+class RoadSpec(_Strict):
+    """Road geometry, each number a uniform range [low, high] sampled per map."""
+
+    geometry: list[Geometry] = ["straight"]
+    """Centreline shapes to draw from (uniformly): straight, one arc, or an S-bend."""
+    length_m: tuple[Pos, Pos] = (140.0, 160.0)
+    """Road length along the centreline [m]."""
+    width_m: tuple[Pos, Pos] = (7.0, 7.5)
+    """Nominal drivable width, kerb to kerb [m]."""
+    width_variation_m: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """Amplitude of a slow sinusoidal width variation [m]."""
+    bottleneck_depth_m: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """How much a smooth bottleneck in the middle third narrows the road [m]."""
+    turn_deg: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """Arc: total heading change; S-bend: largest heading deviation [deg]."""
+    point_spacing_m: Pos = 2.0
+    """Spacing of the centreline and edge polylines [m]."""
+
+    _check = field_validator(
+        "length_m", "width_m", "width_variation_m", "bottleneck_depth_m", "turn_deg"
+    )(_ordered)
+
+    @field_validator("geometry")
+    @classmethod
+    def _nonempty(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("list at least one geometry: straight, arc or s_bend")
+        return v
+
+
+class ObstacleSpec(_Strict):
+    """Obstacles (parked cars, skips, barriers) on alternating sides, blocking the centre line."""
+
+    count: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (2, 3)
+    """Number of obstacles per map (inclusive range)."""
+    length_m: tuple[Pos, Pos] = (4.5, 5.5)
+    """Obstacle length along the road [m]."""
+    free_width_m: tuple[Pos, Pos] = (3.2, 3.6)
+    """Drivable width left beside an obstacle [m]: one car fits, two never do."""
+    gap_m: tuple[Pos, Pos] = (24.0, 34.0)
+    """Clear road between consecutive obstacles (the avoidance areas) [m]."""
+    first_side: Literal["random", "left", "right"] = "random"
+    """Side of the first obstacle, seen from the left car (then alternating)."""
+    end_margin_m: Pos = 30.0
+    """Obstacle-free road at each end, where cars spawn [m]."""
+
+    _check = field_validator("count", "length_m", "free_width_m", "gap_m")(_ordered)
+
+
+class SpawnSpec(_Strict):
+    """Where, when and how fast cars enter, from each end."""
+
+    agents_per_end: Annotated[int, Field(ge=1, le=4)] = 1
+    """Cars entering from each end (they queue behind one another)."""
+    offset_m: tuple[NonNeg, NonNeg] = (4.0, 12.0)
+    """Distance of the first car's centre from its road end [m]."""
+    spacing_m: Pos = 12.0
+    """Gap between queued cars from the same end [m]."""
+    speed_mps: tuple[NonNeg, NonNeg] = (3.0, 8.0)
+    """Initial speed [m/s]."""
+    delay_s: tuple[NonNeg, NonNeg] = (0.0, 1.5)
+    """Start delay: the car stands at its spawn until then [s]."""
+    lateral_jitter_m: Annotated[float, Field(ge=0)] = 0.3
+    """Uniform lateral offset around the lane centre, +- this [m]."""
+    solo_prob: Annotated[float, Field(ge=0, le=1)] = 0.0
+    """Probability that only one car (a random end) is on the road this episode."""
+
+    _check = field_validator("offset_m", "speed_mps", "delay_s")(_ordered)
+
+
+class LevelSpec(_Strict):
+    """One difficulty level: distributions that a map seed is drawn from."""
+
+    level: Annotated[int, Field(ge=1)]
+    road: RoadSpec = RoadSpec()
+    obstacles: ObstacleSpec = ObstacleSpec()
+    spawn: SpawnSpec = SpawnSpec()
+    horizon_steps: Annotated[int, Field(ge=10)] = 400
+    """Episode length limit (timeout) [steps of engine.dt_s]."""
+
+    @model_validator(mode="after")
+    def _solvable_layout(self) -> LevelSpec:
+        problems = []
+        r, o = self.road, self.obstacles
+        if o.count[1] > 0:
+            room = r.length_m[0] - 2 * o.end_margin_m
+            need = o.count[1] * o.length_m[1] + (o.count[1] - 1) * o.gap_m[0]
+            if need > room:
+                problems.append(
+                    f"@obstacles.count: {o.count[1]} obstacles of up to {o.length_m[1]} m with "
+                    f"gaps of at least {o.gap_m[0]} m need {need:.1f} m, but the shortest road "
+                    f"leaves {room:.1f} m between the end margins"
+                )
+            narrowest = (
+                r.width_m[0] - r.width_variation_m[1] - r.bottleneck_depth_m[1]
+            )
+            if o.free_width_m[1] >= narrowest / 2:
+                problems.append(
+                    f"@obstacles.free_width_m: up to {o.free_width_m[1]} m free leaves the centre "
+                    f"line open on the narrowest road ({narrowest:.2f} m): obstacles must block it"
+                )
+        curved = any(g != "straight" for g in r.geometry)
+        if not curved and r.turn_deg[1] > 0:
+            problems.append("@road.turn_deg: only arc and s_bend geometries turn; set it to [0, 0]")
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+
+class EngineSpec(_Strict):
+    """The batched engine: vehicle model, sensors and episode rules."""
+
+    dt_s: Pos = 0.1
+    """Policy and integration step [s] (10 Hz, as recorded datasets use)."""
+    v_max_mps: Pos = 12.0
+    """Speed limit [m/s]."""
+    v_min_mps: Annotated[float, Field(le=0)] = 0.0
+    """Lowest speed [m/s]; negative allows reversing down to it."""
+    accel_max: Pos = 5.0
+    """Action 1.0 maps to this acceleration; -1.0 to its negative [m/s^2]."""
+    steer_max_rad: Annotated[float, Field(gt=0, lt=1.5)] = 0.7853981633974483
+    """Action 1.0 maps to this front-wheel angle [rad] (pi/4, as highway-env)."""
+    car_length_m: Pos = 5.0
+    """Car length; half of it is the bicycle model's wheelbase, as in highway-env [m]."""
+    car_width_m: Pos = 2.0
+    """Car width [m]."""
+    lidar_rays: Annotated[int, Field(ge=4, le=720)] = 72
+    lidar_range_m: Pos = 50.0
+    route_points: Annotated[int, Field(ge=1, le=32)] = 5
+    """Centreline points ahead in the observation."""
+    route_spacing_m: Pos = 5.0
+    nearest_cars: Annotated[int, Field(ge=1, le=8)] = 1
+    """Other cars whose relative pose and velocity are in the observation."""
+    goal_margin_m: NonNeg = 6.0
+    """A car reaches its goal this far before the far end of the road [m]."""
+    deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0
+    """All cars in play moved less than deadlock_distance_m for this long: deadlock. null: off."""
+    deadlock_distance_m: Pos = 1.0
+    threads: Annotated[int, Field(ge=1, le=256)] = 2
+    """numba threads for the step kernel."""
+
+
+class RewardSpec(_Strict):
+    """Paper section 3.2: r_d = k1 progress + k2 v / v_max, terminal r_p, personality mixing."""
+
+    k1_progress: float = 0.1
+    """Reward per metre of progress along the route."""
+    k2_speed: float = 0.05
+    """Reward per step at full speed."""
+    goal: float = 20.0
+    collision: float = -30.0
+    offroad: float = -30.0
+    timeout: float = 0.0
+    deadlock: float = -10.0
+    """Ours, not the paper's (paper-faithful: 0, with engine.deadlock_time_s null)."""
+    coop_radius_m: Pos = 40.0
+    """Other agents within this distance share their dense reward."""
+
+
+class PersonalitySpec(_Strict):
+    alphas: list[Annotated[float, Field(ge=0, le=1)]] = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    """Grid of alpha (selfishness) for the left and the right car."""
+
+    @field_validator("alphas")
+    @classmethod
+    def _nonempty(cls, v: list[float]) -> list[float]:
+        if not v:
+            raise ValueError("list at least one alpha in [0, 1]")
+        return v
+
+
+class TrainingSpec(_Strict):
+    """Population training (filled in by the trainer)."""
+
+    algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
+    budget_agent_steps: Annotated[int, Field(ge=1)] = 20_000_000
+    num_envs: Annotated[int, Field(ge=1)] = 256
+    seed: int = 0
+
+
+class GenerationSpec(_Strict):
+    """Rollouts written to the dataset."""
+
+    episodes_per_pair: dict[Split, Annotated[int, Field(ge=0)]] = {
+        "train": 200,
+        "val": 20,
+        "test": 20,
+    }
+    seed: int = 0
+
+
+class Spec(_Strict):
+    name: str = "pemn"
+    seed: int = 0
+    engine: EngineSpec = EngineSpec()
+    reward: RewardSpec = RewardSpec()
+    levels: list[LevelSpec]
+    personality: PersonalitySpec = PersonalitySpec()
+    training: TrainingSpec = TrainingSpec()
+    generation: GenerationSpec = GenerationSpec()
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Spec:
+        problems = []
+        seen: dict[int, int] = {}
+        car_w = self.engine.car_width_m
+        for i, lv in enumerate(self.levels):
+            if lv.level in seen:
+                problems.append(
+                    f"@levels[{i}].level: level {lv.level} is also defined at levels[{seen[lv.level]}]"
+                )
+            seen.setdefault(lv.level, i)
+            fw = lv.obstacles.free_width_m
+            if lv.obstacles.count[1] > 0 and fw[0] < car_w + 0.6:
+                problems.append(
+                    f"@levels[{i}].obstacles.free_width_m: {fw[0]} m beside an obstacle is too "
+                    f"narrow for a {car_w} m car (need at least {car_w + 0.6:.1f} m)"
+                )
+            if lv.obstacles.count[1] > 0 and fw[1] >= 2 * car_w:
+                problems.append(
+                    f"@levels[{i}].obstacles.free_width_m: {fw[1]} m would let two {car_w} m cars "
+                    f"pass beside an obstacle (must stay under {2 * car_w} m)"
+                )
+            if lv.road.width_m[0] - lv.road.bottleneck_depth_m[1] - lv.road.width_variation_m[1] < (
+                2 * car_w + 1.0
+            ):
+                problems.append(
+                    f"@levels[{i}].road.width_m: the narrowest road is under {2 * car_w + 1.0} m, "
+                    "too narrow for two cars to pass in the gaps"
+                )
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+    def level(self, level: int) -> LevelSpec:
+        for lv in self.levels:
+            if lv.level == level:
+                return lv
+        known = ", ".join(str(lv.level) for lv in self.levels)
+        raise ValueError(f"level: unknown level {level!r}; this spec defines levels {known}")
+
+    def spec_hash(self) -> str:
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+class SpecError(ValueError):
+    """A spec that fails validation; ``problems`` lists (dotted path, message)."""
+
+    def __init__(self, source: str, problems: list[tuple[str, str]]):
+        self.source = source
+        self.problems = problems
+        lines = [f"{source}: {len(problems)} problem(s)"]
+        lines += [f"  {path}: {msg}" for path, msg in problems]
+        super().__init__("\n".join(lines))
+
+
+def _dotted(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _problems(err: ValidationError) -> list[tuple[str, str]]:
+    problems = []
+    for e in err.errors():
+        base = _dotted(e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        for line in msg.split("\n"):
+            if line.startswith("@"):
+                rel, _, text = line[1:].partition(": ")
+                if rel.startswith("levels["):
+                    path = rel
+                else:
+                    path = (base + "." if base != "(top level)" else "") + rel
+                problems.append((path, text))
+            else:
+                problems.append((base, line))
+    return problems
+
+
+def parse_spec(data: object, source: str = "<spec>") -> Spec:
+    if not isinstance(data, dict):
+        raise SpecError(source, [("(top level)", "a spec is a mapping of sections")])
+    try:
+        return Spec.model_validate(data)
+    except ValidationError as err:
+        raise SpecError(source, _problems(err)) from None
+
+
+def load_spec(path: str | Path) -> Spec:
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(str(p), [("(file)", "no such spec file")])
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else "(file)"
+        raise SpecError(str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]) from None
+    return parse_spec(data, str(p))

@@ -1,0 +1,65 @@
+# The six difficulty levels of the narrow-road meeting scenario, as distributions.
+# Every range is [low, high], sampled uniformly per map; defaults live in pemn_datagen/spec.py.
+# Obstacles stand on alternating sides and block the centre line: a lone car must steer
+# around each one, two cars never fit beside one, and the gaps are the avoidance areas.
+name: level1-6
+seed: 0
+
+engine:
+  dt_s: 0.1              # [s] 10 Hz
+  v_max_mps: 12.0        # [m/s]
+  v_min_mps: 0.0         # [m/s] negative allows reversing
+  deadlock_time_s: 4.0   # all cars within 1 m for 4 s -> deadlock (ours; null = paper)
+  deadlock_distance_m: 1.0
+
+reward:                  # paper section 3.2
+  k1_progress: 0.1
+  k2_speed: 0.05
+  goal: 20.0
+  collision: -30.0
+  offroad: -30.0
+  timeout: 0.0
+  deadlock: -10.0        # ours; the paper has no deadlock outcome
+  coop_radius_m: 40.0
+
+levels:
+  - level: 1             # easy: straight, few obstacles, long gaps
+    horizon_steps: 400
+    road: {geometry: [straight], length_m: [140, 160], width_m: [7.0, 7.5]}
+    obstacles: {count: [2, 3], length_m: [4.5, 5.5], free_width_m: [3.2, 3.4], gap_m: [26, 34]}
+  - level: 2             # straight, more obstacles
+    horizon_steps: 450
+    road: {geometry: [straight], length_m: [175, 195], width_m: [7.0, 7.5]}
+    obstacles: {count: [4, 5], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [20, 28]}
+  - level: 3             # one arc
+    horizon_steps: 450
+    road: {geometry: [arc], length_m: [175, 195], width_m: [7.0, 7.5], turn_deg: [30, 60]}
+    obstacles: {count: [4, 5], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [20, 28]}
+  - level: 4             # S-bend, varying width
+    horizon_steps: 500
+    road: {geometry: [s_bend], length_m: [190, 210], width_m: [7.2, 7.6],
+           width_variation_m: [0.0, 0.3], turn_deg: [20, 35]}
+    obstacles: {count: [5, 6], length_m: [4.5, 5.5], free_width_m: [3.0, 3.3], gap_m: [18, 26]}
+  - level: 5             # arc or S-bend with a bottleneck
+    horizon_steps: 500
+    road: {geometry: [arc, s_bend], length_m: [200, 220], width_m: [7.6, 8.0],
+           width_variation_m: [0.0, 0.2], bottleneck_depth_m: [0.4, 0.8], turn_deg: [25, 40]}
+    obstacles: {count: [6, 7], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [16, 24]}
+  - level: 6             # dense and winding
+    horizon_steps: 550
+    road: {geometry: [s_bend], length_m: [210, 230], width_m: [7.6, 8.0],
+           width_variation_m: [0.0, 0.2], bottleneck_depth_m: [0.4, 0.8], turn_deg: [30, 45]}
+    obstacles: {count: [7, 8], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [14, 20]}
+
+personality:
+  alphas: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]   # left x right grid: 36 pairs per level
+
+training:
+  algorithms: [pemn, ippo, mappo, mfpo]
+  budget_agent_steps: 20000000
+  num_envs: 256
+  seed: 0
+
+generation:
+  episodes_per_pair: {train: 200, val: 20, test: 20}
+  seed: 0

@@ -1,0 +1,19 @@
+# A tiny spec for tests: two short levels, small budgets.
+name: smoke
+seed: 7
+levels:
+  - level: 1
+    horizon_steps: 300
+    road: {geometry: [straight], length_m: [110, 120], width_m: [7.0, 7.2]}
+    obstacles: {count: [2, 2], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [22, 26]}
+  - level: 3
+    horizon_steps: 300
+    road: {geometry: [arc], length_m: [120, 130], width_m: [7.0, 7.2], turn_deg: [30, 45]}
+    obstacles: {count: [2, 3], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [16, 20]}
+personality:
+  alphas: [0.0, 1.0]
+training:
+  budget_agent_steps: 20000
+  num_envs: 8
+generation:
+  episodes_per_pair: {train: 2, val: 1, test: 1}
