@@ -120,6 +120,9 @@ class NarrowRoadEngine:
         self.n_seg = np.ones(E, np.int32)
         self.obs_c = np.zeros((E, O, 4, 2), f64)
         self.n_obs = np.zeros(E, np.int32)
+        self.obs_s = np.zeros((E, O, 2), f64)  # s interval of each obstacle [m]
+        self.obs_side = np.zeros((E, O), np.int8)  # -1 blocks d < 0, +1 blocks d > 0
+        self.obs_free = np.zeros((E, O), f64)  # free width beside it [m]
         self.length = np.ones(E, f64)
         self.goal_r = np.ones(E, f64)
         self.spawn = np.zeros((E, A, 4), f64)
@@ -208,6 +211,9 @@ class NarrowRoadEngine:
         self.n_obs[env] = no
         if no:
             self.obs_c[env, :no] = box_corners(road.obstacles)
+            self.obs_s[env, :no] = road.obstacle_s
+            self.obs_side[env, :no] = road.obstacle_side
+            self.obs_free[env, :no] = road.free_width
         self.length[env] = road.length
         self.goal_r[env] = road.goal_r
         self.spawn[env] = road.spawn

@@ -109,7 +109,8 @@ def locate(px, py, cl, n_seg, hint):
 
 @_jit
 def frenet(px, py, cl, cs, j):
-    """(s, d, half-width interpolation weight t) of a point on segment j (t unclipped)."""
+    """(s, d, t) of a point against segment j: s of the nearest point of the segment (t
+    clipped to [0, 1]), d the signed offset from the segment's line, t unclipped."""
     ax = cl[j, 0]
     ay = cl[j, 1]
     ex = cl[j + 1, 0] - ax
@@ -119,7 +120,7 @@ def frenet(px, py, cl, cs, j):
     ry = py - ay
     t = (rx * ex + ry * ey) / (ln * ln)
     d = (ex * ry - ey * rx) / ln
-    return cs[j] + t * ln, d, t
+    return cs[j] + min(max(t, 0.0), 1.0) * ln, d, t
 
 
 @_jit
