@@ -338,3 +338,20 @@ def load_spec(path: str | Path) -> Spec:
         where = f"line {mark.line + 1}" if mark else "(file)"
         raise SpecError(str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]) from None
     return parse_spec(data, str(p))
+
+
+DEFAULT_SPEC_PATH = Path(__file__).resolve().parents[1] / "specs" / "level1-6.yaml"
+
+
+def default_spec() -> Spec:
+    """The six-level spec ``specs/level1-6.yaml`` of this source tree.
+
+    It lives beside the package, not inside it: found in a checkout or an editable install,
+    not in a wheel, where callers pass ``spec=`` (a path or a :class:`Spec`) instead.
+    """
+    if not DEFAULT_SPEC_PATH.is_file():
+        raise FileNotFoundError(
+            f"spec: the default spec {DEFAULT_SPEC_PATH} is not there (installed without the "
+            "source tree?); pass spec= a spec file path or a Spec from load_spec()"
+        )
+    return load_spec(DEFAULT_SPEC_PATH)

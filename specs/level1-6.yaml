@@ -23,33 +23,36 @@ reward:                  # paper section 3.2
   coop_radius_m: 40.0
 
 levels:
+  # Gaps of 42 m or more: each one is an avoidance area where one car waits in its lane
+  # while the other comes through the corridor and swerves back behind it (the rule driver
+  # needs ~18 m to swerve in or out at 4 m/s beside a 3 m corridor, plus a car length).
   - level: 1             # easy: straight, few obstacles, long gaps
-    horizon_steps: 400
-    road: {geometry: [straight], length_m: [140, 160], width_m: [7.0, 7.5]}
-    obstacles: {count: [2, 3], length_m: [4.5, 5.5], free_width_m: [3.2, 3.4], gap_m: [26, 34]}
-  - level: 2             # straight, more obstacles
-    horizon_steps: 450
-    road: {geometry: [straight], length_m: [180, 200], width_m: [7.0, 7.5]}
-    obstacles: {count: [4, 5], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [22, 30]}
-  - level: 3             # one arc
-    horizon_steps: 450
-    road: {geometry: [arc], length_m: [180, 200], width_m: [7.0, 7.5], turn_deg: [30, 60]}
-    obstacles: {count: [4, 5], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [22, 30]}
-  - level: 4             # S-bend, varying width
     horizon_steps: 500
-    road: {geometry: [s_bend], length_m: [195, 215], width_m: [7.2, 7.6],
-           width_variation_m: [0.0, 0.3], turn_deg: [20, 35]}
-    obstacles: {count: [5, 6], length_m: [4.5, 5.5], free_width_m: [3.0, 3.3], gap_m: [20, 28]}
-  - level: 5             # arc or S-bend with a bottleneck
-    horizon_steps: 550
-    road: {geometry: [arc, s_bend], length_m: [220, 240], width_m: [7.6, 8.0],
-           width_variation_m: [0.0, 0.2], bottleneck_depth_m: [0.4, 0.8], turn_deg: [25, 40]}
-    obstacles: {count: [6, 7], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [20, 26]}
-  - level: 6             # dense and winding
+    road: {geometry: [straight], length_m: [150, 170], width_m: [7.0, 7.5]}
+    obstacles: {count: [2, 2], length_m: [4.5, 5.5], free_width_m: [3.2, 3.4], gap_m: [44, 52]}
+  - level: 2             # straight, more obstacles
     horizon_steps: 600
-    road: {geometry: [s_bend], length_m: [230, 250], width_m: [7.6, 8.0],
+    road: {geometry: [straight], length_m: [190, 210], width_m: [7.0, 7.5]}
+    obstacles: {count: [3, 3], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [42, 48]}
+  - level: 3             # one arc
+    horizon_steps: 600
+    road: {geometry: [arc], length_m: [190, 210], width_m: [7.0, 7.5], turn_deg: [30, 60]}
+    obstacles: {count: [3, 3], length_m: [4.5, 5.5], free_width_m: [3.1, 3.4], gap_m: [42, 48]}
+  - level: 4             # S-bend, varying width
+    horizon_steps: 700
+    road: {geometry: [s_bend], length_m: [235, 255], width_m: [7.2, 7.6],
+           width_variation_m: [0.0, 0.3], turn_deg: [20, 35]}
+    obstacles: {count: [4, 4], length_m: [4.5, 5.5], free_width_m: [3.0, 3.3], gap_m: [42, 46]}
+  - level: 5             # arc or S-bend with a bottleneck
+    horizon_steps: 800
+    road: {geometry: [arc, s_bend], length_m: [265, 285], width_m: [7.6, 8.0],
+           width_variation_m: [0.0, 0.2], bottleneck_depth_m: [0.4, 0.8], turn_deg: [25, 40]}
+    obstacles: {count: [4, 5], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [42, 44]}
+  - level: 6             # dense and winding
+    horizon_steps: 900
+    road: {geometry: [s_bend], length_m: [305, 320], width_m: [7.6, 8.0],
            width_variation_m: [0.0, 0.2], bottleneck_depth_m: [0.4, 0.8], turn_deg: [30, 45]}
-    obstacles: {count: [7, 8], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [18, 24]}
+    obstacles: {count: [5, 6], length_m: [4.5, 5.5], free_width_m: [2.9, 3.2], gap_m: [42, 43]}
 
 personality:
   alphas: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]   # left x right grid: 36 pairs per level

@@ -3,13 +3,13 @@ name: smoke
 seed: 7
 levels:
   - level: 1
-    horizon_steps: 300
+    horizon_steps: 400
     road: {geometry: [straight], length_m: [110, 120], width_m: [7.0, 7.2]}
-    obstacles: {count: [2, 2], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [22, 26]}
+    obstacles: {count: [2, 2], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [42, 44]}
   - level: 3
-    horizon_steps: 300
+    horizon_steps: 400
     road: {geometry: [arc], length_m: [120, 130], width_m: [7.0, 7.2], turn_deg: [30, 45]}
-    obstacles: {count: [2, 3], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [16, 20]}
+    obstacles: {count: [2, 2], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [42, 46]}
 personality:
   alphas: [0.0, 1.0]
 training:
