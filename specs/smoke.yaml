@@ -4,7 +4,7 @@ seed: 7
 levels:
   - level: 1
     horizon_steps: 400
-    road: {geometry: [straight], length_m: [110, 120], width_m: [7.0, 7.2]}
+    road: {geometry: [straight], length_m: [115, 125], width_m: [7.0, 7.2]}
     obstacles: {count: [2, 2], length_m: [4.5, 5.0], free_width_m: [3.2, 3.4], gap_m: [42, 44]}
   - level: 3
     horizon_steps: 400
