@@ -152,7 +152,7 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
     rng = np.random.default_rng([int(seed) & (2**63 - 1), level.level])
     rs, os_, sp = level.road, level.obstacles, level.spawn
 
-    geometry = str(rng.choice(rs.geometry))
+    geometry = rs.geometry[int(rng.integers(len(rs.geometry)))]
     length = _uniform(rng, rs.length_m)
     n_seg = max(2, math.ceil(length / rs.point_spacing_m))
     s = np.linspace(0.0, length, n_seg + 1)
@@ -189,79 +189,56 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
         u = np.clip((s - centre) / half, -1.0, 1.0)
         width = width - depth * np.cos(u * np.pi / 2) ** 2
     half_width = width / 2
-    normals = _normals(pts)
 
     # obstacles: alternating sides, gaps between them are the avoidance areas
     n_obs = int(rng.integers(os_.count[0], os_.count[1] + 1))
-    lengths = np.array([_uniform(rng, os_.length_m) for _ in range(n_obs)])
-    gaps = np.array([_uniform(rng, os_.gap_m) for _ in range(max(n_obs - 1, 0))])
-    frees = np.array([_uniform(rng, os_.free_width_m) for _ in range(n_obs)])
+    lengths = rng.uniform(os_.length_m[0], os_.length_m[1], n_obs)
+    gaps = rng.uniform(os_.gap_m[0], os_.gap_m[1], max(n_obs - 1, 0))
+    frees = rng.uniform(os_.free_width_m[0], os_.free_width_m[1], n_obs)
     room = length - 2 * os_.end_margin_m
     total = lengths.sum() + gaps.sum()
     if n_obs > 1 and total > room:  # squeeze the gaps towards their lower bound to fit
         slack = gaps - os_.gap_m[0]
-        over = total - room
-        gaps = gaps - slack * min(1.0, over / max(slack.sum(), 1e-9))
+        gaps = gaps - slack * min(1.0, (total - room) / max(slack.sum(), 1e-9))
         total = lengths.sum() + gaps.sum()
     start = os_.end_margin_m + rng.uniform(0.0, max(room - total, 0.0))
     if os_.first_side == "random":
         side0 = -1 if rng.random() < 0.5 else 1
     else:
         side0 = -1 if os_.first_side == "right" else 1
-    obstacles = np.zeros((n_obs, 5))
-    obstacle_s = np.zeros((n_obs, 2))
-    sides = np.zeros(n_obs, dtype=np.int8)
-    cursor = start
-    for i in range(n_obs):
-        s_c = cursor + lengths[i] / 2
-        side = side0 if i % 2 == 0 else -side0
-        j = min(int(np.searchsorted(s, s_c)) - 1, n_seg - 1)
-        j = max(j, 0)
-        t = (s_c - s[j]) / (s[j + 1] - s[j])
-        p = pts[j] + t * (pts[j + 1] - pts[j])
-        seg = pts[j + 1] - pts[j]
-        yaw = math.atan2(seg[1], seg[0])
-        n = np.array([-math.sin(yaw), math.cos(yaw)])
-        hw = float(np.interp(s_c, s, half_width))
-        w = 2 * hw - frees[i]
-        d_c = side * (hw - w / 2)
-        c = p + n * d_c
-        obstacles[i] = (c[0], c[1], yaw, lengths[i], w)
-        obstacle_s[i] = (cursor, cursor + lengths[i])
-        sides[i] = side
-        cursor += lengths[i] + (gaps[i] if i < n_obs - 1 else 0.0)
+    sides = np.where(np.arange(n_obs) % 2 == 0, side0, -side0).astype(np.int8)
+    s0 = start + np.concatenate([[0.0], np.cumsum(lengths[:-1] + gaps)]) if n_obs else np.zeros(0)
+    obstacle_s = np.stack([s0, s0 + lengths], axis=1)
+    s_c = s0 + lengths / 2
+    p, yaw = _pose_at(pts, s, s_c)
+    hw = np.interp(s_c, s, half_width)
+    w = 2 * hw - frees
+    d_c = sides * (hw - w / 2)
+    c = p + np.stack([-np.sin(yaw), np.cos(yaw)], axis=1) * d_c[:, None]
+    obstacles = np.column_stack([c, yaw, lengths, w])
 
-    # spawns: left cars drive +s in d < 0, right cars drive -s in d > 0
+    # spawns: left cars drive +s in d < 0, right cars drive -s in d > 0; k = 0 leads
     n_end = sp.agents_per_end
-    spawn = np.zeros((2 * n_end, 4))
-    direction = np.zeros(2 * n_end, dtype=np.int8)
-    start_step = np.zeros(2 * n_end, dtype=np.int32)
-    for end, sign in enumerate((1, -1)):
-        offset = _uniform(rng, sp.offset_m)
-        for k in range(n_end):
-            a = end * n_end + k
-            r = offset + (n_end - 1 - k) * sp.spacing_m  # k = 0 leads the queue
-            s_a = r if sign > 0 else length - r
-            j = min(max(int(np.searchsorted(s, s_a)) - 1, 0), n_seg - 1)
-            t = (s_a - s[j]) / (s[j + 1] - s[j])
-            p = pts[j] + t * (pts[j + 1] - pts[j])
-            seg = pts[j + 1] - pts[j]
-            yaw = math.atan2(seg[1], seg[0])
-            hw = float(np.interp(s_a, s, half_width))
-            d = -sign * hw / 2 + rng.uniform(-sp.lateral_jitter_m, sp.lateral_jitter_m)
-            n = np.array([-math.sin(yaw), math.cos(yaw)])
-            xy = p + n * d
-            heading = yaw if sign > 0 else _wrap(yaw + math.pi)
-            spawn[a] = (xy[0], xy[1], heading, _uniform(rng, sp.speed_mps))
-            direction[a] = sign
-            start_step[a] = round(_uniform(rng, sp.delay_s) / engine.dt_s)
+    direction = np.repeat(np.array([1, -1], dtype=np.int8), n_end)
+    offsets = np.repeat(rng.uniform(sp.offset_m[0], sp.offset_m[1], 2), n_end)
+    r = offsets + np.tile((n_end - 1 - np.arange(n_end)) * sp.spacing_m, 2)
+    s_a = np.where(direction > 0, r, length - r)
+    p, yaw = _pose_at(pts, s, s_a)
+    hw = np.interp(s_a, s, half_width)
+    jitter = rng.uniform(-sp.lateral_jitter_m, sp.lateral_jitter_m, 2 * n_end)
+    d = -direction * hw / 2 + jitter
+    xy = p + np.stack([-np.sin(yaw), np.cos(yaw)], axis=1) * d[:, None]
+    heading = np.where(direction > 0, yaw, (yaw + 2 * np.pi) % (2 * np.pi) - np.pi)
+    speed = rng.uniform(sp.speed_mps[0], sp.speed_mps[1], 2 * n_end)
+    spawn = np.column_stack([xy, heading, speed])
+    delay = rng.uniform(sp.delay_s[0], sp.delay_s[1], 2 * n_end)
+    start_step = np.round(delay / engine.dt_s).astype(np.int32)
     present = np.ones(2 * n_end, dtype=bool)
     solo = bool(rng.random() < sp.solo_prob)
     if solo:
         keep = int(rng.integers(2))
         present[:] = False
         present[keep * n_end : (keep + 1) * n_end] = True
-    del normals
     params = {
         "geometry": geometry,
         "length_m": length,
@@ -294,8 +271,12 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
     )
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
+def _pose_at(pts: np.ndarray, s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 2) on the polyline at arc lengths q (N,), and the segment headings there."""
+    j = np.clip(np.searchsorted(s, q) - 1, 0, len(s) - 2)
+    t = (q - s[j]) / (s[j + 1] - s[j])
+    seg = pts[j + 1] - pts[j]
+    return pts[j] + t[:, None] * seg, np.arctan2(seg[:, 1], seg[:, 0])
 
 
 def max_points(level: LevelSpec) -> int:

@@ -66,13 +66,13 @@ class RoadSpec(_Strict):
 class ObstacleSpec(_Strict):
     """Obstacles (parked cars, skips, barriers) on alternating sides, blocking the centre line."""
 
-    count: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (2, 3)
+    count: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (2, 2)
     """Number of obstacles per map (inclusive range)."""
     length_m: tuple[Pos, Pos] = (4.5, 5.5)
     """Obstacle length along the road [m]."""
-    free_width_m: tuple[Pos, Pos] = (3.2, 3.6)
+    free_width_m: tuple[Pos, Pos] = (3.2, 3.4)
     """Drivable width left beside an obstacle [m]: one car fits, two never do."""
-    gap_m: tuple[Pos, Pos] = (24.0, 34.0)
+    gap_m: tuple[Pos, Pos] = (44.0, 52.0)
     """Clear road between consecutive obstacles (the avoidance areas) [m]."""
     first_side: Literal["random", "left", "right"] = "random"
     """Side of the first obstacle, seen from the left car (then alternating)."""
@@ -126,9 +126,7 @@ class LevelSpec(_Strict):
                     f"gaps of at least {o.gap_m[0]} m need {need:.1f} m, but the shortest road "
                     f"leaves {room:.1f} m between the end margins"
                 )
-            narrowest = (
-                r.width_m[0] - r.width_variation_m[1] - r.bottleneck_depth_m[1]
-            )
+            narrowest = r.width_m[0] - r.width_variation_m[1] - r.bottleneck_depth_m[1]
             if o.free_width_m[1] >= narrowest / 2:
                 problems.append(
                     f"@obstacles.free_width_m: up to {o.free_width_m[1]} m free leaves the centre "
@@ -241,8 +239,9 @@ class Spec(_Strict):
         car_w = self.engine.car_width_m
         for i, lv in enumerate(self.levels):
             if lv.level in seen:
+                first = seen[lv.level]
                 problems.append(
-                    f"@levels[{i}].level: level {lv.level} is also defined at levels[{seen[lv.level]}]"
+                    f"@levels[{i}].level: level {lv.level} is also defined at levels[{first}]"
                 )
             seen.setdefault(lv.level, i)
             fw = lv.obstacles.free_width_m
@@ -336,7 +335,9 @@ def load_spec(path: str | Path) -> Spec:
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "(file)"
-        raise SpecError(str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]) from None
+        raise SpecError(
+            str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]
+        ) from None
     return parse_spec(data, str(p))
 
 

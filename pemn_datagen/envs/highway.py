@@ -78,9 +78,7 @@ class PemnVehicle(Vehicle):
     DT = 0.1  # [s] until ``step`` is called with its dt
 
     @classmethod
-    def from_spec(
-        cls, road: Road | None, pose: np.ndarray, engine: EngineSpec
-    ) -> PemnVehicle:
+    def from_spec(cls, road: Road | None, pose: np.ndarray, engine: EngineSpec) -> PemnVehicle:
         """A car at pose (x, y, yaw, speed) with the spec's size and speed range."""
         v = cls(road, [float(pose[0]), float(pose[1])], float(pose[2]), float(pose[3]))
         v.LENGTH = engine.car_length_m
@@ -296,7 +294,9 @@ class NarrowRoadHighwayEnv(AbstractEnv):
         es = self.engine_spec
         A = self.num_agents
         self.road = build_road(m, self.np_random, self.config["show_trajectories"])
-        self.controlled_vehicles = [PemnVehicle.from_spec(self.road, m.spawn[a], es) for a in range(A)]
+        self.controlled_vehicles = [
+            PemnVehicle.from_spec(self.road, m.spawn[a], es) for a in range(A)
+        ]
         self.status = np.full(A, K.IN_PLAY, np.int8)
         self.status[m.start_step > 0] = K.PENDING
         self.status[~m.present] = K.ABSENT
@@ -329,17 +329,20 @@ class NarrowRoadHighwayEnv(AbstractEnv):
         return float(s) if m.direction[a] > 0 else m.length - float(s)
 
     def observe_agents(self) -> np.ndarray:
+        """The engine's observation: ``reference.observe`` for the cars in play, plus the last
+        observation of each car whose episode ended at this step (as the engine gives it, for
+        bootstrapping); zeros for the rest."""
         if self.road_map is None:
             return np.zeros((self.num_agents, self.obs_dim), np.float32)
-        return reference.observe(
-            self.road_map,
-            self.kin(),
-            self.status,
-            self.last_u,
-            self.t,
-            self.level_spec.horizon_steps,
-            self.engine_spec,
-        )
+        kin, horizon = self.kin(), self.level_spec.horizon_steps
+        args = (self.last_u, self.t, horizon, self.engine_spec)
+        obs = reference.observe(self.road_map, kin, self.status, *args)
+        ended = (self.outcome_step == self.t) & (self.status != K.PENDING)
+        for a in np.flatnonzero(ended & (self.status != K.IN_PLAY)):
+            status = self.status.copy()
+            status[a] = K.IN_PLAY  # observe a as if in play; the others as they are
+            obs[a] = reference.observe(self.road_map, kin, status, *args)[a]
+        return obs
 
     # ------------------------------------------------------------------ dynamics
     def _check_action(self, action) -> np.ndarray:
@@ -492,7 +495,9 @@ class NarrowRoadHighwayEnv(AbstractEnv):
     def _fit_scaling(self) -> float:
         c = self.road_map.centerline
         ext = c.max(axis=0) - c.min(axis=0) + 2 * float(self.road_map.half_width.max()) + 10.0
-        return float(min(self.config["screen_width"] / ext[0], self.config["screen_height"] / ext[1]))
+        return float(
+            min(self.config["screen_width"] / ext[0], self.config["screen_height"] / ext[1])
+        )
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is not None and self.viewer is None:

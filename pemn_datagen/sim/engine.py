@@ -93,7 +93,11 @@ class NarrowRoadEngine:
         autoreset: bool = True,
         threads: int | None = None,
     ):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        if (
+            isinstance(num_envs, bool)
+            or not isinstance(num_envs, (int, np.integer))
+            or num_envs < 1
+        ):
             raise ValueError(f"num_envs: must be a positive integer, got {num_envs!r}")
         self.spec = spec
         self.level_spec = spec.level(level)
@@ -107,6 +111,7 @@ class NarrowRoadEngine:
         self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
         self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars)
         self.threads = threads or es.threads
+        # numba's thread count is a per-calling-thread setting: the last engine built wins
         numba.set_num_threads(max(1, min(self.threads, numba.config.NUMBA_NUM_THREADS)))
         P = max_points(self.level_spec)
         O = max(self.level_spec.obstacles.count[1], 1)
@@ -173,7 +178,9 @@ class NarrowRoadEngine:
         prm[K.P_CAR_W] = es.car_width_m
         prm[K.P_RANGE] = es.lidar_range_m
         prm[K.P_ROUTE_SP] = es.route_spacing_m
-        prm[K.P_DEAD_STEPS] = 0 if es.deadlock_time_s is None else round(es.deadlock_time_s / es.dt_s)
+        prm[K.P_DEAD_STEPS] = (
+            0 if es.deadlock_time_s is None else round(es.deadlock_time_s / es.dt_s)
+        )
         prm[K.P_DEAD_DIST] = es.deadlock_distance_m
         prm[K.P_HORIZON] = lv.horizon_steps
         prm[K.P_K1] = rw.k1_progress
@@ -230,12 +237,38 @@ class NarrowRoadEngine:
 
     def _reset_kernel(self, mask: np.ndarray) -> None:
         K.reset_kernel(
-            mask, self.cl, self.cs, self.hw, self.edge_l, self.edge_r, self.n_seg, self.obs_c,
-            self.n_obs, self.length, self.goal_r, self.spawn, self.start_step, self.present,
-            self.direction, self.kin, self.applied, self.last_u, self.seg, self.route_r,
-            self.status, self.outcome_step, self.anchor, self.anchor_step, self.collided,
-            self.offroad, self.t, self.prm, self.ray_dirs, self.spec.engine.route_points,
-            self.spec.engine.nearest_cars, self.obs,
+            mask,
+            self.cl,
+            self.cs,
+            self.hw,
+            self.edge_l,
+            self.edge_r,
+            self.n_seg,
+            self.obs_c,
+            self.n_obs,
+            self.length,
+            self.goal_r,
+            self.spawn,
+            self.start_step,
+            self.present,
+            self.direction,
+            self.kin,
+            self.applied,
+            self.last_u,
+            self.seg,
+            self.route_r,
+            self.status,
+            self.outcome_step,
+            self.anchor,
+            self.anchor_step,
+            self.collided,
+            self.offroad,
+            self.t,
+            self.prm,
+            self.ray_dirs,
+            self.spec.engine.route_points,
+            self.spec.engine.nearest_cars,
+            self.obs,
         )
 
     # ------------------------------------------------------------------ API
@@ -273,15 +306,45 @@ class NarrowRoadEngine:
         acts = self.check_actions(actions)
         self._prev_status[...] = self.status
         K.step_kernel(
-            acts, self.cl, self.cs, self.hw, self.edge_l, self.edge_r, self.n_seg, self.obs_c,
-            self.n_obs, self.length, self.goal_r, self.start_step, self.direction, self.alpha,
-            self.kin, self.applied, self.last_u, self.seg, self.route_r, self.status,
-            self.outcome_step, self.anchor, self.anchor_step, self.collided, self.offroad,
-            self.t, self.prm, self.ray_dirs, self.spec.engine.route_points,
-            self.spec.engine.nearest_cars, self.obs, self.rew, self.rew_self, self.rew_coop,
-            self.rew_dense, self.env_done,
+            acts,
+            self.cl,
+            self.cs,
+            self.hw,
+            self.edge_l,
+            self.edge_r,
+            self.n_seg,
+            self.obs_c,
+            self.n_obs,
+            self.length,
+            self.goal_r,
+            self.start_step,
+            self.direction,
+            self.alpha,
+            self.kin,
+            self.applied,
+            self.last_u,
+            self.seg,
+            self.route_r,
+            self.status,
+            self.outcome_step,
+            self.anchor,
+            self.anchor_step,
+            self.collided,
+            self.offroad,
+            self.t,
+            self.prm,
+            self.ray_dirs,
+            self.spec.engine.route_points,
+            self.spec.engine.nearest_cars,
+            self.obs,
+            self.rew,
+            self.rew_self,
+            self.rew_coop,
+            self.rew_dense,
+            self.env_done,
         )
-        done = (self._prev_status == K.IN_PLAY) & (self.status != K.IN_PLAY)
+        live_before = (self._prev_status == K.IN_PLAY) | (self._prev_status == K.PENDING)
+        done = live_before & (self.status != K.IN_PLAY) & (self.status != K.PENDING)
         outcome = self.status.copy()
         if self.autoreset and self.env_done.any():
             ids = np.flatnonzero(self.env_done)

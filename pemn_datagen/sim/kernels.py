@@ -285,14 +285,42 @@ def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, ray_dirs, rng_m
 @_jit
 def is_body(status):
     """Whether a car in this status is on the road as a solid body."""
-    return status == IN_PLAY or status == COLLISION or status == OFFROAD or status == DEADLOCK \
+    return (
+        status == IN_PLAY
+        or status == COLLISION
+        or status == OFFROAD
+        or status == DEADLOCK
         or status == TIMEOUT
+    )
 
 
 @_jit
 def observe_agent(
-    e, a, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
-    seg, route_r, last_u, t_now, horizon, prm, ray_dirs, route_points, nearest, car_c, out,
+    e,
+    a,
+    cl,
+    cs,
+    hw,
+    edge_l,
+    edge_r,
+    n_seg,
+    obs_c,
+    n_obs,
+    length,
+    kin,
+    status,
+    direction,
+    seg,
+    route_r,
+    last_u,
+    t_now,
+    horizon,
+    prm,
+    ray_dirs,
+    route_points,
+    nearest,
+    car_c,
+    out,
 ):
     """Write the observation of agent a of env e into ``out`` (D,)."""
     n_rays = ray_dirs.shape[0]
@@ -406,18 +434,63 @@ def _fill_car_corners(e, kin, status, car_l, car_w, car_c):
 
 @_jit
 def _observe_env(
-    e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction, seg,
-    route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+    e,
+    cl,
+    cs,
+    hw,
+    edge_l,
+    edge_r,
+    n_seg,
+    obs_c,
+    n_obs,
+    length,
+    kin,
+    status,
+    outcome_step,
+    direction,
+    seg,
+    route_r,
+    last_u,
+    t,
+    prm,
+    ray_dirs,
+    route_points,
+    nearest,
+    obs,
 ):
     n_agents = kin.shape[1]
     car_c = np.empty((n_agents, 4, 2))
     _fill_car_corners(e, kin, status, prm[P_CAR_L], prm[P_CAR_W], car_c)
     for a in range(n_agents):
-        if status[e, a] == IN_PLAY:
+        # cars in play, and those whose episode ended at this very step (their last
+        # observation, for bootstrapping); zeros for the rest
+        if status[e, a] == IN_PLAY or (status[e, a] != PENDING and outcome_step[e, a] == t[e]):
             observe_agent(
-                e, a, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status,
-                direction, seg, route_r, last_u, float(t[e]), prm[P_HORIZON], prm, ray_dirs,
-                route_points, nearest, car_c, obs[e, a],
+                e,
+                a,
+                cl,
+                cs,
+                hw,
+                edge_l,
+                edge_r,
+                n_seg,
+                obs_c,
+                n_obs,
+                length,
+                kin,
+                status,
+                direction,
+                seg,
+                route_r,
+                last_u,
+                float(t[e]),
+                prm[P_HORIZON],
+                prm,
+                ray_dirs,
+                route_points,
+                nearest,
+                car_c,
+                obs[e, a],
             )
         else:
             for k in range(obs.shape[2]):
@@ -426,9 +499,38 @@ def _observe_env(
 
 @nb.njit(cache=True, parallel=True, nogil=True)
 def reset_kernel(
-    mask, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, goal_r, spawn, start_step,
-    present, direction, kin, applied, last_u, seg, route_r, status, outcome_step, anchor,
-    anchor_step, collided, offroad, t, prm, ray_dirs, route_points, nearest, obs,
+    mask,
+    cl,
+    cs,
+    hw,
+    edge_l,
+    edge_r,
+    n_seg,
+    obs_c,
+    n_obs,
+    length,
+    goal_r,
+    spawn,
+    start_step,
+    present,
+    direction,
+    kin,
+    applied,
+    last_u,
+    seg,
+    route_r,
+    status,
+    outcome_step,
+    anchor,
+    anchor_step,
+    collided,
+    offroad,
+    t,
+    prm,
+    ray_dirs,
+    route_points,
+    nearest,
+    obs,
 ):
     """Put the envs with ``mask`` at the start of the episode their map arrays describe."""
     n_env = kin.shape[0]
@@ -458,7 +560,11 @@ def reset_kernel(
             bd = 1e300
             for j in range(n_seg[e]):
                 d = _seg_dist2(
-                    kin[e, a, 0], kin[e, a, 1], cl[e, j, 0], cl[e, j, 1], cl[e, j + 1, 0],
+                    kin[e, a, 0],
+                    kin[e, a, 1],
+                    cl[e, j, 0],
+                    cl[e, j, 1],
+                    cl[e, j + 1, 0],
                     cl[e, j + 1, 1],
                 )
                 if d < bd:
@@ -471,17 +577,70 @@ def reset_kernel(
             anchor[e, a, 1] = kin[e, a, 1]
             anchor_step[e, a] = 0
         _observe_env(
-            e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
-            seg, route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+            e,
+            cl,
+            cs,
+            hw,
+            edge_l,
+            edge_r,
+            n_seg,
+            obs_c,
+            n_obs,
+            length,
+            kin,
+            status,
+            outcome_step,
+            direction,
+            seg,
+            route_r,
+            last_u,
+            t,
+            prm,
+            ray_dirs,
+            route_points,
+            nearest,
+            obs,
         )
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
 def step_kernel(
-    actions, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, goal_r, start_step,
-    direction, alpha, kin, applied, last_u, seg, route_r, status, outcome_step, anchor,
-    anchor_step, collided, offroad, t, prm, ray_dirs, route_points, nearest, obs, rew,
-    rew_self, rew_coop, rew_dense, env_done,
+    actions,
+    cl,
+    cs,
+    hw,
+    edge_l,
+    edge_r,
+    n_seg,
+    obs_c,
+    n_obs,
+    length,
+    goal_r,
+    start_step,
+    direction,
+    alpha,
+    kin,
+    applied,
+    last_u,
+    seg,
+    route_r,
+    status,
+    outcome_step,
+    anchor,
+    anchor_step,
+    collided,
+    offroad,
+    t,
+    prm,
+    ray_dirs,
+    route_points,
+    nearest,
+    obs,
+    rew,
+    rew_self,
+    rew_coop,
+    rew_dense,
+    env_done,
 ):
     """Advance every env by one step of prm[P_DT] seconds (see module docstring)."""
     n_env = kin.shape[0]
@@ -493,6 +652,13 @@ def step_kernel(
     car_l = prm[P_CAR_L]
     car_w = prm[P_CAR_W]
     for e in nb.prange(n_env):
+        live = False
+        for a in range(n_agents):
+            if status[e, a] == IN_PLAY or status[e, a] == PENDING:
+                live = True
+        if not live:
+            env_done[e] = True
+            continue  # an ended episode stays as it ended until the env is reset
         t[e] += 1
         tn = t[e]
         was = np.zeros(n_agents, dtype=np.bool_)
@@ -656,6 +822,27 @@ def step_kernel(
                 done = False
         env_done[e] = done
         _observe_env(
-            e, cl, cs, hw, edge_l, edge_r, n_seg, obs_c, n_obs, length, kin, status, direction,
-            seg, route_r, last_u, t, prm, ray_dirs, route_points, nearest, obs,
+            e,
+            cl,
+            cs,
+            hw,
+            edge_l,
+            edge_r,
+            n_seg,
+            obs_c,
+            n_obs,
+            length,
+            kin,
+            status,
+            outcome_step,
+            direction,
+            seg,
+            route_r,
+            last_u,
+            t,
+            prm,
+            ray_dirs,
+            route_points,
+            nearest,
+            obs,
         )

@@ -74,8 +74,13 @@ def observe(
     out = np.zeros((n_agents, d_obs), dtype=np.float64)
     car_c = box_corners(
         np.column_stack(
-            [kin[:, 0], kin[:, 1], kin[:, 2], np.full(n_agents, engine.car_length_m),
-             np.full(n_agents, engine.car_width_m)]
+            [
+                kin[:, 0],
+                kin[:, 1],
+                kin[:, 2],
+                np.full(n_agents, engine.car_length_m),
+                np.full(n_agents, engine.car_width_m),
+            ]
         )
     )
     left, right = road.edges()
@@ -96,9 +101,7 @@ def observe(
         s_c, d_c, j = road.project(np.array([x, y]))
         j = int(j)
         seg = road.centerline[j + 1] - road.centerline[j]
-        tt = np.clip(
-            (np.array([x, y]) - road.centerline[j]) @ seg / (seg @ seg), 0.0, 1.0
-        )
+        tt = np.clip((np.array([x, y]) - road.centerline[j]) @ seg / (seg @ seg), 0.0, 1.0)
         half = road.half_width[j] + tt * (road.half_width[j + 1] - road.half_width[j])
         sgn = float(road.direction[a])
         road_yaw = math.atan2(seg[1], seg[0]) + (math.pi if sgn < 0 else 0.0)
@@ -106,8 +109,15 @@ def observe(
         d_own = float(d_c) * sgn
         r = float(s_c) if sgn > 0 else road.length - float(s_c)
         out[a, i : i + K.EGO_FEATURES] = [
-            v / vmax, math.sin(herr), math.cos(herr), d_own / half, (half - d_own) / (2 * half),
-            (half + d_own) / (2 * half), r / road.length, last_u[a, 0], last_u[a, 1],
+            v / vmax,
+            math.sin(herr),
+            math.cos(herr),
+            d_own / half,
+            (half - d_own) / (2 * half),
+            (half + d_own) / (2 * half),
+            r / road.length,
+            last_u[a, 0],
+            last_u[a, 1],
             1.0 - t / horizon,
         ]
         i += K.EGO_FEATURES
@@ -135,7 +145,12 @@ def observe(
             dpsi = kin[b, 2] - yaw
             base = i + K.CAR_FEATURES * m
             out[a, base : base + K.CAR_FEATURES] = [
-                1.0, (fx * dx + fy * dy) / rng, (-fy * dx + fx * dy) / rng, math.cos(dpsi),
-                math.sin(dpsi), (fx * vbx + fy * vby) / vmax, (-fy * vbx + fx * vby) / vmax,
+                1.0,
+                (fx * dx + fy * dy) / rng,
+                (-fy * dx + fx * dy) / rng,
+                math.cos(dpsi),
+                math.sin(dpsi),
+                (fx * vbx + fy * vby) / vmax,
+                (-fy * vbx + fx * vby) / vmax,
             ]
     return out.astype(np.float32)

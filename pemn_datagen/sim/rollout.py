@@ -35,7 +35,9 @@ class Outcomes:
         return self.all_goal / max(self.episodes, 1)
 
 
-def held_out_maps(spec: Spec, level: int, n: int, seed: int = 0, split: str = "test") -> list[RoadMap]:
+def held_out_maps(
+    spec: Spec, level: int, n: int, seed: int = 0, split: str = "test"
+) -> list[RoadMap]:
     lv = spec.level(level)
     return [sample_map(lv, spec.engine, map_seed(split, seed, i)) for i in range(n)]
 
@@ -50,7 +52,11 @@ def solo(maps: list[RoadMap], end: str = "left") -> list[RoadMap]:
 
 
 def run_episodes(
-    spec: Spec, level: int, maps: list[RoadMap], policy: Policy, alphas: object = 0.5,
+    spec: Spec,
+    level: int,
+    maps: list[RoadMap],
+    policy: Policy,
+    alphas: object = 0.5,
     threads: int | None = None,
 ) -> Outcomes:
     """One episode per map, all in one batch; returns the outcome counts."""

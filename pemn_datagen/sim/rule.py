@@ -50,9 +50,18 @@ class RuleConfig:
 
     def vector(self) -> np.ndarray:
         return np.array(
-            [self.cruise_mps, self.swerve_mps, self.decel, self.ramp_m, self.clearance_m,
-             self.time_margin_s, self.follow_gap_m, self.look_min_m, self.look_per_mps,
-             self.look_base_m],
+            [
+                self.cruise_mps,
+                self.swerve_mps,
+                self.decel,
+                self.ramp_m,
+                self.clearance_m,
+                self.time_margin_s,
+                self.follow_gap_m,
+                self.look_min_m,
+                self.look_per_mps,
+                self.look_base_m,
+            ],
             dtype=np.float64,
         )
 
@@ -116,13 +125,33 @@ def _point_at(cl, cs, n_seg, s, d):
 
 @nb.njit(cache=True, parallel=True, nogil=True)
 def rule_kernel(
-    cl, cs, hw, n_seg, n_obs, obs_s, obs_side, obs_free, length, kin, status, direction,
-    seg, prm, cfg, out,
+    cl,
+    cs,
+    hw,
+    n_seg,
+    n_obs,
+    obs_s,
+    obs_side,
+    obs_free,
+    length,
+    kin,
+    status,
+    direction,
+    seg,
+    prm,
+    cfg,
+    out,
 ):
     n_env = kin.shape[0]
     n_agents = kin.shape[1]
     cruise, swerve, decel, ramp, clear, tmargin, follow = (
-        cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5], cfg[6]
+        cfg[0],
+        cfg[1],
+        cfg[2],
+        cfg[3],
+        cfg[4],
+        cfg[5],
+        cfg[6],
     )
     half_l = 0.5 * prm[K.P_CAR_L]
     wheelbase = prm[K.P_CAR_L]
@@ -205,11 +234,25 @@ def rule_kernel(
             jl = min(max(int(s_look / (length[e] / n_seg[e])), 0), n_seg[e] - 1)
             hw_l = hw[e, jl]
             dt_look, w_look = _target_d(
-                s_look, hw_l, n_obs[e], obs_s[e], obs_side[e], obs_free[e], margin, ramp,
+                s_look,
+                hw_l,
+                n_obs[e],
+                obs_s[e],
+                obs_side[e],
+                obs_free[e],
+                margin,
+                ramp,
                 -sgn * 0.5 * hw_l,
             )
             dt_here, w_here = _target_d(
-                s_c, hw[e, j], n_obs[e], obs_s[e], obs_side[e], obs_free[e], margin, ramp,
+                s_c,
+                hw[e, j],
+                n_obs[e],
+                obs_s[e],
+                obs_side[e],
+                obs_free[e],
+                margin,
+                ramp,
                 lane_d,
             )
             if stop_s < 30.0 and not committed:
@@ -247,8 +290,21 @@ class RuleDriver:
         if self._out is None or self._out.shape != shape:
             self._out = np.zeros(shape, np.float32)
         rule_kernel(
-            eng.cl, eng.cs, eng.hw, eng.n_seg, eng.n_obs, eng.obs_s, eng.obs_side, eng.obs_free,
-            eng.length, eng.kin, eng.status, eng.direction, eng.seg, eng.prm, self._cfg,
+            eng.cl,
+            eng.cs,
+            eng.hw,
+            eng.n_seg,
+            eng.n_obs,
+            eng.obs_s,
+            eng.obs_side,
+            eng.obs_free,
+            eng.length,
+            eng.kin,
+            eng.status,
+            eng.direction,
+            eng.seg,
+            eng.prm,
+            self._cfg,
             self._out,
         )
         return self._out

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Set up (idempotent) and run lint + the test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+. .venv/bin/activate
+# two cores: one numba thread pool sized to them, torch single-threaded per process
+export NUMBA_NUM_THREADS="${NUMBA_NUM_THREADS:-2}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+ruff check pemn_datagen tests benchmarks
+ruff format --check pemn_datagen tests benchmarks
+python -m pytest -q

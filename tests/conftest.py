@@ -1,0 +1,19 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pemn_datagen.spec import Spec, load_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def spec() -> Spec:
+    return load_spec(ROOT / "specs" / "level1-6.yaml")
+
+
+@pytest.fixture(scope="session")
+def smoke() -> Spec:
+    return load_spec(ROOT / "specs" / "smoke.yaml")

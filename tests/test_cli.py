@@ -1,0 +1,56 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "pemn_datagen.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+
+
+def test_validate_ok():
+    r = _cli("validate", "specs/level1-6.yaml")
+    assert r.returncode == 0, r.stderr
+    assert "ok (6 levels, 36 personality pairs" in r.stdout
+
+
+def test_validate_reports_every_problem_and_exits_2(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        "levels:\n  - level: 1\n    road: {width_m: [8, 7]}\n  - level: 2\n"
+        "    obstacles: {gap_m: [-1, 5]}\nengine: {lidar_rays: 2}\n"
+    )
+    r = _cli("validate", str(bad))
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert "levels[0].road.width_m" in r.stderr
+    assert "levels[1].obstacles.gap_m[0]" in r.stderr
+    assert "engine.lidar_rays" in r.stderr
+
+
+def test_missing_spec_is_one_clear_line(tmp_path):
+    r = _cli("validate", str(tmp_path / "nope.yaml"))
+    assert r.returncode == 2
+    assert "no such spec file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_maps_draws_a_png(tmp_path):
+    out = tmp_path / "maps.png"
+    r = _cli("maps", "specs/smoke.yaml", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rule_check_unknown_level(tmp_path):
+    r = _cli("rule-check", "specs/smoke.yaml", "--level", "4", "--maps", "2")
+    assert r.returncode == 2
+    assert "--level: level: unknown level 4" in r.stderr
