@@ -211,6 +211,15 @@ class NarrowRoadEngine:
         self.hw[env, :n] = road.half_width
         self.hw[env, n:] = road.half_width[-1]
         left, right = road.edges()
+        spacing = road.length / (n - 1)
+        for edge in (left, right):
+            longest = np.linalg.norm(np.diff(edge, axis=0), axis=1).max()
+            if longest > K.EDGE_SEG_MAX * spacing:
+                raise ValueError(
+                    f"map: a road-edge segment of {longest:.2f} m is longer than "
+                    f"{K.EDGE_SEG_MAX} x the {spacing:.2f} m centreline spacing: the road "
+                    f"bends too sharply for its width (map seed {road.seed})"
+                )
         self.edge_l[env, :n] = left
         self.edge_r[env, :n] = right
         self.n_seg[env] = n - 1

@@ -47,6 +47,7 @@ OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", 
 ) = range(21)
 
 EGO_FEATURES = 10
+EDGE_SEG_MAX = 1.5  # no road-edge segment is longer than this times the centreline spacing
 CAR_FEATURES = 7
 
 
@@ -202,11 +203,12 @@ def _rel_angle(fx, fy, wx, wy):
 
 
 @_jit
-def _cast_segment(fx, fy, wax, way, th0, wbx, wby, th1, ray_dirs, out):
+def _cast_segment(wax, way, th0, wbx, wby, th1, wdir, out):
     """Update ``out`` (R,) ray distances with the segment from a to b, given relative to the
-    ray origin (w = point - origin) with angles th from the forward axis. Only rays within
-    the segment's angular span (plus a small margin) are intersected; each of those exactly."""
-    n_rays = ray_dirs.shape[0]
+    ray origin (w = point - origin) with angles th from the forward axis; ``wdir`` (R, 2) are
+    the rays' world-frame directions. Only rays within the segment's angular span (plus a
+    small margin) are intersected; each of those exactly."""
+    n_rays = wdir.shape[0]
     dth = th1 - th0
     if dth > math.pi:
         dth -= 2.0 * math.pi
@@ -223,9 +225,8 @@ def _cast_segment(fx, fy, wax, way, th0, wbx, wby, th1, ray_dirs, out):
     ey = wby - way
     for kk in range(k0, k1 + 1):
         k = kk % n_rays
-        # ray direction in the world frame
-        ux = fx * ray_dirs[k, 0] - fy * ray_dirs[k, 1]
-        uy = fy * ray_dirs[k, 0] + fx * ray_dirs[k, 1]
+        ux = wdir[k, 0]
+        uy = wdir[k, 1]
         den = ux * ey - uy * ex
         if abs(den) < 1e-12:
             continue
@@ -236,7 +237,7 @@ def _cast_segment(fx, fy, wax, way, th0, wbx, wby, th1, ray_dirs, out):
 
 
 @_jit
-def _cast_box(ox, oy, fx, fy, corners, ray_dirs, rng_m, out):
+def _cast_box(ox, oy, fx, fy, corners, wdir, rng_m, out):
     cx = 0.25 * (corners[0, 0] + corners[1, 0] + corners[2, 0] + corners[3, 0])
     cy = 0.25 * (corners[0, 1] + corners[1, 1] + corners[2, 1] + corners[3, 1])
     rad = math.sqrt((corners[0, 0] - cx) ** 2 + (corners[0, 1] - cy) ** 2)
@@ -249,33 +250,34 @@ def _cast_box(ox, oy, fx, fy, corners, ray_dirs, rng_m, out):
         wx1 = corners[k, 0] - ox
         wy1 = corners[k, 1] - oy
         th1 = _rel_angle(fx, fy, wx1, wy1)
-        _cast_segment(fx, fy, wx0, wy0, th0, wx1, wy1, th1, ray_dirs, out)
+        _cast_segment(wx0, wy0, th0, wx1, wy1, th1, wdir, out)
         wx0 = wx1
         wy0 = wy1
         th0 = th1
 
 
 @_jit
-def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, ray_dirs, rng_m, out):
+def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, seg_max, wdir, rng_m, out):
     """Cast against the polyline's segments within ``window`` of segment ``j_center``;
-    each point's relative vector and angle is computed once."""
+    each point's relative vector and angle is computed once. A segment whose ends are both
+    farther than rng_m + seg_max (no segment is longer) cannot be within range."""
     lo = max(j_center - window, 0)
     hi = min(j_center + window, n_seg - 1)
+    far2 = (rng_m + seg_max) ** 2
     wx0 = pts[lo, 0] - ox
     wy0 = pts[lo, 1] - oy
-    d0 = math.sqrt(wx0 * wx0 + wy0 * wy0)
+    d0 = wx0 * wx0 + wy0 * wy0
     th0 = -1.0  # angle computed lazily
     for j in range(lo, hi + 1):
         wx1 = pts[j + 1, 0] - ox
         wy1 = pts[j + 1, 1] - oy
-        d1 = math.sqrt(wx1 * wx1 + wy1 * wy1)
-        seg = math.sqrt((wx1 - wx0) ** 2 + (wy1 - wy0) ** 2)
+        d1 = wx1 * wx1 + wy1 * wy1
         th1 = -1.0
-        if d0 <= rng_m + seg or d1 <= rng_m + seg:
+        if d0 <= far2 or d1 <= far2:
             if th0 < 0.0:
                 th0 = _rel_angle(fx, fy, wx0, wy0)
             th1 = _rel_angle(fx, fy, wx1, wy1)
-            _cast_segment(fx, fy, wx0, wy0, th0, wx1, wy1, th1, ray_dirs, out)
+            _cast_segment(wx0, wy0, th0, wx1, wy1, th1, wdir, out)
         wx0 = wx1
         wy0 = wy1
         d0 = d1
@@ -334,17 +336,23 @@ def observe_agent(
     n_agents = kin.shape[1]
     # --- lidar: obstacles, other cars, road edges ---
     dist = np.empty(n_rays)
+    wdir = np.empty((n_rays, 2))
     for k in range(n_rays):
         dist[k] = rng_m
+        wdir[k, 0] = fx * ray_dirs[k, 0] - fy * ray_dirs[k, 1]
+        wdir[k, 1] = fy * ray_dirs[k, 0] + fx * ray_dirs[k, 1]
     for o in range(n_obs[e]):
-        _cast_box(x, y, fx, fy, obs_c[e, o], ray_dirs, rng_m, dist)
+        _cast_box(x, y, fx, fy, obs_c[e, o], wdir, rng_m, dist)
     for b in range(n_agents):
         if b != a and is_body(status[e, b]):
-            _cast_box(x, y, fx, fy, car_c[b], ray_dirs, rng_m, dist)
+            _cast_box(x, y, fx, fy, car_c[b], wdir, rng_m, dist)
     spacing = length[e] / n_seg[e]
-    window = int((rng_m + 2.0 * hw[e, seg[e, a]] + 10.0) / spacing) + 2
-    _cast_polyline(x, y, fx, fy, edge_l[e], n_seg[e], seg[e, a], window, ray_dirs, rng_m, dist)
-    _cast_polyline(x, y, fx, fy, edge_r[e], n_seg[e], seg[e, a], window, ray_dirs, rng_m, dist)
+    # an edge point within range lies within ~1.1 range of the car along the centreline
+    window = int((1.1 * rng_m + 2.0 * hw[e, seg[e, a]]) / spacing) + 3
+    seg_max = EDGE_SEG_MAX * spacing
+    j = seg[e, a]
+    _cast_polyline(x, y, fx, fy, edge_l[e], n_seg[e], j, window, seg_max, wdir, rng_m, dist)
+    _cast_polyline(x, y, fx, fy, edge_r[e], n_seg[e], j, window, seg_max, wdir, rng_m, dist)
     for k in range(n_rays):
         out[k] = min(dist[k], rng_m) / rng_m
     i = n_rays
