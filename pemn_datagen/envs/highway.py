@@ -60,7 +60,7 @@ from ..scenario import RoadMap, box_corners, project_polyline, sample_map
 from ..sim import kernels as K
 from ..sim import reference
 from ..sim.engine import check_alphas, map_seed
-from ..spec import EngineSpec, LevelSpec, Spec, load_spec
+from ..spec import EngineSpec, Spec, default_spec, load_spec
 
 ENV_ID = "pemn/NarrowRoad-v0"
 
@@ -161,11 +161,6 @@ def off_road(road_map: RoadMap, pose: np.ndarray, engine: EngineSpec) -> bool:
     return bool(np.any(np.abs(d) > half))
 
 
-def default_spec() -> Spec:
-    """Code defaults with one level (level 1)."""
-    return Spec(levels=[LevelSpec(level=1)])
-
-
 class NarrowRoadObservation(ObservationType):
     """The engine's observation (A, D) float32, computed by ``reference.observe``."""
 
@@ -188,10 +183,11 @@ class NarrowRoadHighwayEnv(AbstractEnv):
     """Narrow-road meeting scenario on highway-env (see the module docstring).
 
     Config keys besides highway-env's: ``spec`` (a Spec, a path to a spec YAML, or None for
-    ``default_spec()``), ``level``, ``seed`` and ``split`` (the map stream: episode k plays the
-    map ``map_seed(split, seed, k)``, the same stream as a one-env engine; ``reset(seed=s)``
-    restarts it at seed s), ``road_map`` (a fixed RoadMap; ``reset(options={"road_map": m})``
-    plays m once), ``alphas`` (personalities for the reward mixing), ``predictive_collisions``.
+    ``spec.default_spec()``, i.e. ``specs/level1-6.yaml``), ``level``, ``seed`` and ``split``
+    (the map stream: episode k plays the map ``map_seed(split, seed, k)``, the same stream as a
+    one-env engine; ``reset(seed=s)`` restarts it at seed s), ``road_map`` (a fixed RoadMap;
+    ``reset(options={"road_map": m})`` plays m once), ``alphas`` (personalities for the reward
+    mixing), ``predictive_collisions`` (stock highway-env collision handling).
     ``scaling`` None fits the whole map in the screen.
     """
 
@@ -270,8 +266,8 @@ class NarrowRoadHighwayEnv(AbstractEnv):
         self.action_space = self.action_type.space()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is not None:
-            self._stream_seed = int(seed)
+        if seed is not None:  # engine seeds lie in [0, 2**24), as narrow_road_v0 takes them
+            self._stream_seed = int(seed) % 2**24
             self._episode = 0
         self._options_map = (options or {}).get("road_map")
         return super().reset(seed=seed, options=options)
