@@ -331,13 +331,16 @@ class NarrowRoadHighwayEnv(AbstractEnv):
         if self.road_map is None:
             return np.zeros((self.num_agents, self.obs_dim), np.float32)
         kin, horizon = self.kin(), self.level_spec.horizon_steps
-        args = (self.last_u, self.t, horizon, self.engine_spec)
-        obs = reference.observe(self.road_map, kin, self.status, *args)
-        ended = (self.outcome_step == self.t) & (self.status != K.PENDING)
-        for a in np.flatnonzero(ended & (self.status != K.IN_PLAY)):
-            status = self.status.copy()
-            status[a] = K.IN_PLAY  # observe a as if in play; the others as they are
-            obs[a] = reference.observe(self.road_map, kin, status, *args)[a]
+        obs = reference.observe(
+            self.road_map,
+            kin,
+            self.status,
+            self.last_u,
+            self.t,
+            horizon,
+            self.engine_spec,
+            self.outcome_step,
+        )
         return obs
 
     # ------------------------------------------------------------------ dynamics

@@ -67,8 +67,10 @@ def observe(
     t: int,
     horizon: int,
     engine: EngineSpec,
+    outcome_step: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The engine's observation (A, D) for every agent, computed from scratch."""
+    """The engine's observation (A, D) for every agent, computed from scratch: for the cars
+    in play, and (given ``outcome_step``) those whose episode ended at step t; zeros else."""
     n_agents = len(kin)
     d_obs = K.obs_size(engine.lidar_rays, engine.route_points, engine.nearest_cars)
     out = np.zeros((n_agents, d_obs), dtype=np.float64)
@@ -91,7 +93,8 @@ def observe(
     rng, vmax = engine.lidar_range_m, engine.v_max_mps
     n_rays = engine.lidar_rays
     for a in range(n_agents):
-        if status[a] != K.IN_PLAY:
+        just_ended = outcome_step is not None and status[a] != K.PENDING and outcome_step[a] == t
+        if status[a] != K.IN_PLAY and not just_ended:
             continue
         x, y, yaw, v = kin[a]
         others = [car_c[b] for b in range(n_agents) if b != a and is_body(status[b])]
