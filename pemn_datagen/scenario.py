@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import mapgen
 from .spec import EngineSpec, LevelSpec
 
 
@@ -62,9 +63,10 @@ class RoadMap:
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
         """Left (d > 0) and right (d < 0) road edge polylines, each (P, 2)."""
-        n = self.normals()
-        hw = self.half_width[:, None]
-        return self.centerline + n * hw, self.centerline - n * hw
+        n = len(self.s)
+        left, right = np.empty((n, 2)), np.empty((n, 2))
+        mapgen.edges_of(self.centerline, self.half_width, n, left, right)
+        return left, right
 
     def obstacle_corners(self) -> np.ndarray:
         """(O, 4, 2) corners of each obstacle box, counter-clockwise."""
@@ -141,127 +143,67 @@ def project_polyline(
     return s_out.reshape(shape), d_out.reshape(shape), j.reshape(shape)
 
 
-def _uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:
-    return float(r[0]) if r[0] == r[1] else float(rng.uniform(r[0], r[1]))
-
-
 def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
-    """Draw one map of ``level`` from ``seed`` (deterministic: same seed, same map)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed: must be an integer, got {type(seed).__name__} {seed!r}")
-    rng = np.random.default_rng([int(seed) & (2**63 - 1), level.level])
-    rs, os_, sp = level.road, level.obstacles, level.spawn
-
-    geometry = rs.geometry[int(rng.integers(len(rs.geometry)))]
-    length = _uniform(rng, rs.length_m)
-    n_seg = max(2, math.ceil(length / rs.point_spacing_m))
-    s = np.linspace(0.0, length, n_seg + 1)
-
-    turn = math.radians(_uniform(rng, rs.turn_deg)) * (1 if rng.random() < 0.5 else -1)
-    if geometry == "straight":
-        theta = np.zeros_like(s)
-    elif geometry == "arc":
-        theta = turn * (s / length - 0.5)
-    else:  # s_bend: heading swings +turn then -turn
-        theta = turn * np.sin(2 * np.pi * s / length)
-    # integrate the heading finely, then keep the polyline points
-    fine = 8
-    sf = np.linspace(0.0, length, n_seg * fine + 1)
-    th_f = np.interp(sf, s, theta)
-    ds = np.diff(sf)
-    mid = 0.5 * (th_f[1:] + th_f[:-1])
-    xf = np.concatenate([[0.0], np.cumsum(np.cos(mid) * ds)])
-    yf = np.concatenate([[0.0], np.cumsum(np.sin(mid) * ds)])
-    pts = np.stack([xf[::fine], yf[::fine]], axis=1)
-    # arc length of the polyline itself (the road is the polyline)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-    length = float(s[-1])
-
-    width0 = _uniform(rng, rs.width_m)
-    var = _uniform(rng, rs.width_variation_m)
-    wavelength = rng.uniform(60.0, 120.0)
-    phase = rng.uniform(0, 2 * np.pi)
-    width = width0 + var * np.sin(2 * np.pi * s / wavelength + phase)
-    depth = _uniform(rng, rs.bottleneck_depth_m)
-    if depth > 0:
-        centre = rng.uniform(length / 3, 2 * length / 3)
-        half = rng.uniform(15.0, 25.0)
-        u = np.clip((s - centre) / half, -1.0, 1.0)
-        width = width - depth * np.cos(u * np.pi / 2) ** 2
-    half_width = width / 2
-
-    # obstacles: alternating sides, gaps between them are the avoidance areas
-    n_obs = int(rng.integers(os_.count[0], os_.count[1] + 1))
-    lengths = rng.uniform(os_.length_m[0], os_.length_m[1], n_obs)
-    gaps = rng.uniform(os_.gap_m[0], os_.gap_m[1], max(n_obs - 1, 0))
-    frees = rng.uniform(os_.free_width_m[0], os_.free_width_m[1], n_obs)
-    room = length - 2 * os_.end_margin_m
-    total = lengths.sum() + gaps.sum()
-    if n_obs > 1 and total > room:  # squeeze the gaps towards their lower bound to fit
-        slack = gaps - os_.gap_m[0]
-        gaps = gaps - slack * min(1.0, (total - room) / max(slack.sum(), 1e-9))
-        total = lengths.sum() + gaps.sum()
-    start = os_.end_margin_m + rng.uniform(0.0, max(room - total, 0.0))
-    if os_.first_side == "random":
-        side0 = -1 if rng.random() < 0.5 else 1
-    else:
-        side0 = -1 if os_.first_side == "right" else 1
-    sides = np.where(np.arange(n_obs) % 2 == 0, side0, -side0).astype(np.int8)
-    s0 = start + np.concatenate([[0.0], np.cumsum(lengths[:-1] + gaps)]) if n_obs else np.zeros(0)
-    obstacle_s = np.stack([s0, s0 + lengths], axis=1)
-    s_c = s0 + lengths / 2
-    p, yaw = _pose_at(pts, s, s_c)
-    hw = np.interp(s_c, s, half_width)
-    w = 2 * hw - frees
-    d_c = sides * (hw - w / 2)
-    c = p + np.stack([-np.sin(yaw), np.cos(yaw)], axis=1) * d_c[:, None]
-    obstacles = np.column_stack([c, yaw, lengths, w])
-
-    # spawns: left cars drive +s in d < 0, right cars drive -s in d > 0; k = 0 leads
-    n_end = sp.agents_per_end
-    direction = np.repeat(np.array([1, -1], dtype=np.int8), n_end)
-    offsets = np.repeat(rng.uniform(sp.offset_m[0], sp.offset_m[1], 2), n_end)
-    r = offsets + np.tile((n_end - 1 - np.arange(n_end)) * sp.spacing_m, 2)
-    s_a = np.where(direction > 0, r, length - r)
-    p, yaw = _pose_at(pts, s, s_a)
-    hw = np.interp(s_a, s, half_width)
-    jitter = rng.uniform(-sp.lateral_jitter_m, sp.lateral_jitter_m, 2 * n_end)
-    d = -direction * hw / 2 + jitter
-    xy = p + np.stack([-np.sin(yaw), np.cos(yaw)], axis=1) * d[:, None]
-    heading = np.where(direction > 0, yaw, (yaw + 2 * np.pi) % (2 * np.pi) - np.pi)
-    speed = rng.uniform(sp.speed_mps[0], sp.speed_mps[1], 2 * n_end)
-    spawn = np.column_stack([xy, heading, speed])
-    delay = rng.uniform(sp.delay_s[0], sp.delay_s[1], 2 * n_end)
-    start_step = np.round(delay / engine.dt_s).astype(np.int32)
-    present = np.ones(2 * n_end, dtype=bool)
-    solo = bool(rng.random() < sp.solo_prob)
-    if solo:
-        keep = int(rng.integers(2))
-        present[:] = False
-        present[keep * n_end : (keep + 1) * n_end] = True
+    """Draw one map of ``level`` from ``seed`` (deterministic: same seed, same map; the
+    engine's auto-reset draws the same map from the same seed, see ``mapgen``)."""
+    state = mapgen.seed_state(seed, level.level)  # validates the seed
+    g = mapgen.level_params(level, engine)
+    n_pts, n_obs, n_agents = mapgen.buffer_sizes(level)
+    pts = np.zeros((n_pts, 2))
+    s = np.zeros(n_pts)
+    hw = np.zeros(n_pts)
+    boxes = np.zeros((n_obs, 5))
+    obs_s = np.zeros((n_obs, 2))
+    sides = np.zeros(n_obs, np.int8)
+    free = np.zeros(n_obs)
+    spawn = np.zeros((n_agents, 4))
+    direction = np.zeros(n_agents, np.int8)
+    start_step = np.zeros(n_agents, np.int32)
+    present = np.zeros(n_agents, np.bool_)
+    scal = np.zeros(mapgen.N_SCALARS)
+    mapgen.sample_core(
+        state,
+        g,
+        pts,
+        s,
+        hw,
+        boxes,
+        obs_s,
+        sides,
+        free,
+        spawn,
+        direction,
+        start_step,
+        present,
+        scal,
+    )
+    n = int(scal[mapgen.M_NSEG]) + 1
+    k = int(scal[mapgen.M_NOBS])
+    length = float(scal[mapgen.M_LENGTH])
+    geometry = mapgen.GEOMETRIES[int(scal[mapgen.M_GEOM])]
     params = {
         "geometry": geometry,
         "length_m": length,
-        "width_m": width0,
-        "width_variation_m": var,
-        "bottleneck_depth_m": depth,
-        "turn_deg": math.degrees(turn),
-        "num_obstacles": n_obs,
-        "first_side": int(side0),
-        "solo": solo,
+        "width_m": float(scal[mapgen.M_WIDTH]),
+        "width_variation_m": float(scal[mapgen.M_VAR]),
+        "bottleneck_depth_m": float(scal[mapgen.M_DEPTH]),
+        "turn_deg": math.degrees(scal[mapgen.M_TURN]),
+        "num_obstacles": k,
+        "first_side": int(scal[mapgen.M_SIDE0]),
+        "solo": bool(scal[mapgen.M_SOLO]),
     }
     return RoadMap(
         level=level.level,
         seed=int(seed),
         geometry=geometry,
         length=length,
-        centerline=pts,
-        s=s,
-        half_width=half_width,
-        obstacles=obstacles,
-        obstacle_s=obstacle_s,
-        obstacle_side=sides,
-        free_width=frees,
+        centerline=pts[:n],
+        s=s[:n],
+        half_width=hw[:n],
+        obstacles=boxes[:k],
+        obstacle_s=obs_s[:k],
+        obstacle_side=sides[:k],
+        free_width=free[:k],
         spawn=spawn,
         direction=direction,
         start_step=start_step,
@@ -269,17 +211,3 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
         goal_r=length - engine.goal_margin_m,
         params=params,
     )
-
-
-def _pose_at(pts: np.ndarray, s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 2) on the polyline at arc lengths q (N,), and the segment headings there."""
-    j = np.clip(np.searchsorted(s, q) - 1, 0, len(s) - 2)
-    t = (q - s[j]) / (s[j + 1] - s[j])
-    seg = pts[j + 1] - pts[j]
-    return pts[j] + t[:, None] * seg, np.arctan2(seg[:, 1], seg[:, 0])
-
-
-def max_points(level: LevelSpec) -> int:
-    """Most centreline points a map of this level can have (for padded engine buffers)."""
-    # the polyline is a little shorter than the sampled length on curves, never longer
-    return math.ceil(level.road.length_m[1] / level.road.point_spacing_m) + 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -131,6 +132,16 @@ class LevelSpec(_Strict):
                 problems.append(
                     f"@obstacles.free_width_m: up to {o.free_width_m[1]} m free leaves the centre "
                     f"line open on the narrowest road ({narrowest:.2f} m): obstacles must block it"
+                )
+        if r.turn_deg[1] > 0:
+            # sharpest bend: the inner edge must not fold over (edge segments stay < 1.5 x)
+            rate = 2 * math.pi if "s_bend" in r.geometry else 1.0
+            kappa = math.radians(r.turn_deg[1]) * rate / r.length_m[0]
+            half = (r.width_m[1] + r.width_variation_m[1]) / 2
+            if kappa * half > 0.4:
+                problems.append(
+                    f"@road.turn_deg: a {r.turn_deg[1]} deg turn over {r.length_m[0]} m bends "
+                    f"to a radius of {1 / kappa:.1f} m, too sharp for a {2 * half:.1f} m road"
                 )
         curved = any(g != "straight" for g in r.geometry)
         if not curved and r.turn_deg[1] > 0:

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from ..scenario import RoadMap, box_corners, max_points, sample_map
+from .. import mapgen
+from ..scenario import RoadMap, box_corners, sample_map
 from ..spec import Spec
 from . import kernels as K
 
@@ -110,11 +111,13 @@ class NarrowRoadEngine:
         self.num_envs = E = int(num_envs)
         self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
         self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars)
-        self.threads = threads or es.threads
-        # numba's thread count is a per-calling-thread setting: the last engine built wins
-        numba.set_num_threads(max(1, min(self.threads, numba.config.NUMBA_NUM_THREADS)))
-        P = max_points(self.level_spec)
-        O = max(self.level_spec.obstacles.count[1], 1)
+        # a tiny batch is faster on one thread than split; numba's thread count is a
+        # per-calling-thread setting, so every kernel call sets this engine's own
+        want = threads or es.threads
+        self.threads = max(1, min(want if E >= 8 else 1, numba.config.NUMBA_NUM_THREADS))
+        P, O, _ = mapgen.buffer_sizes(self.level_spec)
+        self._g = mapgen.level_params(self.level_spec, es)
+        self._scal = np.zeros((E, mapgen.N_SCALARS), np.float64)
         f64, f32 = np.float64, np.float32
         # map buffers (one map per env)
         self.cl = np.zeros((E, P, 2), f64)
@@ -160,7 +163,7 @@ class NarrowRoadEngine:
         self.prm = self._params()
         ang = 2 * np.pi * np.arange(es.lidar_rays) / es.lidar_rays
         self.ray_dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-        self.maps: list[RoadMap | None] = [None] * E
+        self._explicit: dict[int, RoadMap] = {}  # maps given to reset(maps=...)
         self.map_seeds = np.full(E, -1, np.int64)
         self.episodes_started = 0
         self._mask = np.zeros(E, np.bool_)
@@ -236,15 +239,58 @@ class NarrowRoadEngine:
         self.start_step[env] = road.start_step
         self.present[env] = road.present
         self.direction[env] = road.direction
-        self.maps[env] = road
+        self._explicit[env] = road
         self.map_seeds[env] = road.seed
 
-    def _next_map(self, env: int) -> None:
-        seed = map_seed(self.split, self.seed, self.episodes_started)
-        self.episodes_started += 1
-        self.load_map(env, sample_map(self.level_spec, self.spec.engine, seed))
+    def _draw_maps(self, envs: np.ndarray) -> None:
+        """The next maps of the seed stream, one per env in ``envs`` (in order)."""
+        envs = np.asarray(envs, np.int64)
+        seeds = [
+            map_seed(self.split, self.seed, self.episodes_started + i) for i in range(len(envs))
+        ]
+        self.episodes_started += len(envs)
+        states = np.array([mapgen.seed_state(s, self.level) for s in seeds], np.uint64)
+        numba.set_num_threads(self.threads)
+        mapgen.sample_into(
+            envs,
+            states,
+            self._g,
+            self.cl,
+            self.cs,
+            self.hw,
+            self.edge_l,
+            self.edge_r,
+            self.n_seg,
+            self.obs_c,
+            self.n_obs,
+            self.obs_s,
+            self.obs_side,
+            self.obs_free,
+            self.length,
+            self.goal_r,
+            self.spawn,
+            self.start_step,
+            self.present,
+            self.direction,
+            self._scal,
+        )
+        self.map_seeds[envs] = seeds
+        for e in envs:
+            self._explicit.pop(int(e), None)
+
+    def road_map(self, env: int) -> RoadMap:
+        """The map env ``env`` is on, as a ``RoadMap`` (redrawn from its seed if needed)."""
+        if env in self._explicit:
+            return self._explicit[env]
+        return sample_map(self.level_spec, self.spec.engine, int(self.map_seeds[env]))
+
+    @property
+    def maps(self) -> _MapView:
+        """``engine.maps[e]``: the map of env e (see ``road_map``)."""
+        return _MapView(self)
 
     def _reset_kernel(self, mask: np.ndarray) -> None:
+        numba.set_num_threads(self.threads)
         K.reset_kernel(
             mask,
             self.cl,
@@ -290,8 +336,7 @@ class NarrowRoadEngine:
             for e, m in enumerate(maps):
                 self.load_map(e, m)
         else:
-            for e in range(self.num_envs):
-                self._next_map(e)
+            self._draw_maps(np.arange(self.num_envs))
         self._reset_kernel(np.ones(self.num_envs, np.bool_))
         return self.obs
 
@@ -314,6 +359,7 @@ class NarrowRoadEngine:
     def step(self, actions: object) -> StepOutput:
         acts = self.check_actions(actions)
         self._prev_status[...] = self.status
+        numba.set_num_threads(self.threads)
         K.step_kernel(
             acts,
             self.cl,
@@ -358,8 +404,7 @@ class NarrowRoadEngine:
         if self.autoreset and self.env_done.any():
             ids = np.flatnonzero(self.env_done)
             self.final_obs[ids] = self.obs[ids]
-            for e in ids:
-                self._next_map(int(e))
+            self._draw_maps(ids)
             self._mask[...] = False
             self._mask[ids] = True
             self._reset_kernel(self._mask)
@@ -381,3 +426,14 @@ class NarrowRoadEngine:
         out = self.kin.copy()
         out[..., 2] = (out[..., 2] + math.pi) % (2 * math.pi) - math.pi
         return out
+
+
+class _MapView:
+    def __init__(self, eng: NarrowRoadEngine):
+        self._eng = eng
+
+    def __len__(self) -> int:
+        return self._eng.num_envs
+
+    def __getitem__(self, env: int) -> RoadMap:
+        return self._eng.road_map(int(env))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numba as nb
 import numpy as np
 
@@ -289,6 +290,7 @@ class RuleDriver:
         shape = (eng.num_envs, eng.num_agents, 2)
         if self._out is None or self._out.shape != shape:
             self._out = np.zeros(shape, np.float32)
+        numba.set_num_threads(eng.threads)
         rule_kernel(
             eng.cl,
             eng.cs,

@@ -103,9 +103,9 @@ def test_collision_with_obstacle_stops_the_car_and_it_stays_a_body(spec):
 def test_car_car_collision_flags_both(spec):
     m = _map(spec)
     mid = m.length / 2
-    spawn = _spawn_at(m, 0, mid - 3.0, 0.0, speed=3.0)
+    spawn = _spawn_at(m, 0, mid - 2.8, 0.0, speed=3.0)
     m = dataclasses.replace(m, spawn=spawn)
-    spawn = _spawn_at(m, 1, mid + 3.0, 0.0, speed=3.0)
+    spawn = _spawn_at(m, 1, mid + 2.8, 0.0, speed=3.0)
     m = dataclasses.replace(m, spawn=spawn)
     eng = _engine(spec, [m])
     out = eng.step(np.zeros((1, 2, 2), np.float32))
@@ -283,3 +283,20 @@ def test_bad_input_names_the_argument(spec):
         eng.step(bad)
     with pytest.raises(ValueError, match="actions: expected real numbers"):
         eng.step(np.full((2, 2, 2), "x"))
+
+
+def test_engine_draws_the_same_maps_as_sample_map(spec):
+    eng = NarrowRoadEngine(spec, 5, 6, seed=2)
+    eng.reset()
+    for e in range(6):
+        m = sample_map(spec.level(5), spec.engine, int(eng.map_seeds[e]))
+        n, k = len(m.s), len(m.obstacles)
+        assert eng.n_seg[e] == n - 1 and eng.n_obs[e] == k
+        assert np.array_equal(eng.cl[e, :n], m.centerline)
+        assert np.array_equal(eng.hw[e, :n], m.half_width)
+        left, right = m.edges()
+        assert np.array_equal(eng.edge_l[e, :n], left)
+        assert np.array_equal(eng.edge_r[e, :n], right)
+        assert np.allclose(eng.obs_c[e, :k], m.obstacle_corners(), atol=1e-12)
+        assert np.array_equal(eng.spawn[e], m.spawn)
+        assert np.array_equal(eng.start_step[e], m.start_step)
