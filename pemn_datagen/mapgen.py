@@ -263,17 +263,17 @@ def edges_of(pts, hw, n_pts, left, right):
 
 
 @_jit
-def box_corners_into(box, out):
-    """Corners (4, 2) of a box (cx, cy, yaw, length, width), counter-clockwise."""
-    c = math.cos(box[2])
-    sn = math.sin(box[2])
-    hl = 0.5 * box[3]
-    hwd = 0.5 * box[4]
+def corners_into(x, y, yaw, length, width, out):
+    """Corners (4, 2) of a box centred at (x, y), counter-clockwise from front-right."""
+    c = math.cos(yaw)
+    sn = math.sin(yaw)
+    hl = 0.5 * length
+    hwd = 0.5 * width
     lx = (hl, hl, -hl, -hl)
     ly = (-hwd, hwd, hwd, -hwd)
     for k in range(4):
-        out[k, 0] = box[0] + c * lx[k] - sn * ly[k]
-        out[k, 1] = box[1] + sn * lx[k] + c * ly[k]
+        out[k, 0] = x + c * lx[k] - sn * ly[k]
+        out[k, 1] = y + sn * lx[k] + c * ly[k]
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
@@ -332,7 +332,8 @@ def sample_into(
         edges_of(cl[e], hw[e], ns + 1, edge_l[e], edge_r[e])
         n_obs[e] = int(scal[e, M_NOBS])
         for o in range(n_obs[e]):
-            box_corners_into(boxes[o], obs_c[e, o])
+            b = boxes[o]
+            corners_into(b[0], b[1], b[2], b[3], b[4], obs_c[e, o])
             obs_side[e, o] = sides[o]
         length[e] = scal[e, M_LENGTH]
         goal_r[e] = scal[e, M_LENGTH] - g[G_GOAL]

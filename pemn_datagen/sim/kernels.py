@@ -18,6 +18,8 @@ import math
 import numba as nb
 import numpy as np
 
+from ..mapgen import corners_into as car_corners
+
 IN_PLAY, GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT, ABSENT, PENDING = range(8)
 OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", "absent", "none")
 
@@ -131,20 +133,6 @@ def _half_width_at(hw, j, t):
     elif t > 1.0:
         t = 1.0
     return hw[j] + t * (hw[j + 1] - hw[j])
-
-
-@_jit
-def car_corners(x, y, yaw, length, width, out):
-    c = math.cos(yaw)
-    s = math.sin(yaw)
-    hl = 0.5 * length
-    hw = 0.5 * width
-    # counter-clockwise from front-right
-    lx = (hl, hl, -hl, -hl)
-    ly = (-hw, hw, hw, -hw)
-    for k in range(4):
-        out[k, 0] = x + c * lx[k] - s * ly[k]
-        out[k, 1] = y + s * lx[k] + c * ly[k]
 
 
 @_jit
