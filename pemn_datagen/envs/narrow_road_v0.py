@@ -13,7 +13,8 @@ Agents are named by the end they enter from, in the engine's agent order: ``left
 - A car left out of a solo episode (status ``absent``) is not in ``agents`` at all.
 - A car whose episode ends is *terminated* (goal, collision, offroad, deadlock) or
   *truncated* (timeout, pending cars included) and leaves ``agents`` after that step. Its
-  last observation is what the engine gives a car out of play: zeros.
+  last observation is the engine's observation at that step (for bootstrapping); a pending
+  car that times out gets zeros.
 
 Seeding: ``reset(seed=s)`` restarts the engine's map stream at seed ``s % 2**24`` (the engine
 takes seeds in [0, 2**24)); ``reset()`` draws the next map of the current stream. A fresh env
