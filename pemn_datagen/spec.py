@@ -213,13 +213,51 @@ class PersonalitySpec(_Strict):
         return v
 
 
+class PPOSpec(_Strict):
+    """PPO hyperparameters (shared by PeMN and the baselines)."""
+
+    lr: Pos = 3e-4
+    """Adam learning rate (the paper: 1e-4)."""
+    lr_schedule: Literal["linear", "constant"] = "linear"
+    gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
+    """Discount; 0.99 sees ~10 s ahead, a meeting takes 10-20 s (the paper: 0.9, ~1 s)."""
+    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
+    clip: Pos = 0.2
+    epochs: Annotated[int, Field(ge=1)] = 4
+    minibatch: Annotated[int, Field(ge=64)] = 8192
+    """Samples (agent-steps) per gradient step."""
+    rollout_steps: Annotated[int, Field(ge=4)] = 64
+    """Engine steps per rollout; a rollout holds rollout_steps x num_envs x cars samples."""
+    ent_coef: NonNeg = 0.0
+    vf_coef: NonNeg = 0.5
+    max_grad_norm: Pos = 0.5
+    hidden: list[Annotated[int, Field(ge=4)]] = [128, 128]
+    init_log_std: float = -2.0
+    """Initial log standard deviation of the Gaussian policy (per action)."""
+    value_warmup_iters: Annotated[int, Field(ge=0)] = 4
+    """Iterations at the start that fit the critic only (protects a warm-started actor)."""
+
+
 class TrainingSpec(_Strict):
-    """Population training (filled in by the trainer)."""
+    """Population training."""
 
     algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
     budget_agent_steps: Annotated[int, Field(ge=1)] = 20_000_000
+    """Agent-steps for each level's personality-conditioned base policy and each baseline."""
+    pair_budget_agent_steps: Annotated[int, Field(ge=0)] = 1_000_000
+    """Agent-steps of each personality pair's fine-tune from the base policy."""
     num_envs: Annotated[int, Field(ge=1)] = 256
-    seed: int = 0
+    seed: Annotated[int, Field(ge=0)] = 0
+    threads: Annotated[int, Field(ge=1, le=64)] = 2
+    """torch and numba threads for training."""
+    warm_start: Literal["rule_bc", "none"] = "rule_bc"
+    """rule_bc: behaviour-clone the rule driver before PPO (ours); none: from scratch."""
+    bc_samples: Annotated[int, Field(ge=0)] = 1_000_000
+    """Rule-driver agent-steps to clone."""
+    bc_epochs: Annotated[int, Field(ge=1)] = 3
+    alpha_sampling: Literal["grid", "uniform"] = "grid"
+    """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
+    ppo: PPOSpec = PPOSpec()
 
 
 class GenerationSpec(_Strict):

@@ -76,6 +76,7 @@ class StepOutput:
     reward_self: np.ndarray  # float32: alpha r_d + r_p (r_d + r_p with nobody in range)
     reward_coop: np.ndarray  # float32: beta * sum of in-range others' r_d
     reward_dense: np.ndarray  # float32: r_d alone
+    reward_terminal: np.ndarray  # float32: r_p alone (goal, collision, ..., never mixed)
     done: np.ndarray  # bool: the agent's episode ended at this step
     outcome: np.ndarray  # int8 status codes after the step (kernels.IN_PLAY ...), pre-reset
     env_done: np.ndarray  # (E,) bool: the env's episode ended (and it was reset)
@@ -158,6 +159,7 @@ class NarrowRoadEngine:
         self.rew_self = np.zeros((E, A), f32)
         self.rew_coop = np.zeros((E, A), f32)
         self.rew_dense = np.zeros((E, A), f32)
+        self.rew_term = np.zeros((E, A), f32)
         self.env_done = np.zeros(E, np.bool_)
         self._prev_status = np.zeros((E, A), np.int8)
         self.prm = self._params()
@@ -396,6 +398,7 @@ class NarrowRoadEngine:
             self.rew_self,
             self.rew_coop,
             self.rew_dense,
+            self.rew_term,
             self.env_done,
         )
         live_before = (self._prev_status == K.IN_PLAY) | (self._prev_status == K.PENDING)
@@ -414,6 +417,7 @@ class NarrowRoadEngine:
             reward_self=self.rew_self,
             reward_coop=self.rew_coop,
             reward_dense=self.rew_dense,
+            reward_terminal=self.rew_term,
             done=done,
             outcome=outcome,
             env_done=self.env_done.copy(),

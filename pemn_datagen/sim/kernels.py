@@ -636,6 +636,7 @@ def step_kernel(
     rew_self,
     rew_coop,
     rew_dense,
+    rew_term,
     env_done,
 ):
     """Advance every env by one step of prm[P_DT] seconds (see module docstring)."""
@@ -783,6 +784,7 @@ def step_kernel(
                 rew_self[e, a] = 0.0
                 rew_coop[e, a] = 0.0
                 rew_dense[e, a] = 0.0
+                rew_term[e, a] = 0.0
                 continue
             near = False
             rc = 0.0
@@ -805,6 +807,7 @@ def step_kernel(
             rew_coop[e, a] = r_coop
             rew[e, a] = r_self + r_coop
             rew_dense[e, a] = rd[a]
+            rew_term[e, a] = rp[a]
         # --- cars whose start delay is over enter the road ---
         for a in range(n_agents):
             if status[e, a] == PENDING and tn >= start_step[e, a]:

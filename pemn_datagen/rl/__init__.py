@@ -1,0 +1,1 @@
+"""Multi-agent PPO: PeMN's decomposed critic and the IPPO, MAPPO and MFPO baselines."""

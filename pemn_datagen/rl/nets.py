@@ -1,0 +1,129 @@
+"""Actor and critics. Shapes: N samples, A cars per env, D observation size.
+
+Every critic takes the whole env's view (obs (N, A, D), valid (N, A), act (N, A, 2), alpha
+(N, A)) and returns values (N, A, streams) for each car, so the trainer treats them alike:
+
+- pemn:  V_s(o_i, alpha_i) + V_c(o_c,i, alpha_i); o_c,i = the other cars' observations,
+         embedded one by one and mean-pooled over the valid ones (any number of cars).
+         Two streams: self and cooperative.
+- ippo:  V(o_i), own reward.
+- mappo: V(o_i, o_others...) on the joint observation (padded, with a valid mask), team reward.
+- mfpo:  V(o_i, mean of neighbours' o_j, mean of neighbours' a_j), own reward.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+STREAMS = {"pemn": 2, "ippo": 1, "mappo": 1, "mfpo": 1}
+
+
+def mlp(n_in: int, hidden: list[int], n_out: int, out_scale: float = 1.0) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    last = n_in
+    for h in hidden:
+        lin = nn.Linear(last, h)
+        nn.init.orthogonal_(lin.weight, 2**0.5)
+        nn.init.zeros_(lin.bias)
+        layers += [lin, nn.Tanh()]
+        last = h
+    out = nn.Linear(last, n_out)
+    nn.init.orthogonal_(out.weight, out_scale)
+    nn.init.zeros_(out.bias)
+    layers.append(out)
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Gaussian policy on the car's own (normalised) observation, plus alpha if conditioned."""
+
+    def __init__(self, obs_dim: int, hidden: list[int], conditioned: bool, init_log_std: float):
+        super().__init__()
+        self.conditioned = conditioned
+        self.mean = mlp(obs_dim + int(conditioned), hidden, 2, out_scale=0.01)
+        self.log_std = nn.Parameter(torch.full((2,), float(init_log_std)))
+
+    def forward(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, alpha.unsqueeze(-1)], -1) if self.conditioned else obs
+        return self.mean(x)
+
+    def dist(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.distributions.Normal:
+        mu = self(obs, alpha)
+        return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
+
+
+def _others(x: torch.Tensor) -> torch.Tensor:
+    """(N, A, ...) -> (N, A, A-1, ...): for each car, the other cars in index order."""
+    n_agents = x.shape[1]
+    idx = torch.tensor([[j for j in range(n_agents) if j != i] for i in range(n_agents)])
+    return x[:, idx]
+
+
+class Critic(nn.Module):
+    def __init__(self, algo: str, obs_dim: int, n_agents: int, hidden: list[int], cond: bool):
+        super().__init__()
+        if algo not in STREAMS:
+            raise ValueError(f"algo: unknown algorithm {algo!r}; use one of {sorted(STREAMS)}")
+        self.algo = algo
+        self.cond = cond
+        c = int(cond)
+        if algo == "pemn":
+            self.v_self = mlp(obs_dim + c, hidden, 1)
+            self.enc = mlp(obs_dim + c, hidden[:1], hidden[0])
+            self.v_coop = mlp(hidden[0] + 1, hidden[1:] or hidden, 1)
+        elif algo == "ippo":
+            self.v = mlp(obs_dim + c, hidden, 1)
+        elif algo == "mappo":
+            self.v = mlp(obs_dim * n_agents + (n_agents - 1) + c, hidden, 1)
+        else:  # mfpo
+            self.v = mlp(2 * obs_dim + 2 + 1 + c, hidden, 1)
+
+    def forward(self, obs, valid, act, alpha) -> torch.Tensor:
+        a = alpha.unsqueeze(-1)
+        own = torch.cat([obs, a], -1) if self.cond else obs
+        if self.algo == "ippo":
+            return self.v(own)
+        others = _others(obs)  # (N, A, A-1, D)
+        ov = _others(valid.float()).unsqueeze(-1)  # (N, A, A-1, 1)
+        if self.algo == "pemn":
+            ax = a.unsqueeze(2).expand(*others.shape[:3], 1)
+            z = self.enc(torch.cat([others, ax], -1) if self.cond else others)
+            count = ov.sum(2)
+            pooled = (z * ov).sum(2) / count.clamp(min=1.0)
+            v_c = self.v_coop(torch.cat([pooled, (count > 0).float()], -1))
+            return torch.cat([self.v_self(own), v_c], -1)
+        if self.algo == "mappo":
+            flat = (others * ov).flatten(2)
+            return self.v(torch.cat([own, flat, ov.squeeze(-1)], -1))
+        # mfpo: mean field of the neighbours' observations and actions
+        count = ov.sum(2).clamp(min=1.0)
+        mean_o = (others * ov).sum(2) / count
+        mean_a = (_others(act) * ov).sum(2) / count
+        return self.v(torch.cat([own, mean_o, mean_a, (ov.sum(2) > 0).float()], -1))
+
+
+class RunningNorm(nn.Module):
+    """Observation normalisation with running mean and variance (kept in the checkpoint)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.double()
+        n = x.shape[0]
+        if n == 0:
+            return
+        m, v = x.mean(0), x.var(0, unbiased=False)
+        tot = self.count + n
+        delta = m - self.mean
+        self.mean += delta * n / tot
+        self.var = (self.var * self.count + v * n + delta**2 * self.count * n / tot) / tot
+        self.count = tot
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean.float()) / torch.sqrt(self.var.float() + 1e-8)).clamp(-10, 10)

@@ -1,0 +1,400 @@
+"""One PPO core for PeMN and the baselines, stepping the batched engine directly.
+
+Storage is shaped (T steps, E envs, A cars, ...); one batched policy call per step over all
+cars; the critics see the whole env (see ``nets``) and are evaluated once per rollout.
+PeMN fits two value streams (self, cooperative), and its advantage is the sum of the two
+streams' GAE advantages; the baselines fit one.
+
+Reward per algorithm (from the engine's streams):
+- pemn:  self = alpha r_d + r_p (r_d + r_p with nobody within 40 m), coop = beta sum r_d,j.
+- ippo, mfpo: own reward r_d + r_p (no personality).
+- mappo: the team's mean of r_d + r_p over the cars in play.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..sim import kernels as K
+from ..sim.engine import NarrowRoadEngine
+from ..sim.rule import RuleDriver
+from ..spec import Spec
+from .nets import STREAMS, Actor, Critic, RunningNorm
+
+log = logging.getLogger(__name__)
+
+
+class Policy(torch.nn.Module):
+    """Observation normaliser + actor + critic; what a checkpoint holds."""
+
+    def __init__(
+        self, algo: str, obs_dim: int, n_agents: int, hidden: list[int], conditioned: bool,
+        init_log_std: float,
+    ):  # fmt: skip
+        super().__init__()
+        self.algo = algo
+        self.obs_dim = obs_dim
+        self.n_agents = n_agents
+        self.hidden = list(hidden)
+        self.conditioned = conditioned
+        self.norm = RunningNorm(obs_dim)
+        self.actor = Actor(obs_dim, hidden, conditioned, init_log_std)
+        self.critic = Critic(algo, obs_dim, n_agents, hidden, conditioned)
+
+    def meta(self) -> dict:
+        return {
+            "algo": self.algo,
+            "obs_dim": self.obs_dim,
+            "n_agents": self.n_agents,
+            "hidden": self.hidden,
+            "conditioned": self.conditioned,
+        }
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, alpha: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Actions (..., 2) for observations (..., D) and personalities (...)."""
+        o = self.norm(torch.from_numpy(np.ascontiguousarray(obs)))
+        a = torch.from_numpy(np.ascontiguousarray(alpha, dtype=np.float32))
+        if deterministic:
+            out = self.actor(o, a)
+        else:
+            out = self.actor.dist(o, a).sample()
+        return out.clamp(-1, 1).numpy()
+
+
+@dataclass
+class IterStats:
+    agent_steps: int
+    episodes: int = 0
+    outcomes: dict[str, int] = field(default_factory=dict)
+    reward_self: float = 0.0
+    reward_coop: float = 0.0
+    sps: float = 0.0
+    time_env: float = 0.0
+    time_infer: float = 0.0
+    time_update: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def rate(self, name: str) -> float:
+        n = sum(self.outcomes.values())
+        return self.outcomes.get(name, 0) / n if n else float("nan")
+
+    def row(self) -> dict:
+        return {
+            "agent_steps": self.agent_steps,
+            "episodes": self.episodes,
+            "reward_self": self.reward_self,
+            "reward_coop": self.reward_coop,
+            "success": self.rate("goal"),
+            "collision": self.rate("collision"),
+            "offroad": self.rate("offroad"),
+            "deadlock": self.rate("deadlock"),
+            "timeout": self.rate("timeout"),
+            "sps": self.sps,
+            **self.extra,
+        }
+
+
+_OUTCOMES = {K.GOAL: "goal", K.COLLISION: "collision", K.OFFROAD: "offroad",
+             K.DEADLOCK: "deadlock", K.TIMEOUT: "timeout"}  # fmt: skip
+
+
+class Trainer:
+    """PPO on one level. ``alphas=None`` trains a personality-conditioned policy (each car's
+    alpha drawn per episode); a (left, right) pair trains that pair; baselines ignore alpha."""
+
+    def __init__(
+        self,
+        spec: Spec,
+        level: int,
+        algo: str = "pemn",
+        alphas: tuple[float, float] | None = None,
+        seed: int = 0,
+        num_envs: int | None = None,
+        policy: Policy | None = None,
+    ):
+        if algo not in STREAMS:
+            raise ValueError(f"algo: unknown algorithm {algo!r}; use one of {sorted(STREAMS)}")
+        self.spec, self.level, self.algo = spec, level, algo
+        tr = spec.training
+        self.cfg = tr.ppo
+        torch.set_num_threads(tr.threads)
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.conditioned = algo == "pemn" and alphas is None
+        self.pair = None if alphas is None else (float(alphas[0]), float(alphas[1]))
+        E = num_envs or tr.num_envs
+        self.eng = NarrowRoadEngine(spec, level, E, seed=seed, threads=tr.threads)
+        self.E, self.A, self.D = E, self.eng.num_agents, self.eng.obs_dim
+        self.n_end = self.A // 2
+        self.policy = policy or Policy(
+            algo, self.D, self.A, self.cfg.hidden, self.conditioned, self.cfg.init_log_std
+        )
+        self.opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.lr, eps=1e-5)
+        self._set_alphas(np.ones(E, bool))
+        self.obs = self.eng.reset().copy()
+        self.agent_steps = 0
+        self.iteration = 0
+
+    # ------------------------------------------------------------------ personalities
+    def _set_alphas(self, envs: np.ndarray) -> None:
+        n = int(envs.sum())
+        if not n:
+            return
+        if self.algo != "pemn":
+            new = np.ones((n, self.A))  # baselines: no mixing, own reward
+        elif self.pair is not None:
+            new = np.repeat(np.array(self.pair), self.n_end)[None].repeat(n, 0)
+        elif self.spec.training.alpha_sampling == "grid":
+            grid = np.array(self.spec.personality.alphas)
+            new = grid[self.rng.integers(len(grid), size=(n, self.A))]
+        else:
+            new = self.rng.uniform(0, 1, (n, self.A))
+        self.eng.alpha[envs] = new
+
+    # ------------------------------------------------------------------ rollout
+    def _rewards(self, out) -> np.ndarray:
+        """(E, A, streams) rewards of this step for the algorithm."""
+        if self.algo == "pemn":
+            return np.stack([out.reward_self, out.reward_coop], -1)
+        own = out.reward_dense + out.reward_terminal
+        if self.algo == "mappo":
+            live = self._valid_now
+            team = (own * live).sum(1, keepdims=True) / np.maximum(live.sum(1, keepdims=True), 1)
+            own = np.where(live, team, 0.0)
+        return own[..., None]
+
+    def collect(self) -> dict:
+        T, E, A, D, S = self.cfg.rollout_steps, self.E, self.A, self.D, STREAMS[self.algo]
+        buf = {
+            "obs": np.zeros((T + 1, E, A, D), np.float32),
+            "valid": np.zeros((T + 1, E, A), bool),
+            "alpha": np.zeros((T + 1, E, A), np.float32),
+            "act": np.zeros((T, E, A, 2), np.float32),
+            "logp": np.zeros((T, E, A), np.float32),
+            "rew": np.zeros((T, E, A, S), np.float32),
+            "done": np.zeros((T, E, A), bool),
+            "boot_obs": [],  # (t, env, obs (A, D), valid (A,), alpha (A,)) for timeouts
+        }
+        st = IterStats(agent_steps=0)
+        t_env = t_inf = 0.0
+        sums = np.zeros(2)
+        for t in range(T):
+            valid = self.eng.status == K.IN_PLAY
+            self._valid_now = valid
+            buf["obs"][t] = self.obs
+            buf["valid"][t] = valid
+            buf["alpha"][t] = self.eng.alpha
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                o = self.policy.norm(torch.from_numpy(self.obs))
+                al = torch.from_numpy(self.eng.alpha)
+                dist = self.policy.actor.dist(o, al)
+                act = dist.sample()
+                logp = dist.log_prob(act).sum(-1)
+            act_np = act.numpy()
+            t1 = time.perf_counter()
+            out = self.eng.step(np.clip(act_np, -1, 1))
+            t2 = time.perf_counter()
+            t_inf += t1 - t0
+            t_env += t2 - t1
+            buf["act"][t] = act_np
+            buf["logp"][t] = logp.numpy()
+            buf["rew"][t] = self._rewards(out)
+            buf["done"][t] = out.done
+            st.agent_steps += int(valid.sum())
+            sums += [(out.reward_self * valid).sum(), (out.reward_coop * valid).sum()]
+            ended = out.done & valid
+            if ended.any():
+                for code, name in _OUTCOMES.items():
+                    k = int((ended & (out.outcome == code)).sum())
+                    if k:
+                        st.outcomes[name] = st.outcomes.get(name, 0) + k
+                trunc = ended & (out.outcome == K.TIMEOUT)
+                for e in np.flatnonzero(trunc.any(1)):
+                    src = out.final_obs[e] if out.env_done[e] else out.obs[e]
+                    buf["boot_obs"].append((t, int(e), src.copy(), valid[e].copy(),
+                                            self.eng.alpha[e].copy(), trunc[e].copy()))  # fmt: skip
+            st.episodes += int(out.env_done.sum())
+            if out.env_done.any():
+                self._set_alphas(out.env_done)
+            self.obs = out.obs.copy()
+        buf["obs"][T] = self.obs
+        buf["valid"][T] = self.eng.status == K.IN_PLAY
+        buf["alpha"][T] = self.eng.alpha
+        st.reward_self, st.reward_coop = (sums / max(st.agent_steps, 1)).tolist()
+        st.time_env, st.time_infer = t_env, t_inf
+        buf["stats"] = st
+        return buf
+
+    # ------------------------------------------------------------------ update
+    def _values(self, obs, valid, act, alpha) -> torch.Tensor:
+        n = obs.shape[:-2]
+        o = self.policy.norm(obs.reshape(-1, self.A, self.D))
+        v = self.policy.critic(o, valid.reshape(-1, self.A), act.reshape(-1, self.A, 2),
+                               alpha.reshape(-1, self.A))  # fmt: skip
+        return v.reshape(*n, self.A, -1)
+
+    def update(self, buf: dict, critic_only: bool = False) -> dict[str, float]:
+        cfg = self.cfg
+        T = cfg.rollout_steps
+        obs = torch.from_numpy(buf["obs"])
+        valid = torch.from_numpy(buf["valid"])
+        alpha = torch.from_numpy(buf["alpha"])
+        act_all = torch.zeros((T + 1, self.E, self.A, 2))
+        act_all[:T] = torch.from_numpy(buf["act"])
+        # observation statistics from this rollout's valid samples
+        self.policy.norm.update(obs[:T][valid[:T]])
+        with torch.no_grad():
+            values = self._values(obs, valid, act_all, alpha)  # (T+1, E, A, S)
+            rew = torch.from_numpy(buf["rew"]).clone()
+            for t, e, o_f, v_f, a_f, trunc in buf["boot_obs"]:
+                vb = self._values(
+                    torch.from_numpy(o_f)[None], torch.from_numpy(v_f)[None],
+                    torch.zeros(1, self.A, 2), torch.from_numpy(a_f)[None],
+                )[0]  # fmt: skip
+                rew[t, e] += cfg.gamma * vb * torch.from_numpy(trunc)[:, None]
+            done = torch.from_numpy(buf["done"]).float().unsqueeze(-1)
+            vmask = valid[:T].float().unsqueeze(-1)
+            adv = torch.zeros_like(rew)
+            last = torch.zeros_like(rew[0])
+            for t in reversed(range(T)):
+                nonterm = 1.0 - done[t]
+                delta = rew[t] + cfg.gamma * values[t + 1] * nonterm - values[t]
+                last = (delta + cfg.gamma * cfg.gae_lambda * nonterm * last) * vmask[t]
+                adv[t] = last
+            ret = adv + values[:T]
+        logp_old = torch.from_numpy(buf["logp"])
+        act = torch.from_numpy(buf["act"])
+        n_env_steps = T * self.E
+        flat = lambda x: x.reshape(n_env_steps, *x.shape[2:])  # noqa: E731
+        f_obs, f_val, f_alpha = flat(obs[:T]), flat(valid[:T]), flat(alpha[:T])
+        f_act, f_logp, f_adv, f_ret = flat(act), flat(logp_old), flat(adv.sum(-1)), flat(ret)
+        mb = max(1, cfg.minibatch // self.A)
+        stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+        n_mb = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(n_env_steps)
+            for i in range(0, n_env_steps, mb):
+                idx = perm[i : i + mb]
+                m = f_val[idx]
+                if not m.any():
+                    continue
+                o = self.policy.norm(f_obs[idx])
+                al = f_alpha[idx]
+                v = self.policy.critic(o, m, f_act[idx], al)
+                v_loss = ((v - f_ret[idx]) ** 2).sum(-1)[m].mean()
+                if critic_only:
+                    loss = cfg.vf_coef * v_loss
+                    pg_loss = ent = kl = clipfrac = torch.tensor(0.0)
+                else:
+                    dist = self.policy.actor.dist(o[m], al[m])
+                    logp = dist.log_prob(f_act[idx][m]).sum(-1)
+                    ratio = (logp - f_logp[idx][m]).exp()
+                    a = f_adv[idx][m]
+                    a = (a - a.mean()) / (a.std() + 1e-8)
+                    pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
+                    pg_loss = pg_loss.mean()
+                    ent = dist.entropy().sum(-1).mean()
+                    loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                    with torch.no_grad():
+                        kl = ((ratio - 1) - (logp - f_logp[idx][m])).mean()
+                        clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean()
+                self.opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+                self.opt.step()
+                for k, val in zip(stats, (pg_loss, v_loss, ent, kl, clipfrac), strict=True):
+                    stats[k] += float(val)
+                n_mb += 1
+        return {k: v / max(n_mb, 1) for k, v in stats.items()}
+
+    # ------------------------------------------------------------------ loop
+    def train(self, budget: int, on_iter: Callable[[IterStats], None] | None = None) -> list[dict]:
+        """PPO until ``budget`` more agent-steps; returns the training curve rows."""
+        rows = []
+        start = self.agent_steps
+        while self.agent_steps - start < budget:
+            frac = (self.agent_steps - start) / budget
+            if self.cfg.lr_schedule == "linear":
+                for g in self.opt.param_groups:
+                    g["lr"] = self.cfg.lr * (1.0 - frac)
+            t0 = time.perf_counter()
+            buf = self.collect()
+            st: IterStats = buf["stats"]
+            t1 = time.perf_counter()
+            warm = self.iteration < self.cfg.value_warmup_iters
+            st.extra.update(self.update(buf, critic_only=warm))
+            t2 = time.perf_counter()
+            self.agent_steps += st.agent_steps
+            self.iteration += 1
+            st.time_update = t2 - t1
+            st.sps = st.agent_steps / max(t2 - t0, 1e-9)
+            st.agent_steps = self.agent_steps
+            st.extra.update(
+                {"time_env": st.time_env, "time_infer": st.time_infer,
+                 "time_update": st.time_update, "log_std": float(self.policy.actor.log_std.mean())}
+            )  # fmt: skip
+            rows.append(st.row())
+            if on_iter:
+                on_iter(st)
+        return rows
+
+
+def behaviour_clone(
+    spec: Spec, level: int, policy: Policy, samples: int, epochs: int, seed: int = 0,
+    num_envs: int = 256, rounds: int = 4,
+) -> list[float]:  # fmt: skip
+    """Imitate the rule driver with DAgger: round 0 records the rule driver driving; each
+    later round lets the current actor drive (the rule driver only labels the states it
+    visits), so the clone learns to recover from its own mistakes. Fits the actor's mean and
+    the observation normaliser; returns each round's final mean squared error."""
+    eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
+    drv = RuleDriver()
+    rng = np.random.default_rng(seed)
+    grid = np.array(spec.personality.alphas)
+    eng.alpha[...] = grid[rng.integers(len(grid), size=eng.alpha.shape)]
+    obs = eng.reset()
+    xs, ys, als = [], [], []
+    opt = torch.optim.Adam(policy.actor.mean.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    errors = []
+    for rnd in range(rounds):
+        n = 0
+        while n < samples // rounds:
+            valid = eng.status == K.IN_PLAY
+            label = drv(eng).copy()
+            xs.append(obs[valid].copy())
+            ys.append(label[valid].copy())
+            als.append(eng.alpha[valid].copy())
+            n += int(valid.sum())
+            act = label if rnd == 0 else policy.act(obs, eng.alpha)
+            out = eng.step(act)
+            if out.env_done.any():
+                k = int(out.env_done.sum())
+                eng.alpha[out.env_done] = grid[rng.integers(len(grid), size=(k, eng.num_agents))]
+            obs = out.obs
+        x = torch.from_numpy(np.concatenate(xs))
+        y = torch.from_numpy(np.concatenate(ys))
+        al = torch.from_numpy(np.concatenate(als))
+        if rnd == 0:
+            policy.norm.update(x)
+        for _ in range(epochs):
+            perm = torch.randperm(len(x), generator=gen)
+            for i in range(0, len(x), 4096):
+                idx = perm[i : i + 4096]
+                pred = policy.actor(policy.norm(x[idx]), al[idx])
+                loss = ((pred - y[idx]) ** 2).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        errors.append(float(loss.detach()))
+        log.info("behaviour cloning round %d: %d samples, mse %.5f", rnd, len(x), errors[-1])
+    return errors
