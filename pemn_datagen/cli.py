@@ -129,6 +129,76 @@ def demo(
     _outcome_table(s, _levels(s, level), maps_per_level, seed, None)
 
 
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        _fail(f"--pair: expected two numbers like 0.2,0.8, got {text!r}")
+        raise
+    if not (0 <= a <= 1 and 0 <= b <= 1):
+        _fail(f"--pair: personality must lie in [0, 1], got {text!r}")
+    return a, b
+
+
+@app.command()
+def train(
+    spec: SpecArg,
+    level: LevelOpt = None,
+    pair: Annotated[
+        list[str] | None, typer.Option(help="Personality pair(s) alpha_left,alpha_right")
+    ] = None,
+    algo: Annotated[
+        list[str] | None, typer.Option(help="pemn, ippo, mappo, mfpo (default: the spec's)")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+) -> None:
+    """Train the population (reusing finished jobs): per level a personality-conditioned
+    PeMN base, a fine-tune per personality pair, and the baselines."""
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from .rl.population import plan, train_population
+
+    s = _spec(spec)
+    levels = _levels(s, level)
+    for a in algo or []:
+        if a not in ("pemn", "ippo", "mappo", "mfpo"):
+            _fail(f"--algo: unknown algorithm {a!r}; use pemn, ippo, mappo or mfpo")
+    pairs = [_pair(p) for p in pair] if pair else None
+    jobs = plan(s, levels, pairs, algo)
+    total = sum(j.budget for j in jobs)
+    cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}"),
+            TimeElapsedColumn(), TimeRemainingColumn())  # fmt: skip
+    with Progress(*cols) as progress:
+        task = progress.add_task(f"{len(jobs)} jobs", total=total)
+        base = {"done": 0.0}
+
+        def on_job(job, status):
+            if status != "training":
+                base["done"] += job.budget
+                progress.update(task, completed=base["done"])
+                progress.console.print(f"level {job.level} {job.name}: {status}")
+            else:
+                progress.update(task, description=f"level {job.level} {job.name}")
+                base["start"] = base["done"]
+                base["job"] = f"level {job.level} {job.name}"
+
+        def on_iter(st):
+            progress.update(task, completed=min(base["start"] + st.agent_steps, total))
+            progress.update(task, description=(
+                f"{base['job']}: {st.agent_steps:,} steps succ {st.rate('goal'):.2f} "
+                f"coll {st.rate('collision'):.2f} {st.sps:,.0f} sps"))  # fmt: skip
+
+        t0 = time.perf_counter()
+        train_population(s, out, jobs, on_job, on_iter)
+    typer.echo(f"population: {len(jobs)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:

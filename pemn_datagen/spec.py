@@ -223,15 +223,16 @@ class PPOSpec(_Strict):
     """Discount; 0.99 sees ~10 s ahead, a meeting takes 10-20 s (the paper: 0.9, ~1 s)."""
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip: Pos = 0.2
-    epochs: Annotated[int, Field(ge=1)] = 4
-    minibatch: Annotated[int, Field(ge=64)] = 8192
+    epochs: Annotated[int, Field(ge=1)] = 2
+    """Passes over each rollout (2: the update is compute-bound on 2 cores, see README)."""
+    minibatch: Annotated[int, Field(ge=64)] = 16384
     """Samples (agent-steps) per gradient step."""
     rollout_steps: Annotated[int, Field(ge=4)] = 64
     """Engine steps per rollout; a rollout holds rollout_steps x num_envs x cars samples."""
     ent_coef: NonNeg = 0.0
     vf_coef: NonNeg = 0.5
     max_grad_norm: Pos = 0.5
-    hidden: list[Annotated[int, Field(ge=4)]] = [128, 128]
+    hidden: list[Annotated[int, Field(ge=4)]] = [64, 64]
     init_log_std: float = -2.0
     """Initial log standard deviation of the Gaussian policy (per action)."""
     value_warmup_iters: Annotated[int, Field(ge=0)] = 4
@@ -242,11 +243,12 @@ class TrainingSpec(_Strict):
     """Population training."""
 
     algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
-    budget_agent_steps: Annotated[int, Field(ge=1)] = 20_000_000
-    """Agent-steps for each level's personality-conditioned base policy and each baseline."""
-    pair_budget_agent_steps: Annotated[int, Field(ge=0)] = 1_000_000
+    budget_agent_steps: Annotated[int, Field(ge=1)] = 4_000_000
+    """Agent-steps for each level's personality-conditioned base policy and each baseline
+    (after the behaviour-cloning warm start)."""
+    pair_budget_agent_steps: Annotated[int, Field(ge=0)] = 300_000
     """Agent-steps of each personality pair's fine-tune from the base policy."""
-    num_envs: Annotated[int, Field(ge=1)] = 256
+    num_envs: Annotated[int, Field(ge=1)] = 512
     seed: Annotated[int, Field(ge=0)] = 0
     threads: Annotated[int, Field(ge=1, le=64)] = 2
     """torch and numba threads for training."""
@@ -254,7 +256,9 @@ class TrainingSpec(_Strict):
     """rule_bc: behaviour-clone the rule driver before PPO (ours); none: from scratch."""
     bc_samples: Annotated[int, Field(ge=0)] = 1_000_000
     """Rule-driver agent-steps to clone."""
-    bc_epochs: Annotated[int, Field(ge=1)] = 3
+    bc_rounds: Annotated[int, Field(ge=1)] = 5
+    """DAgger rounds: the first records the rule driver, the rest the clone driving."""
+    bc_epochs: Annotated[int, Field(ge=1)] = 2
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     ppo: PPOSpec = PPOSpec()

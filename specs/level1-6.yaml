@@ -59,9 +59,13 @@ personality:
 
 training:
   algorithms: [pemn, ippo, mappo, mfpo]
-  budget_agent_steps: 20000000
-  num_envs: 256
+  warm_start: rule_bc            # ours: DAgger on the rule driver, then PPO (none: from scratch)
+  bc_samples: 2000000
+  budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base, and each baseline
+  pair_budget_agent_steps: 300000  # each personality pair: a fine-tune of the base
+  num_envs: 512
   seed: 0
+  ppo: {lr: 0.0003, gamma: 0.99, gae_lambda: 0.95, clip: 0.2, epochs: 2, hidden: [64, 64]}
 
 generation:
   episodes_per_pair: {train: 200, val: 20, test: 20}

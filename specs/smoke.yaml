@@ -13,7 +13,12 @@ levels:
 personality:
   alphas: [0.0, 1.0]
 training:
-  budget_agent_steps: 20000
+  budget_agent_steps: 6000
+  pair_budget_agent_steps: 2000
+  bc_samples: 4000
+  bc_epochs: 1
   num_envs: 8
+  threads: 1
+  ppo: {rollout_steps: 16, minibatch: 256, hidden: [16, 16], value_warmup_iters: 1}
 generation:
   episodes_per_pair: {train: 2, val: 1, test: 1}

@@ -26,7 +26,7 @@ def mlp(n_in: int, hidden: list[int], n_out: int, out_scale: float = 1.0) -> nn.
         lin = nn.Linear(last, h)
         nn.init.orthogonal_(lin.weight, 2**0.5)
         nn.init.zeros_(lin.bias)
-        layers += [lin, nn.Tanh()]
+        layers += [lin, nn.ReLU()]
         last = h
     out = nn.Linear(last, n_out)
     nn.init.orthogonal_(out.weight, out_scale)
@@ -80,27 +80,33 @@ class Critic(nn.Module):
             self.v = mlp(2 * obs_dim + 2 + 1 + c, hidden, 1)
 
     def forward(self, obs, valid, act, alpha) -> torch.Tensor:
-        a = alpha.unsqueeze(-1)
-        own = torch.cat([obs, a], -1) if self.cond else obs
+        """Values (N, A, streams); computed only for the valid cars (zeros elsewhere)."""
+        n, n_agents = valid.shape
+        out = obs.new_zeros(n, n_agents, STREAMS[self.algo])
+        if not bool(valid.any()):
+            return out
+        own = obs[valid]  # (K, D)
+        a = alpha[valid].unsqueeze(-1)
+        own_in = torch.cat([own, a], -1) if self.cond else own
         if self.algo == "ippo":
-            return self.v(own)
-        others = _others(obs)  # (N, A, A-1, D)
-        ov = _others(valid.float()).unsqueeze(-1)  # (N, A, A-1, 1)
+            out[valid] = self.v(own_in)
+            return out
+        others = _others(obs)[valid]  # (K, A-1, D)
+        ov = _others(valid.float())[valid].unsqueeze(-1)  # (K, A-1, 1)
+        count = ov.sum(1)
         if self.algo == "pemn":
-            ax = a.unsqueeze(2).expand(*others.shape[:3], 1)
+            ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
             z = self.enc(torch.cat([others, ax], -1) if self.cond else others)
-            count = ov.sum(2)
-            pooled = (z * ov).sum(2) / count.clamp(min=1.0)
+            pooled = (z * ov).sum(1) / count.clamp(min=1.0)
             v_c = self.v_coop(torch.cat([pooled, (count > 0).float()], -1))
-            return torch.cat([self.v_self(own), v_c], -1)
-        if self.algo == "mappo":
-            flat = (others * ov).flatten(2)
-            return self.v(torch.cat([own, flat, ov.squeeze(-1)], -1))
-        # mfpo: mean field of the neighbours' observations and actions
-        count = ov.sum(2).clamp(min=1.0)
-        mean_o = (others * ov).sum(2) / count
-        mean_a = (_others(act) * ov).sum(2) / count
-        return self.v(torch.cat([own, mean_o, mean_a, (ov.sum(2) > 0).float()], -1))
+            out[valid] = torch.cat([self.v_self(own_in), v_c], -1)
+        elif self.algo == "mappo":
+            out[valid] = self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
+        else:  # mfpo: mean field of the neighbours' observations and actions
+            mean_o = (others * ov).sum(1) / count.clamp(min=1.0)
+            mean_a = (_others(act)[valid] * ov).sum(1) / count.clamp(min=1.0)
+            out[valid] = self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
+        return out
 
 
 class RunningNorm(nn.Module):

@@ -14,7 +14,6 @@ Reward per algorithm (from the engine's streams):
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -128,7 +127,7 @@ class Trainer:
         torch.set_num_threads(tr.threads)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.conditioned = algo == "pemn" and alphas is None
+        self.conditioned = algo == "pemn"  # alpha is an input (fixed for a pair job)
         self.pair = None if alphas is None else (float(alphas[0]), float(alphas[1]))
         E = num_envs or tr.num_envs
         self.eng = NarrowRoadEngine(spec, level, E, seed=seed, threads=tr.threads)
@@ -312,7 +311,7 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
                 self.opt.step()
                 for k, val in zip(stats, (pg_loss, v_loss, ent, kl, clipfrac), strict=True):
-                    stats[k] += float(val)
+                    stats[k] += float(val.detach())
                 n_mb += 1
         return {k: v / max(n_mb, 1) for k, v in stats.items()}
 

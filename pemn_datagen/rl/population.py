@@ -1,0 +1,177 @@
+"""The population: per level, an alpha-conditioned PeMN base policy, a short fine-tune of it
+for every personality pair of the grid, and the IPPO, MAPPO and MFPO baselines.
+
+Each job writes ``<out>/population/level=<L>/<name>-<key>/`` with ``policy.pt`` (a state
+dict, loaded with ``weights_only=True``), ``curve.parquet`` (one row per PPO iteration) and
+``job.json`` (written last: a job with it is finished and is skipped on a rerun). The key
+hashes everything that produced the job (spec sections, job parameters, the parent's key).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ..spec import Spec
+from .ppo import IterStats, Policy, Trainer, behaviour_clone
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Job:
+    level: int
+    algo: str  # pemn, ippo, mappo, mfpo
+    alphas: tuple[float, float] | None  # None: personality-conditioned
+    budget: int
+    parent: str | None = None  # name of the job it warm-starts from (pair fine-tunes)
+
+    @property
+    def name(self) -> str:
+        if self.algo != "pemn":
+            return self.algo
+        if self.alphas is None:
+            return "pemn-base"
+        return f"pemn-{self.alphas[0]:.1f}-{self.alphas[1]:.1f}"
+
+
+def plan(spec: Spec, levels: list[int] | None = None, pairs=None, algos=None) -> list[Job]:
+    """Jobs in dependency order: each level's base first, then its pairs and baselines."""
+    tr = spec.training
+    algos = algos or tr.algorithms
+    jobs = []
+    for lv in levels or [lv.level for lv in spec.levels]:
+        spec.level(lv)
+        if "pemn" in algos:
+            jobs.append(Job(lv, "pemn", None, tr.budget_agent_steps))
+            grid = spec.personality.alphas
+            for al in pairs or [(a, b) for a in grid for b in grid]:
+                jobs.append(Job(lv, "pemn", tuple(al), tr.pair_budget_agent_steps, "pemn-base"))
+        for algo in algos:
+            if algo != "pemn":
+                jobs.append(Job(lv, algo, None, tr.budget_agent_steps))
+    return jobs
+
+
+def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
+    payload = {
+        "engine": spec.engine.model_dump(mode="json"),
+        "reward": spec.reward.model_dump(mode="json"),
+        "level": spec.level(job.level).model_dump(mode="json"),
+        "personality": spec.personality.model_dump(mode="json"),
+        "training": spec.training.model_dump(mode="json"),
+        "job": asdict(job),
+        "parent": parent_key,
+    }
+    blob = json.dumps(payload, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def job_dir(out: Path, job: Job, key: str) -> Path:
+    return out / "population" / f"level={job.level}" / f"{job.name}-{key}"
+
+
+def save_policy(policy: Policy, path: Path) -> None:
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(policy.state_dict(), tmp)
+    os.replace(tmp, path)
+
+
+def load_policy(job_path: str | Path) -> Policy:
+    """A finished job's policy (safe load: plain tensors only)."""
+    d = Path(job_path)
+    meta_file = d / "job.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{d}: no job.json: not a finished population job")
+    meta = json.loads(meta_file.read_text())["policy"]
+    pol = Policy(meta["algo"], meta["obs_dim"], meta["n_agents"], meta["hidden"],
+                 meta["conditioned"], 0.0)  # fmt: skip
+    state = torch.load(d / "policy.pt", map_location="cpu", weights_only=True)
+    pol.load_state_dict(state)
+    pol.eval()
+    return pol
+
+
+def run_job(
+    spec: Spec, job: Job, out: Path, parent_dir: Path | None, key: str,
+    on_iter: Callable[[IterStats], None] | None = None,
+) -> Path:  # fmt: skip
+    """Train one job and write its directory atomically (a temp dir, renamed when done)."""
+    final = job_dir(out, job, key)
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    t0 = time.perf_counter()
+    tr = spec.training
+    trainer = Trainer(spec, job.level, job.algo, alphas=job.alphas, seed=tr.seed)
+    bc_mse = None
+    if parent_dir is not None:
+        trainer.policy.load_state_dict(load_policy(parent_dir).state_dict())
+    elif tr.warm_start == "rule_bc":
+        bc_mse = behaviour_clone(
+            spec, job.level, trainer.policy, tr.bc_samples, tr.bc_epochs, seed=tr.seed,
+            num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
+        )  # fmt: skip
+    rows = trainer.train(job.budget, on_iter)
+    save_policy(trainer.policy, tmp / "policy.pt")
+    if rows:
+        table = pa.Table.from_pylist(rows)
+        pq.write_table(table, tmp / "curve.parquet", compression="zstd")
+    meta = {
+        "job": asdict(job),
+        "name": job.name,
+        "key": key,
+        "parent": parent_dir.name if parent_dir else None,
+        "policy": trainer.policy.meta(),
+        "agent_steps": trainer.agent_steps,
+        "bc_mse": bc_mse,
+        "seconds": time.perf_counter() - t0,
+        "final": rows[-1] if rows else None,
+    }
+    (tmp / "job.json").write_text(json.dumps(meta, indent=2))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def train_population(
+    spec: Spec, out: Path, jobs: list[Job],
+    on_job: Callable[[Job, str], None] | None = None,
+    on_iter: Callable[[IterStats], None] | None = None,
+) -> dict[str, Path]:  # fmt: skip
+    """Run the jobs in order, skipping finished ones; returns name -> directory."""
+    done: dict[tuple[int, str], str] = {}
+    dirs: dict[str, Path] = {}
+    for job in jobs:
+        parent_key = parent_dir = None
+        if job.parent:
+            if (job.level, job.parent) not in done:
+                raise RuntimeError(f"{job.name}: plan its base {job.parent} before it")
+            parent_key = done[(job.level, job.parent)]
+            parent_dir = dirs[f"level{job.level}/{job.parent}"]
+        key = job_key(spec, job, parent_key)
+        d = job_dir(out, job, key)
+        if (d / "job.json").is_file():
+            status = "skipped (done)"
+        else:
+            if on_job:
+                on_job(job, "training")
+            d = run_job(spec, job, out, parent_dir, key, on_iter)
+            status = "trained"
+        if on_job:
+            on_job(job, status)
+        done[(job.level, job.name)] = key
+        dirs[f"level{job.level}/{job.name}"] = d
+    return dirs
