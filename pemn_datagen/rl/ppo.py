@@ -105,6 +105,28 @@ _OUTCOMES = {K.GOAL: "goal", K.COLLISION: "collision", K.OFFROAD: "offroad",
              K.DEADLOCK: "deadlock", K.TIMEOUT: "timeout"}  # fmt: skip
 
 
+def gae(
+    rew: torch.Tensor, values: torch.Tensor, done: torch.Tensor, valid: torch.Tensor,
+    gamma: float, lam: float,
+) -> torch.Tensor:  # fmt: skip
+    """Generalised advantage estimates per stream.
+
+    rew (T, E, A, S); values (T + 1, E, A, S), the last row bootstrapping the rollout's
+    end; done (T, E, A): the car's episode ended at t (a timeout's bootstrap is already in
+    its reward); valid (T, E, A): the car acted at t. Invalid steps get 0 and cut the
+    recursion (a car's steps before it entered or after it finished)."""
+    done_f = done.float().unsqueeze(-1)
+    vmask = valid.float().unsqueeze(-1)
+    adv = torch.zeros_like(rew)
+    last = torch.zeros_like(rew[0])
+    for t in reversed(range(rew.shape[0])):
+        nonterm = 1.0 - done_f[t]
+        delta = rew[t] + gamma * values[t + 1] * nonterm - values[t]
+        last = (delta + gamma * lam * nonterm * last) * vmask[t]
+        adv[t] = last
+    return adv
+
+
 class Trainer:
     """PPO on one level. ``alphas=None`` trains a personality-conditioned policy (each car's
     alpha drawn per episode); a (left, right) pair trains that pair; baselines ignore alpha."""
@@ -260,15 +282,8 @@ class Trainer:
                     torch.zeros(1, self.A, 2), torch.from_numpy(a_f)[None],
                 )[0]  # fmt: skip
                 rew[t, e] += cfg.gamma * vb * torch.from_numpy(trunc)[:, None]
-            done = torch.from_numpy(buf["done"]).float().unsqueeze(-1)
-            vmask = valid[:T].float().unsqueeze(-1)
-            adv = torch.zeros_like(rew)
-            last = torch.zeros_like(rew[0])
-            for t in reversed(range(T)):
-                nonterm = 1.0 - done[t]
-                delta = rew[t] + cfg.gamma * values[t + 1] * nonterm - values[t]
-                last = (delta + cfg.gamma * cfg.gae_lambda * nonterm * last) * vmask[t]
-                adv[t] = last
+            done = torch.from_numpy(buf["done"])
+            adv = gae(rew, values, done, valid[:T], cfg.gamma, cfg.gae_lambda)
             ret = adv + values[:T]
         logp_old = torch.from_numpy(buf["logp"])
         act = torch.from_numpy(buf["act"])
@@ -337,9 +352,10 @@ class Trainer:
             st.time_update = t2 - t1
             st.sps = st.agent_steps / max(t2 - t0, 1e-9)
             st.agent_steps = self.agent_steps
+            log_std = float(self.policy.actor.log_std.mean().detach())
             st.extra.update(
                 {"time_env": st.time_env, "time_infer": st.time_infer,
-                 "time_update": st.time_update, "log_std": float(self.policy.actor.log_std.mean())}
+                 "time_update": st.time_update, "log_std": log_std}
             )  # fmt: skip
             rows.append(st.row())
             if on_iter:

@@ -1,0 +1,115 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pemn_datagen.rl.evaluate import evaluate
+from pemn_datagen.rl.nets import Critic
+from pemn_datagen.rl.population import load_policy, plan, train_population
+from pemn_datagen.rl.ppo import Trainer, gae
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_gae_matches_a_plain_loop():
+    rng = np.random.default_rng(0)
+    T, gamma, lam = 7, 0.9, 0.8
+    rew = rng.normal(size=T)
+    val = rng.normal(size=T + 1)
+    done = np.array([0, 0, 1, 0, 0, 0, 0], bool)
+    valid = np.array([1, 1, 1, 0, 1, 1, 1], bool)  # absent at t=3 (between episodes)
+    expect = np.zeros(T)
+    nxt = 0.0
+    for t in reversed(range(T)):
+        if not valid[t]:
+            nxt = 0.0
+            continue
+        nonterm = 0.0 if done[t] else 1.0
+        delta = rew[t] + gamma * val[t + 1] * nonterm - val[t]
+        nxt = delta + gamma * lam * nonterm * nxt
+        expect[t] = nxt
+    shape = (T, 1, 1, 1)
+    got = gae(
+        torch.tensor(rew, dtype=torch.float64).reshape(shape),
+        torch.tensor(val, dtype=torch.float64).reshape(T + 1, 1, 1, 1),
+        torch.tensor(done).reshape(T, 1, 1),
+        torch.tensor(valid).reshape(T, 1, 1),
+        gamma,
+        lam,
+    )
+    assert got.reshape(T).numpy() == pytest.approx(expect)
+
+
+@pytest.mark.parametrize("algo", ["pemn", "ippo", "mappo", "mfpo"])
+def test_critics_see_only_valid_cars(algo):
+    torch.manual_seed(0)
+    crit = Critic(algo, obs_dim=5, n_agents=3, hidden=[8, 8], cond=algo == "pemn")
+    obs = torch.randn(4, 3, 5)
+    valid = torch.tensor([[1, 1, 0]] * 4, dtype=torch.bool)
+    act = torch.randn(4, 3, 2)
+    alpha = torch.rand(4, 3)
+    v = crit(obs, valid, act, alpha)
+    assert v.shape == (4, 3, 2 if algo == "pemn" else 1)
+    assert (v[:, 2] == 0).all()
+    obs2, act2 = obs.clone(), act.clone()
+    obs2[:, 2] += 100.0  # an absent car's observation must not matter
+    act2[:, 2] += 100.0
+    assert torch.equal(crit(obs2, valid, act2, alpha), v)
+    if algo != "ippo":  # the centralised / cooperative critics do read the others
+        obs3 = obs.clone()
+        obs3[:, 1] += 1.0
+        assert not torch.allclose(crit(obs3, valid, act, alpha)[:, 0], v[:, 0])
+
+
+def test_pemn_fits_two_streams(smoke):
+    tr = Trainer(smoke, 1, "pemn", alphas=(0.2, 0.2), seed=0, num_envs=4)
+    buf = tr.collect()
+    assert buf["rew"].shape[-1] == 2
+    stats = tr.update(buf)
+    assert np.isfinite(list(stats.values())).all()
+
+
+def test_training_is_deterministic(smoke, tmp_path):
+    """Same spec, seed and threads: the same checkpoint bytes."""
+    jobs = [j for j in plan(smoke, [1], [(0.2, 0.8)], ["pemn"])]
+    a = train_population(smoke, tmp_path / "a", jobs)
+    b = train_population(smoke, tmp_path / "b", jobs)
+    for name in a:
+        assert a[name].name == b[name].name  # same config hash
+        pa, pb = (a[name] / "policy.pt").read_bytes(), (b[name] / "policy.pt").read_bytes()
+        assert pa == pb, name
+
+
+def test_train_cli_writes_resumable_jobs_and_safe_checkpoints(tmp_path):
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "pemn_datagen.cli", "train", "specs/smoke.yaml", "--level", "1",
+           "--pair", "0.0,1.0", "--algo", "pemn", "--algo", "ippo", "--out", str(out)]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
+    jobs = sorted(p.name.rsplit("-", 1)[0] for p in (out / "population" / "level=1").iterdir())
+    assert jobs == ["ippo", "pemn-0.0-1.0", "pemn-base"]
+    for d in (out / "population" / "level=1").iterdir():
+        meta = json.loads((d / "job.json").read_text())
+        assert meta["agent_steps"] >= meta["job"]["budget"]
+        assert (d / "curve.parquet").is_file()
+        pol = load_policy(d)
+        assert pol.algo == meta["policy"]["algo"]
+    r2 = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r2.returncode == 0 and r2.stdout.count("skipped (done)") == 3, r2.stdout
+    bad = subprocess.run(cmd[:5] + ["--pair", "0.5,1.5"], capture_output=True, text=True,
+                         cwd=ROOT, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and "--pair: personality must lie in [0, 1]" in bad.stderr
+
+
+def test_evaluate_rule_and_policies(smoke):
+    out = evaluate(smoke, 1, ["rule", "rule"], [0.5, 0.5], episodes=6)
+    assert out.episodes == 6 and out.agents == 12
+    assert sum(out.counts.values()) == 12
+    with pytest.raises(ValueError, match="drivers, alphas: need one per car"):
+        evaluate(smoke, 1, ["rule"], [0.5], episodes=2)
