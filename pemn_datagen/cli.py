@@ -199,6 +199,36 @@ def train(
     typer.echo(f"population: {len(jobs)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
 
 
+@app.command()
+def grid(
+    spec: SpecArg,
+    level: LevelOpt = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per pair")] = 100,
+    out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+) -> None:
+    """Evaluate the population over the personality grid: 6x6 success and collision tables."""
+    from .rl.evaluate import grid_tables
+
+    s = _spec(spec)
+    for lv in _levels(s, level):
+        try:
+            alphas, succ, coll, sources = grid_tables(out, s, lv, episodes)
+        except FileNotFoundError as err:
+            _fail(str(err))
+        n_ft = sum(1 for x in sources if not x.startswith("pemn-base"))
+        typer.echo(f"level {lv}: {episodes} held-out episodes per pair; {n_ft} of "
+                   f"{len(sources)} pairs fine-tuned, the rest the conditioned base")  # fmt: skip
+        for title, table in (("success", succ), ("collision", coll)):
+            typer.echo(f"{title:9} (rows alpha_left, columns alpha_right)")
+            typer.echo("        " + " ".join(f"{a:5.1f}" for a in alphas))
+            for a, row in zip(alphas, table, strict=True):
+                typer.echo(f"  {a:4.1f}  " + " ".join(f"{x:5.2f}" for x in row))
+        n = len(alphas)
+        by_alpha = [(coll[i, :].sum() + coll[:, i].sum()) / (2 * n) for i in range(n)]
+        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(alphas, by_alpha, strict=True))
+        typer.echo(f"collision of the pairs with each alpha (its row and column): {pairs}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:

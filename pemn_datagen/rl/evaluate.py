@@ -51,3 +51,38 @@ def evaluate(
         raise ValueError(f"drivers, alphas: need one per car ({n_agents}), got "
                          f"{len(drivers)} and {len(alphas)}")  # fmt: skip
     return run_episodes(spec, level, maps, policy_fn(drivers), alphas=np.asarray(alphas)[None])
+
+
+def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:
+    """The population's policy for a personality pair: its fine-tune if trained, else the
+    level's conditioned base (given the pair's alphas as input). Returns (policy, job name)."""
+    from .population import Job, job_dir, job_key, load_policy
+
+    tr = spec.training
+    base = Job(level, "pemn", None, tr.budget_agent_steps)
+    base_key = job_key(spec, base, None)
+    pair = Job(level, "pemn", tuple(alphas), tr.pair_budget_agent_steps, "pemn-base")
+    for job, key in ((pair, job_key(spec, pair, base_key)), (base, base_key)):
+        d = job_dir(out, job, key)
+        if (d / "job.json").is_file():
+            return load_policy(d), d.name
+    raise FileNotFoundError(f"{job_dir(out, base, base_key)}: level {level} has no trained "
+                            "PeMN base; run `pemn-datagen train` first")  # fmt: skip
+
+
+def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0):
+    """Success and collision rates (agent level) over the personality grid: rows alpha of
+    the left car, columns the right car's. Returns (alphas, success, collision, sources)."""
+    grid = spec.personality.alphas
+    n = len(grid)
+    succ, coll = np.zeros((n, n)), np.zeros((n, n))
+    sources = []
+    n_end = spec.level(level).spawn.agents_per_end
+    for i, al in enumerate(grid):
+        for j, ar in enumerate(grid):
+            pol, name = pair_policy(out, spec, level, (al, ar))
+            sources.append(name)
+            alphas = [al] * n_end + [ar] * n_end
+            o = evaluate(spec, level, [pol] * (2 * n_end), alphas, episodes, seed)
+            succ[i, j], coll[i, j] = o.rate("goal"), o.rate("collision")
+    return grid, succ, coll, sources
