@@ -103,6 +103,41 @@ def load_policy(job_path: str | Path) -> Policy:
     return pol
 
 
+def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
+    """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
+    and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
+    starts from it (the PeMN base and the three baselines)."""
+    tr = spec.training
+    kind = "conditioned" if policy.conditioned else "plain"
+    payload = {
+        "engine": spec.engine.model_dump(mode="json"),
+        "level": spec.level(level).model_dump(mode="json"),
+        "personality": spec.personality.model_dump(mode="json"),
+        "bc": [tr.bc_samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
+        "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
+    }
+    key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+    d = out / "population" / f"level={level}" / f"bc-{kind}-{key}"
+    keep = ("norm.", "actor.")
+    if (d / "bc.json").is_file():
+        state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
+        policy.load_state_dict(state, strict=False)
+        return json.loads((d / "bc.json").read_text())["mse"]
+    mse = behaviour_clone(
+        spec, level, policy, tr.bc_samples, tr.bc_epochs, seed=tr.seed,
+        num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
+    )  # fmt: skip
+    tmp = d.with_name(d.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    state = {k: v for k, v in policy.state_dict().items() if k.startswith(keep)}
+    torch.save(state, tmp / "actor.pt")
+    (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": tr.bc_samples}))
+    shutil.rmtree(d, ignore_errors=True)
+    os.replace(tmp, d)
+    return mse
+
+
 def run_job(
     spec: Spec, job: Job, out: Path, parent_dir: Path | None, key: str,
     on_iter: Callable[[IterStats], None] | None = None,
@@ -119,10 +154,7 @@ def run_job(
     if parent_dir is not None:
         trainer.policy.load_state_dict(load_policy(parent_dir).state_dict())
     elif tr.warm_start == "rule_bc":
-        bc_mse = behaviour_clone(
-            spec, job.level, trainer.policy, tr.bc_samples, tr.bc_epochs, seed=tr.seed,
-            num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
-        )  # fmt: skip
+        bc_mse = warm_start(spec, job.level, trainer.policy, out)
     rows = trainer.train(job.budget, on_iter)
     save_policy(trainer.policy, tmp / "policy.pt")
     if rows:
