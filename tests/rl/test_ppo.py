@@ -92,9 +92,11 @@ def test_train_cli_writes_resumable_jobs_and_safe_checkpoints(tmp_path):
            "--pair", "0.0,1.0", "--algo", "pemn", "--algo", "ippo", "--out", str(out)]  # fmt: skip
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr
-    jobs = sorted(p.name.rsplit("-", 1)[0] for p in (out / "population" / "level=1").iterdir())
-    assert jobs == ["ippo", "pemn-0.0-1.0", "pemn-base"]
-    for d in (out / "population" / "level=1").iterdir():
+    dirs = sorted((out / "population" / "level=1").iterdir())
+    names = [p.name.rsplit("-", 1)[0] for p in dirs]
+    # the two warm starts (one per actor kind), then the jobs
+    assert names == ["bc-conditioned", "bc-plain", "ippo", "pemn-0.0-1.0", "pemn-base"]
+    for d in dirs[2:]:
         meta = json.loads((d / "job.json").read_text())
         assert meta["agent_steps"] >= meta["job"]["budget"]
         assert (d / "curve.parquet").is_file()
