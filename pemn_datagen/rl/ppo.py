@@ -271,8 +271,6 @@ class Trainer:
         alpha = torch.from_numpy(buf["alpha"])
         act_all = torch.zeros((T + 1, self.E, self.A, 2))
         act_all[:T] = torch.from_numpy(buf["act"])
-        # observation statistics from this rollout's valid samples
-        self.policy.norm.update(obs[:T][valid[:T]])
         with torch.no_grad():
             values = self._values(obs, valid, act_all, alpha)  # (T+1, E, A, S)
             rew = torch.from_numpy(buf["rew"]).clone()
@@ -328,6 +326,9 @@ class Trainer:
                 for k, val in zip(stats, (pg_loss, v_loss, ent, kl, clipfrac), strict=True):
                     stats[k] += float(val.detach())
                 n_mb += 1
+        # observation statistics from this rollout, for the next one (updating them before
+        # the gradient steps would change the behaviour policy under the stored log-probs)
+        self.policy.norm.update(obs[:T][valid[:T]])
         return {k: v / max(n_mb, 1) for k, v in stats.items()}
 
     # ------------------------------------------------------------------ loop
