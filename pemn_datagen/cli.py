@@ -21,9 +21,9 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _spec(path: Path) -> Spec:
+def _spec(path: Path, overrides: list[str] | None = None) -> Spec:
     try:
-        return load_spec(path)
+        return load_spec(path, overrides)
     except SpecError as err:
         _fail(str(err))
         raise  # unreachable
@@ -42,12 +42,16 @@ def _levels(spec: Spec, level: list[int] | None) -> list[int]:
 
 SpecArg = Annotated[Path, typer.Argument(help="A spec file, e.g. specs/level1-6.yaml")]
 LevelOpt = Annotated[list[int] | None, typer.Option("--level", "-l", help="Level(s); default all")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a spec value: dotted.path=value (repeatable)"),
+]
 
 
 @app.command()
-def validate(spec: SpecArg) -> None:
+def validate(spec: SpecArg, set_: SetOpt = None) -> None:
     """Check a spec and print every problem with its dotted path (exit 2 if any)."""
-    s = _spec(spec)
+    s = _spec(spec, set_)
     typer.echo(
         f"{spec}: ok ({len(s.levels)} levels, {len(s.personality.alphas) ** 2} personality "
         f"pairs per level, spec hash {s.spec_hash()})"
@@ -151,6 +155,7 @@ def train(
         list[str] | None, typer.Option(help="pemn, ippo, mappo, mfpo (default: the spec's)")
     ] = None,
     out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+    set_: SetOpt = None,
 ) -> None:
     """Train the population (reusing finished jobs): per level a personality-conditioned
     PeMN base, a fine-tune per personality pair, and the baselines."""
@@ -164,7 +169,7 @@ def train(
 
     from .rl.population import plan, train_population
 
-    s = _spec(spec)
+    s = _spec(spec, set_)
     levels = _levels(s, level)
     for a in algo or []:
         if a not in ("pemn", "ippo", "mappo", "mfpo"):
@@ -205,11 +210,12 @@ def grid(
     level: LevelOpt = None,
     episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per pair")] = 100,
     out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+    set_: SetOpt = None,
 ) -> None:
     """Evaluate the population over the personality grid: 6x6 success and collision tables."""
     from .rl.evaluate import grid_tables
 
-    s = _spec(spec)
+    s = _spec(spec, set_)
     for lv in _levels(s, level):
         try:
             alphas, succ, coll, sources = grid_tables(out, s, lv, episodes)

@@ -7,9 +7,11 @@ with its dotted path (``levels[2].road.width_m: ...``).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
+import re
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -379,7 +381,38 @@ def parse_spec(data: object, source: str = "<spec>") -> Spec:
         raise SpecError(source, _problems(err)) from None
 
 
-def load_spec(path: str | Path) -> Spec:
+def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
+    """Apply ``dotted.path=value`` overrides (values parsed as YAML; ``levels[2].x`` indexes
+    a list) to a spec mapping, returning a new mapping."""
+    data = copy.deepcopy(data)
+    problems = []
+    for item in overrides:
+        path, sep, raw = item.partition("=")
+        parts: list[str | int] = []
+        for tok in path.split(".") if sep else []:
+            m = re.fullmatch(r"([A-Za-z_]\w*)((?:\[\d+\])*)", tok)
+            if not m:
+                parts = []
+                break
+            parts.append(m.group(1))
+            parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+        if not parts:
+            problems.append(("--set", f"expected dotted.path=value, got {item!r}"))
+            continue
+        node = data
+        try:
+            for key in parts[:-1]:
+                node = node.setdefault(key, {}) if isinstance(key, str) else node[key]
+            node[parts[-1]] = yaml.safe_load(raw)
+        except (IndexError, KeyError, TypeError, AttributeError):
+            problems.append((path, "no such place in the spec to set"))
+    if problems:
+        raise SpecError(source, problems)
+    return data
+
+
+def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
+    """Load and validate a spec file, with optional ``dotted.path=value`` overrides."""
     p = Path(path)
     if not p.is_file():
         raise SpecError(str(p), [("(file)", "no such spec file")])
@@ -391,6 +424,8 @@ def load_spec(path: str | Path) -> Spec:
         raise SpecError(
             str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]
         ) from None
+    if overrides and isinstance(data, dict):
+        data = apply_overrides(data, overrides, str(p))
     return parse_spec(data, str(p))
 
 

@@ -83,3 +83,19 @@ def test_yaml_errors_and_missing_file(tmp_path):
 def test_unknown_level_names_the_argument(spec):
     with pytest.raises(ValueError, match="level: unknown level 9"):
         spec.level(9)
+
+
+def test_overrides_set_values_by_dotted_path():
+    s = load_spec(
+        ROOT / "specs" / "level1-6.yaml",
+        ["training.ppo.gamma=0.9", "engine.deadlock_time_s=null", "levels[0].horizon_steps=300"],
+    )
+    assert s.training.ppo.gamma == 0.9
+    assert s.engine.deadlock_time_s is None
+    assert s.levels[0].horizon_steps == 300
+    with pytest.raises(SpecError) as err:
+        load_spec(ROOT / "specs" / "level1-6.yaml", ["levels[9].x=1", "bad"])
+    assert [p for p, _ in err.value.problems] == ["levels[9].x", "--set"]
+    with pytest.raises(SpecError) as err:
+        load_spec(ROOT / "specs" / "level1-6.yaml", ["training.ppo.gama=0.9"])
+    assert err.value.problems[0][0] == "training.ppo.gama"
