@@ -59,7 +59,8 @@ class RoadMap:
 
     def normals(self) -> np.ndarray:
         """Left unit normal at each centreline point, (P, 2)."""
-        return _normals(self.centerline)
+        left, _ = self.edges()
+        return (left - self.centerline) / self.half_width[:, None]
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
         """Left (d > 0) and right (d < 0) road edge polylines, each (P, 2)."""
@@ -95,15 +96,6 @@ class RoadMap:
         Returns s, d and the segment index, each shaped like xy[..., 0].
         """
         return project_polyline(self.centerline, self.s, xy)
-
-
-def _normals(pts: np.ndarray) -> np.ndarray:
-    tan = np.empty_like(pts)
-    tan[1:-1] = pts[2:] - pts[:-2]
-    tan[0] = pts[1] - pts[0]
-    tan[-1] = pts[-1] - pts[-2]
-    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
-    return np.stack([-tan[:, 1], tan[:, 0]], axis=1)
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
