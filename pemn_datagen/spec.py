@@ -177,6 +177,9 @@ class EngineSpec(_Strict):
     route_spacing_m: Pos = 5.0
     nearest_cars: Annotated[int, Field(ge=1, le=8)] = 1
     """Other cars whose relative pose and velocity are in the observation."""
+    car_sensing_range_m: Pos = 120.0
+    """Other cars within this distance are in the observation (lidar or not: a car must see
+    an oncoming car before a blind bend to decide in time whether to wait) [m]."""
     goal_margin_m: NonNeg = 6.0
     """A car reaches its goal this far before the far end of the road [m]."""
     deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0

@@ -196,6 +196,7 @@ class NarrowRoadEngine:
         prm[K.P_R_TIMEOUT] = rw.timeout
         prm[K.P_R_DEAD] = rw.deadlock
         prm[K.P_RADIUS] = rw.coop_radius_m
+        prm[K.P_CAR_RANGE] = es.car_sensing_range_m
         return prm
 
     def load_map(self, env: int, road: RoadMap) -> None:

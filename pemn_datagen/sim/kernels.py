@@ -45,8 +45,9 @@ OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", 
     P_R_TIMEOUT,
     P_R_DEAD,
     P_RADIUS,
+    P_CAR_RANGE,
     N_PARAMS,
-) = range(21)
+) = range(22)
 
 EGO_FEATURES = 10
 EDGE_SEG_MAX = 1.5  # no road-edge segment is longer than this times the centreline spacing
@@ -391,7 +392,7 @@ def observe_agent(
     vy_a = kin[e, a, 3] * fy
     for m in range(nearest):
         best = -1
-        bd = rng_m * rng_m
+        bd = prm[P_CAR_RANGE] * prm[P_CAR_RANGE]
         for b in range(n_agents):
             if b == a or used[b] or not is_body(status[e, b]):
                 continue
@@ -413,8 +414,8 @@ def observe_agent(
         vbx = kin[e, best, 3] * math.cos(kin[e, best, 2]) - vx_a
         vby = kin[e, best, 3] * math.sin(kin[e, best, 2]) - vy_a
         out[base + 0] = 1.0
-        out[base + 1] = (fx * dx + fy * dy) / rng_m
-        out[base + 2] = (-fy * dx + fx * dy) / rng_m
+        out[base + 1] = (fx * dx + fy * dy) / prm[P_CAR_RANGE]
+        out[base + 2] = (-fy * dx + fx * dy) / prm[P_CAR_RANGE]
         out[base + 3] = math.cos(dpsi)
         out[base + 4] = math.sin(dpsi)
         out[base + 5] = (fx * vbx + fy * vby) / vmax

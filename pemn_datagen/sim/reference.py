@@ -138,7 +138,7 @@ def observe(
             if b == a or not is_body(status[b]):
                 continue
             d2 = (kin[b, 0] - x) ** 2 + (kin[b, 1] - y) ** 2
-            if d2 <= rng * rng:
+            if d2 <= engine.car_sensing_range_m**2:
                 cand.append((d2, b))
         cand.sort()
         for m, (_, b) in enumerate(cand[: engine.nearest_cars]):
@@ -149,8 +149,8 @@ def observe(
             base = i + K.CAR_FEATURES * m
             out[a, base : base + K.CAR_FEATURES] = [
                 1.0,
-                (fx * dx + fy * dy) / rng,
-                (-fy * dx + fx * dy) / rng,
+                (fx * dx + fy * dy) / engine.car_sensing_range_m,
+                (-fy * dx + fx * dy) / engine.car_sensing_range_m,
                 math.cos(dpsi),
                 math.sin(dpsi),
                 (fx * vbx + fy * vby) / vmax,
