@@ -42,7 +42,6 @@ SEED_MODULUS = 2**24
 
 _TERMINATED = (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK)
 _LIVE = (K.IN_PLAY, K.PENDING)
-_BODY = (K.IN_PLAY, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
 
 
 def parallel_env(**kwargs: Any) -> NarrowRoadParallelEnv:
@@ -296,7 +295,7 @@ class NarrowRoadParallelEnv(ParallelEnv):
         status = eng.status[0]
         for a, pose in enumerate(eng.poses()[0]):
             st = int(status[a])
-            if st not in _BODY and st != K.PENDING:
+            if not K.is_body(st) and st != K.PENDING:
                 continue  # absent, or reached the goal and left the road
             box = np.array([[pose[0], pose[1], pose[2], es.car_length_m, es.car_width_m]])
             color = "#1f5fbf" if self._direction[a] > 0 else "#e07b00"

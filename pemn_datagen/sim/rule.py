@@ -139,6 +139,7 @@ def rule_kernel(
     status,
     direction,
     seg,
+    route_r,
     prm,
     cfg,
     out,
@@ -174,16 +175,15 @@ def rule_kernel(
             # --- which obstacle zones must this car wait for? ---
             stop_s = 1e9  # distance along the route to where it must stand still
             committed = False  # inside a zone: finish it, never turn back into the lane
+            r_c = route_r[e, a]  # the engine's route coordinate (increasing ahead)
             for o in range(n_obs[e]):
                 # the obstacle in this car's route coordinate r (increasing ahead)
                 if sgn > 0:
                     q0 = obs_s[e, o, 0]
                     q1 = obs_s[e, o, 1]
-                    r_c = s_c
                 else:
                     q0 = length[e] - obs_s[e, o, 1]
                     q1 = length[e] - obs_s[e, o, 0]
-                    r_c = length[e] - s_c
                 mine = obs_side[e, o] == -direction[e, a]  # blocks this car's own lane
                 z0 = q0 - zone_m  # the conflict zone: beside it and the steep part of the ramps
                 z1 = q1 + zone_m
@@ -200,8 +200,7 @@ def rule_kernel(
                     if direction[e, b] == direction[e, a] or status[e, b] != K.IN_PLAY:
                         continue
                     # oncoming car b and the same zone, in b's route coordinate
-                    sb, db, tb = K.frenet(kin[e, b, 0], kin[e, b, 1], cl[e], cs[e], seg[e, b])
-                    rb = length[e] - sb if sgn > 0 else sb
+                    rb = route_r[e, b]
                     zb0 = length[e] - z1
                     zb1 = length[e] - z0
                     if rb > zb1:
@@ -305,6 +304,7 @@ class RuleDriver:
             eng.status,
             eng.direction,
             eng.seg,
+            eng.route_r,
             eng.prm,
             self._cfg,
             self._out,
