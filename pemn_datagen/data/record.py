@@ -1,0 +1,340 @@
+"""Record episodes from the batched engine into dense arrays: the one thing the Parquet
+and MCAP writers, the labels and the report read.
+
+An :class:`EpisodeBatch` holds E episodes of one level and split, each with A agents and
+T + 1 recorded steps (step 0 is the state after reset; the last row of an episode is the
+step on which its last car finished). Arrays are padded to the longest episode; ``valid``
+tells which rows are real.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from ..scenario import RoadMap
+from ..sim import kernels as K
+from ..sim.engine import NarrowRoadEngine
+from ..spec import Spec
+
+# per-(episode, step, agent) float32 columns, in the order of the ``steps`` table
+FLOAT_COLUMNS = (
+    "x",
+    "y",
+    "yaw",
+    "speed",
+    "vx",
+    "vy",
+    "accel",
+    "yaw_rate",
+    "accel_cmd",
+    "steer_cmd",
+    "s",
+    "d",
+)
+BOOL_COLUMNS = ("collided", "offroad", "valid")
+
+
+@dataclass
+class EpisodeBatch:
+    """E recorded episodes of one level and split (shapes in the comments).
+
+    Step columns (``steps[name]``, (E, T1, A), T1 = longest episode + 1):
+        x, y, yaw [m, m, rad CCW from +x, wrapped to (-pi, pi]] vehicle centre, map frame;
+        speed [m/s]; vx, vy [m/s] velocity of the centre (bicycle model: speed along
+        yaw + slip angle of the applied steering); accel [m/s^2] and yaw_rate [rad/s]
+        the rates the model applied over the step that led here; accel_cmd, steer_cmd
+        [m/s^2, rad] the command applied from this step to the next (0 on an agent's last
+        row); s [m] along the agent's own route (0 at its own end), d [m] signed lateral
+        offset from the centreline (+ to the left of the +s direction);
+        collided, offroad: the event happened on this step; valid: the car is on the road
+        on this step (false before its start delay ends, after it reached its goal, for an
+        absent car and for padding). A crashed car stays valid: it stays a body.
+    """
+
+    level: int
+    split: str
+    episode_id: list[str]  # (E,) unique across a dataset
+    map_seed: np.ndarray  # (E,) int64
+    maps: list[RoadMap]  # (E,)
+    num_steps: np.ndarray  # (E,) int32: recorded steps (rows) of each episode
+    steps: dict[str, np.ndarray]  # see the class docstring
+    length: np.ndarray  # (E, A) float32 [m]
+    width: np.ndarray  # (E, A) float32 [m]
+    role: np.ndarray  # (A,) "left" / "right"
+    present: np.ndarray  # (E, A) bool
+    alpha: np.ndarray  # (E, A) float32, NaN for a policy without personality
+    policy: list[str]  # (A,) policy kind driving each agent slot
+    checkpoint: list[str]  # (A,) checkpoint id ("" for none)
+    outcome: np.ndarray  # (E, A) int8 engine status code at the end (GOAL ... TIMEOUT)
+    outcome_step: np.ndarray  # (E, A) int32 step of the outcome (-1 if none)
+    dt: float
+    labels: dict[str, np.ndarray] = field(default_factory=dict)  # see episode_labels()
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_id)
+
+    @property
+    def num_agents(self) -> int:
+        return self.present.shape[1]
+
+    def agent_steps(self) -> int:
+        return int(self.steps["valid"].sum())
+
+
+@nb.njit(cache=True)
+def _route_sd(kin, cl, cs, n_seg, seg, direction, length, out_s, out_d):
+    for e in range(kin.shape[0]):
+        for a in range(kin.shape[1]):
+            j = seg[e, a]
+            if j < 0 or j >= n_seg[e]:
+                j = 0
+            s, d, _ = K.frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], j)
+            out_s[e, a] = s if direction[e, a] > 0 else length[e] - s
+            out_d[e, a] = d
+
+
+Actor = Callable[[NarrowRoadEngine], np.ndarray]
+
+
+def record(
+    spec: Spec,
+    level: int,
+    split: str,
+    maps: Sequence[RoadMap],
+    actor: Actor,
+    alphas: np.ndarray,
+    policy: Sequence[str],
+    checkpoint: Sequence[str],
+    episode_ids: Sequence[str],
+    threads: int | None = None,
+) -> EpisodeBatch:
+    """Run one episode on each map with ``actor`` (engine -> (E, A, 2) actions) and record
+    every step. ``alphas`` is (E, A) or broadcastable; NaN marks "no personality" (the
+    engine then mixes with alpha = 1, i.e. the own reward only)."""
+    E = len(maps)
+    alphas = np.broadcast_to(np.asarray(alphas, np.float32), (E, maps[0].num_agents)).copy()
+    eng_alpha = np.where(np.isnan(alphas), 1.0, alphas)
+    eng = NarrowRoadEngine(spec, level, E, autoreset=False, alphas=eng_alpha, threads=threads)
+    eng.reset(maps=list(maps))
+    A = eng.num_agents
+    T1 = spec.level(level).horizon_steps + 1
+    f32 = np.float32
+    cols = {c: np.zeros((E, T1, A), f32) for c in FLOAT_COLUMNS}
+    cols.update({c: np.zeros((E, T1, A), np.bool_) for c in BOOL_COLUMNS})
+    half_l = 0.5 * spec.engine.car_length_m
+    s_buf = np.zeros((E, A))
+    d_buf = np.zeros((E, A))
+    num_steps = np.zeros(E, np.int32)
+    finished = np.zeros(E, np.bool_)
+
+    def snapshot(t: int, live_rows: np.ndarray) -> None:
+        kin = eng.kin
+        acc, delta = eng.applied[..., 0], eng.applied[..., 1]
+        beta = np.arctan(0.5 * np.tan(delta))
+        yaw = (kin[..., 2] + math.pi) % (2 * math.pi) - math.pi
+        _route_sd(kin, eng.cl, eng.cs, eng.n_seg, eng.seg, eng.direction, eng.length,
+                  s_buf, d_buf)  # fmt: skip
+        vals = {
+            "x": kin[..., 0],
+            "y": kin[..., 1],
+            "yaw": yaw,
+            "speed": kin[..., 3],
+            "vx": kin[..., 3] * np.cos(kin[..., 2] + beta),
+            "vy": kin[..., 3] * np.sin(kin[..., 2] + beta),
+            "accel": acc,
+            "yaw_rate": kin[..., 3] * np.sin(beta) / half_l,
+            "s": s_buf,
+            "d": d_buf,
+        }
+        rows = np.flatnonzero(live_rows)
+        for c, v in vals.items():
+            cols[c][rows, t] = v[rows]
+        st = eng.status[rows]
+        on_road = (st == K.IN_PLAY) | (st == K.COLLISION) | (st == K.OFFROAD)
+        just_ended = eng.outcome_step[rows] == t
+        cols["valid"][rows, t] = on_road | just_ended
+        cols["collided"][rows, t] = eng.collided[rows]
+        cols["offroad"][rows, t] = eng.offroad[rows]
+
+    snapshot(0, ~finished)
+    t = 0
+    while not finished.all() and t < T1 - 1:
+        out = eng.step(actor(eng))
+        t += 1
+        live = ~finished
+        # the command that led from step t-1 to t belongs to row t-1
+        rows = np.flatnonzero(live)
+        moved = eng.status[rows] != K.PENDING
+        was_live = cols["valid"][rows, t - 1]
+        cmd_ok = moved & was_live
+        cols["accel_cmd"][rows, t - 1] = np.where(cmd_ok, eng.applied[rows, :, 0], 0.0)
+        cols["steer_cmd"][rows, t - 1] = np.where(cmd_ok, eng.applied[rows, :, 1], 0.0)
+        snapshot(t, live)
+        newly = out.env_done & ~finished
+        num_steps[newly] = t + 1
+        finished |= out.env_done
+    num_steps[~finished] = t + 1
+    # a car that did not move on a step (done, pending) has no rate on it
+    for c in ("accel", "yaw_rate", "speed", "vx", "vy"):
+        cols[c][~cols["valid"]] = 0.0
+    outcome = eng.status.copy()
+    roles = np.array(["left" if d > 0 else "right" for d in maps[0].direction])
+    return_batch = EpisodeBatch(
+        level=level,
+        split=split,
+        episode_id=list(episode_ids),
+        map_seed=np.array([m.seed for m in maps], np.int64),
+        maps=list(maps),
+        num_steps=num_steps,
+        steps=cols,
+        length=np.full((E, A), spec.engine.car_length_m, f32),
+        width=np.full((E, A), spec.engine.car_width_m, f32),
+        role=roles,
+        present=eng.present.copy(),
+        alpha=alphas,
+        policy=list(policy),
+        checkpoint=list(checkpoint),
+        outcome=outcome,
+        outcome_step=eng.outcome_step.copy(),
+        dt=spec.engine.dt_s,
+    )
+    return_batch.labels = episode_labels(return_batch)
+    return return_batch
+
+
+def _discs(b: EpisodeBatch, a: int):
+    """Three discs covering agent a's box (radius width/2, centres along its heading)."""
+    yaw = b.steps["yaw"][:, :, a]
+    r = 0.5 * b.width[:, None, a]
+    off = 0.5 * b.length[:, None, a] - r
+    cx, cy = np.cos(yaw), np.sin(yaw)
+    x, y = b.steps["x"][:, :, a], b.steps["y"][:, :, a]
+    return [(x + k * off * cx, y + k * off * cy) for k in (-1.0, 0.0, 1.0)], r
+
+
+def _ttc(b: EpisodeBatch, i: int, j: int) -> np.ndarray:
+    """Time to collision under constant velocities, (E, T1): the first time any disc of
+    car i touches any disc of car j (inf if never; 0 if they already touch)."""
+    di, ri = _discs(b, i)
+    dj, rj = _discs(b, j)
+    vx = b.steps["vx"][:, :, j] - b.steps["vx"][:, :, i]
+    vy = b.steps["vy"][:, :, j] - b.steps["vy"][:, :, i]
+    vv = vx * vx + vy * vy
+    rr = (ri + rj) ** 2
+    best = np.full(vx.shape, np.inf, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for xi, yi in di:
+            for xj, yj in dj:
+                px, py = xj - xi, yj - yi
+                c = px * px + py * py - rr
+                bq = px * vx + py * vy
+                disc = bq * bq - vv * c
+                t = (-bq - np.sqrt(np.maximum(disc, 0.0))) / vv
+                hit = np.where(c <= 0, 0.0, np.where((disc >= 0) & (bq < 0) & (t >= 0), t, np.inf))
+                best = np.minimum(best, hit)
+    return best
+
+
+def episode_labels(b: EpisodeBatch) -> dict[str, np.ndarray]:
+    """Interaction labels per episode, computed from the recorded steps.
+
+    min_distance_m: least centre-to-centre distance between two valid cars (NaN if never
+    two on the road together); min_ttc_s: least time to collision over steps, gap (centre
+    distance minus one car length, floored at 0) over closing speed, NaN if never closing;
+    collision_with: (E, A) "car" / "obstacle" / "" for each crashed agent;
+    first_collision_step (-1 if none); pass_step: first step at which the first left and
+    first right car have passed each other along the road (-1 if they never did);
+    yielder: agent id of the car that gave way (-1 if none: neither slowed below 2 m/s
+    in the 10 s before the pass), yield_step, yield_s [m along the centreline from the
+    left end], yield_x, yield_y: where the yielder was slowest.
+    """
+    E, T1, A = b.steps["x"].shape
+    x, y = b.steps["x"], b.steps["y"]
+    valid = b.steps["valid"]
+    min_dist = np.full(E, np.nan, np.float32)
+    min_ttc = np.full(E, np.nan, np.float32)
+    diag = math.hypot(float(b.length.max()), float(b.width.max())) if b.length.size else 0.0
+    coll_with = np.full((E, A), "", dtype=object)
+    first_coll = np.full(E, -1, np.int32)
+    for i in range(A):
+        for j in range(i + 1, A):
+            both = valid[:, :, i] & valid[:, :, j]
+            dx, dy = x[:, :, j] - x[:, :, i], y[:, :, j] - y[:, :, i]
+            dist = np.hypot(dx, dy)
+            dd = np.where(both, dist, np.inf)
+            m = dd.min(axis=1)
+            ok = np.isfinite(m)
+            min_dist[ok] = np.fmin(min_dist[ok], m[ok])
+            ttc = np.where(both, _ttc(b, i, j), np.inf)
+            m = ttc.min(axis=1)
+            ok = np.isfinite(m)
+            min_ttc[ok] = np.fmin(min_ttc[ok], m[ok])
+    for e in range(E):
+        for a in range(A):
+            if b.outcome[e, a] != K.COLLISION:
+                continue
+            t = int(b.outcome_step[e, a])
+            first_coll[e] = t if first_coll[e] < 0 else min(first_coll[e], t)
+            hit_car = False
+            for o in range(A):
+                if o != a and valid[e, t, o]:
+                    if math.hypot(x[e, t, o] - x[e, t, a], y[e, t, o] - y[e, t, a]) <= diag:
+                        hit_car = True
+            coll_with[e, a] = "car" if hit_car else "obstacle"
+    pass_step = np.full(E, -1, np.int32)
+    yielder = np.full(E, -1, np.int32)
+    yield_step = np.full(E, -1, np.int32)
+    yield_s = np.full(E, np.nan, np.float32)
+    yield_x = np.full(E, np.nan, np.float32)
+    yield_y = np.full(E, np.nan, np.float32)
+    lefts = np.flatnonzero(b.role == "left")
+    rights = np.flatnonzero(b.role == "right")
+    if len(lefts) and len(rights):
+        li, ri = lefts[0], rights[0]
+        window = int(round(10.0 / b.dt))
+        for e in range(E):
+            if not (b.present[e, li] and b.present[e, ri]):
+                continue
+            m = b.maps[e]
+            # centreline s of each car, from the left end
+            s_l = b.steps["s"][e, :, li]
+            s_r = m.length - b.steps["s"][e, :, ri]
+            seen_l = np.maximum.accumulate(np.where(valid[e, :, li], s_l, -np.inf))
+            seen_r = np.minimum.accumulate(np.where(valid[e, :, ri], s_r, np.inf))
+            passed = np.flatnonzero(seen_l > seen_r)
+            if len(passed) == 0:
+                continue
+            p = int(passed[0])
+            pass_step[e] = p
+            lo = max(0, p - window)
+            best, best_v, best_t = -1, 2.0, -1
+            for a in (li, ri):
+                sp = np.where(valid[e, lo : p + 1, a], b.steps["speed"][e, lo : p + 1, a], np.inf)
+                if np.isfinite(sp).any():
+                    k = int(np.argmin(sp))
+                    if sp[k] < best_v:
+                        best, best_v, best_t = a, float(sp[k]), lo + k
+            if best >= 0:
+                yielder[e], yield_step[e] = best, best_t
+                s_own = b.steps["s"][e, best_t, best]
+                yield_s[e] = s_own if best == li else m.length - s_own
+                yield_x[e] = x[e, best_t, best]
+                yield_y[e] = y[e, best_t, best]
+    return {
+        "min_distance_m": min_dist,
+        "min_ttc_s": min_ttc,
+        "collision_with": coll_with,
+        "first_collision_step": first_coll,
+        "pass_step": pass_step,
+        "yielder": yielder,
+        "yield_step": yield_step,
+        "yield_s": yield_s,
+        "yield_x": yield_x,
+        "yield_y": yield_y,
+    }
