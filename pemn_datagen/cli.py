@@ -235,10 +235,89 @@ def grid(
         typer.echo(f"collision of the pairs with each alpha (its row and column): {pairs}")
 
 
+@app.command()
+def build(
+    spec: SpecArg,
+    out: Annotated[
+        Path | None, typer.Option(help="Dataset directory (default datasets/<spec name>)")
+    ] = None,
+    executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
+    workers: Annotated[int | None, typer.Option(min=1, help="Worker processes / Ray CPUs")] = None,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace a dataset of another spec")] = False,
+    level: LevelOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """The main job: train the population, roll it out over randomized maps into Parquet and
+    MCAP shards, write the manifest, render the report. Resumes an interrupted build."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from rich.progress import TimeElapsedColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from .build import BuildError, build, summary_rows
+
+    s = _spec(spec, set_)
+    levels = _levels(s, level) if level else None
+    root = out or Path("datasets") / s.name
+    cols = (TextColumn("{task.description:<12}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+            TextColumn("{task.fields[note]}"))  # fmt: skip
+    console = Console(stderr=True)
+    with Progress(*cols, console=console, transient=False) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int, text: str) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total, note="")
+            bar.update(tasks[stage], completed=done, total=total, note=text)
+            if not console.is_terminal and (done == total or done % 50 == 0 or
+                                            stage == "population"):  # fmt: skip
+                console.print(f"{stage} {done}/{total} {text}")
+
+        try:
+            summary = build(s, root, executor, workers, overwrite, address, levels, progress)
+        except BuildError as err:
+            _fail(f"error: {err}", 1)
+    table = Table(title=f"{root} (spec {s.spec_hash()})")
+    table.add_column("")
+    table.add_column("", justify="right")
+    for k, v in summary_rows(summary):
+        table.add_row(k, v)
+    Console().print(table)
+
+
+@app.command()
+def verify(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
+    """Re-check a dataset against its manifest: every file present, of its size and sha256."""
+    from .data.manifest import verify as verify_dataset
+
+    problems = verify_dataset(root)
+    if problems:
+        for p in problems:
+            typer.echo(p, err=True)
+        _fail(f"{root}: {len(problems)} problem(s)", 1)
+    typer.echo(f"{root}: ok")
+
+
+@app.command()
+def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
+    """Render the dataset's HTML report (report/index.html) from its tables."""
+    from .report import render_report
+
+    if not (root / "agents").is_dir():
+        _fail(f"{root}: no agents tables; not a dataset directory (run build first)")
+    typer.echo(f"wrote {render_report(root)}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         app()
+    except OSError as err:  # disk full, permission denied, ...: one line naming the path
+        where = f"{err.filename}: " if err.filename else ""
+        typer.echo(f"error: {where}{err.strerror or err}", err=True)
+        sys.exit(1)
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)

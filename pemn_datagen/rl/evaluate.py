@@ -86,3 +86,22 @@ def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0)
             o = evaluate(spec, level, [pol] * (2 * n_end), alphas, episodes, seed)
             succ[i, j], coll[i, j] = o.rate("goal"), o.rate("collision")
     return grid, succ, coll, sources
+
+
+def population_policy(
+    out, spec: Spec, level: int, algo: str, alphas: tuple[float, float] | None
+) -> tuple[Policy, str]:
+    """A trained policy of the population: PeMN for a personality pair (see pair_policy),
+    or a baseline (``algo`` ippo / mappo / mfpo, ``alphas`` None). Returns (policy, job
+    directory name, the checkpoint id)."""
+    from .population import Job, job_dir, job_key, load_policy
+
+    if algo == "pemn":
+        if alphas is None:
+            raise ValueError("population_policy: PeMN needs a personality pair")
+        return pair_policy(out, spec, level, alphas)
+    job = Job(level, algo, None, spec.training.budget_agent_steps)
+    d = job_dir(out, job, job_key(spec, job, None))
+    if not (d / "job.json").is_file():
+        raise FileNotFoundError(f"{d}: level {level} has no trained {algo}; train it first")
+    return load_policy(d), d.name
