@@ -251,8 +251,14 @@ def build(
     """The main job: train the population, roll it out over randomized maps into Parquet and
     MCAP shards, write the manifest, render the report. Resumes an interrupted build."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-    from rich.progress import TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
     from rich.table import Table
 
     from .build import BuildError, build, summary_rows
