@@ -44,7 +44,7 @@ class EpisodeBatch:
     """E recorded episodes of one level and split (shapes in the comments).
 
     Step columns (``steps[name]``, (E, T1, A), T1 = longest episode + 1):
-        x, y, yaw [m, m, rad CCW from +x, wrapped to (-pi, pi]] vehicle centre, map frame;
+        x, y, yaw [m, m, rad CCW from +x, wrapped to [-pi, pi)] vehicle centre, map frame;
         speed [m/s]; vx, vy [m/s] velocity of the centre (bicycle model: speed along
         yaw + slip angle of the applied steering); accel [m/s^2] and yaw_rate [rad/s]
         the rates the model applied over the step that led here; accel_cmd, steer_cmd
@@ -84,7 +84,10 @@ class EpisodeBatch:
         return self.present.shape[1]
 
     def agent_steps(self) -> int:
-        return int(self.steps["valid"].sum())
+        """Rows on which a car was driving (valid and not yet crashed or off the road)."""
+        steps = np.arange(self.steps["valid"].shape[1])[None, :, None]
+        ended = (self.outcome_step[:, None, :] >= 0) & (steps > self.outcome_step[:, None, :])
+        return int((self.steps["valid"] & ~ended).sum())
 
 
 @nb.njit(cache=True)
@@ -208,6 +211,14 @@ def record(
     return return_batch
 
 
+def _box(b: EpisodeBatch, e: int, t: int, a: int) -> np.ndarray:
+    out = np.empty((4, 2))
+    st = b.steps
+    K.car_corners(float(st["x"][e, t, a]), float(st["y"][e, t, a]), float(st["yaw"][e, t, a]),
+                  float(b.length[e, a]), float(b.width[e, a]), out)  # fmt: skip
+    return out
+
+
 def _discs(b: EpisodeBatch, a: int):
     """Three discs covering agent a's box (radius width/2, centres along its heading)."""
     yaw = b.steps["yaw"][:, :, a]
@@ -245,14 +256,16 @@ def episode_labels(b: EpisodeBatch) -> dict[str, np.ndarray]:
     """Interaction labels per episode, computed from the recorded steps.
 
     min_distance_m: least centre-to-centre distance between two valid cars (NaN if never
-    two on the road together); min_ttc_s: least time to collision over steps, gap (centre
-    distance minus one car length, floored at 0) over closing speed, NaN if never closing;
-    collision_with: (E, A) "car" / "obstacle" / "" for each crashed agent;
+    two on the road together); min_ttc_s: least time to collision over steps under constant
+    velocities, each car covered by three discs of its half width (0 once they touch, NaN if
+    never on a collision course); collision_with: (E, A) "car" if the crashed agent's box
+    overlaps another car's on its collision step, else "obstacle" ("" if it did not crash);
     first_collision_step (-1 if none); pass_step: first step at which the first left and
     first right car have passed each other along the road (-1 if they never did);
     yielder: agent id of the car that gave way (-1 if none: neither slowed below 2 m/s
     in the 10 s before the pass), yield_step, yield_s [m along the centreline from the
-    left end], yield_x, yield_y: where the yielder was slowest.
+    left end], yield_x, yield_y: where the yielder's slowest stretch before the pass
+    began (speed within 0.1 m/s of its minimum: where it stopped to wait).
     """
     E, T1, A = b.steps["x"].shape
     x, y = b.steps["x"], b.steps["y"]
@@ -281,11 +294,13 @@ def episode_labels(b: EpisodeBatch) -> dict[str, np.ndarray]:
                 continue
             t = int(b.outcome_step[e, a])
             first_coll[e] = t if first_coll[e] < 0 else min(first_coll[e], t)
+            box_a = _box(b, e, t, a)
             hit_car = False
             for o in range(A):
-                if o != a and valid[e, t, o]:
+                gone = b.outcome[e, o] == K.GOAL and b.outcome_step[e, o] <= t
+                if o != a and valid[e, t, o] and not gone:
                     if math.hypot(x[e, t, o] - x[e, t, a], y[e, t, o] - y[e, t, a]) <= diag:
-                        hit_car = True
+                        hit_car |= bool(K.boxes_overlap(box_a, _box(b, e, t, o)))
             coll_with[e, a] = "car" if hit_car else "obstacle"
     pass_step = np.full(E, -1, np.int32)
     yielder = np.full(E, -1, np.int32)
@@ -317,9 +332,14 @@ def episode_labels(b: EpisodeBatch) -> dict[str, np.ndarray]:
             for a in (li, ri):
                 sp = np.where(valid[e, lo : p + 1, a], b.steps["speed"][e, lo : p + 1, a], np.inf)
                 if np.isfinite(sp).any():
-                    k = int(np.argmin(sp))
-                    if sp[k] < best_v:
-                        best, best_v, best_t = a, float(sp[k]), lo + k
+                    k = lo + int(np.argmin(sp))
+                    v_min = float(sp.min())
+                    if v_min < best_v:
+                        # walk back to where this slowest stretch began
+                        speed, ok = b.steps["speed"][e, :, a], valid[e, :, a]
+                        while k > 0 and ok[k - 1] and speed[k - 1] <= v_min + 0.1:
+                            k -= 1
+                        best, best_v, best_t = a, v_min, k
             if best >= 0:
                 yielder[e], yield_step[e] = best, best_t
                 s_own = b.steps["s"][e, best_t, best]
