@@ -180,6 +180,11 @@ class EngineSpec(_Strict):
     car_sensing_range_m: Pos = 120.0
     """Other cars within this distance are in the observation (lidar or not: a car must see
     an oncoming car before a blind bend to decide in time whether to wait) [m]."""
+    route_zones: Annotated[int, Field(ge=0, le=8)] = 2
+    """The next obstacle zones along the route in the observation, from the map (where each
+    starts and ends, whether it blocks the car's own lane, how far the nearest oncoming car
+    is from it). The lidar alone cannot see a zone behind a bend, and the car that must
+    give way decides on exactly these distances. 0: the paper's observation."""
     goal_margin_m: NonNeg = 6.0
     """A car reaches its goal this far before the far end of the road [m]."""
     deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0

@@ -248,7 +248,7 @@ class NarrowRoadHighwayEnv(AbstractEnv):
         self.level_spec = self.pemn_spec.level(int(self.config["level"]))
         es = self.engine_spec = self.pemn_spec.engine
         self.num_agents = 2 * self.level_spec.spawn.agents_per_end
-        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars)
+        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
         self.dt = es.dt_s
         self.config["simulation_frequency"] = self.config["policy_frequency"] = 1.0 / es.dt_s
         ac = self.config["action"].get("action_config", {})

@@ -111,7 +111,7 @@ class NarrowRoadEngine:
         es = spec.engine
         self.num_envs = E = int(num_envs)
         self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
-        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars)
+        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
         # a tiny batch is faster on one thread than split; numba's thread count is a
         # per-calling-thread setting, so every kernel call sets this engine's own
         want = threads or es.threads
@@ -197,6 +197,7 @@ class NarrowRoadEngine:
         prm[K.P_R_DEAD] = rw.deadlock
         prm[K.P_RADIUS] = rw.coop_radius_m
         prm[K.P_CAR_RANGE] = es.car_sensing_range_m
+        prm[K.P_ZONES] = es.route_zones
         return prm
 
     def load_map(self, env: int, road: RoadMap) -> None:
@@ -304,6 +305,8 @@ class NarrowRoadEngine:
             self.n_seg,
             self.obs_c,
             self.n_obs,
+            self.obs_s,
+            self.obs_side,
             self.length,
             self.goal_r,
             self.spawn,
@@ -373,6 +376,8 @@ class NarrowRoadEngine:
             self.n_seg,
             self.obs_c,
             self.n_obs,
+            self.obs_s,
+            self.obs_side,
             self.length,
             self.goal_r,
             self.start_step,

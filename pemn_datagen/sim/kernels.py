@@ -46,16 +46,19 @@ OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", 
     P_R_DEAD,
     P_RADIUS,
     P_CAR_RANGE,
+    P_ZONES,
     N_PARAMS,
-) = range(22)
+) = range(23)
 
 EGO_FEATURES = 10
 EDGE_SEG_MAX = 1.5  # no road-edge segment is longer than this times the centreline spacing
 CAR_FEATURES = 7
+ZONE_FEATURES = 4
+ZONE_FAR = 3.0  # a distance feature beyond this many lidar ranges reads as this
 
 
-def obs_size(rays: int, route_points: int, nearest: int) -> int:
-    return rays + EGO_FEATURES + 2 * route_points + CAR_FEATURES * nearest
+def obs_size(rays: int, route_points: int, nearest: int, zones: int = 0) -> int:
+    return rays + EGO_FEATURES + 2 * route_points + CAR_FEATURES * nearest + ZONE_FEATURES * zones
 
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
@@ -297,6 +300,8 @@ def observe_agent(
     n_seg,
     obs_c,
     n_obs,
+    obs_s,
+    obs_side,
     length,
     kin,
     status,
@@ -420,6 +425,79 @@ def observe_agent(
         out[base + 4] = math.sin(dpsi)
         out[base + 5] = (fx * vbx + fy * vby) / vmax
         out[base + 6] = (-fy * vbx + fx * vby) / vmax
+    i += CAR_FEATURES * nearest
+    # --- the next obstacle zones along the route, from the map ---
+    n_zones = int(prm[P_ZONES])
+    if n_zones > 0:
+        _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction, route_r,
+                       prm, n_zones, out[i : i + ZONE_FEATURES * n_zones])  # fmt: skip
+
+
+@_jit
+def _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction, route_r, prm,
+                   n_zones, out):  # fmt: skip
+    """Per zone (the next obstacles whose far end the car has not passed, nearest first):
+    distance along the route to its near and far end, +1 if it blocks the car's own lane
+    (-1 if the free side is the car's), and the nearest oncoming car's distance along the
+    road to the zone's near end on its side (all distances in lidar ranges, clipped to
+    [-ZONE_FAR, ZONE_FAR]; ZONE_FAR and 0 for a missing zone or car)."""
+    rng_m = prm[P_RANGE]
+    half_l = 0.5 * prm[P_CAR_L]
+    r = route_r[e, a]
+    sgn = direction[e, a]
+    L = length[e]
+    # the nearest oncoming car within sensing range, by road distance ahead of this one
+    onc = ZONE_FAR * rng_m
+    have = False
+    for b in range(kin.shape[1]):
+        if b == a or direction[e, b] == sgn or not is_body(status[e, b]):
+            continue
+        dx = kin[e, b, 0] - kin[e, a, 0]
+        dy = kin[e, b, 1] - kin[e, a, 1]
+        if dx * dx + dy * dy > prm[P_CAR_RANGE] * prm[P_CAR_RANGE]:
+            continue
+        rb = route_r[e, b]
+        if (L - rb) - r > -half_l and (not have or rb > onc):
+            onc = rb  # the oncoming car furthest along its route (nearest to us)
+            have = True
+    last = -1e300
+    for z in range(n_zones):
+        best = -1
+        best_start = 1e300
+        for o in range(n_obs[e]):
+            if sgn > 0:
+                z0, z1 = obs_s[e, o, 0], obs_s[e, o, 1]
+            else:
+                z0, z1 = L - obs_s[e, o, 1], L - obs_s[e, o, 0]
+            if z1 + half_l < r or z0 <= last:
+                continue
+            if z0 < best_start:
+                best_start = z0
+                best = o
+        k = ZONE_FEATURES * z
+        if best < 0:
+            out[k + 0] = ZONE_FAR
+            out[k + 1] = ZONE_FAR
+            out[k + 2] = 0.0
+            out[k + 3] = ZONE_FAR
+            continue
+        last = best_start
+        if sgn > 0:
+            z0, z1 = obs_s[e, best, 0], obs_s[e, best, 1]
+        else:
+            z0, z1 = L - obs_s[e, best, 1], L - obs_s[e, best, 0]
+        out[k + 0] = _clip_far((z0 - r) / rng_m)
+        out[k + 1] = _clip_far((z1 - r) / rng_m)
+        out[k + 2] = 1.0 if obs_side[e, best] * sgn < 0 else -1.0
+        if have:
+            out[k + 3] = _clip_far(((L - z1) - onc) / rng_m)
+        else:
+            out[k + 3] = ZONE_FAR
+
+
+@_jit
+def _clip_far(v):
+    return min(max(v, -ZONE_FAR), ZONE_FAR)
 
 
 @_jit
@@ -440,6 +518,8 @@ def _observe_env(
     n_seg,
     obs_c,
     n_obs,
+    obs_s,
+    obs_side,
     length,
     kin,
     status,
@@ -473,6 +553,8 @@ def _observe_env(
                 n_seg,
                 obs_c,
                 n_obs,
+                obs_s,
+                obs_side,
                 length,
                 kin,
                 status,
@@ -505,6 +587,8 @@ def reset_kernel(
     n_seg,
     obs_c,
     n_obs,
+    obs_s,
+    obs_side,
     length,
     goal_r,
     spawn,
@@ -583,6 +667,8 @@ def reset_kernel(
             n_seg,
             obs_c,
             n_obs,
+            obs_s,
+            obs_side,
             length,
             kin,
             status,
@@ -611,6 +697,8 @@ def step_kernel(
     n_seg,
     obs_c,
     n_obs,
+    obs_s,
+    obs_side,
     length,
     goal_r,
     start_step,
@@ -831,6 +919,8 @@ def step_kernel(
             n_seg,
             obs_c,
             n_obs,
+            obs_s,
+            obs_side,
             length,
             kin,
             status,

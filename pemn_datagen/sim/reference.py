@@ -72,7 +72,8 @@ def observe(
     """The engine's observation (A, D) for every agent, computed from scratch: for the cars
     in play, and (given ``outcome_step``) those whose episode ended at step t; zeros else."""
     n_agents = len(kin)
-    d_obs = K.obs_size(engine.lidar_rays, engine.route_points, engine.nearest_cars)
+    d_obs = K.obs_size(engine.lidar_rays, engine.route_points, engine.nearest_cars,
+                       engine.route_zones)  # fmt: skip
     out = np.zeros((n_agents, d_obs), dtype=np.float64)
     car_c = box_corners(
         np.column_stack(
@@ -156,4 +157,48 @@ def observe(
                 (fx * vbx + fy * vby) / vmax,
                 (-fy * vbx + fx * vby) / vmax,
             ]
+        i += K.CAR_FEATURES * engine.nearest_cars
+        if engine.route_zones:
+            out[a, i:] = zone_features(road, kin, status, a, engine)
     return out.astype(np.float32)
+
+
+def zone_features(
+    road: RoadMap, kin: np.ndarray, status: np.ndarray, a: int, engine: EngineSpec
+) -> np.ndarray:
+    """The next ``engine.route_zones`` obstacle zones of agent a (see kernels._zone_features),
+    computed from the map by brute force."""
+    far, rng, half_l = K.ZONE_FAR, engine.lidar_range_m, 0.5 * engine.car_length_m
+    L = road.length
+
+    def route(b: int) -> float:
+        s_c = float(road.project(kin[b, :2])[0])
+        return s_c if road.direction[b] > 0 else L - s_c
+
+    r, sgn = route(a), int(road.direction[a])
+    onc = [
+        route(b)
+        for b in range(len(kin))
+        if b != a and road.direction[b] != sgn and is_body(status[b])
+        and math.dist(kin[b, :2], kin[a, :2]) <= engine.car_sensing_range_m
+    ]  # fmt: skip
+    onc = [rb for rb in onc if (L - rb) - r > -half_l]
+    zones = []
+    for o, (s0, s1) in enumerate(road.obstacle_s):
+        z0, z1 = (s0, s1) if sgn > 0 else (L - s1, L - s0)
+        if z1 + half_l >= r:
+            zones.append((z0, z1, o))
+    zones.sort()
+    out = []
+    for z in range(engine.route_zones):
+        if z >= len(zones):
+            out += [far, far, 0.0, far]
+            continue
+        z0, z1, o = zones[z]
+        blocks = 1.0 if road.obstacle_side[o] * sgn < 0 else -1.0
+        near = ((L - z1) - max(onc)) / rng if onc else far
+        out += [(z0 - r) / rng, (z1 - r) / rng, blocks, near]
+    out = np.array(out)
+    for k in (0, 1, 3):
+        out[k::4] = np.clip(out[k::4], -far, far)
+    return out
