@@ -258,6 +258,8 @@ class TrainingSpec(_Strict):
     (after the behaviour-cloning warm start)."""
     pair_budget_agent_steps: Annotated[int, Field(ge=0)] = 300_000
     """Agent-steps of each personality pair's fine-tune from the base policy."""
+    baseline_budget_agent_steps: Annotated[int | None, Field(ge=1)] = None
+    """Agent-steps of each baseline (IPPO, MAPPO, MFPO); None: budget_agent_steps."""
     num_envs: Annotated[int, Field(ge=1)] = 512
     seed: Annotated[int, Field(ge=0)] = 0
     threads: Annotated[int, Field(ge=1, le=64)] = 2
@@ -268,7 +270,10 @@ class TrainingSpec(_Strict):
     """Rule-driver agent-steps to clone."""
     bc_rounds: Annotated[int, Field(ge=1)] = 5
     """DAgger rounds: the first records the rule driver, the rest the clone driving."""
-    bc_epochs: Annotated[int, Field(ge=1)] = 2
+    bc_epochs: Annotated[int, Field(ge=1)] = 12
+    """Passes over the collected samples after each DAgger round (2 underfits the rule's
+    give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
+    12 in 88 %)."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     ppo: PPOSpec = PPOSpec()

@@ -3,6 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+bash scripts/install_chromium.sh  # the report test screenshots the page in headless Chromium
 . .venv/bin/activate
 # two cores: one numba thread pool sized to them, torch single-threaded per process
 export NUMBA_NUM_THREADS="${NUMBA_NUM_THREADS:-2}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1

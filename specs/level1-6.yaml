@@ -61,8 +61,10 @@ training:
   algorithms: [pemn, ippo, mappo, mfpo]
   warm_start: rule_bc            # ours: DAgger on the rule driver, then PPO (none: from scratch)
   bc_samples: 2000000
-  budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base, and each baseline
-  pair_budget_agent_steps: 300000  # each personality pair: a fine-tune of the base
+  bc_epochs: 12                  # 2 underfits the give-way decision (level 3: 8 % vs 88 %)
+  budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
+  pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
+  baseline_budget_agent_steps: 1500000  # IPPO, MAPPO, MFPO: each from its own clone
   num_envs: 512
   seed: 0
   ppo: {lr: 0.0003, gamma: 0.99, gae_lambda: 0.95, clip: 0.2, epochs: 2, hidden: [64, 64]}

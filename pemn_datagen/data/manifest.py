@@ -212,7 +212,7 @@ def _check_entry(root: Path, e: dict) -> list[str]:
         return [f"{rel}: {how}: {size} bytes, manifest says {e.get('bytes')}"]
     if sha256_file(p) != e.get("sha256"):
         return [f"{rel}: altered: sha256 differs from the manifest"]
-    if p.suffix == ".parquet":
+    if p.suffix == ".parquet" and rel.split("/", 1)[0] in DATA_DIRS:
         try:
             check_parquet(p)
             rows, _ = _parquet_counts(p)

@@ -93,14 +93,14 @@ def population_policy(
 ) -> tuple[Policy, str]:
     """A trained policy of the population: PeMN for a personality pair (see pair_policy),
     or a baseline (``algo`` ippo / mappo / mfpo, ``alphas`` None). Returns (policy, job
-    directory name, the checkpoint id)."""
-    from .population import Job, job_dir, job_key, load_policy
+    directory name, which is the checkpoint id)."""
+    from .population import baseline_job, job_dir, job_key, load_policy
 
     if algo == "pemn":
         if alphas is None:
             raise ValueError("population_policy: PeMN needs a personality pair")
         return pair_policy(out, spec, level, alphas)
-    job = Job(level, algo, None, spec.training.budget_agent_steps)
+    job = baseline_job(spec, level, algo)
     d = job_dir(out, job, job_key(spec, job, None))
     if not (d / "job.json").is_file():
         raise FileNotFoundError(f"{d}: level {level} has no trained {algo}; train it first")

@@ -60,8 +60,13 @@ def plan(spec: Spec, levels: list[int] | None = None, pairs=None, algos=None) ->
                 jobs.append(Job(lv, "pemn", tuple(al), tr.pair_budget_agent_steps, "pemn-base"))
         for algo in algos:
             if algo != "pemn":
-                jobs.append(Job(lv, algo, None, tr.budget_agent_steps))
+                jobs.append(baseline_job(spec, lv, algo))
     return jobs
+
+
+def baseline_job(spec: Spec, level: int, algo: str) -> Job:
+    tr = spec.training
+    return Job(level, algo, None, tr.baseline_budget_agent_steps or tr.budget_agent_steps)
 
 
 def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
