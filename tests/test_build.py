@@ -165,3 +165,20 @@ def test_process_pool_equals_in_process(built: Path, tmp_path: Path):
     shutil.copytree(built / "population", out / "population")
     build(load_spec(SMOKE), out, workers=2, report=False)
     assert data_hashes(out) == data_hashes(built)
+
+
+def test_unwritable_output_is_one_clear_line(tmp_path: Path):
+    """An output path that cannot be created (here: below a regular file; as root, mode bits
+    would not stop a write) fails with one line naming the path, exit 1, no traceback."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = blocker / "ds"
+    r = subprocess.run(
+        [sys.executable, "-m", "pemn_datagen.cli", "build", str(SMOKE), "--out", str(out)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    lines = [x for x in r.stderr.splitlines() if x.startswith("error:")]
+    assert len(lines) == 1 and str(blocker) in lines[0], r.stderr
