@@ -145,6 +145,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     batch = record(
         spec, shard.level, shard.split, maps, policy_fn([pol] * n_agents), alphas[None],
         [shard.algo] * n_agents, [ckpt] * n_agents, shard.episode_ids(), threads=threads,
+        lidar=spec.generation.lidar,
     )  # fmt: skip
     t2 = time.perf_counter()
     files = shard.files(rootp)

@@ -288,6 +288,9 @@ class GenerationSpec(_Strict):
         "test": 20,
     }
     seed: int = 0
+    lidar: bool = False
+    """Also write each car's lidar ranges per step (the steps table's ``lidar`` column: about
+    72 floats a row, several times the size of the rest)."""
 
 
 class Spec(_Strict):

@@ -116,10 +116,12 @@ def record(
     checkpoint: Sequence[str],
     episode_ids: Sequence[str],
     threads: int | None = None,
+    lidar: bool = False,
 ) -> EpisodeBatch:
     """Run one episode on each map with ``actor`` (engine -> (E, A, 2) actions) and record
     every step. ``alphas`` is (E, A) or broadcastable; NaN marks "no personality" (the
-    engine then mixes with alpha = 1, i.e. the own reward only)."""
+    engine then mixes with alpha = 1, i.e. the own reward only). ``lidar`` also records each
+    car's lidar ranges [m] as ``steps["lidar"]`` (E, T1, A, rays)."""
     E = len(maps)
     alphas = np.broadcast_to(np.asarray(alphas, np.float32), (E, maps[0].num_agents)).copy()
     eng_alpha = np.where(np.isnan(alphas), 1.0, alphas)
@@ -130,6 +132,9 @@ def record(
     f32 = np.float32
     cols = {c: np.zeros((E, T1, A), f32) for c in FLOAT_COLUMNS}
     cols.update({c: np.zeros((E, T1, A), np.bool_) for c in BOOL_COLUMNS})
+    rays = spec.engine.lidar_rays
+    if lidar:
+        cols["lidar"] = np.zeros((E, T1, A, rays), f32)
     half_l = 0.5 * spec.engine.car_length_m
     s_buf = np.zeros((E, A))
     d_buf = np.zeros((E, A))
@@ -158,6 +163,8 @@ def record(
         rows = np.flatnonzero(live_rows)
         for c, v in vals.items():
             cols[c][rows, t] = v[rows]
+        if lidar:
+            cols["lidar"][rows, t] = eng.obs[rows, :, :rays] * spec.engine.lidar_range_m
         st = eng.status[rows]
         on_road = (st == K.IN_PLAY) | (st == K.COLLISION) | (st == K.OFFROAD)
         just_ended = eng.outcome_step[rows] == t

@@ -186,6 +186,28 @@ TABLES: dict[str, pa.Schema] = {
 }
 
 #: string columns (and small-range ints) whose Parquet pages are dictionary-encoded
+LIDAR = _f(
+    "lidar",
+    pa.list_(F32),
+    "m",
+    "optional (generation.lidar): the car's lidar ranges on this step, engine.lidar_rays "
+    "rays evenly spaced counter-clockwise from straight ahead, clipped at "
+    "engine.lidar_range_m; null where the car is not valid",
+    null=True,
+)
+OPTIONAL_COLUMNS: dict[str, tuple[pa.Field, ...]] = {"steps": (LIDAR,)}
+"""Columns a table may carry after its contract columns, in this order."""
+
+
+def expected_schema(name: str, found: pa.Schema) -> pa.Schema:
+    """The contract schema of table ``name``, with the optional columns ``found`` has."""
+    sch = TABLES[name]
+    for f in OPTIONAL_COLUMNS.get(name, ()):
+        if f.name in found.names:
+            sch = sch.append(f)
+    return sch
+
+
 DICTIONARY_COLUMNS: dict[str, list[str]] = {
     name: [f.name for f in sch if f.type == S or f.name in ("step", "agent_id")]
     for name, sch in TABLES.items()
@@ -229,7 +251,7 @@ def check_schema(path: str | PathLike[str], found: pa.Schema) -> str:
     name = meta.get(TABLE_KEY, b"").decode(errors="replace")
     if name not in TABLES:
         raise DatasetError(path, f"unknown table {name!r} (expected one of {sorted(TABLES)})")
-    problems = schema_problems(found, TABLES[name])
+    problems = schema_problems(found, expected_schema(name, found))
     if problems:
         raise DatasetError(path, f"{name} table does not match schema v{SCHEMA_VERSION}: "
                            + "; ".join(problems))  # fmt: skip

@@ -23,12 +23,14 @@ from .schema import (
     AGENTS,
     DICTIONARY_COLUMNS,
     EPISODES,
+    LIDAR,
     MAPS,
     STEPS,
     TABLE_KEY,
     TABLES,
     DatasetError,
     check_parquet,
+    expected_schema,
     schema_problems,
 )
 
@@ -82,7 +84,15 @@ def steps_table(b: EpisodeBatch) -> pa.Table:
         cols[c] = pa.array(b.steps[c][keep].astype(np.float32, copy=False))
     for c in ("collided", "offroad", "valid"):
         cols[c] = pa.array(b.steps[c][keep])
-    return pa.Table.from_arrays([cols[f.name] for f in STEPS], schema=STEPS)
+    schema = STEPS
+    if "lidar" in b.steps:  # (E, T1, A, R) ranges [m]
+        rays = b.steps["lidar"].shape[-1]
+        flat = pa.array(b.steps["lidar"][keep].reshape(-1).astype(np.float32, copy=False))
+        offsets = pa.array(np.arange(0, (len(e) + 1) * rays, rays, dtype=np.int32))
+        mask = pa.array(~b.steps["valid"][keep])
+        cols["lidar"] = pa.ListArray.from_arrays(offsets, flat, mask=mask)
+        schema = STEPS.append(LIDAR)
+    return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
 
 
 def agents_table(b: EpisodeBatch) -> pa.Table:
@@ -271,7 +281,7 @@ def _table_name(table: pa.Table) -> str:
     name = meta.get(TABLE_KEY, b"").decode(errors="replace")
     if name not in TABLES:
         raise ValueError(f"write_parquet: not a dataset table (schema metadata names {name!r})")
-    problems = schema_problems(table.schema, TABLES[name])
+    problems = schema_problems(table.schema, expected_schema(name, table.schema))
     if problems:
         raise ValueError(f"write_parquet: {name} table does not match its schema: "
                          + "; ".join(problems))  # fmt: skip

@@ -304,3 +304,23 @@ def test_read_table_refuses_unknown_version(tabs, tmp_path):
     p5.write_bytes(b"not parquet at all")
     with pytest.raises(DatasetError, match="garbage.parquet.*unreadable"):
         read_table(p5)
+
+
+def test_optional_lidar_column(smoke, tmp_path):
+    """generation.lidar: the steps table gains a ``lidar`` column of engine.lidar_rays ranges
+    [m] on valid rows (null elsewhere) that passes the schema check when read back."""
+    maps = held_out_maps(smoke, 1, 4, split="train")
+    b = record(smoke, 1, "train", maps, RuleDriver(), np.nan, ["rule"] * 2, [""] * 2,
+               _ids("lidar", 4), threads=1, lidar=True)  # fmt: skip
+    steps = batch_tables(b)["steps"]
+    assert steps.schema.names[-1] == "lidar"
+    valid = steps.column("valid").to_numpy(zero_copy_only=False)
+    lidar = steps.column("lidar")
+    assert lidar.null_count == int((~valid).sum())
+    ranges = np.stack(lidar.filter(pa.array(valid)).to_numpy(zero_copy_only=False))
+    assert ranges.shape == (int(valid.sum()), smoke.engine.lidar_rays)
+    assert ranges.min() >= 0 and ranges.max() <= smoke.engine.lidar_range_m + 1e-4
+    assert (ranges < smoke.engine.lidar_range_m).mean() > 0.3  # rays hit road edges
+    path = write_parquet(steps, tmp_path / "steps.parquet")
+    back = read_table(path)
+    assert back.column("lidar").equals(lidar)
