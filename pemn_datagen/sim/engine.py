@@ -9,6 +9,10 @@ One fused numba kernel steps every env (``kernels.step_kernel``); envs whose epi
 are reset in place on the next map of their seed stream (masked auto-reset), and the
 observation returned for them is the first of the new episode; the last one is in
 ``out.final_obs``.
+
+Log replay: ``set_replay(env, agent, poses, outcome, outcome_step)`` makes a car follow a
+recorded trajectory instead of its actions for the rest of the episode (see
+``kernels.step_kernel`` and :mod:`.replay`); a reset clears it.
 """
 
 from __future__ import annotations
@@ -162,6 +166,13 @@ class NarrowRoadEngine:
         self.rew_term = np.zeros((E, A), f32)
         self.env_done = np.zeros(E, np.bool_)
         self._prev_status = np.zeros((E, A), np.int8)
+        # log replay: which cars follow a log, and their logs (the pose and command buffers
+        # get their horizon + 1 rows on the first set_replay; one row until then)
+        self.replay = np.zeros((E, A), np.bool_)
+        self.log_pose = np.zeros((E, A, 1, 4), f64)  # x, y, yaw, speed after t steps
+        self.log_cmd = np.zeros((E, A, 1, 2), f32)  # accel [m/s^2], steer [rad] from t
+        self.log_outcome = np.full((E, A), K.ABSENT, np.int8)
+        self.log_outcome_step = np.full((E, A), -1, np.int32)
         self.prm = self._params()
         ang = 2 * np.pi * np.arange(es.lidar_rays) / es.lidar_rays
         self.ray_dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
@@ -343,8 +354,96 @@ class NarrowRoadEngine:
                 self.load_map(e, m)
         else:
             self._draw_maps(np.arange(self.num_envs))
+        self.replay[...] = False
         self._reset_kernel(np.ones(self.num_envs, np.bool_))
         return self.obs
+
+    def set_replay(
+        self,
+        env: int,
+        agent: int,
+        poses: object,
+        outcome: int,
+        outcome_step: int,
+        commands: object | None = None,
+    ) -> None:
+        """Drive car ``agent`` of env ``env`` from a log for the rest of this episode.
+
+        Call it after ``reset`` and before the episode's first step. ``poses`` (T, 4) are
+        the car's x, y, yaw, speed [m, m, rad, m/s] after t steps (row 0: its start pose;
+        rows after it left the road are not read), T <= horizon + 1; on each step it is in
+        play the car is put at the next row instead of integrating its action (which is
+        ignored), and it ends with status ``outcome`` (kernels.GOAL ... TIMEOUT) on step
+        ``outcome_step``: the engine never judges it, but it is a body the other cars
+        collide with and sense. ``commands`` (T, 2): accel [m/s^2] and steer [rad] applied
+        from step t to t + 1 (shown as its ``applied``; zeros if not given).
+        """
+        E, A = self.num_envs, self.num_agents
+        env, agent = int(env), int(agent)
+        if not (0 <= env < E and 0 <= agent < A):
+            raise ValueError(f"set_replay: no car {agent} in env {env} ({E} envs, {A} agents)")
+        if self.t[env] != 0:
+            raise ValueError(
+                f"set_replay: env {env} is at step {self.t[env]}; replay a log "
+                "from the start of an episode (after reset, before step)"
+            )
+        if not self.present[env, agent]:
+            raise ValueError(f"set_replay: car {agent} of env {env} is absent from its map")
+        T1 = self.level_spec.horizon_steps + 1
+        pose = np.asarray(poses, np.float64)
+        if pose.ndim != 2 or pose.shape[1] != 4 or not 2 <= len(pose) <= T1:
+            raise ValueError(
+                f"set_replay: poses must be (T, 4) with 2 <= T <= {T1} "
+                f"(horizon + 1), got shape {pose.shape}"
+            )
+        T = len(pose)
+        cmd = np.zeros((T, 2), np.float32) if commands is None else np.asarray(commands)
+        if cmd.shape != (T, 2):
+            raise ValueError(f"set_replay: commands must be ({T}, 2), got {cmd.shape}")
+        cmd = cmd.astype(np.float32)
+        outcome, outcome_step = int(outcome), int(outcome_step)
+        if outcome not in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
+            raise ValueError(
+                f"set_replay: outcome must be an end status (GOAL ... TIMEOUT), got {outcome}"
+            )
+        start = int(self.start_step[env, agent])
+        if not 1 <= outcome_step < T:
+            raise ValueError(
+                f"set_replay: outcome_step {outcome_step} outside the log's steps 1 .. {T - 1}"
+            )
+        horizon = self.level_spec.horizon_steps
+        if outcome_step <= start and (outcome != K.TIMEOUT or outcome_step != horizon):
+            raise ValueError(
+                f"set_replay: car {agent} enters on step {start}, so it cannot "
+                f"end on step {outcome_step} but by the timeout on step "
+                f"{horizon}"
+            )
+        # the rows the kernel reads: poses of steps start+1 .. outcome_step, commands before
+        if not (
+            np.isfinite(pose[start + 1 : outcome_step + 1]).all()
+            and np.isfinite(cmd[start:outcome_step]).all()
+        ):
+            raise ValueError(
+                f"set_replay: non-finite pose or command between steps {start} and {outcome_step}"
+            )
+        if self.log_pose.shape[2] != T1:
+            self.log_pose = np.zeros((E, A, T1, 4), np.float64)
+            self.log_cmd = np.zeros((E, A, T1, 2), np.float32)
+        self.log_pose[env, agent, :T] = pose
+        self.log_pose[env, agent, T:] = pose[-1]
+        self.log_cmd[env, agent, :T] = cmd
+        self.log_cmd[env, agent, T:] = 0.0
+        self.log_outcome[env, agent] = outcome
+        self.log_outcome_step[env, agent] = outcome_step
+        self.replay[env, agent] = True
+
+    def clear_replay(self, env: int | None = None) -> None:
+        """Let the replayed cars of env ``env`` (all envs if None) be driven by their actions
+        again from the next step on (a reset does this too)."""
+        if env is None:
+            self.replay[...] = False
+        else:
+            self.replay[int(env)] = False
 
     def set_alphas(self, alphas: object) -> None:
         self.alpha[...] = check_alphas(alphas, (self.num_envs, self.num_agents))
@@ -406,6 +505,12 @@ class NarrowRoadEngine:
             self.rew_dense,
             self.rew_term,
             self.env_done,
+            bool(self.replay.any()),
+            self.replay,
+            self.log_pose,
+            self.log_cmd,
+            self.log_outcome,
+            self.log_outcome_step,
         )
         live_before = (self._prev_status == K.IN_PLAY) | (self._prev_status == K.PENDING)
         done = live_before & (self.status != K.IN_PLAY) & (self.status != K.PENDING)
@@ -413,6 +518,7 @@ class NarrowRoadEngine:
         if self.autoreset and self.env_done.any():
             ids = np.flatnonzero(self.env_done)
             self.final_obs[ids] = self.obs[ids]
+            self.replay[ids] = False  # a log belongs to the episode that ended
             self._draw_maps(ids)
             self._mask[...] = False
             self._mask[ids] = True

@@ -9,6 +9,14 @@ Agent status codes (``status``):
     6 absent (left out of a solo episode), 7 pending (not yet entered: start delay).
 A car that reached its goal leaves the road (no longer a body, invisible to sensors). A car
 that crashed or left the road stops where it is and stays a body: an obstacle for the rest.
+
+Log replay (``replay[e, a]``, only read when ``any_replay``): a replayed car is not
+integrated; on each step it is in play its pose is set from its log (``log_pose[e, a, t]``
+after t steps, its applied command from ``log_cmd[e, a, t - 1]``) and its status follows
+the log: it ends with ``log_outcome[e, a]`` on step ``log_outcome_step[e, a]``, and is never
+judged by the engine (no collision, off-road, goal or deadlock test of its own). It is a body
+and is sensed like any car, so the other cars collide with it and see it; its dense reward is
+computed from its motion as for any car, its terminal reward from its recorded outcome.
 """
 
 from __future__ import annotations
@@ -686,6 +694,22 @@ def reset_kernel(
         )
 
 
+@_jit
+def _terminal_reward(code, prm):
+    """The terminal reward of a car whose episode ended with status ``code``."""
+    if code == GOAL:
+        return prm[P_R_GOAL]
+    if code == COLLISION:
+        return prm[P_R_COLL]
+    if code == OFFROAD:
+        return prm[P_R_OFF]
+    if code == DEADLOCK:
+        return prm[P_R_DEAD]
+    if code == TIMEOUT:
+        return prm[P_R_TIMEOUT]
+    return 0.0
+
+
 @nb.njit(cache=True, parallel=True, nogil=True)
 def step_kernel(
     actions,
@@ -727,8 +751,18 @@ def step_kernel(
     rew_dense,
     rew_term,
     env_done,
+    any_replay,
+    replay,
+    log_pose,
+    log_cmd,
+    log_outcome,
+    log_outcome_step,
 ):
-    """Advance every env by one step of prm[P_DT] seconds (see module docstring)."""
+    """Advance every env by one step of prm[P_DT] seconds (see module docstring).
+
+    ``any_replay`` (bool) tells whether any car is replayed; if not, the (E, A) ``replay``
+    flags and the log arrays (E, A, T1, 4) float64, (E, A, T1, 2) float32, (E, A) int8 and
+    (E, A) int32 are never read."""
     n_env = kin.shape[0]
     n_agents = kin.shape[1]
     dt = prm[P_DT]
@@ -758,22 +792,32 @@ def step_kernel(
                 continue
             was[a] = True
             r_old[a] = route_r[e, a]
-            # --- highway-env's kinematic bicycle model, speed kept in [vmin, vmax] ---
-            u0 = min(max(actions[e, a, 0], -1.0), 1.0)
-            u1 = min(max(actions[e, a, 1], -1.0), 1.0)
-            last_u[e, a, 0] = u0
-            last_u[e, a, 1] = u1
-            v = kin[e, a, 3]
-            acc = float(u0) * prm[P_AMAX]
-            acc = min(max(acc, (vmin - v) / dt), (vmax - v) / dt)
-            delta = float(u1) * prm[P_SMAX]
-            beta = math.atan(0.5 * math.tan(delta))
-            kin[e, a, 0] += v * math.cos(kin[e, a, 2] + beta) * dt
-            kin[e, a, 1] += v * math.sin(kin[e, a, 2] + beta) * dt
-            kin[e, a, 2] += v * math.sin(beta) / half_l * dt
-            kin[e, a, 3] = v + acc * dt
-            applied[e, a, 0] = acc
-            applied[e, a, 1] = delta
+            if any_replay and replay[e, a]:
+                # --- replayed: the pose after tn steps and the command that led there ---
+                ti = min(tn, log_pose.shape[2] - 1)
+                for k in range(4):
+                    kin[e, a, k] = log_pose[e, a, ti, k]
+                applied[e, a, 0] = log_cmd[e, a, ti - 1, 0]
+                applied[e, a, 1] = log_cmd[e, a, ti - 1, 1]
+                last_u[e, a, 0] = min(max(applied[e, a, 0] / prm[P_AMAX], -1.0), 1.0)
+                last_u[e, a, 1] = min(max(applied[e, a, 1] / prm[P_SMAX], -1.0), 1.0)
+            else:
+                # --- highway-env's kinematic bicycle model, speed kept in [vmin, vmax] ---
+                u0 = min(max(actions[e, a, 0], -1.0), 1.0)
+                u1 = min(max(actions[e, a, 1], -1.0), 1.0)
+                last_u[e, a, 0] = u0
+                last_u[e, a, 1] = u1
+                v = kin[e, a, 3]
+                acc = float(u0) * prm[P_AMAX]
+                acc = min(max(acc, (vmin - v) / dt), (vmax - v) / dt)
+                delta = float(u1) * prm[P_SMAX]
+                beta = math.atan(0.5 * math.tan(delta))
+                kin[e, a, 0] += v * math.cos(kin[e, a, 2] + beta) * dt
+                kin[e, a, 1] += v * math.sin(kin[e, a, 2] + beta) * dt
+                kin[e, a, 2] += v * math.sin(beta) / half_l * dt
+                kin[e, a, 3] = v + acc * dt
+                applied[e, a, 0] = acc
+                applied[e, a, 1] = delta
             j = locate(kin[e, a, 0], kin[e, a, 1], cl[e], n_seg[e], seg[e, a])
             seg[e, a] = j
             s_c, d_c, tt = frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], j)
@@ -785,7 +829,9 @@ def step_kernel(
         for a in range(n_agents):
             if not was[a]:
                 continue
-            for o in range(n_obs[e]):
+            # a replayed car is never judged, but the cars in play are tested against it
+            rep_a = any_replay and replay[e, a]
+            for o in range(0 if rep_a else n_obs[e]):
                 ob = obs_c[e, o]
                 ocx = 0.25 * (ob[0, 0] + ob[1, 0] + ob[2, 0] + ob[3, 0])
                 ocy = 0.25 * (ob[0, 1] + ob[1, 1] + ob[2, 1] + ob[3, 1])
@@ -802,12 +848,13 @@ def step_kernel(
                 if math.hypot(kin[e, b, 0] - kin[e, a, 0], kin[e, b, 1] - kin[e, a, 1]) > diag:
                     continue
                 if boxes_overlap(car_c[a], car_c[b]):
-                    collided[e, a] = True
-                    if was[b]:
+                    if not rep_a:
+                        collided[e, a] = True
+                    if was[b] and not (any_replay and replay[e, b]):
                         collided[e, b] = True
         # --- off road: any footprint corner beyond the road edge ---
         for a in range(n_agents):
-            if not was[a] or collided[e, a]:
+            if not was[a] or collided[e, a] or (any_replay and replay[e, a]):
                 continue
             for k in range(4):
                 j = locate(car_c[a, k, 0], car_c[a, k, 1], cl[e], n_seg[e], seg[e, a])
@@ -820,6 +867,17 @@ def step_kernel(
             if not was[a]:
                 continue
             rd[a] = prm[P_K1] * (route_r[e, a] - r_old[a]) + prm[P_K2] * kin[e, a, 3] / vmax
+            if any_replay and replay[e, a]:
+                # the recorded outcome on its recorded step (the pose is the log's, its
+                # speed already zero for a crash); the flags as the recorder saw them
+                if tn == log_outcome_step[e, a]:
+                    code = log_outcome[e, a]
+                    status[e, a] = code
+                    outcome_step[e, a] = tn
+                    collided[e, a] = code == COLLISION
+                    offroad[e, a] = code == OFFROAD
+                    rp[a] = _terminal_reward(code, prm)
+                continue
             if collided[e, a]:
                 status[e, a] = COLLISION
                 rp[a] = prm[P_R_COLL]
@@ -853,7 +911,7 @@ def step_kernel(
                 all_still = False
         if prm[P_DEAD_STEPS] > 0 and n_play > 0 and n_pending == 0 and all_still:
             for a in range(n_agents):
-                if status[e, a] == IN_PLAY:
+                if status[e, a] == IN_PLAY and not (any_replay and replay[e, a]):
                     status[e, a] = DEADLOCK
                     outcome_step[e, a] = tn
                     rp[a] += prm[P_R_DEAD]
