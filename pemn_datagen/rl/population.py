@@ -78,6 +78,7 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         "training": spec.training.model_dump(mode="json"),
         "job": asdict(job),
         "parent": parent_key,
+        "recipe": 2,  # 2: observation statistics frozen for warm-started jobs
     }
     blob = json.dumps(payload, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
@@ -160,6 +161,11 @@ def run_job(
         trainer.policy.load_state_dict(load_policy(parent_dir).state_dict())
     elif tr.warm_start == "rule_bc":
         bc_mse = warm_start(spec, job.level, trainer.policy, out)
+    # A warm-started actor keeps the observation statistics it was fitted with: letting PPO's
+    # rollouts move them changes the actor's function without a gradient step. Level 2's
+    # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
+    # the statistics updating, 12 %; with them frozen, 99.5 % after 1.2M steps.
+    trainer.update_norm = parent_dir is None and tr.warm_start == "none"
     rows = trainer.train(job.budget, on_iter)
     save_policy(trainer.policy, tmp / "policy.pt")
     if rows:

@@ -161,6 +161,7 @@ class Trainer:
         self.opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.lr, eps=1e-5)
         self._set_alphas(np.ones(E, bool))
         self.obs = self.eng.reset().copy()
+        self.update_norm = True  # run_job turns it off for a warm-started policy
         self.agent_steps = 0
         self.iteration = 0
 
@@ -327,8 +328,10 @@ class Trainer:
                     stats[k] += float(val.detach())
                 n_mb += 1
         # observation statistics from this rollout, for the next one (updating them before
-        # the gradient steps would change the behaviour policy under the stored log-probs)
-        self.policy.norm.update(obs[:T][valid[:T]])
+        # the gradient steps would change the behaviour policy under the stored log-probs);
+        # frozen for a warm-started actor: they are part of the function it was fitted as
+        if self.update_norm:
+            self.policy.norm.update(obs[:T][valid[:T]])
         return {k: v / max(n_mb, 1) for k, v in stats.items()}
 
     # ------------------------------------------------------------------ loop
