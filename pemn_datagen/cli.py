@@ -316,6 +316,148 @@ def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
     typer.echo(f"wrote {render_report(root)}")
 
 
+# ---------------------------------------------------------------------------- ego
+ego_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="An ego policy against background traffic of diverse personalities (Table 1).",
+)
+app.add_typer(ego_app, name="ego")
+
+DatasetArg = Annotated[Path, typer.Argument(help="A dataset directory (pemn-datagen build)")]
+
+
+def _ego_spec(root: Path, overrides: list[str] | None) -> Spec:
+    """The dataset's spec (its manifest), with ``--set`` overrides applied."""
+    from .ego import EgoError, population_spec
+    from .spec import apply_overrides, parse_spec
+
+    try:
+        pop = population_spec(root)
+    except EgoError as err:
+        _fail(f"error: {err}", 1)
+        raise  # unreachable
+    if not overrides:
+        return pop
+    source = str(root / "manifest.json")
+    try:
+        return parse_spec(apply_overrides(pop.model_dump(mode="json"), overrides, source), source)
+    except SpecError as err:
+        _fail(str(err))
+        raise  # unreachable
+
+
+def _mode(mode: str) -> str:
+    from .ego import MODES
+
+    if mode not in MODES:
+        _fail(f"--mode: unknown mode {mode!r}; use {' or '.join(MODES)}")
+    return mode
+
+
+@ego_app.command("train")
+def ego_train(
+    dataset: DatasetArg,
+    level: Annotated[int, typer.Option("--level", "-l", help="The level to train the ego on")],
+    mode: Annotated[
+        str, typer.Option(help="replay: recorded episodes; reactive: population policies")
+    ] = "replay",
+    budget: Annotated[
+        int | None, typer.Option(min=1, help="Ego agent-steps (default: a baseline's budget)")
+    ] = None,
+    seed: Annotated[int, typer.Option(min=0)] = 0,
+    max_logs: Annotated[
+        int, typer.Option(min=1, help="Recorded episodes to replay at most (replay mode)")
+    ] = 2048,
+    overwrite: Annotated[bool, typer.Option(help="Retrain a finished ego job")] = False,
+    set_: SetOpt = None,
+) -> None:
+    """Train an ego policy (no personality input) with PPO against the dataset's background
+    traffic; writes DATASET/ego/level=L/ours-MODE-KEY/."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .ego import EgoError, default_budget, ego_dir, train_ego
+
+    s = _ego_spec(dataset, set_)
+    _levels(s, [level])
+    _mode(mode)
+    total = budget or default_budget(s)
+    try:
+        d = ego_dir(dataset, s, level, mode, budget, seed, max_logs)
+    except EgoError as err:
+        _fail(f"error: {err}", 1)
+    if (d / "job.json").is_file() and not overwrite:
+        typer.echo(f"{d}: finished already (pass --overwrite to retrain)")
+        return
+    cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}"),
+            TimeElapsedColumn())  # fmt: skip
+    t0 = time.perf_counter()
+    with Progress(*cols) as progress:
+        task = progress.add_task(f"ego level {level} ({mode})", total=total)
+
+        def on_iter(st) -> None:
+            progress.update(task, completed=min(st.agent_steps, total), description=(
+                f"ego level {level} ({mode}): succ {st.rate('goal'):.2f} "
+                f"coll {st.rate('collision'):.2f} {st.sps:,.0f} sps"))  # fmt: skip
+
+        try:
+            d = train_ego(dataset, s, level, mode, budget, seed, None, max_logs, overwrite,
+                          on_iter)  # fmt: skip
+        except EgoError as err:
+            _fail(f"error: {err}", 1)
+    typer.echo(f"wrote {d} ({time.perf_counter() - t0:.0f} s)")
+
+
+@ego_app.command("eval")
+def ego_eval(
+    dataset: DatasetArg,
+    level: Annotated[
+        list[int] | None,
+        typer.Option("--level", "-l", help="Level(s); default the paper's 1, 3, 6 in the spec"),
+    ] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per cell")] = 200,
+    out: Annotated[
+        Path | None, typer.Option(help="CSV to write (and .md beside it); default DATASET/ego/")
+    ] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out maps")] = 0,
+    mode: Annotated[str, typer.Option(help="Which ego job is ours: replay or reactive")] = (
+        "reactive"
+    ),
+    budget: Annotated[int | None, typer.Option(min=1, help="Ours: its training budget")] = None,
+    train_seed: Annotated[int, typer.Option(min=0, help="Ours: its training seed")] = 0,
+    max_logs: Annotated[int, typer.Option(min=1, help="Ours (replay): its --max-logs")] = 2048,
+    threads: Annotated[int, typer.Option(min=1, help="Engine threads")] = 1,
+    set_: SetOpt = None,
+) -> None:
+    """The paper's Table 1: success (95 % Wilson interval), safety and efficiency of each
+    method driving the ego car against each background traffic, on held-out maps."""
+    from .ego import PAPER_LEVELS, EgoError, ego_table, table_markdown, write_table
+
+    s = _ego_spec(dataset, set_)
+    _mode(mode)
+    if level:
+        levels = _levels(s, level)
+    else:
+        known = [lv.level for lv in s.levels]
+        levels = [lv for lv in PAPER_LEVELS if lv in known] or known
+    console_err = sys.stderr
+
+    def progress(done: int, total: int, text: str) -> None:
+        print(f"ego eval {done}/{total} {text}", file=console_err, flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        rows = ego_table(dataset, s, levels, episodes, seed, mode, budget, train_seed,
+                         max_logs, threads, progress)  # fmt: skip
+    except EgoError as err:
+        _fail(f"error: {err}", 1)
+    csv_path = out or dataset / "ego" / "table.csv"
+    csv_path, md_path = write_table(rows, csv_path)
+    typer.echo(table_markdown(rows))
+    typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} cells, "
+               f"{time.perf_counter() - t0:.0f} s)", err=True)  # fmt: skip
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
