@@ -173,7 +173,8 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # rounding can put a bound a hair past p at p = 0 or 1; a bound never excludes p
+    return max(0.0, min(centre - half, p)), min(1.0, max(centre + half, p))
 
 
 def _rate_exprs() -> list[pl.Expr]:
@@ -368,7 +369,7 @@ def alpha_curve_figure(pa: pl.DataFrame, level: int) -> Figure:
         ax.errorbar(
             x,
             p,
-            yerr=[p - lo, hi - p],
+            yerr=[np.clip(p - lo, 0, None), np.clip(hi - p, 0, None)],  # rounding
             fmt="o-",
             color="k",
             ms=4,

@@ -384,3 +384,14 @@ def test_page_renders_in_chromium(
     m = re.search(r"<title>loaded (\d+) of (\d+)</title>", dom)
     assert m, dom[:500]
     assert int(m.group(1)) == int(m.group(2)) == n_img > 0
+
+
+def test_wilson_bounds_never_exclude_the_rate():
+    """At k = 0 and k = n rounding used to put a bound past p (a negative error bar that
+    matplotlib refused, which stopped a build before its manifest)."""
+    from pemn_datagen.report import wilson_interval
+
+    for n in (1, 3, 7, 40, 41, 97, 200, 1000):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
