@@ -328,7 +328,7 @@ def build(
         say("population", n_done[0], len(jobs), f"level {job.level} {job.name}: {status}")
 
     _limit_threads(spec.training.threads)
-    train_population(spec, root, jobs, on_job)
+    job_dirs = list(train_population(spec, root, jobs, on_job).values())
     summary.stage_seconds["population"] = time.perf_counter() - t0
 
     # 2. rollouts
@@ -358,7 +358,7 @@ def build(
 
     # 3. manifest, last of the data
     t0 = time.perf_counter()
-    files = sorted(_dataset_files(root, shards))
+    files = sorted(_dataset_files(root, shards, job_dirs))
     counts = _counts(root, shards)
     summary.episodes, summary.agent_steps = counts["episodes"], counts["agent_steps"]
     summary.outcomes = counts["outcomes"]
@@ -366,12 +366,6 @@ def build(
         kind = p.relative_to(root).parts[0]
         summary.bytes[kind] = summary.bytes.get(kind, 0) + p.stat().st_size
     summary.stage_seconds["manifest"] = time.perf_counter() - t0
-    if report:
-        from .report import render_report
-
-        t1 = time.perf_counter()
-        render_report(root)
-        summary.stage_seconds["report"] = time.perf_counter() - t1
     write_manifest(
         root,
         spec.model_dump(mode="json"),
@@ -381,14 +375,29 @@ def build(
         dict(summary.stage_seconds),
         {"shards": len(shards), "executor": executor, "workers": workers},
     )
+    # 4. the report, after the manifest: a report that fails loses no data
+    if report:
+        from .report import render_report
+
+        t1 = time.perf_counter()
+        try:
+            render_report(root)
+        except Exception as err:
+            msg = f"the report failed ({err!r}); the dataset itself is complete (manifest)"
+            raise BuildError(f"{root / 'report'}: {msg}") from err
+        summary.stage_seconds["report"] = time.perf_counter() - t1
     return summary
 
 
-def _dataset_files(root: Path, shards: Iterable[Shard]) -> list[Path]:
+def _dataset_files(root: Path, shards: Iterable[Shard], job_dirs: list[Path]) -> list[Path]:
+    """The shards' files, the planned population jobs' files and the warm-start caches of
+    their levels (a job of an older recipe left in population/ is not part of the dataset)."""
     files = [p for s in shards for p in s.files(root).values()]
-    pop = root / "population"
-    if pop.is_dir():
-        files += [p for p in pop.rglob("*") if p.is_file() and ".tmp" not in p.as_posix()]
+    levels = {d.parent for d in job_dirs}
+    dirs = list(job_dirs) + [b for lv in levels for b in lv.glob("bc-*") if b.is_dir()]
+    for d in dirs:
+        if ".tmp" not in d.name:
+            files += [p for p in d.rglob("*") if p.is_file()]
     return files
 
 
