@@ -279,12 +279,15 @@ def clear_dataset(root: Path) -> None:
 
 
 def _remove_temp_files(root: Path) -> None:
+    """Files (and population job directories) an interrupted build left half-written."""
     for name in (*TABLES, "mcap", "report"):
         d = root / name
         if d.is_dir():
             for p in d.rglob("*.tmp*"):
                 if p.is_file():
                     p.unlink()
+    for d in (root / "population").glob("level=*/*.tmp"):
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def build(
@@ -306,7 +309,7 @@ def build(
     if executor not in ("local", "ray"):
         raise BuildError(f"--executor: unknown executor {executor!r}; use local or ray")
     workers = workers or os.cpu_count() or 1
-    root = Path(root)
+    root = Path(root).absolute()  # shard paths are joined to it; manifest paths are relative
     check_root(root, spec, overwrite)
     root.mkdir(parents=True, exist_ok=True)
     from .data.manifest import atomic_write_text
