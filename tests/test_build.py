@@ -103,9 +103,12 @@ def test_invalid_spec_changes_nothing(tmp_path: Path):
 
 def _cli_build(out: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "pemn_datagen.cli", "build", str(SMOKE), "--out", str(out),
+    # a relative --out (from the output's parent directory): the manifest's paths must not
+    # depend on how the directory was named
+    cmd = [sys.executable, "-m", "pemn_datagen.cli", "build", str(SMOKE), "--out", out.name,
            "--workers", "1", *extra]  # fmt: skip
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(cmd, env=env, cwd=out.parent, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
 
 
 def _count_files(root: Path) -> int:
