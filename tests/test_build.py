@@ -112,7 +112,9 @@ def _cli_build(out: Path, *extra: str) -> subprocess.Popen:
 
 
 def _count_files(root: Path) -> int:
-    return sum(1 for p in root.rglob("*") if p.is_file()) if root.exists() else 0
+    """Files under root while a build runs (os.walk skips a directory renamed or removed
+    under it, where Path.rglob raises)."""
+    return sum(len(files) for _, _, files in os.walk(root))
 
 
 def test_sigkill_then_rerun_equals_an_uninterrupted_build(built: Path, tmp_path: Path):
