@@ -44,7 +44,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -445,8 +444,9 @@ def ego_key(
 
 def default_budget(spec: Spec) -> int:
     """Ego agent-steps by default: a baseline's budget (the same number of trained samples)."""
-    tr = spec.training
-    return tr.baseline_budget_agent_steps or tr.budget_agent_steps
+    from .rl.population import baseline_job
+
+    return baseline_job(spec, 0, "ippo").budget
 
 
 def ego_dir(
@@ -488,7 +488,7 @@ def train_ego(
     (default :func:`default_budget`); ``max_logs``: recorded episodes replayed (replay
     mode). ``out_dir`` (default ``root``): where ``ego/`` and the warm start's cached clone
     go (:func:`ego_table` reads ``root``). A finished job is reused unless ``overwrite``."""
-    from .rl.population import save_policy, warm_start
+    from .rl.population import warm_start, write_job
 
     root = _check_root(Path(root))
     pop = population_spec(root, spec)
@@ -510,16 +510,7 @@ def train_ego(
     bc_mse = None
     if spec.training.warm_start == "rule_bc":
         bc_mse = warm_start(spec, level, trainer.policy, out)
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     rows = trainer.train(budget, on_iter)
-    save_policy(trainer.policy, tmp / "policy.pt")
-    if rows:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        pq.write_table(pa.Table.from_pylist(rows), tmp / "curve.parquet", compression="zstd")
     background = (
         {"traffic": [{"name": t.name, "alpha": t.alpha, "checkpoint": t.checkpoint}
                      for t in traffic]}
@@ -542,11 +533,7 @@ def train_ego(
         "seconds": time.perf_counter() - t0,
         "final": rows[-1] if rows else None,
     }  # fmt: skip
-    (tmp / "job.json").write_text(json.dumps(meta, indent=2))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    return final
+    return write_job(final, trainer.policy, rows, meta)
 
 
 def load_ego(

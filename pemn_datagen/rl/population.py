@@ -150,9 +150,6 @@ def run_job(
 ) -> Path:  # fmt: skip
     """Train one job and write its directory atomically (a temp dir, renamed when done)."""
     final = job_dir(out, job, key)
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     t0 = time.perf_counter()
     tr = spec.training
     trainer = Trainer(spec, job.level, job.algo, alphas=job.alphas, seed=tr.seed)
@@ -167,10 +164,6 @@ def run_job(
     # the statistics updating, 12 %; with them frozen, 99.5 % after 1.2M steps.
     trainer.update_norm = parent_dir is None and tr.warm_start == "none"
     rows = trainer.train(job.budget, on_iter)
-    save_policy(trainer.policy, tmp / "policy.pt")
-    if rows:
-        table = pa.Table.from_pylist(rows)
-        pq.write_table(table, tmp / "curve.parquet", compression="zstd")
     meta = {
         "job": asdict(job),
         "name": job.name,
@@ -182,6 +175,18 @@ def run_job(
         "seconds": time.perf_counter() - t0,
         "final": rows[-1] if rows else None,
     }
+    return write_job(final, trainer.policy, rows, meta)
+
+
+def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:
+    """A finished job's directory, written atomically: ``policy.pt``, ``curve.parquet`` and
+    ``job.json`` (last) in a temp directory, then renamed to ``final``."""
+    tmp = final.with_name(final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_policy(policy, tmp / "policy.pt")
+    if rows:
+        pq.write_table(pa.Table.from_pylist(rows), tmp / "curve.parquet", compression="zstd")
     (tmp / "job.json").write_text(json.dumps(meta, indent=2))
     if final.exists():
         shutil.rmtree(final)
