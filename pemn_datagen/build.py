@@ -21,7 +21,7 @@ import shutil
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -437,6 +437,3 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
         rows.append((f"time {k}", f"{v:,.1f} s"))
     return rows
 
-
-def shard_dict(s: Shard) -> dict:
-    return asdict(s)
