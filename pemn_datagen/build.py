@@ -436,4 +436,3 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
     for k, v in summary.stage_seconds.items():
         rows.append((f"time {k}", f"{v:,.1f} s"))
     return rows
-
