@@ -456,6 +456,10 @@ def ego_eval(
     typer.echo(table_markdown(rows))
     typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} cells, "
                f"{time.perf_counter() - t0:.0f} s)", err=True)  # fmt: skip
+    if csv_path.resolve() == (dataset / "ego" / "table.csv").resolve():
+        from .report import render_report
+
+        typer.echo(f"wrote {render_report(dataset)} (with the Table 1 section)", err=True)
 
 
 def main() -> None:

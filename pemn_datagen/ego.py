@@ -438,6 +438,7 @@ def ego_key(
         "dataset": pop.spec_hash(),
         "ego": {"mode": mode, "budget": budget, "seed": seed,
                 "max_logs": max_logs if mode == "replay" else None},
+        "recipe": 2,  # 2: a warm-started ego keeps its observation statistics
     }  # fmt: skip
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -510,6 +511,9 @@ def train_ego(
     bc_mse = None
     if spec.training.warm_start == "rule_bc":
         bc_mse = warm_start(spec, level, trainer.policy, out)
+    # as in population.run_job: a warm-started actor keeps the observation statistics it was
+    # fitted with (moving them wrecks the clone without a gradient step)
+    trainer.update_norm = spec.training.warm_start == "none"
     rows = trainer.train(budget, on_iter)
     background = (
         {"traffic": [{"name": t.name, "alpha": t.alpha, "checkpoint": t.checkpoint}

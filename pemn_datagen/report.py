@@ -760,6 +760,118 @@ def _manifest_html(root: Path) -> str:
     return f'<h3>Manifest</h3><dl class="meta">{dl}</dl>' if dl else ""
 
 
+# ---------------------------------------------------------------------- ego: Table 1
+EGO_TABLE = Path("ego") / "table.csv"  # where ``pemn-datagen ego eval`` writes by default
+EGO_FIGURE = "ego_table1.png"
+EGO_METRICS = ("success", "safety", "efficiency")
+# the paper's Table 1 (paper-notes.md): "Ours" column means over the six personality rows
+PAPER_OURS = {1: 0.855, 3: 0.620, 6: 0.527}
+
+
+def ego_rows(root: Path) -> pl.DataFrame | None:
+    """The rows of ``root/ego/table.csv`` (``pemn-datagen ego eval``), or None if absent."""
+    path = root / EGO_TABLE
+    if not path.is_file():
+        return None
+    df = pl.read_csv(path, schema_overrides={"traffic": pl.Utf8, "method": pl.Utf8})
+    missing = {"level", "traffic", "method", "episodes", *EGO_METRICS} - set(df.columns)
+    if missing:
+        raise ValueError(f"{path}: missing columns {sorted(missing)}")
+    return df
+
+
+def _personality_traffic(t: str) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
+
+
+def ego_means(df: pl.DataFrame) -> pl.DataFrame:
+    """Per (level, method): each metric's mean over the personality traffic columns."""
+    pers = df.filter(pl.col("traffic").map_elements(_personality_traffic, return_dtype=pl.Boolean))
+    return (
+        pers.group_by("level", "method", maintain_order=True)
+        .agg([pl.col(m).mean() for m in EGO_METRICS])
+        .sort("level")
+    )
+
+
+def ego_figure(means: pl.DataFrame) -> Figure:
+    """Figure 8's metrics: per level, each method's mean over the personality traffic."""
+    levels = means["level"].unique().sort().to_list()
+    methods = list(dict.fromkeys(means["method"].to_list()))
+    fig, axes = plt.subplots(1, len(EGO_METRICS), figsize=(4.2 * len(EGO_METRICS), 3.4), dpi=DPI)
+    width = 0.8 / max(len(methods), 1)
+    x = np.arange(len(levels))
+    for ax, metric in zip(np.atleast_1d(axes), EGO_METRICS, strict=True):
+        for k, m in enumerate(methods):
+            sub = means.filter(pl.col("method") == m)
+            val = {r["level"]: r[metric] for r in sub.iter_rows(named=True)}
+            ax.bar(x + (k - (len(methods) - 1) / 2) * width, [val.get(lv, np.nan) for lv in levels],
+                   width, label=m)  # fmt: skip
+        if metric == "success":
+            for i, lv in enumerate(levels):
+                if lv in PAPER_OURS:
+                    ax.plot([i - 0.4, i + 0.4], [PAPER_OURS[lv]] * 2, "k--", lw=1)
+        ax.set_xticks(x, [f"L{lv}" for lv in levels])
+        ax.set_title(metric)
+        ax.grid(axis="y", alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    return fig
+
+
+def _ego_section(root: Path, out: Path, written: set[str]) -> str:
+    """The Table 1 section, from ``root/ego/table.csv``; empty if there is none."""
+    df = ego_rows(root)
+    if df is None or df.height == 0:
+        return ""
+    parts = ['<section id="ego"><h2>Ego policies against the diverse traffic (Table 1)</h2>',
+             '<p class="lead">From <code>ego/table.csv</code> (<code>pemn-datagen ego eval</code>)'
+             ": each method drives the ego car against each background traffic on held-out "
+             "maps. Success with its 95 % Wilson interval; safety = 1 - collision rate; "
+             "efficiency = (N_success - N_failure) / T, T in minutes.</p>"]  # fmt: skip
+    means = ego_means(df)
+    _save(ego_figure(means), out / EGO_FIGURE)
+    written.add(EGO_FIGURE)
+    parts.append(_img(EGO_FIGURE, "ego metrics per level and method",
+                      "Mean over the personality traffic of each metric, per level and method; "
+                      "dashed: the paper's Ours success mean.", out))  # fmt: skip
+    for lv in df["level"].unique().sort().to_list():
+        sub = df.filter(pl.col("level") == lv)
+        traffic = list(dict.fromkeys(sub["traffic"].to_list()))
+        methods = list(dict.fromkeys(sub["method"].to_list()))
+        cell = {(r["method"], r["traffic"]): r for r in sub.iter_rows(named=True)}
+        rows = []
+        for m in methods:
+            row = [(m, False)]
+            for t in traffic:
+                r = cell.get((m, t))
+                if r is None:
+                    row.append(("–", True))
+                elif "success_lo" in r and r["success_lo"] is not None:
+                    row.append((f"{r['success']:.2f} [{r['success_lo']:.2f}, "
+                                f"{r['success_hi']:.2f}]", True))  # fmt: skip
+                else:
+                    row.append((f"{r['success']:.2f}", True))
+            mr = means.filter((pl.col("level") == lv) & (pl.col("method") == m))
+            for metric in EGO_METRICS:
+                row.append((f"{mr[metric][0]:.2f}" if mr.height else "–", True))
+            rows.append(row)
+        paper = PAPER_OURS.get(lv)
+        cap = (
+            f"Level {lv}: ego success per background traffic, {sub['episodes'].min()} or more "
+            "held-out episodes per cell; last columns: means over the personality traffic"
+            + (f" (paper's Ours success mean: {paper:.3f})" if paper is not None else "")
+        )
+        headers = ["method", *traffic, *(f"mean {m}" for m in EGO_METRICS)]
+        parts.append(_table(headers, rows, f"ego-level-{lv}", cap))
+    parts.append("</section>")
+    return "\n".join(parts)
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -960,7 +1072,10 @@ def render_report(root: Path) -> Path:
     sections = [
         _level_section(root, out, lv, agents, episodes, pa, size_cols, written) for lv in levels
     ]
+    ego = _ego_section(root, out, written)
     nav = " ".join(f'<a href="#level-{lv}">Level {lv}</a>' for lv in levels)
+    if ego:
+        nav += ' <a href="#ego">Table 1</a>'
     body = [
         f"<h1>Dataset report: {_e(root.resolve().name)}</h1>",
         '<p class="lead">Two cars meet on a narrow road with obstacles; α is each car\'s '
@@ -972,6 +1087,7 @@ def render_report(root: Path) -> Path:
         by_policy,
         "</section>",
         *sections,
+        ego,
     ]
     page = (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
@@ -980,7 +1096,8 @@ def render_report(root: Path) -> Path:
         "<body>\n" + "\n".join(p for p in body if p) + "\n</body></html>\n"
     )
     for stale in out.iterdir():
-        if _FIGURE_NAME.match(stale.name) and stale.name not in written:
+        ours = _FIGURE_NAME.match(stale.name) or stale.name == EGO_FIGURE
+        if ours and stale.name not in written:
             stale.unlink()
     index = out / "index.html"
     _write_text(index, page)

@@ -245,6 +245,24 @@ def test_cli_ego(dataset, ours, tmp_path):
     assert all(r["episodes"] == "2" for r in rows)
 
 
+def test_default_table_goes_into_the_report(dataset, ours):
+    """``ego eval`` without --out writes DATASET/ego/table.csv and re-renders the report with
+    a Table 1 section: the figure, and per method the mean over the personality traffic."""
+    r = CliRunner().invoke(app, ["ego", "eval", str(dataset), "--level", "1", "--episodes", "3",
+                                 "--budget", str(BUDGET)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    with (dataset / "ego" / "table.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["traffic"] in ("0.0", "1.0")]
+    page = (dataset / "report" / "index.html").read_text()
+    assert '<section id="ego">' in page and 'src="ego_table1.png"' in page
+    assert (dataset / "report" / "ego_table1.png").stat().st_size > 1000
+    ours_mean = np.mean([float(r["success"]) for r in rows if r["method"] == "ours"])
+    section = page[page.index('<table id="ego-level-1"') :]
+    start = section.index("<td>ours</td>")
+    ours_row = section[start : section.index("</tr>", start)]
+    assert f">{ours_mean:.2f}<" in ours_row
+
+
 def test_ego_outcomes_are_the_ego_cars(dataset, smoke):
     """Every ego ends with a final status and the cell's counts add up."""
     from pemn_datagen.sim.rollout import held_out_maps
