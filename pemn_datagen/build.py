@@ -21,6 +21,7 @@ import shutil
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -177,6 +178,32 @@ def _worker_init(threads: int) -> None:
     _limit_threads(threads)
 
 
+def worker_env(threads: int) -> dict[str, str]:
+    """The environment a shard worker process must start with. numba launches its OpenMP
+    team of NUMBA_NUM_THREADS threads (default: every core) on its first parallel kernel,
+    whatever ``set_num_threads`` says later, and the idle team spins after every engine
+    step, starving torch's policy inference in the same process: one level-3 shard, 200
+    episodes, inference 2.3 s with the default team of 2, 0.37 s with NUMBA_NUM_THREADS=1."""
+    n = str(threads)
+    return {"NUMBA_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}
+
+
+@contextmanager
+def _environ(env: dict[str, str]):
+    """``os.environ`` updated with ``env`` inside the block (child processes started in it
+    inherit it), restored after."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def run_local(
     spec: Spec, root: Path, shards: list[Shard], workers: int,
     on_done: Callable[[ShardResult], None],
@@ -191,8 +218,12 @@ def run_local(
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(1,)) as pool:  # fmt: skip
+    with (
+        _environ(worker_env(1)),
+        ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_worker_init, initargs=(1,)
+        ) as pool,
+    ):
         pending = {pool.submit(run_shard, spec_dict, str(root), s, 1) for s in shards}
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -219,7 +250,7 @@ def run_ray(
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         started = True
     try:
-        task = ray.remote(num_cpus=1)(_ray_shard)
+        task = ray.remote(num_cpus=1, runtime_env={"env_vars": worker_env(1)})(_ray_shard)
         spec_dict = spec.model_dump(mode="json")
         pending = [task.remote(spec_dict, str(root), s) for s in shards]
         while pending:

@@ -91,15 +91,53 @@ class EpisodeBatch:
 
 
 @nb.njit(cache=True)
-def _route_sd(kin, cl, cs, n_seg, seg, direction, length, out_s, out_d):
+def _snapshot(t, live, kin, applied, cl, cs, n_seg, seg, direction, length, status,
+              outcome_step, collided, offroad, half_l, lidar_range, obs, rays, cols, cmd, flags,
+              lidar):  # fmt: skip
+    """Record step ``t`` of the envs with ``live[e]`` into ``cols`` (F, E, T1, A) float32 (the
+    order of FLOAT_COLUMNS), ``flags`` (3, E, T1, A) bool (collided, offroad, valid) and, when
+    t > 0, the commands that led from t-1 to t into ``cmd`` (accel_cmd, steer_cmd views of
+    ``cols``); ``lidar`` (E, T1, A, rays) is filled when it has any rays."""
     for e in range(kin.shape[0]):
+        if not live[e]:
+            continue
         for a in range(kin.shape[1]):
+            st = status[e, a]
+            if t > 0:
+                # the command from step t-1 to t belongs to row t-1, if the car was on the
+                # road there and has started
+                if st != K.PENDING and flags[2, e, t - 1, a]:
+                    cmd[0, e, t - 1, a] = applied[e, a, 0]
+                    cmd[1, e, t - 1, a] = applied[e, a, 1]
+                else:
+                    cmd[0, e, t - 1, a] = 0.0
+                    cmd[1, e, t - 1, a] = 0.0
+            on_road = st == K.IN_PLAY or st == K.COLLISION or st == K.OFFROAD
+            valid = on_road or outcome_step[e, a] == t
+            flags[0, e, t, a] = collided[e, a]
+            flags[1, e, t, a] = offroad[e, a]
+            flags[2, e, t, a] = valid
+            x, y, yaw, v = kin[e, a, 0], kin[e, a, 1], kin[e, a, 2], kin[e, a, 3]
+            delta = float(applied[e, a, 1])
+            beta = math.atan(0.5 * math.tan(delta))
             j = seg[e, a]
             if j < 0 or j >= n_seg[e]:
                 j = 0
-            s, d, _ = K.frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], j)
-            out_s[e, a] = s if direction[e, a] > 0 else length[e] - s
-            out_d[e, a] = d
+            s_c, d_c, _ = K.frenet(x, y, cl[e], cs[e], j)
+            cols[0, e, t, a] = x
+            cols[1, e, t, a] = y
+            cols[2, e, t, a] = (yaw + math.pi) % (2 * math.pi) - math.pi
+            cols[10, e, t, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+            cols[11, e, t, a] = d_c
+            # a car that did not move on a step (done, pending) has no rate on it
+            if valid:
+                cols[3, e, t, a] = v
+                cols[4, e, t, a] = v * math.cos(yaw + beta)
+                cols[5, e, t, a] = v * math.sin(yaw + beta)
+                cols[6, e, t, a] = applied[e, a, 0]
+                cols[7, e, t, a] = v * math.sin(beta) / half_l
+            for k in range(lidar.shape[3]):
+                lidar[e, t, a, k] = obs[e, a, k] * lidar_range
 
 
 Actor = Callable[[NarrowRoadEngine], np.ndarray]
@@ -130,69 +168,38 @@ def record(
     A = eng.num_agents
     T1 = spec.level(level).horizon_steps + 1
     f32 = np.float32
-    cols = {c: np.zeros((E, T1, A), f32) for c in FLOAT_COLUMNS}
-    cols.update({c: np.zeros((E, T1, A), np.bool_) for c in BOOL_COLUMNS})
+    # one array per dtype, the columns views of it: the step kernel writes them all
+    floats = np.zeros((len(FLOAT_COLUMNS), E, T1, A), f32)
+    flags = np.zeros((len(BOOL_COLUMNS), E, T1, A), np.bool_)
+    cols = {c: floats[i] for i, c in enumerate(FLOAT_COLUMNS)}
+    cols.update({c: flags[i] for i, c in enumerate(BOOL_COLUMNS)})
+    i_cmd = FLOAT_COLUMNS.index("accel_cmd")
+    assert FLOAT_COLUMNS[i_cmd + 1] == "steer_cmd" and BOOL_COLUMNS[2] == "valid"
+    cmd = floats[i_cmd : i_cmd + 2]
     rays = spec.engine.lidar_rays
+    lidar_arr = np.zeros((E, T1, A, rays if lidar else 0), f32)
     if lidar:
-        cols["lidar"] = np.zeros((E, T1, A, rays), f32)
+        cols["lidar"] = lidar_arr
     half_l = 0.5 * spec.engine.car_length_m
-    s_buf = np.zeros((E, A))
-    d_buf = np.zeros((E, A))
     num_steps = np.zeros(E, np.int32)
     finished = np.zeros(E, np.bool_)
 
-    def snapshot(t: int, live_rows: np.ndarray) -> None:
-        kin = eng.kin
-        acc, delta = eng.applied[..., 0], eng.applied[..., 1]
-        beta = np.arctan(0.5 * np.tan(delta))
-        yaw = (kin[..., 2] + math.pi) % (2 * math.pi) - math.pi
-        _route_sd(kin, eng.cl, eng.cs, eng.n_seg, eng.seg, eng.direction, eng.length,
-                  s_buf, d_buf)  # fmt: skip
-        vals = {
-            "x": kin[..., 0],
-            "y": kin[..., 1],
-            "yaw": yaw,
-            "speed": kin[..., 3],
-            "vx": kin[..., 3] * np.cos(kin[..., 2] + beta),
-            "vy": kin[..., 3] * np.sin(kin[..., 2] + beta),
-            "accel": acc,
-            "yaw_rate": kin[..., 3] * np.sin(beta) / half_l,
-            "s": s_buf,
-            "d": d_buf,
-        }
-        rows = np.flatnonzero(live_rows)
-        for c, v in vals.items():
-            cols[c][rows, t] = v[rows]
-        if lidar:
-            cols["lidar"][rows, t] = eng.obs[rows, :, :rays] * spec.engine.lidar_range_m
-        st = eng.status[rows]
-        on_road = (st == K.IN_PLAY) | (st == K.COLLISION) | (st == K.OFFROAD)
-        just_ended = eng.outcome_step[rows] == t
-        cols["valid"][rows, t] = on_road | just_ended
-        cols["collided"][rows, t] = eng.collided[rows]
-        cols["offroad"][rows, t] = eng.offroad[rows]
+    def snapshot(t: int, live: np.ndarray) -> None:
+        _snapshot(t, live, eng.kin, eng.applied, eng.cl, eng.cs, eng.n_seg, eng.seg,
+                  eng.direction, eng.length, eng.status, eng.outcome_step, eng.collided,
+                  eng.offroad, half_l, spec.engine.lidar_range_m, eng.obs, rays, floats, cmd,
+                  flags, lidar_arr)  # fmt: skip
 
     snapshot(0, ~finished)
     t = 0
     while not finished.all() and t < T1 - 1:
         out = eng.step(actor(eng))
         t += 1
-        live = ~finished
-        # the command that led from step t-1 to t belongs to row t-1
-        rows = np.flatnonzero(live)
-        moved = eng.status[rows] != K.PENDING
-        was_live = cols["valid"][rows, t - 1]
-        cmd_ok = moved & was_live
-        cols["accel_cmd"][rows, t - 1] = np.where(cmd_ok, eng.applied[rows, :, 0], 0.0)
-        cols["steer_cmd"][rows, t - 1] = np.where(cmd_ok, eng.applied[rows, :, 1], 0.0)
-        snapshot(t, live)
+        snapshot(t, ~finished)
         newly = out.env_done & ~finished
         num_steps[newly] = t + 1
         finished |= out.env_done
     num_steps[~finished] = t + 1
-    # a car that did not move on a step (done, pending) has no rate on it
-    for c in ("accel", "yaw_rate", "speed", "vx", "vy"):
-        cols[c][~cols["valid"]] = 0.0
     outcome = eng.status.copy()
     roles = np.array(["left" if d > 0 else "right" for d in maps[0].direction])
     return_batch = EpisodeBatch(

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import Outcomes, held_out_maps, run_episodes
 from ..sim.rule import RuleDriver
@@ -13,22 +14,42 @@ from ..spec import Spec
 from .ppo import Policy
 
 Driver = Policy | str  # a trained policy, or "rule"
+_BUCKET = 64
 
 
 def policy_fn(drivers: Sequence[Driver]):
-    """An engine -> actions function that drives car a with drivers[a]."""
+    """An engine -> actions function that drives car a with drivers[a]. A policy that drives
+    several cars acts for all of them in one call, and only for cars in play (the engine
+    ignores the others' actions; theirs are zero)."""
     rule = RuleDriver()
+    for a, d in enumerate(drivers):
+        if isinstance(d, str) and d != "rule":
+            raise ValueError(f"drivers[{a}]: unknown driver {d!r}; use a Policy or 'rule'")
+    groups: dict[int, tuple[Policy, list[int]]] = {}
+    for a, d in enumerate(drivers):
+        if not isinstance(d, str):
+            groups.setdefault(id(d), (d, []))[1].append(a)
+    rule_cars = [a for a, d in enumerate(drivers) if isinstance(d, str)]
 
     def act(eng: NarrowRoadEngine) -> np.ndarray:
         out = np.zeros((eng.num_envs, eng.num_agents, 2), np.float32)
-        rule_actions = rule(eng) if any(isinstance(d, str) for d in drivers) else None
-        for a, d in enumerate(drivers):
-            if isinstance(d, str):
-                if d != "rule":
-                    raise ValueError(f"drivers[{a}]: unknown driver {d!r}; use a Policy or 'rule'")
-                out[:, a] = rule_actions[:, a]
-            else:
-                out[:, a] = d.act(eng.obs[:, a], eng.alpha[:, a])
+        if rule_cars:
+            out[:, rule_cars] = rule(eng)[:, rule_cars]
+        for pol, cars in groups.values():
+            live = eng.status[:, cars] == K.IN_PLAY  # (E, n)
+            if not live.any():
+                continue
+            # padded to a multiple of _BUCKET rows: every new batch shape costs the CPU
+            # matmul backend a fresh kernel plan (measured: 5x slower unpadded)
+            n = int(live.sum())
+            rows = -(-n // _BUCKET) * _BUCKET
+            obs = np.zeros((rows, eng.obs.shape[-1]), np.float32)
+            alpha = np.zeros(rows, np.float32)
+            obs[:n] = eng.obs[:, cars][live]
+            alpha[:n] = eng.alpha[:, cars][live]
+            sub = np.zeros((eng.num_envs, len(cars), 2), np.float32)
+            sub[live] = pol.act(obs, alpha)[:n]
+            out[:, cars] = sub
         return out
 
     return act
