@@ -421,7 +421,7 @@ def ego_eval(
     ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out maps")] = 0,
     mode: Annotated[str, typer.Option(help="Which ego job is ours: replay or reactive")] = (
-        "reactive"
+        "replay"
     ),
     budget: Annotated[int | None, typer.Option(min=1, help="Ours: its training budget")] = None,
     train_seed: Annotated[int, typer.Option(min=0, help="Ours: its training seed")] = 0,

@@ -648,7 +648,7 @@ def ego_table(
     levels: Sequence[int] = PAPER_LEVELS,
     episodes: int = 200,
     seed: int = 0,
-    mode: str = "reactive",
+    mode: str = "replay",
     budget: int | None = None,
     train_seed: int = 0,
     max_logs: int | None = 2048,

@@ -35,10 +35,8 @@ def dataset(tmp_path_factory, smoke: Spec) -> Path:
 
 @pytest.fixture(scope="module")
 def ours(dataset: Path, smoke: Spec) -> dict[int, Path]:
-    """The reactive ego of every smoke level, on a tiny budget."""
-    return {
-        lv.level: G.train_ego(dataset, None, lv.level, "reactive", BUDGET) for lv in smoke.levels
-    }
+    """The replay ego (the default) of every smoke level, on a tiny budget."""
+    return {lv.level: G.train_ego(dataset, None, lv.level, "replay", BUDGET) for lv in smoke.levels}
 
 
 def _levels(spec: Spec) -> list[int]:
@@ -202,7 +200,7 @@ def test_ego_table_is_deterministic_for_a_seed(dataset, ours):
 
 
 def test_missing_checkpoints_are_clear_errors(dataset, tmp_path):
-    with pytest.raises(G.EgoError, match=r"ego/level=1/ours-reactive-.*ego train"):
+    with pytest.raises(G.EgoError, match=r"ego/level=1/ours-replay-.*ego train"):
         G.ego_table(dataset, None, [1], episodes=2, budget=BUDGET + 1)
     bare = tmp_path / "bare"  # a dataset's manifest without its population
     bare.mkdir()
@@ -227,7 +225,7 @@ def test_cli_ego(dataset, ours, tmp_path):
     r = run("eval", str(dataset), "--level", "6")
     assert r.exit_code != 0 and "unknown level 6" in r.output
     r = run("eval", str(dataset), "--level", "1", "--episodes", "2")  # default budget: untrained
-    assert r.exit_code != 0 and "ego train" in r.output and "ours-reactive-" in r.output
+    assert r.exit_code != 0 and "ego train" in r.output and "ours-replay-" in r.output
     r = run("train", str(dataset), "--level", "4")
     assert r.exit_code != 0 and "unknown level 4" in r.output
     r = run("train", str(dataset), "--level", "3", "--mode", "replay", "--budget", "200")
