@@ -267,6 +267,29 @@ def test_dataloader_two_workers_reads_each_window_once(root: Path):
     assert len(ds._cache._items) <= 2  # bounded per process
 
 
+def test_worker_sharing_strategy_is_the_workers_only(root: Path):
+    """The default ``sharing="file_system"`` is set in the workers (the batches are the same
+    as with torch's default), never in the reading process; a user's worker_init_fn still
+    runs; an unknown strategy is refused."""
+    ds = TrajectoryWindows(root, history=10, future=30)
+    before = torch.multiprocessing.get_sharing_strategy()
+    called = torch.multiprocessing.Manager().list()
+
+    def batches(**kw):
+        loader = ds.dataloader(batch_size=128, shuffle=True, seed=5, num_workers=2, **kw)
+        return [(b.episode_id, b.history.clone(), b.neighbours.clone()) for b in loader]
+
+    a = batches(worker_init_fn=called.append)
+    b = batches(sharing=None)
+    assert sorted(called) == [0, 1]
+    assert torch.multiprocessing.get_sharing_strategy() == before
+    assert len(a) == len(b) > 1
+    for (ia, ha, na), (ib, hb, nb) in zip(a, b, strict=True):
+        assert ia == ib and torch.equal(ha, hb) and torch.equal(na, nb)
+    with pytest.raises(ValueError, match="sharing: unknown strategy 'nope'"):
+        ds.dataloader(num_workers=2, sharing="nope")
+
+
 def test_batch_sampler_is_seeded_and_complete(root: Path):
     ds = TrajectoryWindows(root, history=2, future=2)
     a, b = ds.batch_sampler(100, seed=5), ds.batch_sampler(100, seed=5)

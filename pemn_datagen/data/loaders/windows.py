@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
+import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .batches import WindowItems, collate_windows
@@ -256,9 +258,22 @@ class TrajectoryWindows(Dataset):
 
     def dataloader(self, batch_size: int = 256, shuffle: bool = True, seed: int = 0,
                    drop_last: bool = False, num_workers: int = 0,
-                   **kwargs: Any) -> DataLoader:  # fmt: skip
+                   sharing: str | None = "file_system", **kwargs: Any) -> DataLoader:  # fmt: skip
         """A DataLoader of :class:`WindowBatch` with a :meth:`batch_sampler` (call
-        ``loader.batch_sampler.set_epoch(epoch)`` each epoch); ``kwargs`` go to DataLoader."""
+        ``loader.batch_sampler.set_epoch(epoch)`` each epoch); ``kwargs`` go to DataLoader.
+
+        ``sharing``: the shared-memory strategy the workers send batches with (set in the
+        workers only: the process that reads is unchanged). ``"file_system"`` (default)
+        names each batch's segment, while torch's default ``"file_descriptor"`` passes a
+        descriptor over a socket, a round trip to the worker for every batch (smoke data,
+        2 workers: 91k vs 70k windows/s); None leaves the workers' setting alone."""
+        if sharing is not None:
+            known = sorted(torch.multiprocessing.get_all_sharing_strategies())
+            if sharing not in known:
+                raise ValueError(f"sharing: unknown strategy {sharing!r}; use one of {known}")
+            if num_workers > 0:
+                kwargs["worker_init_fn"] = partial(_init_worker, sharing,
+                                                   kwargs.get("worker_init_fn"))  # fmt: skip
         return DataLoader(
             self,
             batch_sampler=self.batch_sampler(
@@ -273,6 +288,12 @@ class TrajectoryWindows(Dataset):
         return (f"TrajectoryWindows({str(self.selection.root)!r}, {len(self)} windows, "
                 f"{self.selection.num_episodes} episodes, {self.num_shards} shards, "
                 f"history={self.history}, future={self.future}, frame={self.frame!r})")  # fmt: skip
+
+
+def _init_worker(sharing: str, then: Callable[[int], None] | None, worker_id: int) -> None:
+    torch.multiprocessing.set_sharing_strategy(sharing)
+    if then is not None:
+        then(worker_id)
 
 
 class ShardBatchSampler(Sampler[list[int]]):
