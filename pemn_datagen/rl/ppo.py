@@ -257,9 +257,11 @@ class Trainer:
         return buf
 
     # ------------------------------------------------------------------ update
-    def _values(self, obs, valid, act, alpha) -> torch.Tensor:
+    def _values(self, obs, valid, act, alpha, normed: bool = False) -> torch.Tensor:
         n = obs.shape[:-2]
-        o = self.policy.norm(obs.reshape(-1, self.A, self.D))
+        o = obs.reshape(-1, self.A, self.D)
+        if not normed:
+            o = self.policy.norm(o)
         v = self.policy.critic(o, valid.reshape(-1, self.A), act.reshape(-1, self.A, 2),
                                alpha.reshape(-1, self.A))  # fmt: skip
         return v.reshape(*n, self.A, -1)
@@ -273,7 +275,10 @@ class Trainer:
         act_all = torch.zeros((T + 1, self.E, self.A, 2))
         act_all[:T] = torch.from_numpy(buf["act"])
         with torch.no_grad():
-            values = self._values(obs, valid, act_all, alpha)  # (T+1, E, A, S)
+            # the statistics do not change during the update: normalise every observation
+            # once (elementwise, so the same numbers as normalising each minibatch)
+            obs = self.policy.norm(obs)
+            values = self._values(obs, valid, act_all, alpha, normed=True)  # (T+1, E, A, S)
             rew = torch.from_numpy(buf["rew"]).clone()
             for t, e, o_f, v_f, a_f, trunc in buf["boot_obs"]:
                 vb = self._values(
@@ -300,7 +305,7 @@ class Trainer:
                 m = f_val[idx]
                 if not m.any():
                     continue
-                o = self.policy.norm(f_obs[idx])
+                o = f_obs[idx]
                 al = f_alpha[idx]
                 v = self.policy.critic(o, m, f_act[idx], al)
                 v_loss = ((v - f_ret[idx]) ** 2).sum(-1)[m].mean()
@@ -331,7 +336,7 @@ class Trainer:
         # the gradient steps would change the behaviour policy under the stored log-probs);
         # frozen for a warm-started actor: they are part of the function it was fitted as
         if self.update_norm:
-            self.policy.norm.update(obs[:T][valid[:T]])
+            self.policy.norm.update(torch.from_numpy(buf["obs"][:T][buf["valid"][:T]]))
         return {k: v / max(n_mb, 1) for k, v in stats.items()}
 
     # ------------------------------------------------------------------ loop
