@@ -363,7 +363,8 @@ def ego_train(
         str, typer.Option(help="replay: recorded episodes; reactive: population policies")
     ] = "replay",
     budget: Annotated[
-        int | None, typer.Option(min=1, help="Ego agent-steps (default: a baseline's budget)")
+        int | None,
+        typer.Option(min=1, help="Ego agent-steps (default: 4M, or a baseline's budget if larger)"),
     ] = None,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     max_logs: Annotated[
