@@ -1,6 +1,7 @@
 """Does knowing the other cars' personality help predict a car's trajectory?
 
-    python examples/train_predictor.py [--data DIR] [--epochs 6] [--seeds 1] [--json PATH]
+    python examples/train_predictor.py [--data DIR] [--level L ...] [--epochs 6] [--seeds 1]
+                                       [--json PATH]
 
 A small MLP predicts an agent's next ``--future`` steps (x, y in its own frame at the
 current step) from ``TrajectoryWindows``: its own last ``--history`` steps, its neighbours'
@@ -53,7 +54,7 @@ def windows(root: Path, split: str, args: argparse.Namespace) -> TrajectoryWindo
         history=args.history,
         future=args.future,
         frame="agent",
-        where={"split": split, "policy": "pemn"},
+        where={"split": split, "policy": "pemn", **({"level": args.level} if args.level else {})},
         neighbours=args.neighbours,
         features=FEATURES,
         stride=args.stride,
@@ -230,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--future", type=int, default=30)
     ap.add_argument("--neighbours", type=int, default=3)
     ap.add_argument("--stride", type=int, default=2, help="every stride-th current step")
+    ap.add_argument("--level", type=int, nargs="*", default=None, help="level(s) only")
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--near", type=float, default=40.0, help="m: interacting (as the reward)")

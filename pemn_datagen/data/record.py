@@ -37,6 +37,13 @@ FLOAT_COLUMNS = (
     "d",
 )
 BOOL_COLUMNS = ("collided", "offroad", "valid")
+# where _snapshot writes each column (compile-time constants of the kernel)
+_X, _Y, _YAW, _SPEED, _VX, _VY, _ACCEL, _YAW_RATE, _S, _D = (
+    FLOAT_COLUMNS.index(c)
+    for c in ("x", "y", "yaw", "speed", "vx", "vy", "accel", "yaw_rate", "s", "d")
+)
+_ACCEL_CMD, _STEER_CMD = FLOAT_COLUMNS.index("accel_cmd"), FLOAT_COLUMNS.index("steer_cmd")
+_COLLIDED, _OFFROAD, _VALID = (BOOL_COLUMNS.index(c) for c in BOOL_COLUMNS)
 
 
 @dataclass
@@ -92,12 +99,12 @@ class EpisodeBatch:
 
 @nb.njit(cache=True)
 def _snapshot(t, live, kin, applied, cl, cs, n_seg, seg, direction, length, status,
-              outcome_step, collided, offroad, half_l, lidar_range, obs, rays, cols, cmd, flags,
+              outcome_step, collided, offroad, half_l, lidar_range, obs, cols, flags,
               lidar):  # fmt: skip
     """Record step ``t`` of the envs with ``live[e]`` into ``cols`` (F, E, T1, A) float32 (the
-    order of FLOAT_COLUMNS), ``flags`` (3, E, T1, A) bool (collided, offroad, valid) and, when
-    t > 0, the commands that led from t-1 to t into ``cmd`` (accel_cmd, steer_cmd views of
-    ``cols``); ``lidar`` (E, T1, A, rays) is filled when it has any rays."""
+    order of FLOAT_COLUMNS) and ``flags`` (B, E, T1, A) bool (the order of BOOL_COLUMNS),
+    and, when t > 0, the commands that led from t-1 to t on row t-1; ``lidar``
+    (E, T1, A, rays) is filled when it has any rays."""
     for e in range(kin.shape[0]):
         if not live[e]:
             continue
@@ -106,17 +113,17 @@ def _snapshot(t, live, kin, applied, cl, cs, n_seg, seg, direction, length, stat
             if t > 0:
                 # the command from step t-1 to t belongs to row t-1, if the car was on the
                 # road there and has started
-                if st != K.PENDING and flags[2, e, t - 1, a]:
-                    cmd[0, e, t - 1, a] = applied[e, a, 0]
-                    cmd[1, e, t - 1, a] = applied[e, a, 1]
+                if st != K.PENDING and flags[_VALID, e, t - 1, a]:
+                    cols[_ACCEL_CMD, e, t - 1, a] = applied[e, a, 0]
+                    cols[_STEER_CMD, e, t - 1, a] = applied[e, a, 1]
                 else:
-                    cmd[0, e, t - 1, a] = 0.0
-                    cmd[1, e, t - 1, a] = 0.0
+                    cols[_ACCEL_CMD, e, t - 1, a] = 0.0
+                    cols[_STEER_CMD, e, t - 1, a] = 0.0
             on_road = st == K.IN_PLAY or st == K.COLLISION or st == K.OFFROAD
             valid = on_road or outcome_step[e, a] == t
-            flags[0, e, t, a] = collided[e, a]
-            flags[1, e, t, a] = offroad[e, a]
-            flags[2, e, t, a] = valid
+            flags[_COLLIDED, e, t, a] = collided[e, a]
+            flags[_OFFROAD, e, t, a] = offroad[e, a]
+            flags[_VALID, e, t, a] = valid
             x, y, yaw, v = kin[e, a, 0], kin[e, a, 1], kin[e, a, 2], kin[e, a, 3]
             delta = float(applied[e, a, 1])
             beta = math.atan(0.5 * math.tan(delta))
@@ -124,18 +131,18 @@ def _snapshot(t, live, kin, applied, cl, cs, n_seg, seg, direction, length, stat
             if j < 0 or j >= n_seg[e]:
                 j = 0
             s_c, d_c, _ = K.frenet(x, y, cl[e], cs[e], j)
-            cols[0, e, t, a] = x
-            cols[1, e, t, a] = y
-            cols[2, e, t, a] = (yaw + math.pi) % (2 * math.pi) - math.pi
-            cols[10, e, t, a] = s_c if direction[e, a] > 0 else length[e] - s_c
-            cols[11, e, t, a] = d_c
+            cols[_X, e, t, a] = x
+            cols[_Y, e, t, a] = y
+            cols[_YAW, e, t, a] = (yaw + math.pi) % (2 * math.pi) - math.pi
+            cols[_S, e, t, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+            cols[_D, e, t, a] = d_c
             # a car that did not move on a step (done, pending) has no rate on it
             if valid:
-                cols[3, e, t, a] = v
-                cols[4, e, t, a] = v * math.cos(yaw + beta)
-                cols[5, e, t, a] = v * math.sin(yaw + beta)
-                cols[6, e, t, a] = applied[e, a, 0]
-                cols[7, e, t, a] = v * math.sin(beta) / half_l
+                cols[_SPEED, e, t, a] = v
+                cols[_VX, e, t, a] = v * math.cos(yaw + beta)
+                cols[_VY, e, t, a] = v * math.sin(yaw + beta)
+                cols[_ACCEL, e, t, a] = applied[e, a, 0]
+                cols[_YAW_RATE, e, t, a] = v * math.sin(beta) / half_l
             for k in range(lidar.shape[3]):
                 lidar[e, t, a, k] = obs[e, a, k] * lidar_range
 
@@ -173,9 +180,6 @@ def record(
     flags = np.zeros((len(BOOL_COLUMNS), E, T1, A), np.bool_)
     cols = {c: floats[i] for i, c in enumerate(FLOAT_COLUMNS)}
     cols.update({c: flags[i] for i, c in enumerate(BOOL_COLUMNS)})
-    i_cmd = FLOAT_COLUMNS.index("accel_cmd")
-    assert FLOAT_COLUMNS[i_cmd + 1] == "steer_cmd" and BOOL_COLUMNS[2] == "valid"
-    cmd = floats[i_cmd : i_cmd + 2]
     rays = spec.engine.lidar_rays
     lidar_arr = np.zeros((E, T1, A, rays if lidar else 0), f32)
     if lidar:
@@ -187,8 +191,8 @@ def record(
     def snapshot(t: int, live: np.ndarray) -> None:
         _snapshot(t, live, eng.kin, eng.applied, eng.cl, eng.cs, eng.n_seg, eng.seg,
                   eng.direction, eng.length, eng.status, eng.outcome_step, eng.collided,
-                  eng.offroad, half_l, spec.engine.lidar_range_m, eng.obs, rays, floats, cmd,
-                  flags, lidar_arr)  # fmt: skip
+                  eng.offroad, half_l, spec.engine.lidar_range_m, eng.obs, floats, flags,
+                  lidar_arr)  # fmt: skip
 
     snapshot(0, ~finished)
     t = 0
