@@ -130,6 +130,8 @@ class NarrowRoadEngine:
         self.hw = np.ones((E, P), f64)
         self.edge_l = np.zeros((E, P, 2), f64)
         self.edge_r = np.zeros((E, P, 2), f64)
+        # last point of the straight edge run from each point (K.edge_runs), per side
+        self.edge_run = np.tile(np.arange(1, P + 1, dtype=np.int32), (E, 2, 1))
         self.n_seg = np.ones(E, np.int32)
         self.obs_c = np.zeros((E, O, 4, 2), f64)
         self.n_obs = np.zeros(E, np.int32)
@@ -241,6 +243,7 @@ class NarrowRoadEngine:
         self.edge_l[env, :n] = left
         self.edge_r[env, :n] = right
         self.n_seg[env] = n - 1
+        K.edge_runs(np.array([env], np.int64), self.edge_l, self.edge_r, self.n_seg, self.edge_run)
         no = len(road.obstacles)
         self.n_obs[env] = no
         if no:
@@ -289,6 +292,7 @@ class NarrowRoadEngine:
             self.direction,
             self._scal,
         )
+        K.edge_runs(envs, self.edge_l, self.edge_r, self.n_seg, self.edge_run)
         self.map_seeds[envs] = seeds
         for e in envs:
             self._explicit.pop(int(e), None)
@@ -313,6 +317,7 @@ class NarrowRoadEngine:
             self.hw,
             self.edge_l,
             self.edge_r,
+            self.edge_run,
             self.n_seg,
             self.obs_c,
             self.n_obs,
@@ -472,6 +477,7 @@ class NarrowRoadEngine:
             self.hw,
             self.edge_l,
             self.edge_r,
+            self.edge_run,
             self.n_seg,
             self.obs_c,
             self.n_obs,

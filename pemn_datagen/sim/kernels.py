@@ -257,23 +257,72 @@ def _cast_box(ox, oy, fx, fy, corners, wdir, rng_m, out):
 
 
 @_jit
-def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, seg_max, wdir, rng_m, out):
-    """Cast against the polyline's segments within ``window`` of segment ``j_center``;
-    each point's relative vector and angle is computed once. A segment whose ends are both
-    farther than rng_m + seg_max (no segment is longer) cannot be within range."""
+def _collinear(ax, ay, bx, by, cx, cy):
+    """Whether c continues the line a-b, in the same direction (to 1e-10 rad)."""
+    ux = bx - ax
+    uy = by - ay
+    vx = cx - bx
+    vy = cy - by
+    cross = ux * vy - uy * vx
+    return ux * vx + uy * vy > 0.0 and cross * cross <= 1e-20 * (ux * ux + uy * uy) * (
+        vx * vx + vy * vy
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def edge_runs(envs, edge_l, edge_r, n_seg, out):
+    """For the envs ``envs``: ``out[e, side, k]`` = the last point of the straight run of
+    road-edge segments that starts at point k (side 0 left, 1 right): points k .. out[e,
+    side, k] lie on one line, so the lidar casts them as one segment."""
+    for e in envs:
+        n = n_seg[e]
+        for side in range(2):
+            pts = edge_l[e] if side == 0 else edge_r[e]
+            k = 0
+            while k < n:
+                m = k + 1
+                while m < n and _collinear(pts[k, 0], pts[k, 1], pts[m, 0], pts[m, 1],
+                                           pts[m + 1, 0], pts[m + 1, 1]):  # fmt: skip
+                    m += 1
+                for i in range(k, m):
+                    out[e, side, i] = m
+                k = m
+            out[e, side, n] = n
+
+
+@_jit
+def _cast_polyline(ox, oy, fx, fy, pts, run, n_seg, j_center, window, seg_max, wdir, rng_m,
+                   out):  # fmt: skip
+    """Cast against the polyline's segments within ``window`` of segment ``j_center``; a
+    straight run of them (``run``, see :func:`edge_runs`) is cast as one segment, which
+    gives the same hits. A single segment whose ends are both farther than rng_m + seg_max
+    (no segment is longer) cannot be within range; a longer run is tested exactly."""
     lo = max(j_center - window, 0)
     hi = min(j_center + window, n_seg - 1)
     far2 = (rng_m + seg_max) ** 2
+    r2 = rng_m * rng_m
     wx0 = pts[lo, 0] - ox
     wy0 = pts[lo, 1] - oy
     d0 = wx0 * wx0 + wy0 * wy0
     th0 = -1.0  # angle computed lazily
+    nxt = lo  # the next point a segment starts from (past a run cast whole)
     for j in range(lo, hi + 1):
-        wx1 = pts[j + 1, 0] - ox
-        wy1 = pts[j + 1, 1] - oy
-        d1 = wx1 * wx1 + wy1 * wy1
+        if j < nxt:
+            continue
+        m = run[j]
+        if m == j + 1:
+            wx1 = pts[j + 1, 0] - ox
+            wy1 = pts[j + 1, 1] - oy
+            d1 = wx1 * wx1 + wy1 * wy1
+            near = d0 <= far2 or d1 <= far2
+        else:
+            m = min(m, hi + 1)
+            wx1 = pts[m, 0] - ox
+            wy1 = pts[m, 1] - oy
+            d1 = wx1 * wx1 + wy1 * wy1
+            near = _seg_dist2(0.0, 0.0, wx0, wy0, wx1, wy1) <= r2
         th1 = -1.0
-        if d0 <= far2 or d1 <= far2:
+        if near:
             if th0 < 0.0:
                 th0 = _rel_angle(fx, fy, wx0, wy0)
             th1 = _rel_angle(fx, fy, wx1, wy1)
@@ -282,6 +331,7 @@ def _cast_polyline(ox, oy, fx, fy, pts, n_seg, j_center, window, seg_max, wdir, 
         wy0 = wy1
         d0 = d1
         th0 = th1
+        nxt = m
 
 
 @_jit
@@ -305,6 +355,7 @@ def observe_agent(
     hw,
     edge_l,
     edge_r,
+    edge_run,
     n_seg,
     obs_c,
     n_obs,
@@ -353,8 +404,10 @@ def observe_agent(
     window = int((1.1 * rng_m + 2.0 * hw[e, seg[e, a]]) / spacing) + 3
     seg_max = EDGE_SEG_MAX * spacing
     j = seg[e, a]
-    _cast_polyline(x, y, fx, fy, edge_l[e], n_seg[e], j, window, seg_max, wdir, rng_m, dist)
-    _cast_polyline(x, y, fx, fy, edge_r[e], n_seg[e], j, window, seg_max, wdir, rng_m, dist)
+    _cast_polyline(x, y, fx, fy, edge_l[e], edge_run[e, 0], n_seg[e], j, window, seg_max,
+                   wdir, rng_m, dist)  # fmt: skip
+    _cast_polyline(x, y, fx, fy, edge_r[e], edge_run[e, 1], n_seg[e], j, window, seg_max,
+                   wdir, rng_m, dist)  # fmt: skip
     for k in range(n_rays):
         out[k] = min(dist[k], rng_m) / rng_m
     i = n_rays
@@ -523,6 +576,7 @@ def _observe_env(
     hw,
     edge_l,
     edge_r,
+    edge_run,
     n_seg,
     obs_c,
     n_obs,
@@ -558,6 +612,7 @@ def _observe_env(
                 hw,
                 edge_l,
                 edge_r,
+                edge_run,
                 n_seg,
                 obs_c,
                 n_obs,
@@ -592,6 +647,7 @@ def reset_kernel(
     hw,
     edge_l,
     edge_r,
+    edge_run,
     n_seg,
     obs_c,
     n_obs,
@@ -672,6 +728,7 @@ def reset_kernel(
             hw,
             edge_l,
             edge_r,
+            edge_run,
             n_seg,
             obs_c,
             n_obs,
@@ -718,6 +775,7 @@ def step_kernel(
     hw,
     edge_l,
     edge_r,
+    edge_run,
     n_seg,
     obs_c,
     n_obs,
@@ -974,6 +1032,7 @@ def step_kernel(
             hw,
             edge_l,
             edge_r,
+            edge_run,
             n_seg,
             obs_c,
             n_obs,
