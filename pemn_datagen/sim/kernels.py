@@ -224,7 +224,8 @@ def _cast_segment(wax, way, th0, wbx, wby, th1, wdir, out):
     ex = wbx - wax
     ey = wby - way
     for kk in range(k0, k1 + 1):
-        k = kk % n_rays
+        # kk lies in [-1, 2 n_rays): a conditional wrap is cheaper than Python's modulo
+        k = kk + n_rays if kk < 0 else (kk - n_rays if kk >= n_rays else kk)
         ux = wdir[k, 0]
         uy = wdir[k, 1]
         den = ux * ey - uy * ex
