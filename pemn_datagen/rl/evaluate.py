@@ -14,7 +14,6 @@ from ..spec import Spec
 from .ppo import Policy
 
 Driver = Policy | str  # a trained policy, or "rule"
-_BUCKET = 64
 
 
 def policy_fn(drivers: Sequence[Driver]):
@@ -39,16 +38,8 @@ def policy_fn(drivers: Sequence[Driver]):
             live = eng.status[:, cars] == K.IN_PLAY  # (E, n)
             if not live.any():
                 continue
-            # padded to a multiple of _BUCKET rows: every new batch shape costs the CPU
-            # matmul backend a fresh kernel plan (measured: 5x slower unpadded)
-            n = int(live.sum())
-            rows = -(-n // _BUCKET) * _BUCKET
-            obs = np.zeros((rows, eng.obs.shape[-1]), np.float32)
-            alpha = np.zeros(rows, np.float32)
-            obs[:n] = eng.obs[:, cars][live]
-            alpha[:n] = eng.alpha[:, cars][live]
             sub = np.zeros((eng.num_envs, len(cars), 2), np.float32)
-            sub[live] = pol.act(obs, alpha)[:n]
+            sub[live] = pol.act(eng.obs[:, cars][live], eng.alpha[:, cars][live])
             out[:, cars] = sub
         return out
 
