@@ -174,8 +174,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
 
 # ---------------------------------------------------------------------------- executors
 def _worker_init(threads: int) -> None:
-    os.environ["OMP_NUM_THREADS"] = str(threads)
-    _limit_threads(threads)
+    _limit_threads(threads)  # the environment is worker_env's, set when the worker started
 
 
 def worker_env(threads: int) -> dict[str, str]:

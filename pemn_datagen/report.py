@@ -780,17 +780,10 @@ def ego_rows(root: Path) -> pl.DataFrame | None:
     return df
 
 
-def _personality_traffic(t: str) -> bool:
-    try:
-        float(t)
-    except ValueError:
-        return False
-    return True
-
-
 def ego_means(df: pl.DataFrame) -> pl.DataFrame:
     """Per (level, method): each metric's mean over the personality traffic columns."""
-    pers = df.filter(pl.col("traffic").map_elements(_personality_traffic, return_dtype=pl.Boolean))
+    # personality columns are numbers ("0.0" ... "1.0"); the baselines' are names
+    pers = df.filter(pl.col("traffic").cast(pl.Float64, strict=False).is_not_null())
     return (
         pers.group_by("level", "method", maintain_order=True)
         .agg([pl.col(m).mean() for m in EGO_METRICS])

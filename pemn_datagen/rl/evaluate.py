@@ -21,14 +21,15 @@ def policy_fn(drivers: Sequence[Driver]):
     several cars acts for all of them in one call, and only for cars in play (the engine
     ignores the others' actions; theirs are zero)."""
     rule = RuleDriver()
-    for a, d in enumerate(drivers):
-        if isinstance(d, str) and d != "rule":
-            raise ValueError(f"drivers[{a}]: unknown driver {d!r}; use a Policy or 'rule'")
-    groups: dict[int, tuple[Policy, list[int]]] = {}
+    groups: dict[int, tuple[Policy, list[int]]] = {}  # cars of each policy
+    rule_cars = []
     for a, d in enumerate(drivers):
         if not isinstance(d, str):
             groups.setdefault(id(d), (d, []))[1].append(a)
-    rule_cars = [a for a, d in enumerate(drivers) if isinstance(d, str)]
+        elif d == "rule":
+            rule_cars.append(a)
+        else:
+            raise ValueError(f"drivers[{a}]: unknown driver {d!r}; use a Policy or 'rule'")
 
     def act(eng: NarrowRoadEngine) -> np.ndarray:
         out = np.zeros((eng.num_envs, eng.num_agents, 2), np.float32)

@@ -257,13 +257,11 @@ class Trainer:
         return buf
 
     # ------------------------------------------------------------------ update
-    def _values(self, obs, valid, act, alpha, normed: bool = False) -> torch.Tensor:
+    def _values(self, obs, valid, act, alpha) -> torch.Tensor:
+        """Critic values (..., A, streams) of normalised observations (..., A, D)."""
         n = obs.shape[:-2]
-        o = obs.reshape(-1, self.A, self.D)
-        if not normed:
-            o = self.policy.norm(o)
-        v = self.policy.critic(o, valid.reshape(-1, self.A), act.reshape(-1, self.A, 2),
-                               alpha.reshape(-1, self.A))  # fmt: skip
+        v = self.policy.critic(obs.reshape(-1, self.A, self.D), valid.reshape(-1, self.A),
+                               act.reshape(-1, self.A, 2), alpha.reshape(-1, self.A))  # fmt: skip
         return v.reshape(*n, self.A, -1)
 
     def update(self, buf: dict, critic_only: bool = False) -> dict[str, float]:
@@ -278,11 +276,11 @@ class Trainer:
             # the statistics do not change during the update: normalise every observation
             # once (elementwise, so the same numbers as normalising each minibatch)
             obs = self.policy.norm(obs)
-            values = self._values(obs, valid, act_all, alpha, normed=True)  # (T+1, E, A, S)
+            values = self._values(obs, valid, act_all, alpha)  # (T+1, E, A, S)
             rew = torch.from_numpy(buf["rew"]).clone()
             for t, e, o_f, v_f, a_f, trunc in buf["boot_obs"]:
                 vb = self._values(
-                    torch.from_numpy(o_f)[None], torch.from_numpy(v_f)[None],
+                    self.policy.norm(torch.from_numpy(o_f)[None]), torch.from_numpy(v_f)[None],
                     torch.zeros(1, self.A, 2), torch.from_numpy(a_f)[None],
                 )[0]  # fmt: skip
                 rew[t, e] += cfg.gamma * vb * torch.from_numpy(trunc)[:, None]
