@@ -249,6 +249,30 @@ class PPOSpec(_Strict):
     """Iterations at the start that fit the critic only (protects a warm-started actor)."""
 
 
+class RulePriorSpec(_Strict):
+    """How each car's alpha shapes the rule driver that the personality-conditioned clone
+    imitates (ours; see ``sim.rule.RuleConfig.personality``). With the paper's reward alone,
+    PPO from the personality-blind clone drives every pair alike; the prior gives selfish cars
+    a shorter give-way margin, a longer hold on their right of way and a higher cruise speed,
+    and PPO then fine-tunes each pair under its own reward. strength 0: no prior (the paper:
+    personality comes from the reward alone)."""
+
+    strength: Annotated[float, Field(ge=0, le=1)] = 1.0
+    margin_span_s: Annotated[float, Field(ge=0)] = 6.0
+    """Give-way margin lost at alpha 1 [s] (the base margin is 2 s)."""
+    commit_span_m: Annotated[float, Field(ge=0)] = 20.0
+    """How much further an oncoming car must be into a zone before a car of alpha 1 yields
+    its right of way [m]."""
+    cruise_span: Annotated[float, Field(ge=0, le=1)] = 0.25
+    """Cruise speed x (1 + cruise_span (alpha - 0.5))."""
+
+    def rule_config(self):
+        from .sim.rule import RuleConfig
+
+        return RuleConfig(personality=self.strength, margin_span_s=self.margin_span_s,
+                          commit_span_m=self.commit_span_m, cruise_span=self.cruise_span)  # fmt: skip
+
+
 class TrainingSpec(_Strict):
     """Population training."""
 
@@ -274,6 +298,8 @@ class TrainingSpec(_Strict):
     """Passes over the collected samples after each DAgger round (2 underfits the rule's
     give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
     12 in 88 %)."""
+    bc_prior: RulePriorSpec = RulePriorSpec()
+    """The personality prior of the conditioned clone (the baselines' clones have none)."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     ppo: PPOSpec = PPOSpec()

@@ -62,6 +62,10 @@ training:
   warm_start: rule_bc            # ours: DAgger on the rule driver, then PPO (none: from scratch)
   bc_samples: 2000000
   bc_epochs: 12                  # 2 underfits the give-way decision (level 3: 8 % vs 88 %)
+  # ours: the conditioned clone imitates a rule driver whose alpha sets its give-way margin
+  # (2 s - 6 s x alpha), how long it holds its right of way (20 m x alpha) and its speed;
+  # strength 0 = the paper (personality from the reward alone: every pair then drives alike)
+  bc_prior: {strength: 1.0, margin_span_s: 6.0, commit_span_m: 20.0, cruise_span: 0.25}
   budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
   pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
   baseline_budget_agent_steps: 1500000  # IPPO, MAPPO, MFPO: each from its own clone

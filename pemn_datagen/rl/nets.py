@@ -41,12 +41,18 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, hidden: list[int], conditioned: bool, init_log_std: float):
         super().__init__()
         self.conditioned = conditioned
-        self.mean = mlp(obs_dim + int(conditioned), hidden, 2, out_scale=0.01)
+        # conditioned: the observation, alpha and the observation scaled by (alpha - 0.5), so
+        # that alpha can shift any decision threshold linearly (with alpha as one more input,
+        # the clone of the personality prior blurred the personalities together)
+        n_in = 2 * obs_dim + 1 if conditioned else obs_dim
+        self.mean = mlp(n_in, hidden, 2, out_scale=0.01)
         self.log_std = nn.Parameter(torch.full((2,), float(init_log_std)))
 
     def forward(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([obs, alpha.unsqueeze(-1)], -1) if self.conditioned else obs
-        return self.mean(x)
+        if not self.conditioned:
+            return self.mean(obs)
+        al = alpha.unsqueeze(-1)
+        return self.mean(torch.cat([obs, al, obs * (al - 0.5)], -1))
 
     def dist(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.distributions.Normal:
         mu = self(obs, alpha)

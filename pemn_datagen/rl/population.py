@@ -75,7 +75,10 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         "reward": spec.reward.model_dump(mode="json"),
         "level": spec.level(job.level).model_dump(mode="json"),
         "personality": spec.personality.model_dump(mode="json"),
-        "training": spec.training.model_dump(mode="json"),
+        # the conditioned clone's prior concerns PeMN jobs only: a baseline keeps its key
+        "training": spec.training.model_dump(
+            mode="json", exclude={"bc_prior"} if job.algo != "pemn" else None
+        ),
         "job": asdict(job),
         "parent": parent_key,
         "recipe": 2,  # 2: observation statistics frozen for warm-started jobs
@@ -122,6 +125,8 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
         "bc": [tr.bc_samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
         "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
     }
+    if policy.conditioned:
+        payload["prior"] = tr.bc_prior.model_dump(mode="json")
     key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
     d = out / "population" / f"level={level}" / f"bc-{kind}-{key}"
     keep = ("norm.", "actor.")

@@ -377,9 +377,10 @@ def behaviour_clone(
     """Imitate the rule driver with DAgger: round 0 records the rule driver driving; each
     later round lets the current actor drive (the rule driver only labels the states it
     visits), so the clone learns to recover from its own mistakes. Fits the actor's mean and
-    the observation normaliser; returns each round's final mean squared error."""
+    the observation normaliser; returns each round's final mean squared error. A
+    personality-conditioned actor imitates the rule driver with ``training.bc_prior``."""
     eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
-    drv = RuleDriver()
+    drv = RuleDriver(spec.training.bc_prior.rule_config() if policy.conditioned else None)
     rng = np.random.default_rng(seed)
     grid = np.array(spec.personality.alphas)
     eng.alpha[...] = grid[rng.integers(len(grid), size=eng.alpha.shape)]

@@ -48,6 +48,18 @@ class RuleConfig:
     look_per_mps: float = 0.5
     look_base_m: float = 2.0
     """Lookahead = max(look_min_m, look_per_mps * speed + look_base_m) [m]."""
+    personality: float = 0.0
+    """How much each car's alpha (1 = selfish) shapes its driving; 0: not at all. With
+    strength p, a car of personality alpha
+
+    - gives way with a margin of time_margin_s - p * margin_span_s * alpha: a selfish car
+      cuts into a zone that an oncoming car will reach before it is out;
+    - holds its right of way against an oncoming car that cuts in until that car is
+      p * commit_span_m * alpha metres further in (a cooperative car yields at once);
+    - cruises at cruise_mps * (1 + p * cruise_span * (alpha - 0.5))."""
+    margin_span_s: float = 6.0
+    commit_span_m: float = 20.0
+    cruise_span: float = 0.25
 
     def vector(self) -> np.ndarray:
         return np.array(
@@ -62,6 +74,10 @@ class RuleConfig:
                 self.look_min_m,
                 self.look_per_mps,
                 self.look_base_m,
+                self.personality,
+                self.margin_span_s,
+                self.commit_span_m,
+                self.cruise_span,
             ],
             dtype=np.float64,
         )
@@ -140,6 +156,7 @@ def rule_kernel(
     direction,
     seg,
     route_r,
+    alpha,
     prm,
     cfg,
     out,
@@ -170,6 +187,10 @@ def rule_kernel(
             yaw = kin[e, a, 2]
             v = kin[e, a, 3]
             sgn = float(direction[e, a])
+            al = alpha[e, a] if cfg[10] > 0.0 else 0.0  # NaN (no personality) reads as 0
+            tmargin_a = tmargin - cfg[10] * cfg[11] * al
+            insist = cfg[10] * cfg[12] * al
+            cruise_a = cruise * (1.0 + cfg[10] * cfg[13] * (al - 0.5))
             j = seg[e, a]
             s_c, d_c, tt = K.frenet(x, y, cl[e], cs[e], j)
             # --- which obstacle zones must this car wait for? ---
@@ -208,11 +229,11 @@ def rule_kernel(
                     if mine:
                         # give way: b is in the zone, or gets there before this car is out
                         eta_b = max(zb0 - rb, 0.0) / max(kin[e, b, 3], 0.5)
-                        if rb > zb0 - half_l or eta_b < eta_exit + tmargin:
+                        if rb > zb0 - half_l or eta_b < eta_exit + tmargin_a:
                             must_wait = True
                     else:
                         # right of way, unless the owner b is already committed to it
-                        if rb > zb0 + _COMMIT_M:
+                        if rb > zb0 + _COMMIT_M + insist:
                             must_wait = True
                 if must_wait and dist_in < stop_s:
                     stop_s = dist_in
@@ -266,10 +287,10 @@ def rule_kernel(
             kappa = 2.0 * ly / max(ld2, 1e-6)
             delta = math.atan(kappa * wheelbase)
             # --- speed ---
-            target_v = cruise
+            target_v = cruise_a
             swerving = max(w_look, w_here)
             if swerving > 0.0:
-                target_v = cruise + (swerve - cruise) * swerving
+                target_v = cruise_a + (swerve - cruise_a) * swerving
             if stop_s < 1e8:
                 target_v = min(target_v, math.sqrt(2.0 * decel * max(stop_s - 0.5, 0.0)))
             acc = 2.0 * (target_v - v)
@@ -305,6 +326,7 @@ class RuleDriver:
             eng.direction,
             eng.seg,
             eng.route_r,
+            eng.alpha,
             eng.prm,
             self._cfg,
             self._out,

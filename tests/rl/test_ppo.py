@@ -115,3 +115,19 @@ def test_evaluate_rule_and_policies(smoke):
     assert sum(out.counts.values()) == 12
     with pytest.raises(ValueError, match="drivers, alphas: need one per car"):
         evaluate(smoke, 1, ["rule"], [0.5], episodes=2)
+
+
+def test_the_clone_prior_keys_pemn_jobs_only(spec):
+    """Changing ``training.bc_prior`` retrains the PeMN jobs, not the baselines."""
+    from pemn_datagen.rl.population import baseline_job, job_key
+
+    other = spec.model_copy(
+        update={"training": spec.training.model_copy(
+            update={"bc_prior": spec.training.bc_prior.model_copy(update={"strength": 0.0})}
+        )}
+    )  # fmt: skip
+    for algo in ("ippo", "mappo", "mfpo"):
+        job = baseline_job(spec, 3, algo)
+        assert job_key(spec, job, None) == job_key(other, job, None)
+    base = plan(spec, [3], algos=["pemn"])[0]
+    assert job_key(spec, base, None) != job_key(other, base, None)

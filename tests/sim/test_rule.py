@@ -27,3 +27,33 @@ def test_someone_waits_when_they_meet(spec):
     lone = run_episodes(spec, 2, solo(maps), RuleDriver())
     pair = run_episodes(spec, 2, maps, RuleDriver())
     assert pair.mean_steps > lone.mean_steps
+
+
+def test_personality_prior_changes_who_yields_and_who_crashes(spec):
+    """With the prior (``training.bc_prior``), selfish pairs collide more than cooperative
+    ones, and in a mixed pair the cooperative car is the one that yields; at strength 0 alpha
+    changes nothing."""
+    import numpy as np
+
+    from pemn_datagen.data.record import record
+    from pemn_datagen.sim.rule import RuleConfig
+
+    maps = held_out_maps(spec, 3, 80)
+    prior = RuleDriver(spec.training.bc_prior.rule_config())
+    coop = run_episodes(spec, 3, maps, prior, alphas=[0.0, 0.0])
+    selfish = run_episodes(spec, 3, maps, prior, alphas=[1.0, 1.0])
+    assert coop.rate("collision") == 0.0, coop.counts
+    assert selfish.rate("collision") >= 0.1, selfish.counts
+
+    def yields(driver, alphas):  # episodes in which the left / the right car yielded
+        b = record(spec, 3, "test", maps, driver, np.array([alphas], np.float32),
+                   ["rule"] * 2, [""] * 2, [str(i) for i in range(len(maps))], threads=2)  # fmt: skip
+        y = np.asarray(b.labels["yielder"]).astype(np.int64)
+        return int((y == 0).sum()), int((y == 1).sum())
+
+    left_coop = yields(prior, [0.0, 1.0])
+    right_coop = yields(prior, [1.0, 0.0])
+    assert left_coop[0] > 2 * left_coop[1], left_coop
+    assert right_coop[1] > 2 * right_coop[0], right_coop
+    blind = RuleDriver(RuleConfig(personality=0.0))
+    assert yields(blind, [0.0, 1.0]) == yields(blind, [1.0, 0.0])
