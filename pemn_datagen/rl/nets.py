@@ -9,6 +9,9 @@ Every critic takes the whole env's view (obs (N, A, D), valid (N, A), act (N, A,
 - ippo:  V(o_i), own reward.
 - mappo: V(o_i, o_others...) on the joint observation (padded, with a valid mask), team reward.
 - mfpo:  V(o_i, mean of neighbours' o_j, mean of neighbours' a_j), own reward.
+
+The actor is decentralised: pi(o_i), or pi(o_i, alpha_i, o_i * (alpha_i - 0.5)) when
+personality-conditioned.
 """
 
 from __future__ import annotations
