@@ -269,8 +269,12 @@ class RulePriorSpec(_Strict):
     def rule_config(self):
         from .sim.rule import RuleConfig
 
-        return RuleConfig(personality=self.strength, margin_span_s=self.margin_span_s,
-                          commit_span_m=self.commit_span_m, cruise_span=self.cruise_span)  # fmt: skip
+        return RuleConfig(
+            personality=self.strength,
+            margin_span_s=self.margin_span_s,
+            commit_span_m=self.commit_span_m,
+            cruise_span=self.cruise_span,
+        )
 
 
 class TrainingSpec(_Strict):

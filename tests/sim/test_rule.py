@@ -46,8 +46,9 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     assert selfish.rate("collision") >= 0.1, selfish.counts
 
     def yields(driver, alphas):  # episodes in which the left / the right car yielded
-        b = record(spec, 3, "test", maps, driver, np.array([alphas], np.float32),
-                   ["rule"] * 2, [""] * 2, [str(i) for i in range(len(maps))], threads=2)  # fmt: skip
+        ids = [str(i) for i in range(len(maps))]
+        al = np.array([alphas], np.float32)
+        b = record(spec, 3, "test", maps, driver, al, ["rule"] * 2, [""] * 2, ids, threads=2)
         y = np.asarray(b.labels["yielder"]).astype(np.int64)
         return int((y == 0).sum()), int((y == 1).sum())
 
