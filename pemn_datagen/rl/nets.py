@@ -65,8 +65,14 @@ class Actor(nn.Module):
 def _others(x: torch.Tensor) -> torch.Tensor:
     """(N, A, ...) -> (N, A, A-1, ...): for each car, the other cars in index order."""
     n_agents = x.shape[1]
-    idx = torch.tensor([[j for j in range(n_agents) if j != i] for i in range(n_agents)])
-    return x[:, idx]
+    idx = torch.tensor([j for i in range(n_agents) for j in range(n_agents) if j != i])
+    return x.index_select(1, idx).reshape(x.shape[0], n_agents, n_agents - 1, *x.shape[2:])
+
+
+def _rows(x: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
+    """x[valid] for (N, A, ...) x, given live = valid.reshape(-1).nonzero()[:, 0]: the same
+    rows in the same order, by index_select (about 3x faster than a boolean mask here)."""
+    return x.reshape(-1, *x.shape[2:]).index_select(0, live)
 
 
 class Critic(nn.Module):
@@ -91,31 +97,36 @@ class Critic(nn.Module):
     def forward(self, obs, valid, act, alpha) -> torch.Tensor:
         """Values (N, A, streams); computed only for the valid cars (zeros elsewhere)."""
         n, n_agents = valid.shape
-        out = obs.new_zeros(n, n_agents, STREAMS[self.algo])
-        if not bool(valid.any()):
-            return out
-        own = obs[valid]  # (K, D)
-        a = alpha[valid].unsqueeze(-1)
+        live = valid.reshape(-1).nonzero().squeeze(1)
+        if not len(live):
+            return obs.new_zeros(n, n_agents, STREAMS[self.algo])
+        own = _rows(obs, live)  # (K, D)
+        a = _rows(alpha, live).unsqueeze(-1)
         own_in = torch.cat([own, a], -1) if self.cond else own
         if self.algo == "ippo":
-            out[valid] = self.v(own_in)
-            return out
-        others = _others(obs)[valid]  # (K, A-1, D)
-        ov = _others(valid.float())[valid].unsqueeze(-1)  # (K, A-1, 1)
+            return self._scatter(self.v(own_in), live, n, n_agents)
+        others = _rows(_others(obs), live)  # (K, A-1, D)
+        ov = _rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
         count = ov.sum(1)
         if self.algo == "pemn":
             ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
             z = self.enc(torch.cat([others, ax], -1) if self.cond else others)
             pooled = (z * ov).sum(1) / count.clamp(min=1.0)
             v_c = self.v_coop(torch.cat([pooled, (count > 0).float()], -1))
-            out[valid] = torch.cat([self.v_self(own_in), v_c], -1)
+            v = torch.cat([self.v_self(own_in), v_c], -1)
         elif self.algo == "mappo":
-            out[valid] = self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
+            v = self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
         else:  # mfpo: mean field of the neighbours' observations and actions
             mean_o = (others * ov).sum(1) / count.clamp(min=1.0)
-            mean_a = (_others(act)[valid] * ov).sum(1) / count.clamp(min=1.0)
-            out[valid] = self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
-        return out
+            mean_a = (_rows(_others(act), live) * ov).sum(1) / count.clamp(min=1.0)
+            v = self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
+        return self._scatter(v, live, n, n_agents)
+
+    @staticmethod
+    def _scatter(v: torch.Tensor, live: torch.Tensor, n: int, n_agents: int) -> torch.Tensor:
+        """(K, S) values of the valid cars -> (N, A, S), zeros for the others."""
+        out = v.new_zeros(n * n_agents, v.shape[-1]).index_copy(0, live, v)
+        return out.reshape(n, n_agents, -1)
 
 
 class RunningNorm(nn.Module):
