@@ -12,6 +12,9 @@ traffic baseline, a partner for curricula, and the proof that every level is sol
   the zone before it has left it; otherwise it waits in its own lane before the zone. The car
   with the free side enters unless an oncoming car is already inside. A stopped car's arrival
   time is far off, so two cars never both wait for each other.
+- Personality (``RuleConfig.personality`` > 0): each car's alpha shortens its give-way
+  margin, lengthens its hold on the right of way and raises its cruise speed; the
+  personality-conditioned clone imitates this driver (``training.bc_prior``).
 """
 
 from __future__ import annotations
