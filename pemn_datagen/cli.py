@@ -107,6 +107,26 @@ def _outcome_table(spec: Spec, levels: list[int], n: int, seed: int, threads: in
         )
 
 
+def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int | None) -> None:
+    """Rule drivers with the spec's personality prior (``training.bc_prior``): collision and
+    both-goal rates of each diagonal pair and of the two most mixed ones."""
+    from .sim.rollout import held_out_maps, run_episodes
+    from .sim.rule import RuleDriver
+
+    driver = RuleDriver(spec.training.bc_prior.rule_config())
+    grid = spec.personality.alphas
+    pairs = [(a, a) for a in grid] + [(grid[0], grid[-1]), (grid[-1], grid[0])]
+    typer.echo(f"\nwith the personality prior {spec.training.bc_prior.model_dump()}")
+    typer.echo("level | " + " ".join(f"({a:.1f},{b:.1f})" for a, b in pairs) + "   collision")
+    for lv in levels:
+        maps_ = held_out_maps(spec, lv, n, seed=seed)
+        res = [
+            run_episodes(spec, lv, maps_, driver, alphas=list(p), threads=threads) for p in pairs
+        ]
+        typer.echo(f"{lv:5d} | " + " ".join(f"{r.rate('collision'):9.3f}" for r in res))
+        typer.echo("      | " + " ".join(f"{r.episode_success:9.3f}" for r in res) + "   both-goal")
+
+
 @app.command("rule-check")
 def rule_check(
     spec: SpecArg,
@@ -114,10 +134,16 @@ def rule_check(
     maps_per_level: Annotated[int, typer.Option("--maps", min=1)] = 500,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     threads: Annotated[int | None, typer.Option(min=1)] = None,
+    prior: Annotated[
+        bool, typer.Option("--prior", help="Also drive pairs with the personality prior")
+    ] = False,
+    set_: SetOpt = None,
 ) -> None:
     """Prove each level solvable: a lone rule driver, then two, on held-out maps."""
-    s = _spec(spec)
+    s = _spec(spec, set_)
     _outcome_table(s, _levels(s, level), maps_per_level, seed, threads)
+    if prior:
+        _prior_table(s, _levels(s, level), maps_per_level, seed, threads)
 
 
 @app.command()

@@ -54,3 +54,14 @@ def test_rule_check_unknown_level(tmp_path):
     r = _cli("rule-check", "specs/smoke.yaml", "--level", "4", "--maps", "2")
     assert r.returncode == 2
     assert "--level: level: unknown level 4" in r.stderr
+
+
+def test_rule_check_prints_the_personality_prior_table():
+    r = _cli("rule-check", "specs/level1-6.yaml", "--level", "3", "--maps", "40", "--prior",
+             "--set", "training.bc_prior.commit_span_m=25")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "'commit_span_m': 25.0" in r.stdout
+    rows = r.stdout.split("with the personality prior")[1].splitlines()
+    coll = [float(x) for x in rows[2].split("|")[1].split()]  # (0,0) ... (1,1), (0,1), (1,0)
+    assert len(coll) == 8
+    assert coll[0] == 0.0 and coll[5] > coll[0], r.stdout
