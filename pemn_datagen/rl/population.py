@@ -129,10 +129,11 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
         payload["prior"] = tr.bc_prior.model_dump(mode="json")
     key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
     d = out / "population" / f"level={level}" / f"bc-{kind}-{key}"
-    keep = ("norm.", "actor.")
+    # what cloning fits: the normaliser and the actor's mean; the policy keeps its own log_std
+    keep = ("norm.", "actor.mean.")
     if (d / "bc.json").is_file():
         state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
-        policy.load_state_dict(state, strict=False)
+        policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
         return json.loads((d / "bc.json").read_text())["mse"]
     mse = behaviour_clone(
         spec, level, policy, tr.bc_samples, tr.bc_epochs, seed=tr.seed,
