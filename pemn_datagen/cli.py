@@ -141,9 +141,10 @@ def rule_check(
 ) -> None:
     """Prove each level solvable: a lone rule driver, then two, on held-out maps."""
     s = _spec(spec, set_)
-    _outcome_table(s, _levels(s, level), maps_per_level, seed, threads)
+    levels = _levels(s, level)
+    _outcome_table(s, levels, maps_per_level, seed, threads)
     if prior:
-        _prior_table(s, _levels(s, level), maps_per_level, seed, threads)
+        _prior_table(s, levels, maps_per_level, seed, threads)
 
 
 @app.command()

@@ -69,7 +69,7 @@ def _others(x: torch.Tensor) -> torch.Tensor:
     return x.index_select(1, idx).reshape(x.shape[0], n_agents, n_agents - 1, *x.shape[2:])
 
 
-def _rows(x: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
+def valid_rows(x: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
     """x[valid] for (N, A, ...) x, given live = valid.reshape(-1).nonzero()[:, 0]: the same
     rows in the same order, by index_select (about 3x faster than a boolean mask here)."""
     return x.reshape(-1, *x.shape[2:]).index_select(0, live)
@@ -100,13 +100,13 @@ class Critic(nn.Module):
         live = valid.reshape(-1).nonzero().squeeze(1)
         if not len(live):
             return obs.new_zeros(n, n_agents, STREAMS[self.algo])
-        own = _rows(obs, live)  # (K, D)
-        a = _rows(alpha, live).unsqueeze(-1)
+        own = valid_rows(obs, live)  # (K, D)
+        a = valid_rows(alpha, live).unsqueeze(-1)
         own_in = torch.cat([own, a], -1) if self.cond else own
         if self.algo == "ippo":
             return self._scatter(self.v(own_in), live, n, n_agents)
-        others = _rows(_others(obs), live)  # (K, A-1, D)
-        ov = _rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
+        others = valid_rows(_others(obs), live)  # (K, A-1, D)
+        ov = valid_rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
         count = ov.sum(1)
         if self.algo == "pemn":
             ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
@@ -118,7 +118,7 @@ class Critic(nn.Module):
             v = self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
         else:  # mfpo: mean field of the neighbours' observations and actions
             mean_o = (others * ov).sum(1) / count.clamp(min=1.0)
-            mean_a = (_rows(_others(act), live) * ov).sum(1) / count.clamp(min=1.0)
+            mean_a = (valid_rows(_others(act), live) * ov).sum(1) / count.clamp(min=1.0)
             v = self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
         return self._scatter(v, live, n, n_agents)
 

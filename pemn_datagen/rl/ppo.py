@@ -25,7 +25,7 @@ from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver
 from ..spec import Spec
-from .nets import STREAMS, Actor, Critic, RunningNorm
+from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
 
 log = logging.getLogger(__name__)
 
@@ -296,8 +296,8 @@ class Trainer:
         mb = max(1, cfg.minibatch // self.A)
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
         n_mb = 0
-        # gathers with index_select: the same values as x[idx] / x[mask], about 3x faster
-        pick = lambda x, i: x.reshape(-1, *x.shape[2:]).index_select(0, i)  # noqa: E731
+        # gathers with index_select (and nets.valid_rows for the valid cars): the same values
+        # as x[idx] / x[mask], about 3x faster
         for _ in range(cfg.epochs):
             perm = torch.randperm(n_env_steps)
             for i in range(0, n_env_steps, mb):
@@ -311,16 +311,16 @@ class Trainer:
                 act_mb = f_act.index_select(0, idx)
                 v = self.policy.critic(o, m, act_mb, al)
                 err = ((v - f_ret.index_select(0, idx)) ** 2).sum(-1)
-                v_loss = err.reshape(-1).index_select(0, live).mean()
+                v_loss = valid_rows(err, live).mean()
                 if critic_only:
                     loss = cfg.vf_coef * v_loss
                     pg_loss = ent = kl = clipfrac = torch.tensor(0.0)
                 else:
-                    dist = self.policy.actor.dist(pick(o, live), pick(al, live))
-                    logp = dist.log_prob(pick(act_mb, live)).sum(-1)
-                    logp_mb = pick(f_logp.index_select(0, idx), live)
+                    dist = self.policy.actor.dist(valid_rows(o, live), valid_rows(al, live))
+                    logp = dist.log_prob(valid_rows(act_mb, live)).sum(-1)
+                    logp_mb = valid_rows(f_logp.index_select(0, idx), live)
                     ratio = (logp - logp_mb).exp()
-                    a = pick(f_adv.index_select(0, idx), live)
+                    a = valid_rows(f_adv.index_select(0, idx), live)
                     a = (a - a.mean()) / (a.std() + 1e-8)
                     pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                     pg_loss = pg_loss.mean()

@@ -190,7 +190,7 @@ def rule_kernel(
             yaw = kin[e, a, 2]
             v = kin[e, a, 3]
             sgn = float(direction[e, a])
-            al = alpha[e, a] if cfg[10] > 0.0 else 0.0  # NaN (no personality) reads as 0
+            al = alpha[e, a]
             tmargin_a = tmargin - cfg[10] * cfg[11] * al
             insist = cfg[10] * cfg[12] * al
             cruise_a = cruise * (1.0 + cfg[10] * cfg[13] * (al - 0.5))

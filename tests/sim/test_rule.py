@@ -1,9 +1,11 @@
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
+from pemn_datagen.data.record import record
 from pemn_datagen.sim.rollout import held_out_maps, run_episodes, solo
-from pemn_datagen.sim.rule import RuleDriver
+from pemn_datagen.sim.rule import RuleConfig, RuleDriver
 
 
 @pytest.mark.parametrize("level", [1, 6])
@@ -33,11 +35,6 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     """With the prior (``training.bc_prior``), selfish pairs collide more than cooperative
     ones, and in a mixed pair the cooperative car is the one that yields; at strength 0 alpha
     changes nothing."""
-    import numpy as np
-
-    from pemn_datagen.data.record import record
-    from pemn_datagen.sim.rule import RuleConfig
-
     maps = held_out_maps(spec, 3, 80)
     prior = RuleDriver(spec.training.bc_prior.rule_config())
     coop = run_episodes(spec, 3, maps, prior, alphas=[0.0, 0.0])
