@@ -4,7 +4,10 @@
 
 Prints one row per algorithm: agent-steps per second (cars that acted; environment +
 inference + update) and the share of each part, measured after one warm-up iteration with
-the spec's training settings (specs/level1-6.yaml by default).
+the spec's training settings (specs/level1-6.yaml by default). Like the population's jobs, a
+spec that warm-starts (training.warm_start: rule_bc) keeps the observation statistics fixed;
+the policy itself starts untrained (the population's jobs record their own rate in their
+curve's sps column).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def measure(spec, level: int, algo: str, seconds: float) -> dict:
     tr = Trainer(spec, level, algo, alphas=None if algo == "pemn" else (1.0, 1.0), seed=0)
+    # as the population runs its jobs: a warm-started job keeps its observation statistics
+    tr.update_norm = not frozen_norm(spec)
     tr.train(1)  # warm-up: numba compile, first allocation
     t_env = t_inf = t_upd = 0.0
     steps0 = tr.agent_steps
@@ -52,6 +57,10 @@ def measure(spec, level: int, algo: str, seconds: float) -> dict:
     }
 
 
+def frozen_norm(spec) -> bool:
+    return spec.training.warm_start != "none"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--spec", default=str(ROOT / "specs" / "level1-6.yaml"))
@@ -66,6 +75,7 @@ def main() -> None:
     print(
         f"level {args.level}, {tr.num_envs} envs x 2 cars, rollout {tr.ppo.rollout_steps}, "
         f"epochs {tr.ppo.epochs}, minibatch {tr.ppo.minibatch}, hidden {tr.ppo.hidden}, "
+        f"observation statistics {'frozen' if frozen_norm(spec) else 'updated'}, "
         f"torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs, {platform.machine()}, "
         f"load average {os.getloadavg()[0]:.2f}"
     )

@@ -51,15 +51,26 @@ class Actor(nn.Module):
         self.mean = mlp(n_in, hidden, 2, out_scale=0.01)
         self.log_std = nn.Parameter(torch.full((2,), float(init_log_std)))
 
-    def forward(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    def inputs(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """What the mean network reads: the observation, and alpha terms if conditioned."""
         if not self.conditioned:
-            return self.mean(obs)
+            return obs
         al = alpha.unsqueeze(-1)
-        return self.mean(torch.cat([obs, al, obs * (al - 0.5)], -1))
+        return torch.cat([obs, al, obs * (al - 0.5)], -1)
+
+    def forward(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        return self.mean(self.inputs(obs, alpha))
 
     def dist(self, obs: torch.Tensor, alpha: torch.Tensor) -> torch.distributions.Normal:
-        mu = self(obs, alpha)
-        return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
+        return self.dist_of(self.inputs(obs, alpha))
+
+    def dist_of(self, inputs: torch.Tensor) -> torch.distributions.Normal:
+        """The action distribution for precomputed ``inputs(obs, alpha)``."""
+        mu = self.mean(inputs)
+        # no argument validation: a finite mean and a positive scale by construction
+        return torch.distributions.Normal(
+            mu, self.log_std.exp().expand_as(mu), validate_args=False
+        )  # fmt: skip
 
 
 def _others(x: torch.Tensor) -> torch.Tensor:
@@ -100,27 +111,43 @@ class Critic(nn.Module):
         live = valid.reshape(-1).nonzero().squeeze(1)
         if not len(live):
             return obs.new_zeros(n, n_agents, STREAMS[self.algo])
+        return self._scatter(self.heads(*self.inputs(obs, valid, act, alpha, live)), live, n,
+                             n_agents)  # fmt: skip
+
+    def inputs(self, obs, valid, act, alpha, live) -> tuple[torch.Tensor, ...]:
+        """What the heads read, one row per valid car (``live`` as for ``valid_rows``). The
+        PPO update builds these once per rollout and gathers minibatch rows from them."""
         own = valid_rows(obs, live)  # (K, D)
         a = valid_rows(alpha, live).unsqueeze(-1)
         own_in = torch.cat([own, a], -1) if self.cond else own
         if self.algo == "ippo":
-            return self._scatter(self.v(own_in), live, n, n_agents)
+            return (own_in,)
         others = valid_rows(_others(obs), live)  # (K, A-1, D)
         ov = valid_rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
-        count = ov.sum(1)
         if self.algo == "pemn":
             ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
-            z = self.enc(torch.cat([others, ax], -1) if self.cond else others)
+            return own_in, torch.cat([others, ax], -1) if self.cond else others, ov
+        if self.algo == "mappo":
+            return own_in, others, ov
+        return own_in, others, ov, valid_rows(_others(act), live)  # mfpo
+
+    def heads(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """Values (K, streams) of the valid cars from ``inputs``."""
+        if self.algo == "ippo":
+            return self.v(inputs[0])
+        own_in, others, ov = inputs[:3]
+        count = ov.sum(1)
+        if self.algo == "pemn":
+            z = self.enc(others)
             pooled = (z * ov).sum(1) / count.clamp(min=1.0)
             v_c = self.v_coop(torch.cat([pooled, (count > 0).float()], -1))
-            v = torch.cat([self.v_self(own_in), v_c], -1)
-        elif self.algo == "mappo":
-            v = self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
-        else:  # mfpo: mean field of the neighbours' observations and actions
-            mean_o = (others * ov).sum(1) / count.clamp(min=1.0)
-            mean_a = (valid_rows(_others(act), live) * ov).sum(1) / count.clamp(min=1.0)
-            v = self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
-        return self._scatter(v, live, n, n_agents)
+            return torch.cat([self.v_self(own_in), v_c], -1)
+        if self.algo == "mappo":
+            return self.v(torch.cat([own_in, (others * ov).flatten(1), ov[..., 0]], -1))
+        # mfpo: mean field of the neighbours' observations and actions
+        mean_o = (others * ov).sum(1) / count.clamp(min=1.0)
+        mean_a = (inputs[3] * ov).sum(1) / count.clamp(min=1.0)
+        return self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
 
     @staticmethod
     def _scatter(v: torch.Tensor, live: torch.Tensor, n: int, n_agents: int) -> torch.Tensor:

@@ -69,15 +69,18 @@ def baseline_job(spec: Spec, level: int, algo: str) -> Job:
     return Job(level, algo, None, tr.baseline_budget_agent_steps or tr.budget_agent_steps)
 
 
+_CONDITIONED_CLONE = {"bc_prior", "bc_samples_conditioned"}
+
+
 def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     payload = {
         "engine": spec.engine.model_dump(mode="json"),
         "reward": spec.reward.model_dump(mode="json"),
         "level": spec.level(job.level).model_dump(mode="json"),
         "personality": spec.personality.model_dump(mode="json"),
-        # the conditioned clone's prior concerns PeMN jobs only: a baseline keeps its key
+        # the conditioned clone's settings concern PeMN jobs only: a baseline keeps its key
         "training": spec.training.model_dump(
-            mode="json", exclude={"bc_prior"} if job.algo != "pemn" else None
+            mode="json", exclude=_CONDITIONED_CLONE if job.algo != "pemn" else None
         ),
         "job": asdict(job),
         "parent": parent_key,
@@ -118,11 +121,12 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
     starts from it (the PeMN base and the three baselines)."""
     tr = spec.training
     kind = "conditioned" if policy.conditioned else "plain"
+    samples = tr.clone_samples(policy.conditioned)
     payload = {
         "engine": spec.engine.model_dump(mode="json"),
         "level": spec.level(level).model_dump(mode="json"),
         "personality": spec.personality.model_dump(mode="json"),
-        "bc": [tr.bc_samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
+        "bc": [samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
         "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
     }
     if policy.conditioned:
@@ -136,7 +140,7 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
         policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
         return json.loads((d / "bc.json").read_text())["mse"]
     mse = behaviour_clone(
-        spec, level, policy, tr.bc_samples, tr.bc_epochs, seed=tr.seed,
+        spec, level, policy, samples, tr.bc_epochs, seed=tr.seed,
         num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
     )  # fmt: skip
     tmp = d.with_name(d.name + ".tmp")
@@ -144,7 +148,7 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
     tmp.mkdir(parents=True)
     state = {k: v for k, v in policy.state_dict().items() if k.startswith(keep)}
     torch.save(state, tmp / "actor.pt")
-    (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": tr.bc_samples}))
+    (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
     shutil.rmtree(d, ignore_errors=True)
     os.replace(tmp, d)
     return mse

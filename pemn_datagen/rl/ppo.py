@@ -25,7 +25,7 @@ from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver
 from ..spec import Spec
-from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
+from .nets import STREAMS, Actor, Critic, RunningNorm
 
 log = logging.getLogger(__name__)
 
@@ -272,55 +272,69 @@ class Trainer:
         alpha = torch.from_numpy(buf["alpha"])
         act_all = torch.zeros((T + 1, self.E, self.A, 2))
         act_all[:T] = torch.from_numpy(buf["act"])
+        pol = self.policy
         with torch.no_grad():
             # the statistics do not change during the update: normalise every observation
             # once (elementwise, so the same numbers as normalising each minibatch)
-            obs = self.policy.norm(obs)
-            values = self._values(obs, valid, act_all, alpha)  # (T+1, E, A, S)
+            obs = pol.norm(obs)
+            # what the critic's heads and the actor read, one row per valid car in (t, env,
+            # car) order, built once: each minibatch gathers its rows (the same numbers as
+            # building them per minibatch, without the copies)
+            n_rows = (T + 1) * self.E
+            live = valid.reshape(-1).nonzero().squeeze(1)
+            crit_in = pol.critic.inputs(
+                obs.reshape(n_rows, self.A, self.D), valid.reshape(n_rows, self.A),
+                act_all.reshape(n_rows, self.A, 2), alpha.reshape(n_rows, self.A), live,
+            )  # fmt: skip
+            values = pol.critic._scatter(pol.critic.heads(*crit_in), live, n_rows, self.A)
+            values = values.reshape(T + 1, self.E, self.A, -1)  # (T+1, E, A, S)
             rew = torch.from_numpy(buf["rew"]).clone()
             for t, e, o_f, v_f, a_f, trunc in buf["boot_obs"]:
                 vb = self._values(
-                    self.policy.norm(torch.from_numpy(o_f)[None]), torch.from_numpy(v_f)[None],
+                    pol.norm(torch.from_numpy(o_f)[None]), torch.from_numpy(v_f)[None],
                     torch.zeros(1, self.A, 2), torch.from_numpy(a_f)[None],
                 )[0]  # fmt: skip
                 rew[t, e] += cfg.gamma * vb * torch.from_numpy(trunc)[:, None]
             done = torch.from_numpy(buf["done"])
             adv = gae(rew, values, done, valid[:T], cfg.gamma, cfg.gae_lambda)
             ret = adv + values[:T]
-        logp_old = torch.from_numpy(buf["logp"])
-        act = torch.from_numpy(buf["act"])
-        n_env_steps = T * self.E
-        flat = lambda x: x.reshape(n_env_steps, *x.shape[2:])  # noqa: E731
-        f_obs, f_val, f_alpha = flat(obs[:T]), flat(valid[:T]), flat(alpha[:T])
-        f_act, f_logp, f_adv, f_ret = flat(act), flat(logp_old), flat(adv.sum(-1)), flat(ret)
+            # the rollout's cars: the first n_cars of live (row T's cars come last, never gathered)
+            n_env_steps = T * self.E
+            n_cars = int(valid[:T].sum())
+            car_row = torch.full((n_env_steps * self.A,), -1, dtype=torch.long)
+            car_row[live[:n_cars]] = torch.arange(n_cars)
+            car_row = car_row.reshape(n_env_steps, self.A)
+            live_t = live[:n_cars]
+
+            def cars(x: torch.Tensor) -> torch.Tensor:  # (T[+1], E, A, ...) -> (cars, ...)
+                return x.reshape(-1, *x.shape[3:]).index_select(0, live_t)
+
+            act_in = pol.actor.inputs(cars(obs), cars(alpha))
+            c_act, c_logp = cars(torch.from_numpy(buf["act"])), cars(torch.from_numpy(buf["logp"]))
+            c_adv, c_ret = cars(adv.sum(-1)), cars(ret)
         mb = max(1, cfg.minibatch // self.A)
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
         n_mb = 0
-        # gathers with index_select (and nets.valid_rows for the valid cars): the same values
-        # as x[idx] / x[mask], about 3x faster
+        # minibatches of env-steps (a car's critic sees its env); their valid cars' rows are
+        # gathered with index_select, the same values as x[mask] and much faster
         for _ in range(cfg.epochs):
             perm = torch.randperm(n_env_steps)
             for i in range(0, n_env_steps, mb):
-                idx = perm[i : i + mb]
-                m = f_val.index_select(0, idx)
-                live = m.reshape(-1).nonzero().squeeze(1)  # the valid cars, row-major
-                if not len(live):
+                rows = car_row.index_select(0, perm[i : i + mb]).reshape(-1)
+                rows = rows[rows >= 0]  # the valid cars, row-major
+                if not len(rows):
                     continue
-                o = f_obs.index_select(0, idx)
-                al = f_alpha.index_select(0, idx)
-                act_mb = f_act.index_select(0, idx)
-                v = self.policy.critic(o, m, act_mb, al)
-                err = ((v - f_ret.index_select(0, idx)) ** 2).sum(-1)
-                v_loss = valid_rows(err, live).mean()
+                v = pol.critic.heads(*(x.index_select(0, rows) for x in crit_in))
+                v_loss = ((v - c_ret.index_select(0, rows)) ** 2).sum(-1).mean()
                 if critic_only:
                     loss = cfg.vf_coef * v_loss
                     pg_loss = ent = kl = clipfrac = torch.tensor(0.0)
                 else:
-                    dist = self.policy.actor.dist(valid_rows(o, live), valid_rows(al, live))
-                    logp = dist.log_prob(valid_rows(act_mb, live)).sum(-1)
-                    logp_mb = valid_rows(f_logp.index_select(0, idx), live)
+                    dist = pol.actor.dist_of(act_in.index_select(0, rows))
+                    logp = dist.log_prob(c_act.index_select(0, rows)).sum(-1)
+                    logp_mb = c_logp.index_select(0, rows)
                     ratio = (logp - logp_mb).exp()
-                    a = valid_rows(f_adv.index_select(0, idx), live)
+                    a = c_adv.index_select(0, rows)
                     a = (a - a.mean()) / (a.std() + 1e-8)
                     pg_loss = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                     pg_loss = pg_loss.mean()
@@ -415,12 +429,14 @@ def behaviour_clone(
         al = torch.from_numpy(np.concatenate(als))
         if rnd == 0:
             policy.norm.update(x)
+        with torch.no_grad():  # the statistics are fixed from here on: normalise once
+            x = policy.norm(x)
         for _ in range(epochs):
             perm = torch.randperm(len(x), generator=gen)
             for i in range(0, len(x), 4096):
-                idx = perm[i : i + 4096]
-                pred = policy.actor(policy.norm(x[idx]), al[idx])
-                loss = ((pred - y[idx]) ** 2).mean()
+                idx = perm[i : i + 4096]  # index_select: the rows of x[idx], faster
+                pred = policy.actor(x.index_select(0, idx), al.index_select(0, idx))
+                loss = ((pred - y.index_select(0, idx)) ** 2).mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()

@@ -117,17 +117,24 @@ def test_evaluate_rule_and_policies(smoke):
         evaluate(smoke, 1, ["rule"], [0.5], episodes=2)
 
 
-def test_the_clone_prior_keys_pemn_jobs_only(spec):
-    """Changing ``training.bc_prior`` retrains the PeMN jobs, not the baselines."""
+def test_the_conditioned_clone_settings_key_pemn_jobs_only(spec):
+    """Changing ``training.bc_prior`` or ``training.bc_samples_conditioned`` retrains the PeMN
+    jobs, not the baselines; the conditioned clone's sample count falls back to bc_samples."""
     from pemn_datagen.rl.population import baseline_job, job_key
 
-    other = spec.model_copy(
-        update={"training": spec.training.model_copy(
-            update={"bc_prior": spec.training.bc_prior.model_copy(update={"strength": 0.0})}
-        )}
-    )  # fmt: skip
-    for algo in ("ippo", "mappo", "mfpo"):
-        job = baseline_job(spec, 3, algo)
-        assert job_key(spec, job, None) == job_key(other, job, None)
+    tr = spec.training
+    prior = tr.bc_prior.model_copy(update={"strength": 0.0})
+    others = [
+        spec.model_copy(update={"training": tr.model_copy(update=change)})
+        for change in ({"bc_prior": prior}, {"bc_samples_conditioned": tr.bc_samples + 1})
+    ]
     base = plan(spec, [3], algos=["pemn"])[0]
-    assert job_key(spec, base, None) != job_key(other, base, None)
+    for other in others:
+        for algo in ("ippo", "mappo", "mfpo"):
+            job = baseline_job(spec, 3, algo)
+            assert job_key(spec, job, None) == job_key(other, job, None)
+        assert job_key(spec, base, None) != job_key(other, base, None)
+    unset = tr.model_copy(update={"bc_samples_conditioned": None})
+    assert unset.clone_samples(True) == unset.clone_samples(False) == tr.bc_samples
+    assert others[1].training.clone_samples(True) == tr.bc_samples + 1
+    assert others[1].training.clone_samples(False) == tr.bc_samples
