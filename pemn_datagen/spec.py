@@ -265,9 +265,6 @@ class RulePriorSpec(_Strict):
     its right of way [m]."""
     cruise_span: Annotated[float, Field(ge=0, le=1)] = 0.25
     """Cruise speed x (1 + cruise_span (alpha - 0.5))."""
-    clear_span_m: Annotated[float, Field(ge=0)] = 0.0
-    """How far past a zone an oncoming car must be before a car of alpha 0 goes (alpha 1:
-    as soon as the zone is clear) [m]."""
 
     def rule_config(self):
         from .sim.rule import RuleConfig
@@ -277,7 +274,6 @@ class RulePriorSpec(_Strict):
             margin_span_s=self.margin_span_s,
             commit_span_m=self.commit_span_m,
             cruise_span=self.cruise_span,
-            clear_span_m=self.clear_span_m,
         )
 
 
@@ -312,15 +308,15 @@ class TrainingSpec(_Strict):
     bc_prior: RulePriorSpec = RulePriorSpec()
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
 
+    alpha_sampling: Literal["grid", "uniform"] = "grid"
+    """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
+    ppo: PPOSpec = PPOSpec()
+
     def clone_samples(self, conditioned: bool) -> int:
         """Agent-steps to clone for a personality-conditioned or a plain actor."""
         if conditioned and self.bc_samples_conditioned is not None:
             return self.bc_samples_conditioned
         return self.bc_samples
-
-    alpha_sampling: Literal["grid", "uniform"] = "grid"
-    """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
-    ppo: PPOSpec = PPOSpec()
 
 
 class GenerationSpec(_Strict):

@@ -59,13 +59,10 @@ class RuleConfig:
       cuts into a zone that an oncoming car will reach before it is out;
     - holds its right of way against an oncoming car that cuts in until that car is
       p * commit_span_m * alpha metres further in (a cooperative car yields at once);
-    - cruises at cruise_mps * (1 + p * cruise_span * (alpha - 0.5));
-    - waits until an oncoming car is p * clear_span_m * (1 - alpha) metres past the zone
-      before it goes (a selfish car goes as soon as the zone is clear)."""
+    - cruises at cruise_mps * (1 + p * cruise_span * (alpha - 0.5))."""
     margin_span_s: float = 6.0
     commit_span_m: float = 20.0
     cruise_span: float = 0.25
-    clear_span_m: float = 0.0
 
     def vector(self) -> np.ndarray:
         return np.array(
@@ -84,7 +81,6 @@ class RuleConfig:
                 self.margin_span_s,
                 self.commit_span_m,
                 self.cruise_span,
-                self.clear_span_m,
             ],
             dtype=np.float64,
         )
@@ -198,7 +194,6 @@ def rule_kernel(
             tmargin_a = tmargin - cfg[10] * cfg[11] * al
             insist = cfg[10] * cfg[12] * al
             cruise_a = cruise * (1.0 + cfg[10] * cfg[13] * (al - 0.5))
-            clear_a = cfg[10] * cfg[14] * (1.0 - al)
             j = seg[e, a]
             s_c, d_c, tt = K.frenet(x, y, cl[e], cs[e], j)
             # --- which obstacle zones must this car wait for? ---
@@ -232,8 +227,8 @@ def rule_kernel(
                     rb = route_r[e, b]
                     zb0 = length[e] - z1
                     zb1 = length[e] - z0
-                    if rb > zb1 + clear_a:
-                        continue  # b has passed the zone (and is clear_a beyond it)
+                    if rb > zb1:
+                        continue  # b has passed the zone
                     if mine:
                         # give way: b is in the zone, or gets there before this car is out
                         eta_b = max(zb0 - rb, 0.0) / max(kin[e, b, 3], 0.5)
