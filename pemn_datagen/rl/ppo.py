@@ -127,6 +127,17 @@ def gae(
     return adv
 
 
+def car_rows(valid: torch.Tensor) -> torch.Tensor:
+    """(N, A) valid mask -> (N, A): each valid car's row in the table of valid cars in
+    row-major order (``valid.reshape(-1).nonzero()``), -1 for the others. For env rows idx,
+    ``r = car_rows(valid)[idx].reshape(-1)`` then ``r[r >= 0]`` are the rows of their valid
+    cars, in the order that ``x[idx][valid[idx]]`` lists them."""
+    out = torch.full((valid.numel(),), -1, dtype=torch.long)
+    live = valid.reshape(-1).nonzero().squeeze(1)
+    out[live] = torch.arange(len(live))
+    return out.reshape(valid.shape)
+
+
 class Trainer:
     """PPO on one level. ``alphas=None`` trains a personality-conditioned policy (each car's
     alpha drawn per episode); a (left, right) pair trains that pair; baselines ignore alpha."""
@@ -300,10 +311,8 @@ class Trainer:
             ret = adv + values[:T]
             # the rollout's cars: the first n_cars of live (row T's cars come last, never gathered)
             n_env_steps = T * self.E
+            car_row = car_rows(valid[:T].reshape(n_env_steps, self.A))
             n_cars = int(valid[:T].sum())
-            car_row = torch.full((n_env_steps * self.A,), -1, dtype=torch.long)
-            car_row[live[:n_cars]] = torch.arange(n_cars)
-            car_row = car_row.reshape(n_env_steps, self.A)
             live_t = live[:n_cars]
 
             def cars(x: torch.Tensor) -> torch.Tensor:  # (T[+1], E, A, ...) -> (cars, ...)

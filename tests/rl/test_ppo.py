@@ -138,3 +138,21 @@ def test_the_conditioned_clone_settings_key_pemn_jobs_only(spec):
     assert unset.clone_samples(True) == unset.clone_samples(False) == tr.bc_samples
     assert others[1].training.clone_samples(True) == tr.bc_samples + 1
     assert others[1].training.clone_samples(False) == tr.bc_samples
+
+
+def test_car_rows_gathers_a_minibatchs_valid_cars_in_mask_order():
+    """The update gathers each minibatch's cars from a table of valid cars built once; the rows
+    must be the cars (and the order) that boolean-masking the minibatch gives."""
+    from pemn_datagen.rl.ppo import car_rows
+
+    g = torch.Generator().manual_seed(0)
+    valid = torch.rand(50, 3, generator=g) < 0.6
+    x = torch.randn(50, 3, 4, generator=g)  # a per-car quantity, env rows x cars
+    table = x[valid]  # the valid cars, row-major
+    rows_of = car_rows(valid)
+    assert (rows_of[~valid] == -1).all()
+    for idx in (torch.randperm(50, generator=g)[:17], torch.tensor([3, 3, 0]), torch.arange(50)):
+        r = rows_of.index_select(0, idx).reshape(-1)
+        r = r[r >= 0]
+        assert torch.equal(table.index_select(0, r), x[idx][valid[idx]])
+    assert len(car_rows(torch.zeros(4, 2, dtype=torch.bool)).unique()) == 1
