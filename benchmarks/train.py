@@ -5,9 +5,10 @@
 Prints one row per algorithm: agent-steps per second (cars that acted; environment +
 inference + update) and the share of each part, measured after one warm-up iteration with
 the spec's training settings (specs/level1-6.yaml by default). Like the population's jobs, a
-spec that warm-starts (training.warm_start: rule_bc) keeps the observation statistics fixed;
-the policy itself starts untrained (the population's jobs record their own rate in their
-curve's sps column).
+spec that warm-starts (training.warm_start: rule_bc) keeps the observation statistics fixed
+(here at their initial values: the benchmark does not clone, and normalising costs the same);
+the policy starts untrained (the population's jobs record their own rate in their curve's
+sps column).
 """
 
 from __future__ import annotations

@@ -67,7 +67,8 @@ class Actor(nn.Module):
     def dist_of(self, inputs: torch.Tensor) -> torch.distributions.Normal:
         """The action distribution for precomputed ``inputs(obs, alpha)``."""
         mu = self.mean(inputs)
-        # no argument validation: a finite mean and a positive scale by construction
+        # no argument validation (it checks every tensor each call); the PPO update stops on
+        # a non-finite loss instead
         return torch.distributions.Normal(
             mu, self.log_std.exp().expand_as(mu), validate_args=False
         )  # fmt: skip
@@ -111,8 +112,8 @@ class Critic(nn.Module):
         live = valid.reshape(-1).nonzero().squeeze(1)
         if not len(live):
             return obs.new_zeros(n, n_agents, STREAMS[self.algo])
-        return self._scatter(self.heads(*self.inputs(obs, valid, act, alpha, live)), live, n,
-                             n_agents)  # fmt: skip
+        return self.scatter(self.heads(*self.inputs(obs, valid, act, alpha, live)), live, n,
+                            n_agents)  # fmt: skip
 
     def inputs(self, obs, valid, act, alpha, live) -> tuple[torch.Tensor, ...]:
         """What the heads read, one row per valid car (``live`` as for ``valid_rows``). The
@@ -126,7 +127,7 @@ class Critic(nn.Module):
         ov = valid_rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
         if self.algo == "pemn":
             ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
-            return own_in, torch.cat([others, ax], -1) if self.cond else others, ov
+            return own_in, (torch.cat([others, ax], -1) if self.cond else others), ov
         if self.algo == "mappo":
             return own_in, others, ov
         return own_in, others, ov, valid_rows(_others(act), live)  # mfpo
@@ -150,7 +151,7 @@ class Critic(nn.Module):
         return self.v(torch.cat([own_in, mean_o, mean_a, (count > 0).float()], -1))
 
     @staticmethod
-    def _scatter(v: torch.Tensor, live: torch.Tensor, n: int, n_agents: int) -> torch.Tensor:
+    def scatter(v: torch.Tensor, live: torch.Tensor, n: int, n_agents: int) -> torch.Tensor:
         """(K, S) values of the valid cars -> (N, A, S), zeros for the others."""
         out = v.new_zeros(n * n_agents, v.shape[-1]).index_copy(0, live, v)
         return out.reshape(n, n_agents, -1)

@@ -290,14 +290,14 @@ class Trainer:
             obs = pol.norm(obs)
             # what the critic's heads and the actor read, one row per valid car in (t, env,
             # car) order, built once: each minibatch gathers its rows (the same numbers as
-            # building them per minibatch, without the copies)
+            # building them per minibatch, without rebuilding them each time)
             n_rows = (T + 1) * self.E
             live = valid.reshape(-1).nonzero().squeeze(1)
             crit_in = pol.critic.inputs(
                 obs.reshape(n_rows, self.A, self.D), valid.reshape(n_rows, self.A),
                 act_all.reshape(n_rows, self.A, 2), alpha.reshape(n_rows, self.A), live,
             )  # fmt: skip
-            values = pol.critic._scatter(pol.critic.heads(*crit_in), live, n_rows, self.A)
+            values = pol.critic.scatter(pol.critic.heads(*crit_in), live, n_rows, self.A)
             values = values.reshape(T + 1, self.E, self.A, -1)  # (T+1, E, A, S)
             rew = torch.from_numpy(buf["rew"]).clone()
             for t, e, o_f, v_f, a_f, trunc in buf["boot_obs"]:
@@ -352,6 +352,12 @@ class Trainer:
                     with torch.no_grad():
                         kl = ((ratio - 1) - (logp - logp_mb)).mean()
                         clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean()
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(
+                        f"PPO update, iteration {self.iteration}: the loss is "
+                        f"{float(loss.detach())} (level {self.level}, {self.algo}): the policy "
+                        "diverged; try a lower training.ppo.lr or max_grad_norm"
+                    )
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)

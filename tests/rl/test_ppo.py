@@ -155,4 +155,33 @@ def test_car_rows_gathers_a_minibatchs_valid_cars_in_mask_order():
         r = rows_of.index_select(0, idx).reshape(-1)
         r = r[r >= 0]
         assert torch.equal(table.index_select(0, r), x[idx][valid[idx]])
-    assert len(car_rows(torch.zeros(4, 2, dtype=torch.bool)).unique()) == 1
+    assert (car_rows(torch.zeros(4, 2, dtype=torch.bool)) == -1).all()
+
+
+@pytest.mark.parametrize("algo", ["pemn", "ippo", "mappo", "mfpo"])
+def test_critic_heads_on_gathered_rows_equal_the_minibatch_forward(algo):
+    """What the update computes (the heads on rows gathered from inputs built once for the
+    rollout) is bit for bit what the critic gives the minibatch's env rows."""
+    from pemn_datagen.rl.ppo import car_rows
+
+    g = torch.Generator().manual_seed(1)
+    n, cars, dim = 40, 3, 6
+    obs, act = torch.randn(n, cars, dim, generator=g), torch.randn(n, cars, 2, generator=g)
+    valid, alpha = torch.rand(n, cars, generator=g) < 0.7, torch.rand(n, cars, generator=g)
+    critic = Critic(algo, dim, cars, [16, 16], cond=algo == "pemn")
+    with torch.no_grad():
+        table = critic.inputs(obs, valid, act, alpha, valid.reshape(-1).nonzero().squeeze(1))
+        for idx in (torch.randperm(n, generator=g)[:13], torch.tensor([5])):
+            r = car_rows(valid).index_select(0, idx).reshape(-1)
+            got = critic.heads(*(x.index_select(0, r[r >= 0]) for x in table))
+            m = valid[idx]
+            want = critic(obs[idx], m, act[idx], alpha[idx])[m]
+            assert got.shape == want.shape and torch.equal(got, want)
+
+
+def test_a_diverged_policy_stops_the_update_with_a_clear_error(smoke):
+    tr = Trainer(smoke, 1, "ippo", seed=0, num_envs=4)
+    with torch.no_grad():
+        tr.policy.critic.v[0].weight.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="iteration 0: the loss is nan.*diverged"):
+        tr.train(1)
