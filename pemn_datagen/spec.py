@@ -296,9 +296,12 @@ class TrainingSpec(_Strict):
     """rule_bc: behaviour-clone the rule driver before PPO (ours); none: from scratch."""
     bc_samples: Annotated[int, Field(ge=0)] = 1_000_000
     """Rule-driver agent-steps to clone."""
-    bc_samples_conditioned: Annotated[int | None, Field(ge=0)] = None
+    bc_samples_conditioned: (
+        Annotated[int, Field(ge=0)] | dict[int, Annotated[int, Field(ge=0)]] | None
+    ) = None
     """Agent-steps for the personality-conditioned (PeMN) clone, which imitates a rule driver
-    that changes with alpha; None: bc_samples."""
+    that changes with alpha: one count for every level, or {level: count} (a level not
+    listed uses bc_samples); None: bc_samples."""
     bc_rounds: Annotated[int, Field(ge=1)] = 5
     """DAgger rounds: the first records the rule driver, the rest the clone driving."""
     bc_epochs: Annotated[int, Field(ge=1)] = 12
@@ -311,11 +314,12 @@ class TrainingSpec(_Strict):
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     ppo: PPOSpec = PPOSpec()
 
-    def clone_samples(self, conditioned: bool) -> int:
-        """Agent-steps to clone for a personality-conditioned or a plain actor."""
-        if conditioned and self.bc_samples_conditioned is not None:
-            return self.bc_samples_conditioned
-        return self.bc_samples
+    def clone_samples(self, conditioned: bool, level: int) -> int:
+        """Agent-steps to clone on a level for a personality-conditioned or a plain actor."""
+        n = self.bc_samples_conditioned if conditioned else None
+        if isinstance(n, dict):
+            n = n.get(level)
+        return self.bc_samples if n is None else n
 
 
 class GenerationSpec(_Strict):
@@ -371,6 +375,13 @@ class Spec(_Strict):
                 problems.append(
                     f"@levels[{i}].road.width_m: the narrowest road is under {2 * car_w + 1.0} m, "
                     "too narrow for two cars to pass in the gaps"
+                )
+        per_level = self.training.bc_samples_conditioned
+        for lv in per_level if isinstance(per_level, dict) else ():
+            if lv not in seen:
+                problems.append(
+                    f"@training.bc_samples_conditioned: level {lv} is not one of the spec's "
+                    f"levels {sorted(seen)}"
                 )
         if problems:
             raise ValueError("\n".join(problems))

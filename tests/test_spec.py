@@ -99,3 +99,10 @@ def test_overrides_set_values_by_dotted_path():
     with pytest.raises(SpecError) as err:
         load_spec(ROOT / "specs" / "level1-6.yaml", ["training.ppo.gama=0.9"])
     assert err.value.problems[0][0] == "training.ppo.gama"
+
+
+def test_a_per_level_clone_count_names_an_unknown_level():
+    with pytest.raises(SpecError, match=r"training.bc_samples_conditioned: level 9 is not one"):
+        load_spec(ROOT / "specs" / "level1-6.yaml", ["training.bc_samples_conditioned={9: 10}"])
+    spec = load_spec(ROOT / "specs" / "level1-6.yaml", ["training.bc_samples_conditioned={6: 10}"])
+    assert spec.training.clone_samples(True, 6) == 10

@@ -69,7 +69,8 @@ def baseline_job(spec: Spec, level: int, algo: str) -> Job:
     return Job(level, algo, None, tr.baseline_budget_agent_steps or tr.budget_agent_steps)
 
 
-_CONDITIONED_CLONE = {"bc_prior", "bc_samples_conditioned"}
+_PER_LEVEL = "bc_samples_conditioned"
+_CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
 
 
 def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
@@ -80,12 +81,18 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         "personality": spec.personality.model_dump(mode="json"),
         # the conditioned clone's settings concern PeMN jobs only: a baseline keeps its key
         "training": spec.training.model_dump(
-            mode="json", exclude=_CONDITIONED_CLONE if job.algo != "pemn" else None
+            mode="json", exclude=_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL}
         ),
         "job": asdict(job),
         "parent": parent_key,
         "recipe": 2,  # 2: observation statistics frozen for warm-started jobs
     }
+    if job.algo == "pemn":
+        # this level's count only (another level's count does not retrain this one), and
+        # none when it is bc_samples (the key of a job from before the setting existed)
+        n = spec.training.clone_samples(True, job.level)
+        if n != spec.training.bc_samples:
+            payload["training"][_PER_LEVEL] = n
     blob = json.dumps(payload, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 
@@ -121,7 +128,7 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
     starts from it (the PeMN base and the three baselines)."""
     tr = spec.training
     kind = "conditioned" if policy.conditioned else "plain"
-    samples = tr.clone_samples(policy.conditioned)
+    samples = tr.clone_samples(policy.conditioned, level)
     payload = {
         "engine": spec.engine.model_dump(mode="json"),
         "level": spec.level(level).model_dump(mode="json"),

@@ -119,25 +119,33 @@ def test_evaluate_rule_and_policies(smoke):
 
 def test_the_conditioned_clone_settings_key_pemn_jobs_only(spec):
     """Changing ``training.bc_prior`` or ``training.bc_samples_conditioned`` retrains the PeMN
-    jobs, not the baselines; the conditioned clone's sample count falls back to bc_samples."""
+    jobs of the levels it changes, not the baselines; unset, the count is bc_samples and the
+    key is the one from before the setting existed."""
     from pemn_datagen.rl.population import baseline_job, job_key
 
     tr = spec.training
+    n = tr.bc_samples
     prior = tr.bc_prior.model_copy(update={"strength": 0.0})
-    others = [
-        spec.model_copy(update={"training": tr.model_copy(update=change)})
-        for change in ({"bc_prior": prior}, {"bc_samples_conditioned": tr.bc_samples + 1})
-    ]
-    base = plan(spec, [3], algos=["pemn"])[0]
-    for other in others:
+
+    def with_(**change):
+        return spec.model_copy(update={"training": tr.model_copy(update=change)})
+
+    def base_key(s, level):
+        return job_key(s, plan(s, [level], algos=["pemn"])[0], None)
+
+    unset, every, level3 = with_(bc_samples_conditioned=None), with_(
+        bc_samples_conditioned=n + 1), with_(bc_samples_conditioned={3: n + 1})  # fmt: skip
+    for other in (with_(bc_prior=prior), every, level3):
         for algo in ("ippo", "mappo", "mfpo"):
             job = baseline_job(spec, 3, algo)
-            assert job_key(spec, job, None) == job_key(other, job, None)
-        assert job_key(spec, base, None) != job_key(other, base, None)
-    unset = tr.model_copy(update={"bc_samples_conditioned": None})
-    assert unset.clone_samples(True) == unset.clone_samples(False) == tr.bc_samples
-    assert others[1].training.clone_samples(True) == tr.bc_samples + 1
-    assert others[1].training.clone_samples(False) == tr.bc_samples
+            assert job_key(unset, job, None) == job_key(other, job, None)
+        assert base_key(unset, 3) != base_key(other, 3)
+    # a per-level count keys its own level only, as the same count for every level does
+    assert base_key(level3, 3) == base_key(every, 3)
+    assert base_key(level3, 1) == base_key(unset, 1) == base_key(with_(bc_samples_conditioned=n), 1)
+    assert unset.training.clone_samples(True, 3) == unset.training.clone_samples(False, 3) == n
+    assert level3.training.clone_samples(True, 3) == n + 1
+    assert level3.training.clone_samples(True, 1) == level3.training.clone_samples(False, 3) == n
 
 
 def test_car_rows_gathers_a_minibatchs_valid_cars_in_mask_order():
