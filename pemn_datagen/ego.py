@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .rl.nets import Critic
+from .rl.nets import Critic, _others, valid_rows
 from .rl.ppo import IterStats, Policy, Trainer
 from .scenario import RoadMap
 from .sim import kernels as K
@@ -307,13 +307,6 @@ class EgoEnv:
         return dataclasses.replace(out, env_done=ended, final_obs=eng.final_obs)
 
 
-def _other_cars(x: torch.Tensor) -> torch.Tensor:
-    """(N, A, ...) -> (N, A, A-1, ...): for each car, the other cars in index order."""
-    n_agents = x.shape[1]
-    idx = torch.tensor([[j for j in range(n_agents) if j != i] for i in range(n_agents)])
-    return x[:, idx]
-
-
 class EgoCritic(Critic):
     """The ego's centralised critic: V(o_ego, o_others), one stream (its own reward).
 
@@ -326,16 +319,13 @@ class EgoCritic(Critic):
     def __init__(self, obs_dim: int, n_agents: int, hidden: list[int]):
         super().__init__("mappo", obs_dim, n_agents, hidden, False)
 
-    def forward(self, obs, valid, act, alpha) -> torch.Tensor:
-        n, n_agents = valid.shape
-        out = obs.new_zeros(n, n_agents, 1)
-        if not bool(valid.any()):
-            return out
-        own = obs[valid]
-        others = _other_cars(obs)[valid].flatten(1)
-        flags = own.new_ones(own.shape[0], n_agents - 1)
-        out[valid] = self.v(torch.cat([own, others, flags], -1))
-        return out
+    # inputs and heads, not forward: the PPO update calls these two directly
+    def inputs(self, obs, valid, act, alpha, live) -> tuple[torch.Tensor, ...]:
+        return valid_rows(obs, live), valid_rows(_others(obs), live)  # (K, D), (K, A-1, D)
+
+    def heads(self, own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
+        flags = own.new_ones(own.shape[0], others.shape[1])
+        return self.v(torch.cat([own, others.flatten(1), flags], -1))
 
 
 class EgoPolicy(Policy):
@@ -438,7 +428,9 @@ def ego_key(
         "dataset": pop.spec_hash(),
         "ego": {"mode": mode, "budget": budget, "seed": seed,
                 "max_logs": max_logs if mode == "replay" else None},
-        "recipe": 2,  # 2: a warm-started ego keeps its observation statistics
+        # 2: a warm-started ego keeps its observation statistics; 3: the PPO update uses the
+        # ego's own critic inputs (session 5's first update fell back to MAPPO's masked ones)
+        "recipe": 3,
     }  # fmt: skip
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
 

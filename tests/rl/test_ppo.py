@@ -166,17 +166,22 @@ def test_car_rows_gathers_a_minibatchs_valid_cars_in_mask_order():
     assert (car_rows(torch.zeros(4, 2, dtype=torch.bool)) == -1).all()
 
 
-@pytest.mark.parametrize("algo", ["pemn", "ippo", "mappo", "mfpo"])
+@pytest.mark.parametrize("algo", ["pemn", "ippo", "mappo", "mfpo", "ego"])
 def test_critic_heads_on_gathered_rows_equal_the_minibatch_forward(algo):
     """What the update computes (the heads on rows gathered from inputs built once for the
-    rollout) is bit for bit what the critic gives the minibatch's env rows."""
+    rollout) is bit for bit what the critic gives the minibatch's env rows, for every critic
+    the trainer is given (the ego's included)."""
+    from pemn_datagen.ego import EgoCritic
     from pemn_datagen.rl.ppo import car_rows
 
     g = torch.Generator().manual_seed(1)
     n, cars, dim = 40, 3, 6
     obs, act = torch.randn(n, cars, dim, generator=g), torch.randn(n, cars, 2, generator=g)
     valid, alpha = torch.rand(n, cars, generator=g) < 0.7, torch.rand(n, cars, generator=g)
-    critic = Critic(algo, dim, cars, [16, 16], cond=algo == "pemn")
+    if algo == "ego":
+        critic = EgoCritic(dim, cars, [16, 16])
+    else:
+        critic = Critic(algo, dim, cars, [16, 16], cond=algo == "pemn")
     with torch.no_grad():
         table = critic.inputs(obs, valid, act, alpha, valid.reshape(-1).nonzero().squeeze(1))
         for idx in (torch.randperm(n, generator=g)[:13], torch.tensor([5])):
