@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .rl.nets import Critic, _others, valid_rows
+from .rl.nets import Critic, other_cars, valid_rows
 from .rl.ppo import IterStats, Policy, Trainer
 from .scenario import RoadMap
 from .sim import kernels as K
@@ -321,7 +321,7 @@ class EgoCritic(Critic):
 
     # inputs and heads, not forward: the PPO update calls these two directly
     def inputs(self, obs, valid, act, alpha, live) -> tuple[torch.Tensor, ...]:
-        return valid_rows(obs, live), valid_rows(_others(obs), live)  # (K, D), (K, A-1, D)
+        return valid_rows(obs, live), valid_rows(other_cars(obs), live)  # (K, D), (K, A-1, D)
 
     def heads(self, own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
         flags = own.new_ones(own.shape[0], others.shape[1])

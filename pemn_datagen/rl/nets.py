@@ -74,7 +74,7 @@ class Actor(nn.Module):
         )  # fmt: skip
 
 
-def _others(x: torch.Tensor) -> torch.Tensor:
+def other_cars(x: torch.Tensor) -> torch.Tensor:
     """(N, A, ...) -> (N, A, A-1, ...): for each car, the other cars in index order."""
     n_agents = x.shape[1]
     idx = torch.tensor([j for i in range(n_agents) for j in range(n_agents) if j != i])
@@ -123,14 +123,14 @@ class Critic(nn.Module):
         own_in = torch.cat([own, a], -1) if self.cond else own
         if self.algo == "ippo":
             return (own_in,)
-        others = valid_rows(_others(obs), live)  # (K, A-1, D)
-        ov = valid_rows(_others(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
+        others = valid_rows(other_cars(obs), live)  # (K, A-1, D)
+        ov = valid_rows(other_cars(valid.float()), live).unsqueeze(-1)  # (K, A-1, 1)
         if self.algo == "pemn":
             ax = a.unsqueeze(1).expand(*others.shape[:2], 1)
             return own_in, (torch.cat([others, ax], -1) if self.cond else others), ov
         if self.algo == "mappo":
             return own_in, others, ov
-        return own_in, others, ov, valid_rows(_others(act), live)  # mfpo
+        return own_in, others, ov, valid_rows(other_cars(act), live)  # mfpo
 
     def heads(self, *inputs: torch.Tensor) -> torch.Tensor:
         """Values (K, streams) of the valid cars from ``inputs``."""

@@ -25,7 +25,7 @@ from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver
 from ..spec import Spec
-from .nets import STREAMS, Actor, Critic, RunningNorm
+from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
 
 log = logging.getLogger(__name__)
 
@@ -316,7 +316,7 @@ class Trainer:
             live_t = live[:n_cars]
 
             def cars(x: torch.Tensor) -> torch.Tensor:  # (T[+1], E, A, ...) -> (cars, ...)
-                return x.reshape(-1, *x.shape[3:]).index_select(0, live_t)
+                return valid_rows(x.flatten(0, 1), live_t)
 
             act_in = pol.actor.inputs(cars(obs), cars(alpha))
             c_act, c_logp = cars(torch.from_numpy(buf["act"])), cars(torch.from_numpy(buf["logp"]))
