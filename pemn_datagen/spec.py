@@ -277,6 +277,28 @@ class RulePriorSpec(_Strict):
         )
 
 
+class SelectSpec(_Strict):
+    """Checkpoint selection on validation maps for the PeMN population (ours). The base keeps
+    the snapshot (the clone, every ``every_iters`` PPO iterations, the last) with the highest
+    mean success over the personality grid; each pair keeps the best of the base and its
+    fine-tune's checkpoints on the pair's validation maps (a pair that falls short of its
+    rule driver there may fine-tune longer: pair_max_budget_agent_steps). Success = every
+    car reaches its goal. The test maps that the grid and Table 1 report are never used."""
+
+    every_iters: Annotated[int, Field(ge=1)] = 10
+    """PPO iterations between the base's snapshots."""
+    episodes: Annotated[int, Field(ge=1)] = 50
+    """Validation episodes per personality pair for each base snapshot."""
+    pair_episodes: Annotated[int, Field(ge=1)] = 200
+    """Validation episodes for each of a pair's checkpoints (the base, each fine-tune chunk)."""
+    pair_max_budget_agent_steps: Annotated[int, Field(ge=0)] | None = None
+    """A pair whose best checkpoint so far succeeds less often than the rule driver it was
+    cloned from (with the personality prior, on the same validation maps, less
+    rule_tolerance) fine-tunes another pair_budget_agent_steps, up to this total; None: one
+    chunk."""
+    rule_tolerance: Annotated[float, Field(ge=0, le=1)] = 0.02
+
+
 class TrainingSpec(_Strict):
     """Population training."""
 
@@ -313,6 +335,8 @@ class TrainingSpec(_Strict):
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     ppo: PPOSpec = PPOSpec()
+    select: SelectSpec | None = None
+    """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""
 
     def clone_samples(self, conditioned: bool, level: int) -> int:
         """Agent-steps to clone on a level for a personality-conditioned or a plain actor."""

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
-from ..sim.rollout import Outcomes, held_out_maps, run_episodes
+from ..sim.rollout import Outcomes, held_out_maps, rollout_status, run_episodes
 from ..sim.rule import RuleDriver
 from ..spec import Spec
 from .ppo import Policy
@@ -16,11 +16,12 @@ from .ppo import Policy
 Driver = Policy | str  # a trained policy, or "rule"
 
 
-def policy_fn(drivers: Sequence[Driver]):
+def policy_fn(drivers: Sequence[Driver], rule_config=None):
     """An engine -> actions function that drives car a with drivers[a]. A policy that drives
     several cars acts for all of them in one call, and only for cars in play (the engine
-    ignores the others' actions; theirs are zero)."""
-    rule = RuleDriver()
+    ignores the others' actions; theirs are zero). ``rule_config``: the "rule" cars' config
+    (a ``RuleConfig``; default: the personality-blind rule driver)."""
+    rule = RuleDriver(rule_config)
     groups: dict[int, tuple[Policy, list[int]]] = {}  # cars of each policy
     rule_cars = []
     for a, d in enumerate(drivers):
@@ -64,6 +65,30 @@ def evaluate(
         raise ValueError(f"drivers, alphas: need one per car ({n_agents}), got "
                          f"{len(drivers)} and {len(alphas)}")  # fmt: skip
     return run_episodes(spec, level, maps, policy_fn(drivers), alphas=np.asarray(alphas)[None])
+
+
+def pair_success(
+    spec: Spec,
+    level: int,
+    policy: Driver,
+    pairs: Sequence[tuple[float, float]],
+    episodes: int,
+    seed: int = 0,
+    split: str = "val",
+) -> np.ndarray:
+    """The share of episodes in which every car reaches its goal, for each personality pair
+    (alpha of the left cars, of the right cars) with ``policy`` driving every car: one
+    batched rollout of len(pairs) x episodes episodes, every pair on the same maps.
+    ``policy`` "rule": the rule driver with the personality prior (``training.bc_prior``)
+    that the conditioned clone imitates."""
+    maps = held_out_maps(spec, level, episodes, seed=seed, split=split)
+    n_end = spec.level(level).spawn.agents_per_end
+    alphas = np.repeat(np.array(pairs, np.float64), n_end, axis=1)  # (P, A)
+    alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
+    drive = policy_fn([policy] * 2 * n_end, spec.training.bc_prior.rule_config())
+    status, present, _ = rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
+    ok = np.all((status == K.GOAL) | ~present, axis=1)
+    return ok.reshape(len(pairs), episodes).mean(1)
 
 
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:

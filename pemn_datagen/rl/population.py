@@ -71,6 +71,8 @@ def baseline_job(spec: Spec, level: int, algo: str) -> Job:
 
 _PER_LEVEL = "bc_samples_conditioned"
 _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
+# settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
+_SELECT = "select"
 
 
 def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
@@ -81,7 +83,8 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         "personality": spec.personality.model_dump(mode="json"),
         # the conditioned clone's settings concern PeMN jobs only: a baseline keeps its key
         "training": spec.training.model_dump(
-            mode="json", exclude=_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL}
+            mode="json",
+            exclude=(_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL}) | {_SELECT},
         ),
         "job": asdict(job),
         "parent": parent_key,
@@ -93,6 +96,8 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         n = spec.training.clone_samples(True, job.level)
         if n != spec.training.bc_samples:
             payload["training"][_PER_LEVEL] = n
+        if spec.training.select is not None:
+            payload["training"][_SELECT] = spec.training.select.model_dump(mode="json")
     blob = json.dumps(payload, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 
@@ -180,7 +185,11 @@ def run_job(
     # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
     # the statistics updating, 12 %; with them frozen, 99.5 % after 1.2M steps.
     trainer.update_norm = parent_dir is None and tr.warm_start == "none"
-    rows = trainer.train(job.budget, on_iter)
+    selection = None
+    if tr.select is not None and job.algo == "pemn":
+        rows, selection = _train_selected(spec, job, trainer, parent_dir, on_iter)
+    else:
+        rows = trainer.train(job.budget, on_iter)
     meta = {
         "job": asdict(job),
         "name": job.name,
@@ -191,8 +200,88 @@ def run_job(
         "bc_mse": bc_mse,
         "seconds": time.perf_counter() - t0,
         "final": rows[-1] if rows else None,
+        "selection": selection,
     }
     return write_job(final, trainer.policy, rows, meta)
+
+
+def _train_selected(
+    spec: Spec, job: Job, trainer: Trainer, parent_dir: Path | None,
+    on_iter: Callable[[IterStats], None] | None,
+) -> tuple[list[dict], dict]:  # fmt: skip
+    """Train a PeMN job and leave the trainer's policy at the checkpoint that
+    ``training.select`` keeps, judged on validation maps (see ``SelectSpec``); returns the
+    curve and a record of the candidates' scores and the choice."""
+    from .evaluate import pair_success
+
+    sel = spec.training.select
+    seed = spec.training.seed
+
+    def snapshot() -> dict:
+        return {k: v.detach().clone() for k, v in trainer.policy.state_dict().items()}
+
+    if job.alphas is None:  # the base: snapshots over the whole grid
+        grid = spec.personality.alphas
+        pairs = [(a, b) for a in grid for b in grid]
+
+        def score() -> float:
+            return float(pair_success(spec, job.level, trainer.policy, pairs, sel.episodes,
+                                      seed).mean())  # fmt: skip
+
+        cands = [(trainer.agent_steps, score())]  # the warm start
+        best = (cands[0][1], snapshot(), cands[0][0])
+
+        def hook(st: IterStats) -> None:
+            nonlocal best
+            if on_iter:
+                on_iter(st)
+            last = trainer.agent_steps - start >= job.budget
+            if trainer.iteration % sel.every_iters == 0 or last:
+                cands.append((trainer.agent_steps, score()))
+                if cands[-1][1] >= best[0]:  # ties: the later snapshot
+                    best = (cands[-1][1], snapshot(), cands[-1][0])
+
+        start = trainer.agent_steps
+        rows = trainer.train(job.budget, hook)
+        trainer.policy.load_state_dict(best[1])
+        return rows, {
+            "split": "val", "episodes_per_pair": sel.episodes, "score": "mean success",
+            "candidates": [{"agent_steps": n, "score": sc} for n, sc in cands],
+            "chosen_agent_steps": best[2],
+        }  # fmt: skip
+    # a pair: the best of the base it starts from and its fine-tune's chunks (ties: later)
+    pair = [tuple(job.alphas)]
+
+    def pair_score(driver) -> float:
+        return float(pair_success(spec, job.level, driver, pair, sel.pair_episodes, seed)[0])
+
+    target = pair_score("rule") - sel.rule_tolerance
+    start = trainer.agent_steps
+    cap = max(sel.pair_max_budget_agent_steps or 0, job.budget)
+    cands = [{"agent_steps": start, "score": pair_score(trainer.policy)}]
+    best = (cands[0]["score"], snapshot(), start)
+    next_check = start + job.budget
+
+    def hook(st: IterStats) -> None:  # a checkpoint every job.budget agent-steps
+        nonlocal best, next_check
+        if on_iter:
+            on_iter(st)
+        if trainer.agent_steps < next_check and trainer.agent_steps - start < cap:
+            return
+        next_check += job.budget
+        cands.append({"agent_steps": trainer.agent_steps, "score": pair_score(trainer.policy)})
+        if cands[-1]["score"] >= best[0]:
+            best = (cands[-1]["score"], snapshot(), trainer.agent_steps)
+        trainer.stop = best[0] >= target
+
+    # one learning-rate schedule over the longest fine-tune, stopped early on the target
+    rows = trainer.train(cap, hook) if job.budget else []
+    trainer.policy.load_state_dict(best[1])
+    return rows, {
+        "split": "val", "episodes": sel.pair_episodes, "score": "success",
+        "rule_score": target + sel.rule_tolerance, "candidates": cands,
+        "chosen_agent_steps": best[2], "chosen": "base" if best[2] == start else "fine-tune",
+    }  # fmt: skip
 
 
 def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:

@@ -377,7 +377,8 @@ class Trainer:
         """PPO until ``budget`` more agent-steps; returns the training curve rows."""
         rows = []
         start = self.agent_steps
-        while self.agent_steps - start < budget:
+        self.stop = False  # on_iter may set it to end training early
+        while self.agent_steps - start < budget and not self.stop:
             frac = (self.agent_steps - start) / budget
             if self.cfg.lr_schedule == "linear":
                 for g in self.opt.param_groups:

@@ -60,6 +60,24 @@ def run_episodes(
     threads: int | None = None,
 ) -> Outcomes:
     """One episode per map, all in one batch; returns the outcome counts."""
+    status, present, steps = rollout_status(spec, level, maps, policy, alphas, threads)
+    counts: dict[str, int] = {}
+    for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
+        counts[K.OUTCOME_NAMES[code]] = int(((status == code) & present).sum())
+    all_goal = int(np.all((status == K.GOAL) | ~present, axis=1).sum())
+    return Outcomes(counts, int(present.sum()), len(maps), all_goal, float(steps.mean()))
+
+
+def rollout_status(
+    spec: Spec,
+    level: int,
+    maps: list[RoadMap],
+    policy: Policy,
+    alphas: object = 0.5,
+    threads: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One episode per map, all in one batch; returns each car's final status (E, A), which
+    cars were present (E, A) and each episode's length in steps (E,)."""
     eng = NarrowRoadEngine(spec, level, len(maps), autoreset=False, alphas=alphas, threads=threads)
     eng.reset(maps=maps)
     finished = np.zeros(len(maps), bool)
@@ -69,10 +87,4 @@ def run_episodes(
         newly = out.env_done & ~finished
         steps[newly] = eng.t[newly]
         finished |= out.env_done
-    status = eng.status
-    present = eng.present
-    counts: dict[str, int] = {}
-    for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
-        counts[K.OUTCOME_NAMES[code]] = int(((status == code) & present).sum())
-    all_goal = int(np.all((status == K.GOAL) | ~present, axis=1).sum())
-    return Outcomes(counts, int(present.sum()), len(maps), all_goal, float(steps.mean()))
+    return eng.status.copy(), eng.present.copy(), steps

@@ -13,6 +13,7 @@ from pemn_datagen.rl.evaluate import evaluate
 from pemn_datagen.rl.nets import Critic
 from pemn_datagen.rl.population import load_policy, plan, train_population
 from pemn_datagen.rl.ppo import Trainer, gae
+from pemn_datagen.spec import SelectSpec
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -198,3 +199,62 @@ def test_a_diverged_policy_stops_the_update_with_a_clear_error(smoke):
         tr.policy.critic.v[0].weight.fill_(float("nan"))
     with pytest.raises(FloatingPointError, match="iteration 0: the loss is nan.*diverged"):
         tr.train(1)
+
+
+def test_pair_success_batches_pairs_as_one_rollout_each_would(smoke):
+    """pair_success runs every pair in one batch; each pair's share equals the per-pair
+    evaluation on the same maps (the rule driver with the personality prior)."""
+    from pemn_datagen.rl.evaluate import pair_success, policy_fn
+    from pemn_datagen.sim.rollout import held_out_maps, run_episodes
+
+    pairs = [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+    got = pair_success(smoke, 1, "rule", pairs, episodes=12, seed=0, split="val")
+    maps = held_out_maps(smoke, 1, 12, seed=0, split="val")
+    drive = policy_fn(["rule", "rule"], smoke.training.bc_prior.rule_config())
+    for share, pair in zip(got, pairs, strict=True):
+        o = run_episodes(smoke, 1, maps, drive, alphas=np.array(pair)[None])
+        assert share == pytest.approx(o.episode_success), pair
+    assert got.shape == (3,) and 0.0 < got.mean() <= 1.0
+
+
+def test_checkpoint_selection_keeps_the_best_validation_checkpoint(smoke, tmp_path):
+    """With training.select, the base and each pair keep the checkpoint with the best
+    validation success; the saved policy is that checkpoint (its score, re-measured, is the
+    chosen candidate's), and the job records every candidate."""
+    from pemn_datagen.rl.evaluate import pair_success
+
+    spec = smoke.model_copy(update={"training": smoke.training.model_copy(update={
+        "select": SelectSpec(every_iters=1, episodes=4, pair_episodes=8,
+                             pair_max_budget_agent_steps=6000)})})  # fmt: skip
+    dirs = train_population(spec, tmp_path, plan(spec, [1], [(0.0, 1.0)], ["pemn"]))
+    base = json.loads((dirs["level1/pemn-base"] / "job.json").read_text())["selection"]
+    steps = [c["agent_steps"] for c in base["candidates"]]
+    assert steps[0] == 0 and steps == sorted(steps) and len(steps) >= 3
+    best = max(c["score"] for c in base["candidates"])
+    chosen = [c for c in base["candidates"] if c["agent_steps"] == base["chosen_agent_steps"]]
+    assert chosen and chosen[0]["score"] == best
+    grid = spec.personality.alphas
+    pol = load_policy(dirs["level1/pemn-base"])
+    again = pair_success(spec, 1, pol, [(a, b) for a in grid for b in grid], 4).mean()
+    assert again == pytest.approx(best)
+    pair = json.loads((dirs["level1/pemn-0.0-1.0"] / "job.json").read_text())["selection"]
+    scores = {c["agent_steps"]: c["score"] for c in pair["candidates"]}
+    assert scores[pair["chosen_agent_steps"]] == max(scores.values())
+    # it stops at the rule driver's success (less the tolerance), or at the longest budget
+    last = pair["candidates"][-1]
+    assert max(scores.values()) >= pair["rule_score"] - 0.02 or last["agent_steps"] >= 6000
+    again = pair_success(spec, 1, load_policy(dirs["level1/pemn-0.0-1.0"]), [(0.0, 1.0)], 8)[0]
+    assert again == pytest.approx(max(scores.values()))
+
+
+def test_checkpoint_selection_keys_pemn_jobs_only_and_only_when_set(spec):
+    from pemn_datagen.rl.population import baseline_job, job_key
+
+    sel = spec.model_copy(update={"training": spec.training.model_copy(
+        update={"select": SelectSpec()})})  # fmt: skip
+    off = spec.model_copy(update={"training": spec.training.model_copy(update={"select": None})})
+    for algo in ("ippo", "mappo", "mfpo"):
+        job = baseline_job(spec, 1, algo)
+        assert job_key(sel, job, None) == job_key(off, job, None)
+    base = plan(spec, [1], algos=["pemn"])[0]
+    assert job_key(sel, base, None) != job_key(off, base, None)
