@@ -73,6 +73,7 @@ _PER_LEVEL = "bc_samples_conditioned"
 _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
+_BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
 
 
 def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
@@ -96,8 +97,10 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         n = spec.training.clone_samples(True, job.level)
         if n != spec.training.bc_samples:
             payload["training"][_PER_LEVEL] = n
-        if spec.training.select is not None:
-            payload["training"][_SELECT] = spec.training.select.model_dump(mode="json")
+        if spec.training.select is not None:  # the base: its own settings only
+            sel = spec.training.select.model_dump(mode="json")
+            keep = _BASE_SELECT if job.alphas is None else sel
+            payload["training"][_SELECT] = {k: sel[k] for k in keep}
     blob = json.dumps(payload, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 

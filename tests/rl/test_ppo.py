@@ -256,5 +256,10 @@ def test_checkpoint_selection_keys_pemn_jobs_only_and_only_when_set(spec):
     for algo in ("ippo", "mappo", "mfpo"):
         job = baseline_job(spec, 1, algo)
         assert job_key(sel, job, None) == job_key(off, job, None)
-    base = plan(spec, [1], algos=["pemn"])[0]
+    base, pair = plan(spec, [1], algos=["pemn"])[:2]
     assert job_key(sel, base, None) != job_key(off, base, None)
+    # a pair-only setting retrains the pairs, not the base
+    longer = spec.model_copy(update={"training": spec.training.model_copy(
+        update={"select": SelectSpec(pair_max_budget_agent_steps=10**6)})})  # fmt: skip
+    assert job_key(longer, base, None) == job_key(sel, base, None)
+    assert job_key(longer, pair, "k") != job_key(sel, pair, "k")
