@@ -8,7 +8,7 @@ import numpy as np
 
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
-from ..sim.rollout import Outcomes, held_out_maps, rollout_status, run_episodes
+from ..sim.rollout import Outcomes, all_goal_episodes, held_out_maps, rollout_status, run_episodes
 from ..sim.rule import RuleDriver
 from ..spec import Spec
 from .ppo import Policy
@@ -87,8 +87,7 @@ def pair_success(
     alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
     drive = policy_fn([policy] * 2 * n_end, spec.training.bc_prior.rule_config())
     status, present, _ = rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
-    ok = np.all((status == K.GOAL) | ~present, axis=1)
-    return ok.reshape(len(pairs), episodes).mean(1)
+    return all_goal_episodes(status, present).reshape(len(pairs), episodes).mean(1)
 
 
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:

@@ -219,72 +219,84 @@ def _train_selected(
 
     sel = spec.training.select
     seed = spec.training.seed
-
-    def snapshot() -> dict:
-        return {k: v.detach().clone() for k, v in trainer.policy.state_dict().items()}
-
     if job.alphas is None:  # the base: snapshots over the whole grid
         grid = spec.personality.alphas
         pairs = [(a, b) for a in grid for b in grid]
-
-        def score() -> float:
-            return float(pair_success(spec, job.level, trainer.policy, pairs, sel.episodes,
-                                      seed).mean())  # fmt: skip
-
-        cands = [(trainer.agent_steps, score())]  # the warm start
-        best = (cands[0][1], snapshot(), cands[0][0])
-
-        def hook(st: IterStats) -> None:
-            nonlocal best
-            if on_iter:
-                on_iter(st)
-            last = trainer.agent_steps - start >= job.budget
-            if trainer.iteration % sel.every_iters == 0 or last:
-                cands.append((trainer.agent_steps, score()))
-                if cands[-1][1] >= best[0]:  # ties: the later snapshot
-                    best = (cands[-1][1], snapshot(), cands[-1][0])
-
-        start = trainer.agent_steps
-        rows = trainer.train(job.budget, hook)
-        trainer.policy.load_state_dict(best[1])
+        rows, cands, chosen = _keep_best(
+            trainer, job.budget, on_iter,
+            score=lambda: float(pair_success(spec, job.level, trainer.policy, pairs,
+                                             sel.episodes, seed).mean()),
+            due=lambda: trainer.iteration % sel.every_iters == 0,
+        )  # fmt: skip
         return rows, {
             "split": "val", "episodes_per_pair": sel.episodes, "score": "mean success",
-            "candidates": [{"agent_steps": n, "score": sc} for n, sc in cands],
-            "chosen_agent_steps": best[2],
+            "candidates": cands, "chosen_agent_steps": chosen,
         }  # fmt: skip
-    # a pair: the best of the base it starts from and its fine-tune's chunks (ties: later)
-    pair = [tuple(job.alphas)]
+    # a pair: the best of the base it starts from and a checkpoint every job.budget steps of
+    # one fine-tune (one learning-rate schedule over the longest), which stops early once
+    # its best matches the rule driver
 
     def pair_score(driver) -> float:
-        return float(pair_success(spec, job.level, driver, pair, sel.pair_episodes, seed)[0])
+        return float(pair_success(spec, job.level, driver, [job.alphas], sel.pair_episodes,
+                                  seed)[0])  # fmt: skip
 
-    target = pair_score("rule") - sel.rule_tolerance
+    rule = pair_score("rule")
     start = trainer.agent_steps
-    cap = max(sel.pair_max_budget_agent_steps or 0, job.budget)
-    cands = [{"agent_steps": start, "score": pair_score(trainer.policy)}]
-    best = (cands[0]["score"], snapshot(), start)
     next_check = start + job.budget
 
-    def hook(st: IterStats) -> None:  # a checkpoint every job.budget agent-steps
-        nonlocal best, next_check
+    def due() -> bool:
+        nonlocal next_check
+        if trainer.agent_steps < next_check:
+            return False
+        next_check += job.budget
+        return True
+
+    budget = max(sel.pair_max_budget_agent_steps or 0, job.budget) if job.budget else 0
+    rows, cands, chosen = _keep_best(
+        trainer, budget, on_iter, score=lambda: pair_score(trainer.policy), due=due,
+        target=rule - sel.rule_tolerance,
+    )  # fmt: skip
+    return rows, {
+        "split": "val", "episodes": sel.pair_episodes, "score": "success", "rule_score": rule,
+        "candidates": cands, "chosen_agent_steps": chosen,
+        "chosen": "base" if chosen == start else "fine-tune",
+    }  # fmt: skip
+
+
+def _keep_best(
+    trainer: Trainer,
+    budget: int,
+    on_iter: Callable[[IterStats], None] | None,
+    score: Callable[[], float],
+    due: Callable[[], bool],
+    target: float | None = None,
+) -> tuple[list[dict], list[dict], int]:
+    """Train ``budget`` agent-steps, scoring the policy before, whenever ``due()`` after an
+    iteration, and at the end; stop early once the best score reaches ``target``. Leaves
+    the trainer's policy at the best-scoring checkpoint (ties: the later one). Returns the
+    curve, the candidates ({agent_steps, score}) and the chosen one's agent_steps."""
+    cands: list[dict] = []
+    best: tuple[float, dict, int] | None = None
+    start = trainer.agent_steps
+
+    def consider() -> None:
+        nonlocal best
+        cands.append({"agent_steps": trainer.agent_steps, "score": score()})
+        if best is None or cands[-1]["score"] >= best[0]:
+            state = {k: v.detach().clone() for k, v in trainer.policy.state_dict().items()}
+            best = (cands[-1]["score"], state, trainer.agent_steps)
+
+    def hook(st: IterStats) -> None:
         if on_iter:
             on_iter(st)
-        if trainer.agent_steps < next_check and trainer.agent_steps - start < cap:
-            return
-        next_check += job.budget
-        cands.append({"agent_steps": trainer.agent_steps, "score": pair_score(trainer.policy)})
-        if cands[-1]["score"] >= best[0]:
-            best = (cands[-1]["score"], snapshot(), trainer.agent_steps)
-        trainer.stop = best[0] >= target
+        if due() or trainer.agent_steps - start >= budget:
+            consider()
+            trainer.stop = target is not None and best[0] >= target
 
-    # one learning-rate schedule over the longest fine-tune, stopped early on the target
-    rows = trainer.train(cap, hook) if job.budget else []
+    consider()  # the starting point: the warm start, or a pair's base
+    rows = trainer.train(budget, hook) if budget else []
     trainer.policy.load_state_dict(best[1])
-    return rows, {
-        "split": "val", "episodes": sel.pair_episodes, "score": "success",
-        "rule_score": target + sel.rule_tolerance, "candidates": cands,
-        "chosen_agent_steps": best[2], "chosen": "base" if best[2] == start else "fine-tune",
-    }  # fmt: skip
+    return rows, cands, best[2]
 
 
 def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:

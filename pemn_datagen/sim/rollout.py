@@ -64,8 +64,13 @@ def run_episodes(
     counts: dict[str, int] = {}
     for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
         counts[K.OUTCOME_NAMES[code]] = int(((status == code) & present).sum())
-    all_goal = int(np.all((status == K.GOAL) | ~present, axis=1).sum())
+    all_goal = int(all_goal_episodes(status, present).sum())
     return Outcomes(counts, int(present.sum()), len(maps), all_goal, float(steps.mean()))
+
+
+def all_goal_episodes(status: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(E,) whether every present car of each episode reached its goal (episode success)."""
+    return np.all((status == K.GOAL) | ~present, axis=1)
 
 
 def rollout_status(
