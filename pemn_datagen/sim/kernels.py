@@ -206,8 +206,10 @@ def _rel_angle(fx, fy, wx, wy):
 def _cast_segment(wax, way, th0, wbx, wby, th1, wdir, out):
     """Update ``out`` (R,) ray distances with the segment from a to b, given relative to the
     ray origin (w = point - origin) with angles th from the forward axis; ``wdir`` (R, 2) are
-    the rays' world-frame directions. Only rays within the segment's angular span (plus a
-    small margin) are intersected; each of those exactly."""
+    the rays' world-frame directions. Only the rays whose angle lies within the segment's
+    angular span, widened by 1e-3 rad (the angles come from fast_atan2, good to 1e-5), are
+    intersected, each exactly: a ray outside the span cannot meet the segment, and a far
+    segment often spans no ray at all."""
     n_rays = wdir.shape[0]
     dth = th1 - th0
     if dth > math.pi:
@@ -216,8 +218,10 @@ def _cast_segment(wax, way, th0, wbx, wby, th1, wdir, out):
         dth += 2.0 * math.pi
     lo = th0 if dth >= 0.0 else th1
     step = 2.0 * math.pi / n_rays
-    k0 = int(math.floor((lo - 1e-3) / step))
-    k1 = int(math.ceil((lo + abs(dth) + 1e-3) / step))
+    k0 = int(math.ceil((lo - 1e-3) / step))
+    k1 = int(math.floor((lo + abs(dth) + 1e-3) / step))
+    if k1 < k0:
+        return
     if k1 - k0 >= n_rays:
         k0 = 0
         k1 = n_rays - 1
