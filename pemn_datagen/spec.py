@@ -330,6 +330,13 @@ class TrainingSpec(_Strict):
     """Passes over the collected samples after each DAgger round (2 underfits the rule's
     give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
     12 in 88 %)."""
+    bc_over_accel_weight: (
+        Annotated[float, Field(ge=1.0)] | dict[int, Annotated[float, Field(ge=1.0)]]
+    ) = 1.0
+    """Weight of a clone's squared acceleration error where it accelerates harder than the
+    rule driver (1: plain mean squared error); one weight for every level, or {level:
+    weight} (a level not listed: 1). A clone cannot fit the rule's brake-or-go step exactly,
+    and an error toward going is a collision where one toward braking is a delay."""
     bc_prior: RulePriorSpec = RulePriorSpec()
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
@@ -337,6 +344,11 @@ class TrainingSpec(_Strict):
     ppo: PPOSpec = PPOSpec()
     select: SelectSpec | None = None
     """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""
+
+    def over_accel_weight(self, level: int) -> float:
+        """The clone's over-acceleration weight on a level (bc_over_accel_weight)."""
+        w = self.bc_over_accel_weight
+        return float(w.get(level, 1.0) if isinstance(w, dict) else w)
 
     def clone_samples(self, conditioned: bool, level: int) -> int:
         """Agent-steps to clone on a level for a personality-conditioned or a plain actor."""
@@ -400,13 +412,14 @@ class Spec(_Strict):
                     f"@levels[{i}].road.width_m: the narrowest road is under {2 * car_w + 1.0} m, "
                     "too narrow for two cars to pass in the gaps"
                 )
-        per_level = self.training.bc_samples_conditioned
-        for lv in per_level if isinstance(per_level, dict) else ():
-            if lv not in seen:
-                problems.append(
-                    f"@training.bc_samples_conditioned: level {lv} is not one of the spec's "
-                    f"levels {sorted(seen)}"
-                )
+        for field in ("bc_samples_conditioned", "bc_over_accel_weight"):
+            per_level = getattr(self.training, field)
+            for lv in per_level if isinstance(per_level, dict) else ():
+                if lv not in seen:
+                    problems.append(
+                        f"@training.{field}: level {lv} is not one of the spec's "
+                        f"levels {sorted(seen)}"
+                    )
         if problems:
             raise ValueError("\n".join(problems))
         return self

@@ -71,6 +71,7 @@ def baseline_job(spec: Spec, level: int, algo: str) -> Job:
 
 _PER_LEVEL = "bc_samples_conditioned"
 _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
+_OVER_ACCEL = "bc_over_accel_weight"
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
@@ -85,12 +86,16 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         # the conditioned clone's settings concern PeMN jobs only: a baseline keeps its key
         "training": spec.training.model_dump(
             mode="json",
-            exclude=(_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL}) | {_SELECT},
+            exclude=(_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL})
+            | {_SELECT, _OVER_ACCEL},
         ),
         "job": asdict(job),
         "parent": parent_key,
         "recipe": 2,  # 2: observation statistics frozen for warm-started jobs
     }
+    weight = spec.training.over_accel_weight(job.level)  # every clone: this level's only
+    if weight != 1.0:
+        payload["training"][_OVER_ACCEL] = weight
     if job.algo == "pemn":
         # this level's count only (another level's count does not retrain this one), and
         # none when it is bc_samples (the key of a job from before the setting existed)
@@ -130,24 +135,35 @@ def load_policy(job_path: str | Path) -> Policy:
     return pol
 
 
+def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
+    """Where the warm start of this level and actor kind is cached, keyed by what it fits."""
+    tr = spec.training
+    kind = "conditioned" if policy.conditioned else "plain"
+    payload = {
+        "engine": spec.engine.model_dump(mode="json"),
+        "level": spec.level(level).model_dump(mode="json"),
+        "personality": spec.personality.model_dump(mode="json"),
+        "bc": [tr.clone_samples(policy.conditioned, level), tr.bc_epochs, tr.bc_rounds, tr.seed,
+               tr.num_envs, tr.threads],
+        "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
+    }
+    if policy.conditioned:
+        payload["prior"] = tr.bc_prior.model_dump(mode="json")
+    weight = tr.over_accel_weight(level)
+    if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
+        payload["over_accel_weight"] = weight
+    key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+    return out / "population" / f"level={level}" / f"bc-{kind}-{key}"
+
+
 def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
     """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
     and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
     starts from it (the PeMN base and the three baselines)."""
     tr = spec.training
-    kind = "conditioned" if policy.conditioned else "plain"
     samples = tr.clone_samples(policy.conditioned, level)
-    payload = {
-        "engine": spec.engine.model_dump(mode="json"),
-        "level": spec.level(level).model_dump(mode="json"),
-        "personality": spec.personality.model_dump(mode="json"),
-        "bc": [samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
-        "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
-    }
-    if policy.conditioned:
-        payload["prior"] = tr.bc_prior.model_dump(mode="json")
-    key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
-    d = out / "population" / f"level={level}" / f"bc-{kind}-{key}"
+    weight = tr.over_accel_weight(level)
+    d = clone_dir(spec, level, policy, out)
     # what cloning fits: the normaliser and the actor's mean; the policy keeps its own log_std
     keep = ("norm.", "actor.mean.")
     if (d / "bc.json").is_file():
@@ -156,7 +172,7 @@ def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
         return json.loads((d / "bc.json").read_text())["mse"]
     mse = behaviour_clone(
         spec, level, policy, samples, tr.bc_epochs, seed=tr.seed,
-        num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
+        num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds, over_accel_weight=weight,
     )  # fmt: skip
     tmp = d.with_name(d.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)

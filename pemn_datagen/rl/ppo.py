@@ -408,13 +408,15 @@ class Trainer:
 
 def behaviour_clone(
     spec: Spec, level: int, policy: Policy, samples: int, epochs: int, seed: int = 0,
-    num_envs: int = 256, rounds: int = 4,
+    num_envs: int = 256, rounds: int = 4, over_accel_weight: float = 1.0,
 ) -> list[float]:  # fmt: skip
     """Imitate the rule driver with DAgger: round 0 records the rule driver driving; each
     later round lets the current actor drive (the rule driver only labels the states it
     visits), so the clone learns to recover from its own mistakes. Fits the actor's mean and
     the observation normaliser; returns each round's final mean squared error. A
-    personality-conditioned actor imitates the rule driver with ``training.bc_prior``."""
+    personality-conditioned actor imitates the rule driver with ``training.bc_prior``.
+    ``over_accel_weight`` weighs the squared acceleration error where the clone accelerates
+    harder than the rule driver (``training.bc_over_accel_weight``; 1: mean squared error)."""
     eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
     drv = RuleDriver(spec.training.bc_prior.rule_config() if policy.conditioned else None)
     rng = np.random.default_rng(seed)
@@ -452,7 +454,11 @@ def behaviour_clone(
             for i in range(0, len(x), 4096):
                 idx = perm[i : i + 4096]  # index_select: the rows of x[idx], faster
                 pred = policy.actor(x.index_select(0, idx), al.index_select(0, idx))
-                loss = ((pred - y.index_select(0, idx)) ** 2).mean()
+                err2 = (pred - y.index_select(0, idx)) ** 2
+                if over_accel_weight != 1.0:  # (accel, steer): weigh accelerating too hard
+                    over = pred[:, 0] > y.index_select(0, idx)[:, 0]
+                    err2[:, 0] = torch.where(over, over_accel_weight * err2[:, 0], err2[:, 0])
+                loss = err2.mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()

@@ -263,3 +263,60 @@ def test_checkpoint_selection_keys_pemn_jobs_only_and_only_when_set(spec):
         update={"select": SelectSpec(pair_max_budget_agent_steps=10**6)})})  # fmt: skip
     assert job_key(longer, base, None) == job_key(sel, base, None)
     assert job_key(longer, pair, "k") != job_key(sel, pair, "k")
+
+
+def test_over_accel_weight_keys_the_clones_and_jobs_of_its_levels_only(spec, tmp_path):
+    """``training.bc_over_accel_weight`` {1: w} retrains level 1's clones and jobs (PeMN and
+    baselines) and nothing on other levels; a weight of 1 is the key from before it existed."""
+    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.ppo import Policy
+
+    def with_(weight):
+        return spec.model_copy(update={"training": spec.training.model_copy(
+            update={"bc_over_accel_weight": weight})})  # fmt: skip
+
+    unset, one, level1 = spec, with_({1: 1.0}), with_({1: 10.0})
+    assert level1.training.over_accel_weight(1) == 10.0
+    assert level1.training.over_accel_weight(3) == 1.0 == unset.training.over_accel_weight(1)
+    for level, changed in ((1, True), (3, False)):
+        jobs = plan(spec, [level], algos=["pemn"])[:1] + [
+            baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]  # fmt: skip
+        for job in jobs:
+            assert job_key(one, job, None) == job_key(unset, job, None)
+            assert (job_key(level1, job, None) != job_key(unset, job, None)) is changed
+        for cond in (True, False):
+            pol = Policy("pemn" if cond else "ippo", 8, 2, [16], cond, -0.5)
+            same = clone_dir(unset, level, pol, tmp_path)
+            assert clone_dir(one, level, pol, tmp_path) == same
+            assert (clone_dir(level1, level, pol, tmp_path) != same) is changed
+
+
+def test_over_accel_weight_makes_the_clone_err_toward_braking(smoke):
+    """Weighing the clone's over-acceleration moves its remaining acceleration error from
+    accelerating harder than the rule driver toward braking harder, on states the rule
+    driver visits (the same start, samples and passes for both fits)."""
+    from pemn_datagen.rl.ppo import Policy, behaviour_clone
+    from pemn_datagen.sim import kernels as K
+    from pemn_datagen.sim.engine import NarrowRoadEngine
+    from pemn_datagen.sim.rule import RuleDriver
+
+    eng = NarrowRoadEngine(smoke, 1, 16, seed=7, threads=1)
+    obs, rule = eng.reset(), RuleDriver()
+    xs, ys = [], []
+    for _ in range(150):
+        valid = eng.status == K.IN_PLAY
+        label = rule(eng)
+        xs.append(obs[valid].copy())
+        ys.append(label[valid, 0].copy())
+        obs = eng.step(label).obs
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    errors = {}
+    for weight in (1.0, 10.0):
+        torch.manual_seed(0)
+        pol = Policy("ippo", eng.obs_dim, eng.num_agents, [16, 16], False, -0.5)
+        behaviour_clone(smoke, 1, pol, 6000, 4, seed=0, num_envs=16, rounds=2,
+                        over_accel_weight=weight)  # fmt: skip
+        err = pol.act(x, np.zeros(len(x)))[:, 0] - y
+        errors[weight] = (np.maximum(err, 0).mean(), np.maximum(-err, 0).mean())
+    assert errors[10.0][0] < errors[1.0][0]  # less accelerating harder than the rule
+    assert errors[10.0][1] > errors[1.0][1]  # at the price of braking harder
