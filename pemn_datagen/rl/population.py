@@ -139,12 +139,12 @@ def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
     """Where the warm start of this level and actor kind is cached, keyed by what it fits."""
     tr = spec.training
     kind = "conditioned" if policy.conditioned else "plain"
+    samples = tr.clone_samples(policy.conditioned, level)
     payload = {
         "engine": spec.engine.model_dump(mode="json"),
         "level": spec.level(level).model_dump(mode="json"),
         "personality": spec.personality.model_dump(mode="json"),
-        "bc": [tr.clone_samples(policy.conditioned, level), tr.bc_epochs, tr.bc_rounds, tr.seed,
-               tr.num_envs, tr.threads],
+        "bc": [samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
         "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
     }
     if policy.conditioned:
