@@ -275,7 +275,7 @@ def test_over_accel_weight_keys_the_clones_and_jobs_of_its_levels_only(spec, tmp
         return spec.model_copy(update={"training": spec.training.model_copy(
             update={"bc_over_accel_weight": weight})})  # fmt: skip
 
-    unset, one, level1 = spec, with_({1: 1.0}), with_({1: 10.0})
+    unset, one, level1 = with_(1.0), with_({1: 1.0}), with_({1: 10.0})
     assert level1.training.over_accel_weight(1) == 10.0
     assert level1.training.over_accel_weight(3) == 1.0 == unset.training.over_accel_weight(1)
     for level, changed in ((1, True), (3, False)):
