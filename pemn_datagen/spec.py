@@ -347,15 +347,19 @@ class TrainingSpec(_Strict):
 
     def over_accel_weight(self, level: int) -> float:
         """The clone's over-acceleration weight on a level (bc_over_accel_weight)."""
-        w = self.bc_over_accel_weight
-        return float(w.get(level, 1.0) if isinstance(w, dict) else w)
+        w = _at_level(self.bc_over_accel_weight, level)
+        return 1.0 if w is None else float(w)
 
     def clone_samples(self, conditioned: bool, level: int) -> int:
         """Agent-steps to clone on a level for a personality-conditioned or a plain actor."""
-        n = self.bc_samples_conditioned if conditioned else None
-        if isinstance(n, dict):
-            n = n.get(level)
+        n = _at_level(self.bc_samples_conditioned, level) if conditioned else None
         return self.bc_samples if n is None else n
+
+
+def _at_level(value, level: int):
+    """A per-level setting's value on a level: ``value`` itself, or from a {level: value}
+    dict (None for a level it does not list)."""
+    return value.get(level) if isinstance(value, dict) else value
 
 
 class GenerationSpec(_Strict):

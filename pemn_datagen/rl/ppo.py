@@ -454,10 +454,10 @@ def behaviour_clone(
             for i in range(0, len(x), 4096):
                 idx = perm[i : i + 4096]  # index_select: the rows of x[idx], faster
                 pred = policy.actor(x.index_select(0, idx), al.index_select(0, idx))
-                err2 = (pred - y.index_select(0, idx)) ** 2
+                label = y.index_select(0, idx)
+                err2 = (pred - label) ** 2
                 if over_accel_weight != 1.0:  # (accel, steer): weigh accelerating too hard
-                    over = pred[:, 0] > y.index_select(0, idx)[:, 0]
-                    err2[:, 0] = torch.where(over, over_accel_weight * err2[:, 0], err2[:, 0])
+                    err2[:, 0] *= torch.where(pred[:, 0] > label[:, 0], over_accel_weight, 1.0)
                 loss = err2.mean()
                 opt.zero_grad()
                 loss.backward()
