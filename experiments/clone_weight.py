@@ -60,7 +60,7 @@ def main() -> None:
     maps = held_out_maps(spec, args.level, eps, seed=0, split="val")
     pairs = np.array([(a, b) for a in grid for b in grid])
     alphas = np.repeat(np.repeat(pairs, n_end, axis=1), eps, axis=0)
-    drive = policy_fn([driver] * 2 * n_end, tr.bc_prior.rule_config())
+    drive = policy_fn([driver] * 2 * n_end, tr.bc_prior.rule_config(args.level))
     status, present, _ = rollout_status(spec, args.level, maps * len(pairs), drive, alphas=alphas)
     coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
     c = coll.reshape(n, n, eps).mean(2)

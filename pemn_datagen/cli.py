@@ -113,13 +113,13 @@ def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int 
     from .sim.rollout import held_out_maps, run_episodes
     from .sim.rule import RuleDriver
 
-    driver = RuleDriver(spec.training.bc_prior.rule_config())
     grid = spec.personality.alphas
     pairs = [(a, a) for a in grid] + [(grid[0], grid[-1]), (grid[-1], grid[0])]
     typer.echo(f"\nwith the personality prior {spec.training.bc_prior.model_dump()}")
     typer.echo("level | " + " ".join(f"({a:.1f},{b:.1f})" for a, b in pairs) + "   collision")
     for lv in levels:
         maps_ = held_out_maps(spec, lv, n, seed=seed)
+        driver = RuleDriver(spec.training.bc_prior.rule_config(lv))
         res = [
             run_episodes(spec, lv, maps_, driver, alphas=list(p), threads=threads) for p in pairs
         ]

@@ -249,6 +249,10 @@ class PPOSpec(_Strict):
     """Iterations at the start that fit the critic only (protects a warm-started actor)."""
 
 
+ONCOMING_MIN_MPS = 0.5
+"""The rule driver's floor on an oncoming car's speed when it times its arrival [m/s]."""
+
+
 class RulePriorSpec(_Strict):
     """How each car's alpha shapes the rule driver that the personality-conditioned clone
     imitates (ours; see ``sim.rule.RuleConfig.personality``). With the paper's reward alone,
@@ -265,8 +269,23 @@ class RulePriorSpec(_Strict):
     its right of way [m]."""
     cruise_span: Annotated[float, Field(ge=0, le=1)] = 0.25
     """Cruise speed x (1 + cruise_span (alpha - 0.5))."""
+    oncoming_min_mps: (
+        Annotated[float, Field(ge=ONCOMING_MIN_MPS)]
+        | dict[int, Annotated[float, Field(ge=ONCOMING_MIN_MPS)]]
+    ) = ONCOMING_MIN_MPS
+    """When a car that must give way times a moving oncoming car's arrival, the slowest speed
+    it assumes that car keeps, at alpha 0 [m/s]; it falls linearly to 0.5 at alpha 1 (a
+    cooperative car expects the oncoming car to keep coming, a selfish one bets that it is
+    slow); 0.5: the car's current speed. One value, or {level: value} (a level not listed:
+    0.5). On level 1 the cooperative car otherwise timed a car just leaving an obstacle at
+    its swerving speed and cut in front of it (README "The rule-based driver")."""
 
-    def rule_config(self):
+    def oncoming_min(self, level: int) -> float:
+        v = _at_level(self.oncoming_min_mps, level)
+        return ONCOMING_MIN_MPS if v is None else float(v)
+
+    def rule_config(self, level: int):
+        """The rule driver with this prior on a level."""
         from .sim.rule import RuleConfig
 
         return RuleConfig(
@@ -274,6 +293,7 @@ class RulePriorSpec(_Strict):
             margin_span_s=self.margin_span_s,
             commit_span_m=self.commit_span_m,
             cruise_span=self.cruise_span,
+            oncoming_min_mps=self.oncoming_min(level),
         )
 
 
@@ -416,8 +436,12 @@ class Spec(_Strict):
                     f"@levels[{i}].road.width_m: the narrowest road is under {2 * car_w + 1.0} m, "
                     "too narrow for two cars to pass in the gaps"
                 )
-        for field in ("bc_samples_conditioned", "bc_over_accel_weight"):
-            per_level = getattr(self.training, field)
+        per_level_fields = {
+            "bc_samples_conditioned": self.training.bc_samples_conditioned,
+            "bc_over_accel_weight": self.training.bc_over_accel_weight,
+            "bc_prior.oncoming_min_mps": self.training.bc_prior.oncoming_min_mps,
+        }
+        for field, per_level in per_level_fields.items():
             for lv in per_level if isinstance(per_level, dict) else ():
                 if lv not in seen:
                     problems.append(

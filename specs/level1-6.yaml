@@ -74,7 +74,12 @@ training:
   # ours: the conditioned clone imitates a rule driver whose alpha sets its give-way margin
   # (2 s - 6 s x alpha), how long it holds its right of way (20 m x alpha) and its speed;
   # strength 0 = the paper (personality from the reward alone: every pair then drives alike)
-  bc_prior: {strength: 1.0, margin_span_s: 6.0, commit_span_m: 20.0, cruise_span: 0.25}
+  # level 1: a car that gives way expects an oncoming car with nothing left to wait for to
+  # come on at 8 m/s x (1 - alpha) or more, not at its current (swerving) speed: the rule's
+  # mixed pairs collided there ((1, 0) 0.025 -> 0 on validation maps); other levels: the
+  # current speed (the rule's trends there barely change, README "The rule-based driver")
+  bc_prior: {strength: 1.0, margin_span_s: 6.0, commit_span_m: 20.0, cruise_span: 0.25,
+             oncoming_min_mps: {1: 8.0}}
   budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
   pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
   baseline_budget_agent_steps: 1500000  # IPPO, MAPPO, MFPO: each from its own clone

@@ -106,3 +106,14 @@ def test_a_per_level_clone_count_names_an_unknown_level():
         load_spec(ROOT / "specs" / "level1-6.yaml", ["training.bc_samples_conditioned={9: 10}"])
     spec = load_spec(ROOT / "specs" / "level1-6.yaml", ["training.bc_samples_conditioned={6: 10}"])
     assert spec.training.clone_samples(True, 6) == 10
+
+
+def test_a_per_level_prior_setting_names_an_unknown_level_and_a_bad_value():
+    spec_path = ROOT / "specs" / "level1-6.yaml"
+    with pytest.raises(SpecError, match=r"training.bc_prior.oncoming_min_mps: level 9 is not"):
+        load_spec(spec_path, ["training.bc_prior.oncoming_min_mps={9: 8.0}"])
+    with pytest.raises(SpecError) as err:
+        load_spec(spec_path, ["training.bc_prior.oncoming_min_mps=0.1"])
+    assert err.value.problems[0][0].startswith("training.bc_prior.oncoming_min_mps")
+    spec = load_spec(spec_path, ["training.bc_prior.oncoming_min_mps=6.0"])
+    assert spec.training.bc_prior.rule_config(4).oncoming_min_mps == 6.0

@@ -85,7 +85,7 @@ def pair_success(
     n_end = spec.level(level).spawn.agents_per_end
     alphas = np.repeat(np.array(pairs, np.float64), n_end, axis=1)  # (P, A)
     alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
-    drive = policy_fn([policy] * 2 * n_end, spec.training.bc_prior.rule_config())
+    drive = policy_fn([policy] * 2 * n_end, spec.training.bc_prior.rule_config(level))
     status, present, _ = rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
     return all_goal_episodes(status, present).reshape(len(pairs), episodes).mean(1)
 

@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..spec import Spec
+from ..spec import ONCOMING_MIN_MPS, Spec
 from .ppo import IterStats, Policy, Trainer, behaviour_clone
 
 log = logging.getLogger(__name__)
@@ -72,6 +72,7 @@ def baseline_job(spec: Spec, level: int, algo: str) -> Job:
 _PER_LEVEL = "bc_samples_conditioned"
 _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
 _OVER_ACCEL = "bc_over_accel_weight"
+_ONCOMING = "oncoming_min_mps"  # of bc_prior, per level
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
@@ -84,11 +85,7 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         "level": spec.level(job.level).model_dump(mode="json"),
         "personality": spec.personality.model_dump(mode="json"),
         # the conditioned clone's settings concern PeMN jobs only: a baseline keeps its key
-        "training": spec.training.model_dump(
-            mode="json",
-            exclude=(_CONDITIONED_CLONE if job.algo != "pemn" else {_PER_LEVEL})
-            | {_SELECT, _OVER_ACCEL},
-        ),
+        "training": spec.training.model_dump(mode="json", exclude=_key_exclude(job.algo)),
         "job": asdict(job),
         "parent": parent_key,
         "recipe": 2,  # 2: observation statistics frozen for warm-started jobs
@@ -97,6 +94,9 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     if weight != 1.0:
         payload["training"][_OVER_ACCEL] = weight
     if job.algo == "pemn":
+        onc = spec.training.bc_prior.oncoming_min(job.level)
+        if onc != ONCOMING_MIN_MPS:  # this level's only, as the weight above
+            payload["training"]["bc_prior"][_ONCOMING] = onc
         # this level's count only (another level's count does not retrain this one), and
         # none when it is bc_samples (the key of a job from before the setting existed)
         n = spec.training.clone_samples(True, job.level)
@@ -108,6 +108,15 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
             payload["training"][_SELECT] = {k: sel[k] for k in keep}
     blob = json.dumps(payload, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def _key_exclude(algo: str) -> dict:
+    """The training settings a job's key leaves out of the dump (and adds per level)."""
+    if algo != "pemn":  # the conditioned clone's settings concern PeMN jobs only
+        drop = dict.fromkeys(_CONDITIONED_CLONE, True)
+    else:
+        drop = {_PER_LEVEL: True, "bc_prior": {_ONCOMING}}
+    return drop | {_SELECT: True, _OVER_ACCEL: True}
 
 
 def job_dir(out: Path, job: Job, key: str) -> Path:
@@ -148,7 +157,10 @@ def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
         "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
     }
     if policy.conditioned:
-        payload["prior"] = tr.bc_prior.model_dump(mode="json")
+        payload["prior"] = tr.bc_prior.model_dump(mode="json", exclude={_ONCOMING})
+        onc = tr.bc_prior.oncoming_min(level)
+        if onc != ONCOMING_MIN_MPS:  # in the key only when set, as the weight below
+            payload["prior"][_ONCOMING] = onc
     weight = tr.over_accel_weight(level)
     if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
         payload["over_accel_weight"] = weight

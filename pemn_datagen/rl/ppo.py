@@ -418,7 +418,7 @@ def behaviour_clone(
     ``over_accel_weight`` weighs the squared acceleration error where the clone accelerates
     harder than the rule driver (``training.bc_over_accel_weight``; 1: mean squared error)."""
     eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
-    drv = RuleDriver(spec.training.bc_prior.rule_config() if policy.conditioned else None)
+    drv = RuleDriver(spec.training.bc_prior.rule_config(level) if policy.conditioned else None)
     rng = np.random.default_rng(seed)
     grid = np.array(spec.personality.alphas)
     eng.alpha[...] = grid[rng.integers(len(grid), size=eng.alpha.shape)]

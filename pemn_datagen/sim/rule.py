@@ -63,6 +63,13 @@ class RuleConfig:
     margin_span_s: float = 6.0
     commit_span_m: float = 20.0
     cruise_span: float = 0.25
+    oncoming_min_mps: float = 0.5
+    """Slowest speed a moving oncoming car (1 m/s or more) is assumed to keep when the
+    giving-way car times its arrival [m/s]; with personality strength p a car of alpha
+    assumes 0.5 + (oncoming_min_mps - 0.5) * (1 - p * alpha): a cooperative car expects the
+    oncoming car to keep coming, a selfish one bets that it is slow. A car standing still is
+    timed at its own speed (floored at 0.5 m/s), so two waiting cars never wait for each
+    other."""
 
     def vector(self) -> np.ndarray:
         return np.array(
@@ -81,6 +88,7 @@ class RuleConfig:
                 self.margin_span_s,
                 self.commit_span_m,
                 self.cruise_span,
+                self.oncoming_min_mps,
             ],
             dtype=np.float64,
         )
@@ -118,6 +126,21 @@ def _target_d(s, hw_s, n_obs, obs_s, obs_side, obs_free, margin, ramp, lane_d):
             best_w = w
             best_d = -obs_side[o] * (hw_s - 0.5 * obs_free[o])
     return lane_d + best_w * (best_d - lane_d), best_w
+
+
+@_jit
+def _clear_run(n_obs, obs_s, obs_side, length, direction, r, r_to, zone_m):
+    """Whether a car at route coordinate r (its own, increasing ahead) has no zone left to
+    give way at before r_to: each obstacle that blocks its lane before r_to it has already
+    committed to (or passed)."""
+    for o in range(n_obs):
+        if obs_side[o] != -direction:
+            continue  # its free side: it has the right of way there
+        q0 = obs_s[o, 0] if direction > 0 else length - obs_s[o, 1]
+        line = q0 - zone_m
+        if line < r_to and r < line + _COMMIT_M:
+            return False
+    return True
 
 
 @_jit
@@ -194,6 +217,7 @@ def rule_kernel(
             tmargin_a = tmargin - cfg[10] * cfg[11] * al
             insist = cfg[10] * cfg[12] * al
             cruise_a = cruise * (1.0 + cfg[10] * cfg[13] * (al - 0.5))
+            onc_min = 0.5 + (cfg[14] - 0.5) * (1.0 - cfg[10] * al)
             j = seg[e, a]
             s_c, d_c, tt = K.frenet(x, y, cl[e], cs[e], j)
             # --- which obstacle zones must this car wait for? ---
@@ -231,7 +255,13 @@ def rule_kernel(
                         continue  # b has passed the zone
                     if mine:
                         # give way: b is in the zone, or gets there before this car is out
-                        eta_b = max(zb0 - rb, 0.0) / max(kin[e, b, 3], 0.5)
+                        vb = kin[e, b, 3]
+                        if vb >= 1.0 and _clear_run(
+                            n_obs[e], obs_s[e], obs_side[e], length[e], direction[e, b], rb,
+                            zb0, zone_m,
+                        ):  # fmt: skip
+                            vb = max(vb, onc_min)  # nothing stops b before it gets here
+                        eta_b = max(zb0 - rb, 0.0) / max(vb, 0.5)
                         if rb > zb0 - half_l or eta_b < eta_exit + tmargin_a:
                             must_wait = True
                     else:

@@ -210,7 +210,7 @@ def test_pair_success_batches_pairs_as_one_rollout_each_would(smoke):
     pairs = [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
     got = pair_success(smoke, 1, "rule", pairs, episodes=12, seed=0, split="val")
     maps = held_out_maps(smoke, 1, 12, seed=0, split="val")
-    drive = policy_fn(["rule", "rule"], smoke.training.bc_prior.rule_config())
+    drive = policy_fn(["rule", "rule"], smoke.training.bc_prior.rule_config(1))
     for share, pair in zip(got, pairs, strict=True):
         o = run_episodes(smoke, 1, maps, drive, alphas=np.array(pair)[None])
         assert share == pytest.approx(o.episode_success), pair
@@ -320,3 +320,33 @@ def test_over_accel_weight_makes_the_clone_err_toward_braking(smoke):
         errors[weight] = (np.maximum(err, 0).mean(), np.maximum(-err, 0).mean())
     assert errors[10.0][0] < errors[1.0][0]  # less accelerating harder than the rule
     assert errors[10.0][1] > errors[1.0][1]  # at the price of braking harder
+
+
+def test_oncoming_min_keys_the_conditioned_clone_and_pemn_jobs_of_its_levels_only(spec, tmp_path):
+    """``training.bc_prior.oncoming_min_mps`` {1: v} changes the rule driver that level 1's
+    conditioned clone imitates: it retrains that clone and level 1's PeMN jobs, not the
+    baselines (their clone has no prior) and nothing on other levels; 0.5 is the key from
+    before the setting existed."""
+    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.ppo import Policy
+
+    def with_(value):
+        prior = spec.training.bc_prior.model_copy(update={"oncoming_min_mps": value})
+        return spec.model_copy(update={"training": spec.training.model_copy(
+            update={"bc_prior": prior})})  # fmt: skip
+
+    unset, default, level1 = with_(0.5), with_({1: 0.5}), with_({1: 8.0})
+    assert level1.training.bc_prior.rule_config(1).oncoming_min_mps == 8.0
+    assert level1.training.bc_prior.rule_config(3).oncoming_min_mps == 0.5
+    for level in (1, 3):
+        pemn = plan(spec, [level], algos=["pemn"])[:1]
+        base = [baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]
+        for job in pemn + base:
+            assert job_key(default, job, None) == job_key(unset, job, None)
+            changed = level == 1 and job.algo == "pemn"
+            assert (job_key(level1, job, None) != job_key(unset, job, None)) is changed
+        for cond in (True, False):
+            pol = Policy("pemn" if cond else "ippo", 8, 2, [16], cond, -0.5)
+            same = clone_dir(unset, level, pol, tmp_path)
+            assert clone_dir(default, level, pol, tmp_path) == same
+            assert (clone_dir(level1, level, pol, tmp_path) != same) is (level == 1 and cond)

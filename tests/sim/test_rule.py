@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -36,7 +38,7 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     ones, and in a mixed pair the cooperative car is the one that yields; at strength 0 alpha
     changes nothing."""
     maps = held_out_maps(spec, 3, 80)
-    prior = RuleDriver(spec.training.bc_prior.rule_config())
+    prior = RuleDriver(spec.training.bc_prior.rule_config(3))
     coop = run_episodes(spec, 3, maps, prior, alphas=[0.0, 0.0])
     selfish = run_episodes(spec, 3, maps, prior, alphas=[1.0, 1.0])
     assert coop.rate("collision") == 0.0, coop.counts
@@ -55,3 +57,25 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     assert right_coop[1] > 2 * right_coop[0], right_coop
     blind = RuleDriver(RuleConfig(personality=0.0))
     assert yields(blind, [0.0, 1.0]) == yields(blind, [1.0, 0.0])
+
+
+def test_a_car_giving_way_expects_a_clear_oncoming_car_to_keep_coming(spec):
+    """``training.bc_prior.oncoming_min_mps``: on level 1, a cooperative car that timed a
+    selfish car just leaving its obstacle at its swerving speed cut in front of it; expecting
+    it to come on at cruise speed removes those collisions without making two cooperative
+    cars wait for each other (the floor applies only to a car with no zone of its own left
+    to give way at)."""
+    maps = held_out_maps(spec, 1, 300)
+    floor = spec.training.bc_prior.oncoming_min(1)
+    assert floor > 0.5  # the default spec sets it on level 1
+    base = dataclasses.replace(spec.training.bc_prior.rule_config(1), oncoming_min_mps=0.5)
+    now, before = RuleDriver(spec.training.bc_prior.rule_config(1)), RuleDriver(base)
+    for pair in ([1.0, 0.0], [0.0, 1.0]):
+        old = run_episodes(spec, 1, maps, before, alphas=pair)
+        new = run_episodes(spec, 1, maps, now, alphas=pair)
+        assert old.counts["collision"] >= 4, old.counts  # measured: 10 and 10 cars
+        assert new.counts["collision"] == 0, new.counts
+    old = run_episodes(spec, 1, maps, before, alphas=[0.0, 0.0])
+    new = run_episodes(spec, 1, maps, now, alphas=[0.0, 0.0])
+    assert new.episode_success >= old.episode_success - 0.02, (old.counts, new.counts)
+    assert new.counts["deadlock"] == 0, new.counts
