@@ -1,0 +1,64 @@
+"""The rule driver with the spec's personality prior over the whole personality grid, on
+validation maps, with RuleConfig fields overridden (session 8: the oncoming-speed floor).
+
+    python experiments/rule_grid.py --level 1 [--episodes 200] [--set oncoming_min_mps=8]
+
+Prints the collision rate of the pairs with each alpha (its row and column of the 6x6
+table), the diagonal, the two most mixed pairs, the mean episode success, deadlock and
+timeout rates and the mean episode length. No learning and no test maps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pemn_datagen.rl.evaluate import policy_fn
+from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim.rollout import all_goal_episodes, held_out_maps, rollout_status
+from pemn_datagen.spec import load_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--spec", default=str(ROOT / "specs" / "level1-6.yaml"))
+    ap.add_argument("--level", type=int, default=1)
+    ap.add_argument("--episodes", type=int, default=200, help="validation episodes a pair")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a sim.rule.RuleConfig field (a float)")  # fmt: skip
+    args = ap.parse_args()
+    spec = load_spec(args.spec)
+    over = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    cfg = dataclasses.replace(spec.training.bc_prior.rule_config(args.level), **over)
+    grid = spec.personality.alphas
+    n, eps = len(grid), args.episodes
+    n_end = spec.level(args.level).spawn.agents_per_end
+    maps = held_out_maps(spec, args.level, eps, seed=0, split="val")
+    pairs = np.array([(a, b) for a in grid for b in grid])
+    alphas = np.repeat(np.repeat(pairs, n_end, axis=1), eps, axis=0)
+    t0 = time.perf_counter()
+    status, present, steps = rollout_status(
+        spec, args.level, maps * len(pairs), policy_fn(["rule"] * 2 * n_end, cfg), alphas=alphas
+    )
+    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
+    c = coll.reshape(n, n, eps).mean(2)
+    succ = all_goal_episodes(status, present).mean()
+    dead = ((status == K.DEADLOCK) & present).any(1).mean()
+    timeout = ((status == K.TIMEOUT) & present).any(1).mean()
+    by_alpha = [(c[i].sum() + c[:, i].sum()) / (2 * n) for i in range(n)]
+    print(f"level {args.level}, rule driver {over or '(the spec)'}, {eps} validation episodes "
+          f"a pair ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha))
+    print("collision (a, a): " + " ".join(f"{c[i, i]:.3f}" for i in range(n)))
+    print(f"collision (1, 0) {c[-1, 0]:.3f}, (0, 1) {c[0, -1]:.3f}; episode success {succ:.3f}, "
+          f"deadlock {dead:.3f}, timeout {timeout:.3f}, mean length {steps.mean():.0f} steps")
+
+
+if __name__ == "__main__":
+    main()
