@@ -56,8 +56,10 @@ def main() -> None:
           f"a pair ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
     print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha))
     print("collision (a, a): " + " ".join(f"{c[i, i]:.3f}" for i in range(n)))
-    print(f"collision (1, 0) {c[-1, 0]:.3f}, (0, 1) {c[0, -1]:.3f}; episode success {succ:.3f}, "
-          f"deadlock {dead:.3f}, timeout {timeout:.3f}, mean length {steps.mean():.0f} steps")
+    print(
+        f"collision (1, 0) {c[-1, 0]:.3f}, (0, 1) {c[0, -1]:.3f}; episode success {succ:.3f}, "
+        f"deadlock {dead:.3f}, timeout {timeout:.3f}, mean length {steps.mean():.0f} steps"
+    )
 
 
 if __name__ == "__main__":

@@ -14,7 +14,9 @@ traffic baseline, a partner for curricula, and the proof that every level is sol
   time is far off, so two cars never both wait for each other.
 - Personality (``RuleConfig.personality`` > 0): each car's alpha shortens its give-way
   margin, lengthens its hold on the right of way and raises its cruise speed; the
-  personality-conditioned clone imitates this driver (``training.bc_prior``).
+  personality-conditioned clone imitates this driver (``training.bc_prior``). With
+  ``oncoming_min_mps`` a car that gives way expects an oncoming car that has nothing left
+  to wait for to come on at least that fast (a cooperative car fully, a selfish one not).
 """
 
 from __future__ import annotations
@@ -64,12 +66,13 @@ class RuleConfig:
     commit_span_m: float = 20.0
     cruise_span: float = 0.25
     oncoming_min_mps: float = 0.5
-    """Slowest speed a moving oncoming car (1 m/s or more) is assumed to keep when the
-    giving-way car times its arrival [m/s]; with personality strength p a car of alpha
-    assumes 0.5 + (oncoming_min_mps - 0.5) * (1 - p * alpha): a cooperative car expects the
-    oncoming car to keep coming, a selfish one bets that it is slow. A car standing still is
-    timed at its own speed (floored at 0.5 m/s), so two waiting cars never wait for each
-    other."""
+    """Slowest speed the giving-way car assumes for an oncoming car when it times that car's
+    arrival [m/s], if the oncoming car moves (1 m/s or more) and has no zone of its own left
+    to give way at before this one; with personality strength p a car of alpha assumes
+    0.5 + (oncoming_min_mps - 0.5) * (1 - p * alpha): a cooperative car expects the oncoming
+    car to keep coming, a selfish one bets that it is slow. Any other oncoming car is timed
+    at its own speed (floored at 0.5 m/s), so two cars that each give way first never wait
+    for each other. 0.5: always its own speed."""
 
     def vector(self) -> np.ndarray:
         return np.array(
