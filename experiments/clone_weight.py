@@ -3,6 +3,7 @@ grid on validation maps (session 7, level 1).
 
     python experiments/clone_weight.py --level 1 --weight 10 [--episodes 100]
     python experiments/clone_weight.py --level 1 --rule        # the rule driver it imitates
+    python experiments/clone_weight.py --level 1 --weight 10 --seed 1   # another seed
 
 Fits the level's personality-conditioned clone as the population's warm start does (the
 spec's samples, passes and DAgger rounds; ``--weight`` is ``training.bc_over_accel_weight``),
@@ -37,8 +38,9 @@ def main() -> None:
     ap.add_argument("--weight", type=float, default=1.0)
     ap.add_argument("--rule", action="store_true", help="the rule driver instead of a clone")
     ap.add_argument("--episodes", type=int, default=100, help="validation episodes a pair")
+    ap.add_argument("--seed", type=int, default=None, help="training.seed (default: the spec's)")
     args = ap.parse_args()
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, None if args.seed is None else [f"training.seed={args.seed}"])
     tr = spec.training
     torch.set_num_threads(tr.threads)
     driver = "rule"
