@@ -18,14 +18,13 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from pemn_datagen.rl.evaluate import policy_fn
+from pemn_datagen.rl.evaluate import pair_rollouts
 from pemn_datagen.rl.ppo import Policy, behaviour_clone
 from pemn_datagen.sim import kernels as K
 from pemn_datagen.sim.engine import NarrowRoadEngine
-from pemn_datagen.sim.rollout import all_goal_episodes, held_out_maps, rollout_status
+from pemn_datagen.sim.rollout import all_goal_episodes
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,12 +57,8 @@ def main() -> None:
         print(f"clone fitted in {time.perf_counter() - t0:.0f} s")
     grid = spec.personality.alphas
     n, eps = len(grid), args.episodes
-    n_end = spec.level(args.level).spawn.agents_per_end
-    maps = held_out_maps(spec, args.level, eps, seed=0, split="val")
-    pairs = np.array([(a, b) for a in grid for b in grid])
-    alphas = np.repeat(np.repeat(pairs, n_end, axis=1), eps, axis=0)
-    drive = policy_fn([driver] * 2 * n_end, tr.bc_prior.rule_config(args.level))
-    status, present, _ = rollout_status(spec, args.level, maps * len(pairs), drive, alphas=alphas)
+    pairs = [(a, b) for a in grid for b in grid]
+    status, present, _ = pair_rollouts(spec, args.level, driver, pairs, eps)
     coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
     c = coll.reshape(n, n, eps).mean(2)
     succ = all_goal_episodes(status, present).reshape(n, n, eps).mean(2)

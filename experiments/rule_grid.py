@@ -15,11 +15,9 @@ import dataclasses
 import time
 from pathlib import Path
 
-import numpy as np
-
-from pemn_datagen.rl.evaluate import policy_fn
+from pemn_datagen.rl.evaluate import pair_rollouts
 from pemn_datagen.sim import kernels as K
-from pemn_datagen.sim.rollout import all_goal_episodes, held_out_maps, rollout_status
+from pemn_datagen.sim.rollout import all_goal_episodes
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,14 +36,9 @@ def main() -> None:
     cfg = dataclasses.replace(spec.training.bc_prior.rule_config(args.level), **over)
     grid = spec.personality.alphas
     n, eps = len(grid), args.episodes
-    n_end = spec.level(args.level).spawn.agents_per_end
-    maps = held_out_maps(spec, args.level, eps, seed=0, split="val")
-    pairs = np.array([(a, b) for a in grid for b in grid])
-    alphas = np.repeat(np.repeat(pairs, n_end, axis=1), eps, axis=0)
+    pairs = [(a, b) for a in grid for b in grid]
     t0 = time.perf_counter()
-    status, present, steps = rollout_status(
-        spec, args.level, maps * len(pairs), policy_fn(["rule"] * 2 * n_end, cfg), alphas=alphas
-    )
+    status, present, steps = pair_rollouts(spec, args.level, "rule", pairs, eps, rule_config=cfg)
     coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
     c = coll.reshape(n, n, eps).mean(2)
     succ = all_goal_episodes(status, present).mean()

@@ -81,13 +81,30 @@ def pair_success(
     batched rollout of len(pairs) x episodes episodes, every pair on the same maps.
     ``policy`` "rule": the rule driver with the personality prior (``training.bc_prior``)
     that the conditioned clone imitates."""
+    status, present, _ = pair_rollouts(spec, level, policy, pairs, episodes, seed, split)
+    return all_goal_episodes(status, present).reshape(len(pairs), episodes).mean(1)
+
+
+def pair_rollouts(
+    spec: Spec,
+    level: int,
+    policy: Driver,
+    pairs: Sequence[tuple[float, float]],
+    episodes: int,
+    seed: int = 0,
+    split: str = "val",
+    rule_config=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``rollout_status`` of every personality pair on the same ``episodes`` held-out maps,
+    in one batch: pair p's episodes are rows p x episodes ... (p + 1) x episodes - 1.
+    ``rule_config``: the "rule" cars' config (default: the level's personality prior)."""
     maps = held_out_maps(spec, level, episodes, seed=seed, split=split)
     n_end = spec.level(level).spawn.agents_per_end
     alphas = np.repeat(np.array(pairs, np.float64), n_end, axis=1)  # (P, A)
     alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
-    drive = policy_fn([policy] * 2 * n_end, spec.training.bc_prior.rule_config(level))
-    status, present, _ = rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
-    return all_goal_episodes(status, present).reshape(len(pairs), episodes).mean(1)
+    cfg = rule_config or spec.training.bc_prior.rule_config(level)
+    drive = policy_fn([policy] * 2 * n_end, cfg)
+    return rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
 
 
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:

@@ -259,7 +259,7 @@ def rule_kernel(
                     if mine:
                         # give way: b is in the zone, or gets there before this car is out
                         vb = kin[e, b, 3]
-                        if vb >= 1.0 and _clear_run(
+                        if onc_min > vb >= 1.0 and _clear_run(
                             n_obs[e], obs_s[e], obs_side[e], length[e], direction[e, b], rb,
                             zb0, zone_m,
                         ):  # fmt: skip
