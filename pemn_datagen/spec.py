@@ -361,9 +361,19 @@ class TrainingSpec(_Strict):
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
+    bc_anchor: NonNeg | dict[int, NonNeg] = 0.0
+    """Weight of a penalty in each PPO update on the squared distance between the actor's
+    mean action and its warm start's (the clone for a level's base and its baselines, the
+    base for a pair's fine-tune), on the rollout's states (ours; 0: plain PPO, the paper);
+    one weight for every level, or {level: weight} (a level not listed: 0)."""
     ppo: PPOSpec = PPOSpec()
     select: SelectSpec | None = None
     """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""
+
+    def anchor_coef(self, level: int) -> float:
+        """The PPO anchor's weight on a level (bc_anchor)."""
+        w = _at_level(self.bc_anchor, level)
+        return 0.0 if w is None else float(w)
 
     def over_accel_weight(self, level: int) -> float:
         """The clone's over-acceleration weight on a level (bc_over_accel_weight)."""
@@ -439,6 +449,7 @@ class Spec(_Strict):
         per_level_fields = {
             "bc_samples_conditioned": self.training.bc_samples_conditioned,
             "bc_over_accel_weight": self.training.bc_over_accel_weight,
+            "bc_anchor": self.training.bc_anchor,
             "bc_prior.oncoming_min_mps": self.training.bc_prior.oncoming_min_mps,
         }
         for field, per_level in per_level_fields.items():

@@ -73,6 +73,7 @@ _PER_LEVEL = "bc_samples_conditioned"
 _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
 _OVER_ACCEL = "bc_over_accel_weight"
 _ONCOMING = "oncoming_min_mps"  # of bc_prior, per level
+_ANCHOR = "bc_anchor"
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
@@ -93,6 +94,9 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     weight = spec.training.over_accel_weight(job.level)  # every clone: this level's only
     if weight != 1.0:
         payload["training"][_OVER_ACCEL] = weight
+    anchor = spec.training.anchor_coef(job.level)  # every job: this level's only
+    if anchor:
+        payload["training"][_ANCHOR] = anchor
     if job.algo == "pemn":
         onc = spec.training.bc_prior.oncoming_min(job.level)
         if onc != ONCOMING_MIN_MPS:  # this level's only, as the weight above
@@ -116,7 +120,7 @@ def _key_exclude(algo: str) -> dict:
         drop = dict.fromkeys(_CONDITIONED_CLONE, True)
     else:
         drop = {_PER_LEVEL: True, "bc_prior": {_ONCOMING}}
-    return drop | {_SELECT: True, _OVER_ACCEL: True}
+    return drop | {_SELECT: True, _OVER_ACCEL: True, _ANCHOR: True}
 
 
 def job_dir(out: Path, job: Job, key: str) -> Path:
@@ -216,6 +220,8 @@ def run_job(
     # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
     # the statistics updating, 12 %; with them frozen, 99.5 % after 1.2M steps.
     trainer.update_norm = parent_dir is None and tr.warm_start == "none"
+    if parent_dir is not None or tr.warm_start == "rule_bc":
+        trainer.set_anchor()  # training.bc_anchor: held near its warm start
     selection = None
     if tr.select is not None and job.algo == "pemn":
         rows, selection = _train_selected(spec, job, trainer, parent_dir, on_iter)

@@ -13,6 +13,7 @@ Reward per algorithm (from the engine's streams):
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable
@@ -173,8 +174,18 @@ class Trainer:
         self._set_alphas(np.ones(E, bool))
         self.obs = self.eng.reset().copy()
         self.update_norm = True  # run_job turns it off for a warm-started policy
+        self.anchor_coef = tr.anchor_coef(level)
+        self.anchor: torch.nn.Module | None = None  # see set_anchor
         self.agent_steps = 0
         self.iteration = 0
+
+    def set_anchor(self) -> None:
+        """Hold the actor's mean network as it is now (the warm start) as the anchor: each
+        update adds ``training.bc_anchor`` x the mean squared distance between the actor's
+        mean action and the anchor's on the rollout's states. No-op when the weight is 0."""
+        if self.anchor_coef <= 0:
+            return
+        self.anchor = copy.deepcopy(self.policy.actor.mean).requires_grad_(False)
 
     # ------------------------------------------------------------------ personalities
     def _set_alphas(self, envs: np.ndarray) -> None:
@@ -321,8 +332,10 @@ class Trainer:
             act_in = pol.actor.inputs(cars(obs), cars(alpha))
             c_act, c_logp = cars(torch.from_numpy(buf["act"])), cars(torch.from_numpy(buf["logp"]))
             c_adv, c_ret = cars(adv.sum(-1)), cars(ret)
+            anchor = self.anchor(act_in) if self.anchor is not None else None
         mb = max(1, cfg.minibatch // self.A)
-        stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+        stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0,
+                 "anchor": 0.0}  # fmt: skip
         n_mb = 0
         # minibatches of env-steps (a car's critic sees its env); their valid cars' rows are
         # gathered with index_select, the same values as x[mask] and much faster
@@ -337,7 +350,7 @@ class Trainer:
                 v_loss = ((v - c_ret.index_select(0, rows)) ** 2).sum(-1).mean()
                 if critic_only:
                     loss = cfg.vf_coef * v_loss
-                    pg_loss = ent = kl = clipfrac = torch.tensor(0.0)
+                    pg_loss = ent = kl = clipfrac = anc = torch.tensor(0.0)
                 else:
                     dist = pol.actor.dist_of(act_in.index_select(0, rows))
                     logp = dist.log_prob(c_act.index_select(0, rows)).sum(-1)
@@ -349,6 +362,11 @@ class Trainer:
                     pg_loss = pg_loss.mean()
                     ent = dist.entropy().sum(-1).mean()
                     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                    if anchor is None:
+                        anc = torch.tensor(0.0)
+                    else:  # squared distance of the mean actions from the warm start's
+                        anc = ((dist.loc - anchor.index_select(0, rows)) ** 2).sum(-1).mean()
+                        loss = loss + self.anchor_coef * anc
                     with torch.no_grad():
                         kl = ((ratio - 1) - (logp - logp_mb)).mean()
                         clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean()
@@ -362,7 +380,7 @@ class Trainer:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
                 self.opt.step()
-                for k, val in zip(stats, (pg_loss, v_loss, ent, kl, clipfrac), strict=True):
+                for k, val in zip(stats, (pg_loss, v_loss, ent, kl, clipfrac, anc), strict=True):
                     stats[k] += float(val.detach())
                 n_mb += 1
         # observation statistics from this rollout, for the next one (updating them before

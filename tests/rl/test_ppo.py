@@ -350,3 +350,61 @@ def test_oncoming_min_keys_the_conditioned_clone_and_pemn_jobs_of_its_levels_onl
             same = clone_dir(unset, level, pol, tmp_path)
             assert clone_dir(default, level, pol, tmp_path) == same
             assert (clone_dir(level1, level, pol, tmp_path) != same) is (level == 1 and cond)
+
+
+def test_bc_anchor_keys_every_job_of_its_levels_only(spec, tmp_path):
+    """``training.bc_anchor`` {1: w} retrains level 1's jobs (PeMN and baselines: the anchor
+    is part of the PPO core), not its clones (they are fitted before PPO) and nothing on
+    other levels; 0 is the key from before the setting existed."""
+    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.ppo import Policy
+
+    def with_(weight):
+        return spec.model_copy(update={"training": spec.training.model_copy(
+            update={"bc_anchor": weight})})  # fmt: skip
+
+    unset, zero, level1 = with_(0.0), with_({1: 0.0}), with_({1: 10.0})
+    assert level1.training.anchor_coef(1) == 10.0
+    assert level1.training.anchor_coef(3) == 0.0 == unset.training.anchor_coef(1)
+    for level, changed in ((1, True), (3, False)):
+        jobs = plan(spec, [level], algos=["pemn"])[:2] + [
+            baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]  # fmt: skip
+        for job in jobs:
+            assert job_key(zero, job, None) == job_key(unset, job, None)
+            assert (job_key(level1, job, None) != job_key(unset, job, None)) is changed
+        for cond in (True, False):
+            pol = Policy("pemn" if cond else "ippo", 8, 2, [16], cond, -0.5)
+            assert clone_dir(level1, level, pol, tmp_path) == clone_dir(unset, level, pol, tmp_path)
+
+
+def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
+    """The same PPO updates (same seed, rollouts and learning rate) move the actor's mean
+    action away from where it started; with a heavy anchor much less, and the update reports
+    the squared distance it penalised."""
+
+    def drift(weight: float) -> tuple[float, float]:
+        ppo = smoke.training.ppo.model_copy(
+            update={"lr": 0.01, "lr_schedule": "constant", "value_warmup_iters": 0})  # fmt: skip
+        tr_spec = smoke.training.model_copy(update={"bc_anchor": weight, "ppo": ppo})
+        sp = smoke.model_copy(update={"training": tr_spec})
+        trainer = Trainer(sp, 1, "pemn", alphas=(0.2, 0.8), seed=0, num_envs=8)
+        start = {k: v.clone() for k, v in trainer.policy.state_dict().items()}
+        trainer.set_anchor()
+        buf = trainer.collect()
+        anchored = 0.0
+        for _ in range(3):
+            anchored = trainer.update(buf)["anchor"]
+        pol = trainer.policy
+        obs = pol.norm(torch.from_numpy(buf["obs"][buf["valid"]]))
+        alpha = torch.from_numpy(buf["alpha"][buf["valid"]])
+        with torch.no_grad():
+            now = pol.actor(obs, alpha)
+            pol.load_state_dict(start)
+            before = pol.actor(obs, alpha)
+        return float(((now - before) ** 2).sum(-1).mean()), anchored
+
+    free, free_reported = drift(0.0)
+    held, held_reported = drift(100.0)
+    assert free > 0 and free_reported == 0.0
+    assert held < 0.2 * free
+    assert held_reported > 0.0

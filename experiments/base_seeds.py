@@ -1,0 +1,87 @@
+"""The level's personality-conditioned PeMN base by seed: its clone, then PPO with the
+spec's base budget, each scored over the personality grid on validation maps (session 9).
+
+    python experiments/base_seeds.py --level 1 --seeds 0 1 2 [--set training.ppo.lr=1e-4]
+
+Each seed fits (or loads, from ``--clones``) the conditioned clone of the spec with
+``training.seed`` = that seed, exactly as the population's warm start does, then trains the
+base as ``pemn-datagen train`` does (observation statistics frozen), with the ``--set``
+overrides applied to the PPO stage only: the clone is the same with and without them. Prints
+the collision rate of the pairs with each alpha (its row and column of the 6x6 table) and
+the mean episode success, before and after PPO. Test maps are not used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pemn_datagen.rl.evaluate import pair_rollouts
+from pemn_datagen.rl.population import warm_start
+from pemn_datagen.rl.ppo import Trainer
+from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim.rollout import all_goal_episodes
+from pemn_datagen.spec import load_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float, float]:
+    """(collision by alpha, mean episode success, mean collision) on validation maps."""
+    grid = spec.personality.alphas
+    n = len(grid)
+    pairs = [(a, b) for a in grid for b in grid]
+    status, present, _ = pair_rollouts(spec, level, policy, pairs, episodes, spec.training.seed)
+    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
+    c = coll.reshape(n, n, episodes).mean(2)
+    succ = all_goal_episodes(status, present).mean()
+    by_alpha = [(c[i].sum() + c[:, i].sum()) / (2 * n) for i in range(n)]
+    return by_alpha, float(succ), float(c.mean())
+
+
+def fmt(by_alpha) -> str:
+    return " / ".join(f"{v:.3f}" for v in by_alpha)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--spec", default=str(ROOT / "specs" / "level1-6.yaml"))
+    ap.add_argument("--level", type=int, default=1)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--set", action="append", default=[], help="PPO-stage override")
+    ap.add_argument("--episodes", type=int, default=100, help="validation episodes a pair")
+    ap.add_argument("--clones", default=str(ROOT / "datasets" / "experiments"),
+                    help="where the clones are cached (population/level=L/bc-*)")  # fmt: skip
+    ap.add_argument("--no-clone-score", action="store_true")
+    args = ap.parse_args()
+    lv = args.level
+    for seed in args.seeds:
+        clone_spec = load_spec(args.spec, [f"training.seed={seed}"])
+        spec = load_spec(args.spec, [f"training.seed={seed}", *args.set])
+        tr = spec.training
+        t0 = time.perf_counter()
+        trainer = Trainer(spec, lv, "pemn", alphas=None, seed=seed)
+        warm_start(clone_spec, lv, trainer.policy, Path(args.clones))
+        trainer.update_norm = False
+        trainer.set_anchor()
+        t1 = time.perf_counter()
+        if not args.no_clone_score:
+            by, succ, _ = grid_scores(spec, lv, trainer.policy, args.episodes)
+            print(f"seed {seed} clone ({t1 - t0:.0f} s): collision by alpha {fmt(by)}; "
+                  f"success {succ:.3f}", flush=True)  # fmt: skip
+        t2 = time.perf_counter()
+        rows = trainer.train(tr.budget_agent_steps)
+        t3 = time.perf_counter()
+        by, succ, _ = grid_scores(spec, lv, trainer.policy, args.episodes)
+        last = rows[-1]
+        tail = np.mean([r["collision"] for r in rows[-10:]])
+        print(f"seed {seed} base ({t3 - t2:.0f} s, {trainer.agent_steps} steps; training "
+              f"collision, last 10 iterations: {tail:.3f}): collision by alpha {fmt(by)}; "
+              f"success {succ:.3f}; log_std {last['log_std']:.2f}", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
