@@ -80,6 +80,12 @@ training:
   # current speed (the rule's trends there barely change, README "The rule-based driver")
   bc_prior: {strength: 1.0, margin_span_s: 6.0, commit_span_m: 20.0, cruise_span: 0.25,
              oncoming_min_mps: {1: 8.0}}
+  # ours: PPO's mean action is held near its warm start's (the clone's for a base and the
+  # baselines, the base's for a pair) by this weight x their squared distance. Level 1, plain
+  # PPO (0): the base's validation collision by alpha went 0.002 ... 0.013, 0.065 ... 0.048
+  # and 0.198 ... 0.210 with seeds 0 / 1 / 2 (the clones: at most 0.029); with 3, at most
+  # 0.036 on every seed (experiments/base_seeds.py, README "Training"); other levels: 0
+  bc_anchor: {1: 3.0}
   budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
   pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
   baseline_budget_agent_steps: 1500000  # IPPO, MAPPO, MFPO: each from its own clone

@@ -117,3 +117,14 @@ def test_a_per_level_prior_setting_names_an_unknown_level_and_a_bad_value():
     assert err.value.problems[0][0].startswith("training.bc_prior.oncoming_min_mps")
     spec = load_spec(spec_path, ["training.bc_prior.oncoming_min_mps=6.0"])
     assert spec.training.bc_prior.rule_config(4).oncoming_min_mps == 6.0
+
+
+def test_the_ppo_anchor_names_an_unknown_level_and_a_negative_weight():
+    spec_path = ROOT / "specs" / "level1-6.yaml"
+    with pytest.raises(SpecError, match=r"training.bc_anchor: level 7 is not"):
+        load_spec(spec_path, ["training.bc_anchor={7: 3.0}"])
+    with pytest.raises(SpecError) as err:
+        load_spec(spec_path, ["training.bc_anchor=-1"])
+    assert err.value.problems[0][0].startswith("training.bc_anchor")
+    spec = load_spec(spec_path, ["training.bc_anchor=2.5"])
+    assert spec.training.anchor_coef(1) == spec.training.anchor_coef(6) == 2.5
