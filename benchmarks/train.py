@@ -1,12 +1,14 @@
 """End-to-end PPO training throughput on the batched engine, and where the time goes.
 
     python benchmarks/train.py [--level 1] [--algo pemn] [--seconds 60] [--json PATH]
+    python benchmarks/train.py --level 1 --algo pemn --set training.bc_anchor=0   # a variant
 
 Prints one row per algorithm: agent-steps per second (cars that acted; environment +
 inference + update) and the share of each part, measured after one warm-up iteration with
 the spec's training settings (specs/level1-6.yaml by default). Like the population's jobs, a
 spec that warm-starts (training.warm_start: rule_bc) keeps the observation statistics fixed
-(here at their initial values: the benchmark does not clone, and normalising costs the same);
+(here at their initial values: the benchmark does not clone, and normalising costs the same)
+and anchors PPO to the starting actor where the spec sets training.bc_anchor for the level;
 the policy starts untrained (the population's jobs record their own rate in their curve's
 sps column).
 """
@@ -32,6 +34,8 @@ def measure(spec, level: int, algo: str, seconds: float) -> dict:
     tr = Trainer(spec, level, algo, alphas=None if algo == "pemn" else (1.0, 1.0), seed=0)
     # as the population runs its jobs: a warm-started job keeps its observation statistics
     tr.update_norm = not frozen_norm(spec)
+    if frozen_norm(spec):
+        tr.set_anchor()  # training.bc_anchor: a no-op where the level's weight is 0
     tr.train(1)  # warm-up: numba compile, first allocation
     t_env = t_inf = t_upd = 0.0
     steps0 = tr.agent_steps
@@ -69,14 +73,16 @@ def main() -> None:
     ap.add_argument("--algo", action="append", help="default: pemn and ippo")
     ap.add_argument("--seconds", type=float, default=30.0, help="timed seconds per row")
     ap.add_argument("--json", help="also write the results here")
+    ap.add_argument("--set", action="append", default=[], help="spec override FIELD=VALUE")
     args = ap.parse_args()
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, args.set)
     tr = spec.training
     rows = [measure(spec, args.level, a, args.seconds) for a in args.algo or ["pemn", "ippo"]]
     print(
         f"level {args.level}, {tr.num_envs} envs x 2 cars, rollout {tr.ppo.rollout_steps}, "
         f"epochs {tr.ppo.epochs}, minibatch {tr.ppo.minibatch}, hidden {tr.ppo.hidden}, "
         f"observation statistics {'frozen' if frozen_norm(spec) else 'updated'}, "
+        f"anchor {tr.anchor_coef(args.level):g}, "
         f"torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs, {platform.machine()}, "
         f"load average {os.getloadavg()[0]:.2f}"
     )
