@@ -85,6 +85,8 @@ training:
   # PPO (0): the base's validation collision by alpha went 0.002 ... 0.013, 0.065 ... 0.048
   # and 0.198 ... 0.210 with seeds 0 / 1 / 2 (the clones: at most 0.029); with 3, at most
   # 0.036 on every seed (experiments/base_seeds.py, README "Training"); other levels: 0
+  # (level 3's clones are poor and PPO repairs them: seed 0's base 0.003 ... 0.192, with 3
+  # it stays near its clone, 0.171 ... 0.292)
   bc_anchor: {1: 3.0}
   budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
   pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
