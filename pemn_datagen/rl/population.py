@@ -94,8 +94,9 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     weight = spec.training.over_accel_weight(job.level)  # every clone: this level's only
     if weight != 1.0:
         payload["training"][_OVER_ACCEL] = weight
-    anchor = spec.training.anchor_coef(job.level)  # every job: this level's only
-    if anchor:
+    # every job with a warm start to hold (run_job): this level's weight only
+    anchor = spec.training.anchor_coef(job.level)
+    if anchor and (job.parent is not None or spec.training.warm_start == "rule_bc"):
         payload["training"][_ANCHOR] = anchor
     if job.algo == "pemn":
         onc = spec.training.bc_prior.oncoming_min(job.level)

@@ -375,19 +375,31 @@ def test_bc_anchor_keys_every_job_of_its_levels_only(spec, tmp_path):
         for cond in (True, False):
             pol = Policy("pemn" if cond else "ippo", 8, 2, [16], cond, -0.5)
             assert clone_dir(level1, level, pol, tmp_path) == clone_dir(unset, level, pol, tmp_path)
+    # from scratch a base or a baseline has no warm start to hold: the weight does nothing
+    scratch = {"warm_start": "none"}
+    unset_s, level1_s = (sp.model_copy(update={"training": sp.training.model_copy(
+        update=scratch)}) for sp in (unset, level1))  # fmt: skip
+    base, pair = plan(spec, [1], algos=["pemn"])[:2]
+    assert job_key(level1_s, base, None) == job_key(unset_s, base, None)
+    assert job_key(level1_s, pair, "parent") != job_key(unset_s, pair, "parent")
 
 
 def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     """The same PPO updates (same seed, rollouts and learning rate) move the actor's mean
-    action away from where it started; with a heavy anchor much less, and the update reports
-    the squared distance it penalised."""
+    action away from where it started; with a heavy anchor much less, the anchor itself stays
+    put, and the update reports the squared distance it penalised (0 for an actor that does
+    not move: each car is compared with its own anchored action)."""
 
-    def drift(weight: float) -> tuple[float, float]:
+    def drift(weight: float, lr: float = 0.01) -> tuple[float, float]:
         ppo = smoke.training.ppo.model_copy(
-            update={"lr": 0.01, "lr_schedule": "constant", "value_warmup_iters": 0})  # fmt: skip
+            update={"lr": lr, "lr_schedule": "constant", "value_warmup_iters": 0})  # fmt: skip
         tr_spec = smoke.training.model_copy(update={"bc_anchor": weight, "ppo": ppo})
         sp = smoke.model_copy(update={"training": tr_spec})
         trainer = Trainer(sp, 1, "pemn", alphas=(0.2, 0.8), seed=0, num_envs=8)
+        with torch.no_grad():  # a warm start whose mean action is far from 0 and varies
+            out = trainer.policy.actor.mean[-1]
+            out.weight.mul_(30.0)
+            out.bias.copy_(torch.tensor([0.3, -0.2]))
         start = {k: v.clone() for k, v in trainer.policy.state_dict().items()}
         trainer.set_anchor()
         buf = trainer.collect()
@@ -401,6 +413,9 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
             now = pol.actor(obs, alpha)
             pol.load_state_dict(start)
             before = pol.actor(obs, alpha)
+        if trainer.anchor is not None:  # the anchor itself never moves
+            held = trainer.anchor.state_dict()
+            assert all(torch.equal(v, start[f"actor.mean.{k}"]) for k, v in held.items())
         return float(((now - before) ** 2).sum(-1).mean()), anchored
 
     free, free_reported = drift(0.0)
@@ -408,3 +423,5 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     assert free > 0 and free_reported == 0.0
     assert held < 0.2 * free
     assert held_reported > 0.0
+    # an actor that does not move is at distance 0 from its anchor, car by car
+    assert drift(100.0, lr=1e-12)[1] < 1e-8
