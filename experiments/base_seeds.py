@@ -2,11 +2,13 @@
 spec's base budget, each scored over the personality grid on validation maps (session 9).
 
     python experiments/base_seeds.py --level 1 --seeds 0 1 2 [--set training.ppo.lr=1e-4]
+    python experiments/base_seeds.py --level 1 --clone-set training.bc_samples_conditioned=4000000
 
 Each seed fits (or loads, from ``--clones``) the conditioned clone of the spec with
 ``training.seed`` = that seed, exactly as the population's warm start does, then trains the
 base as ``pemn-datagen train`` does (observation statistics frozen), with the ``--set``
-overrides applied to the PPO stage only: the clone is the same with and without them. Prints
+overrides applied to the PPO stage only: the clone is the same with and without them
+(``--clone-set`` overrides apply to both, the clone's fit included). Prints
 the collision rate of the pairs with each alpha (its row and column of the 6x6 table) and
 the mean episode success, before and after PPO. Test maps are not used.
 """
@@ -52,6 +54,7 @@ def main() -> None:
     ap.add_argument("--level", type=int, default=1)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--set", action="append", default=[], help="PPO-stage override")
+    ap.add_argument("--clone-set", action="append", default=[], help="override for both stages")
     ap.add_argument("--episodes", type=int, default=100, help="validation episodes a pair")
     ap.add_argument("--clones", default=str(ROOT / "datasets" / "experiments"),
                     help="where the clones are cached (population/level=L/bc-*)")  # fmt: skip
@@ -59,8 +62,8 @@ def main() -> None:
     args = ap.parse_args()
     lv = args.level
     for seed in args.seeds:
-        clone_spec = load_spec(args.spec, [f"training.seed={seed}"])
-        spec = load_spec(args.spec, [f"training.seed={seed}", *args.set])
+        clone_spec = load_spec(args.spec, [f"training.seed={seed}", *args.clone_set])
+        spec = load_spec(args.spec, [f"training.seed={seed}", *args.clone_set, *args.set])
         tr = spec.training
         t0 = time.perf_counter()
         trainer = Trainer(spec, lv, "pemn", alphas=None, seed=seed)
