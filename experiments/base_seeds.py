@@ -21,27 +21,18 @@ from pathlib import Path
 
 import numpy as np
 
-from pemn_datagen.rl.evaluate import pair_rollouts
+from pemn_datagen.rl.evaluate import by_alpha, grid_rollouts
 from pemn_datagen.rl.population import warm_start
 from pemn_datagen.rl.ppo import Trainer
-from pemn_datagen.sim import kernels as K
-from pemn_datagen.sim.rollout import all_goal_episodes
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float, float]:
-    """(collision by alpha, mean episode success, mean collision) on validation maps."""
-    grid = spec.personality.alphas
-    n = len(grid)
-    pairs = [(a, b) for a in grid for b in grid]
-    status, present, _ = pair_rollouts(spec, level, policy, pairs, episodes, spec.training.seed)
-    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
-    c = coll.reshape(n, n, episodes).mean(2)
-    succ = all_goal_episodes(status, present).mean()
-    by_alpha = [(c[i].sum() + c[:, i].sum()) / (2 * n) for i in range(n)]
-    return by_alpha, float(succ), float(c.mean())
+def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float]:
+    """(collision by alpha, mean episode success) on validation maps (the seed's own)."""
+    coll, succ = grid_rollouts(spec, level, policy, episodes, spec.training.seed)[:2]
+    return by_alpha(coll), float(succ.mean())
 
 
 def fmt(by_alpha) -> str:
@@ -72,13 +63,13 @@ def main() -> None:
         trainer.set_anchor()
         t1 = time.perf_counter()
         if not args.no_clone_score:
-            by, succ, _ = grid_scores(spec, lv, trainer.policy, args.episodes)
+            by, succ = grid_scores(spec, lv, trainer.policy, args.episodes)
             print(f"seed {seed} clone ({t1 - t0:.0f} s): collision by alpha {fmt(by)}; "
                   f"success {succ:.3f}", flush=True)  # fmt: skip
         t2 = time.perf_counter()
         rows = trainer.train(tr.budget_agent_steps)
         t3 = time.perf_counter()
-        by, succ, _ = grid_scores(spec, lv, trainer.policy, args.episodes)
+        by, succ = grid_scores(spec, lv, trainer.policy, args.episodes)
         last = rows[-1]
         tail = np.mean([r["collision"] for r in rows[-10:]])
         print(f"seed {seed} base ({t3 - t2:.0f} s, {trainer.agent_steps} steps; training "

@@ -20,11 +20,9 @@ from pathlib import Path
 
 import torch
 
-from pemn_datagen.rl.evaluate import pair_rollouts
+from pemn_datagen.rl.evaluate import by_alpha, grid_rollouts
 from pemn_datagen.rl.ppo import Policy, behaviour_clone
-from pemn_datagen.sim import kernels as K
 from pemn_datagen.sim.engine import NarrowRoadEngine
-from pemn_datagen.sim.rollout import all_goal_episodes
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,17 +53,11 @@ def main() -> None:
             over_accel_weight=args.weight,
         )  # fmt: skip
         print(f"clone fitted in {time.perf_counter() - t0:.0f} s")
-    grid = spec.personality.alphas
-    n, eps = len(grid), args.episodes
-    pairs = [(a, b) for a in grid for b in grid]
-    status, present, _ = pair_rollouts(spec, args.level, driver, pairs, eps)
-    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
-    c = coll.reshape(n, n, eps).mean(2)
-    succ = all_goal_episodes(status, present).reshape(n, n, eps).mean(2)
-    by_alpha = [(c[i].sum() + c[:, i].sum()) / (2 * n) for i in range(n)]
+    eps = args.episodes
+    c, succ = grid_rollouts(spec, args.level, driver, eps)[:2]
     who = "rule driver" if args.rule else f"clone, weight {args.weight:g}"
     print(f"level {args.level}, {who}, {eps} validation episodes a pair")
-    print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha))
+    print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha(c)))
     print(f"mean episode success {succ.mean():.3f}; collision (0, 0) {c[0, 0]:.2f}, "
           f"(1, 1) {c[-1, -1]:.2f}, (0, 1) {c[0, -1]:.2f}, (1, 0) {c[-1, 0]:.2f}")  # fmt: skip
 

@@ -15,9 +15,8 @@ import dataclasses
 import time
 from pathlib import Path
 
-from pemn_datagen.rl.evaluate import pair_rollouts
+from pemn_datagen.rl.evaluate import by_alpha, grid_rollouts
 from pemn_datagen.sim import kernels as K
-from pemn_datagen.sim.rollout import all_goal_episodes
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,20 +33,16 @@ def main() -> None:
     spec = load_spec(args.spec)
     over = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     cfg = dataclasses.replace(spec.training.bc_prior.rule_config(args.level), **over)
-    grid = spec.personality.alphas
-    n, eps = len(grid), args.episodes
-    pairs = [(a, b) for a in grid for b in grid]
+    eps = args.episodes
     t0 = time.perf_counter()
-    status, present, steps = pair_rollouts(spec, args.level, "rule", pairs, eps, rule_config=cfg)
-    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
-    c = coll.reshape(n, n, eps).mean(2)
-    succ = all_goal_episodes(status, present).mean()
+    c, succ, status, present, steps = grid_rollouts(spec, args.level, "rule", eps, rule_config=cfg)
+    n = len(c)
+    succ = succ.mean()
     dead = ((status == K.DEADLOCK) & present).any(1).mean()
     timeout = ((status == K.TIMEOUT) & present).any(1).mean()
-    by_alpha = [(c[i].sum() + c[:, i].sum()) / (2 * n) for i in range(n)]
     print(f"level {args.level}, rule driver {over or '(the spec)'}, {eps} validation episodes "
           f"a pair ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
-    print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha))
+    print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha(c)))
     print("collision (a, a): " + " ".join(f"{c[i, i]:.3f}" for i in range(n)))
     print(
         f"collision (1, 0) {c[-1, 0]:.3f}, (0, 1) {c[0, -1]:.3f}; episode success {succ:.3f}, "

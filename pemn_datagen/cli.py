@@ -240,7 +240,7 @@ def grid(
     set_: SetOpt = None,
 ) -> None:
     """Evaluate the population over the personality grid: 6x6 success and collision tables."""
-    from .rl.evaluate import grid_tables
+    from .rl.evaluate import by_alpha, grid_tables
 
     s = _spec(spec, set_)
     for lv in _levels(s, level):
@@ -256,9 +256,7 @@ def grid(
             typer.echo("        " + " ".join(f"{a:5.1f}" for a in alphas))
             for a, row in zip(alphas, table, strict=True):
                 typer.echo(f"  {a:4.1f}  " + " ".join(f"{x:5.2f}" for x in row))
-        n = len(alphas)
-        by_alpha = [(coll[i, :].sum() + coll[:, i].sum()) / (2 * n) for i in range(n)]
-        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(alphas, by_alpha, strict=True))
+        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(alphas, by_alpha(coll), strict=True))
         typer.echo(f"collision of the pairs with each alpha (its row and column): {pairs}")
 
 

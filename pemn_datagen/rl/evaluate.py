@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -105,6 +106,42 @@ def pair_rollouts(
     cfg = rule_config or spec.training.bc_prior.rule_config(level)
     drive = policy_fn([policy] * 2 * n_end, cfg)
     return rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
+
+
+class GridRollouts(NamedTuple):
+    """``pair_rollouts`` of every (left, right) pair of the personality grid, with per-pair
+    tables (n, n), rows the left car's alpha: ``collision`` the agent-level collision rate,
+    ``success`` the share of episodes in which every car reached its goal."""
+
+    collision: np.ndarray
+    success: np.ndarray
+    status: np.ndarray
+    present: np.ndarray
+    steps: np.ndarray
+
+
+def grid_rollouts(
+    spec: Spec, level: int, policy: Driver, episodes: int, seed: int = 0, split: str = "val",
+    rule_config=None,
+) -> GridRollouts:  # fmt: skip
+    """Every pair of the personality grid on the same ``episodes`` held-out maps, one batch."""
+    grid = spec.personality.alphas
+    n = len(grid)
+    pairs = [(a, b) for a in grid for b in grid]
+    status, present, steps = pair_rollouts(
+        spec, level, policy, pairs, episodes, seed, split, rule_config
+    )  # fmt: skip
+    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
+    coll = coll.reshape(n, n, episodes).mean(2)
+    succ = all_goal_episodes(status, present).reshape(n, n, episodes).mean(2)
+    return GridRollouts(coll, succ, status, present, steps)
+
+
+def by_alpha(table: np.ndarray) -> list[float]:
+    """For each alpha of the grid, the mean of an (n, n) pair table over the pairs that
+    include it: its row and its column, the pair of two such cars counted in both."""
+    n = len(table)
+    return [(table[i].sum() + table[:, i].sum()) / (2 * n) for i in range(n)]
 
 
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:

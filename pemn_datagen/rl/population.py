@@ -220,8 +220,9 @@ def run_job(
     # rollouts move them changes the actor's function without a gradient step. Level 2's
     # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
     # the statistics updating, 12 %; with them frozen, 99.5 % after 1.2M steps.
-    trainer.update_norm = parent_dir is None and tr.warm_start == "none"
-    if parent_dir is not None or tr.warm_start == "rule_bc":
+    warm = parent_dir is not None or tr.warm_start == "rule_bc"
+    trainer.update_norm = not warm
+    if warm:
         trainer.set_anchor()  # training.bc_anchor: held near its warm start
     selection = None
     if tr.select is not None and job.algo == "pemn":
