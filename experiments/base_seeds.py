@@ -5,8 +5,9 @@ spec's base budget, each scored over the personality grid on validation maps (se
     python experiments/base_seeds.py --level 1 --clone-set training.bc_samples_conditioned=4000000
 
 Each seed fits (or loads, from ``--clones``) the conditioned clone of the spec with
-``training.seed`` = that seed, exactly as the population's warm start does, then trains the
-base as ``pemn-datagen train`` does (observation statistics frozen), with the ``--set``
+``training.seed`` = that seed, exactly as the population's warm start does (with
+``training.bc_candidates`` k: the best of the clones of seeds k x seed + 0 ... k - 1), then
+trains the base as ``pemn-datagen train`` does (observation statistics frozen), with the ``--set``
 overrides applied to the PPO stage only: the clone is the same with and without them
 (``--clone-set`` overrides apply to both, the clone's fit included). Prints
 the collision rate of the pairs with each alpha (its row and column of the 6x6 table) and
@@ -58,7 +59,14 @@ def main() -> None:
         tr = spec.training
         t0 = time.perf_counter()
         trainer = Trainer(spec, lv, "pemn", alphas=None, seed=seed)
-        warm_start(clone_spec, lv, trainer.policy, Path(args.clones))
+        _, chosen = warm_start(clone_spec, lv, trainer.policy, Path(args.clones))
+        for c in (chosen or {}).get("candidates", []):  # training.bc_candidates
+            mark = "kept" if c["clone"] == chosen["chosen"] else "    "
+            print(
+                f"seed {seed} clone candidate {c['seed']} {mark}: collision by alpha "
+                f"{fmt(c['collision_by_alpha'])}; success {c['success']:.3f}",
+                flush=True,
+            )
         trainer.update_norm = False
         trainer.set_anchor()
         t1 = time.perf_counter()

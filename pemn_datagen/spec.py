@@ -359,6 +359,15 @@ class TrainingSpec(_Strict):
     and an error toward going is a collision where one toward braking is a delay."""
     bc_prior: RulePriorSpec = RulePriorSpec()
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
+    bc_candidates: Annotated[int, Field(ge=1)] | dict[int, Annotated[int, Field(ge=1)]] = 1
+    """Clones to fit for each warm start (ours; 1: one clone, the paper has none): with k,
+    the clones of training.seed x k ... x k + k - 1 are fitted (and cached, each as with that
+    seed) and the one with the highest mean episode success over the personality grid on
+    this seed's validation maps is kept (ties: fewer collisions). One count for every level,
+    or {level: count} (a level not listed: 1). The clone's fit varies with its seed: three
+    level-1 clones of 4M samples scored 0.988 / 0.984 / 0.931 (README "Training")."""
+    bc_candidate_episodes: Annotated[int, Field(ge=1)] = 100
+    """Validation episodes a personality pair to score each clone candidate on."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     bc_anchor: NonNeg | dict[int, NonNeg] = 0.0
@@ -374,6 +383,11 @@ class TrainingSpec(_Strict):
         """The PPO anchor's weight on a level (bc_anchor)."""
         w = _at_level(self.bc_anchor, level)
         return 0.0 if w is None else float(w)
+
+    def clone_candidates(self, level: int) -> int:
+        """How many clones a level's warm start chooses from (bc_candidates)."""
+        k = _at_level(self.bc_candidates, level)
+        return 1 if k is None else int(k)
 
     def over_accel_weight(self, level: int) -> float:
         """The clone's over-acceleration weight on a level (bc_over_accel_weight)."""
@@ -450,6 +464,7 @@ class Spec(_Strict):
             "bc_samples_conditioned": self.training.bc_samples_conditioned,
             "bc_over_accel_weight": self.training.bc_over_accel_weight,
             "bc_anchor": self.training.bc_anchor,
+            "bc_candidates": self.training.bc_candidates,
             "bc_prior.oncoming_min_mps": self.training.bc_prior.oncoming_min_mps,
         }
         for field, per_level in per_level_fields.items():

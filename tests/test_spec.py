@@ -128,3 +128,14 @@ def test_the_ppo_anchor_names_an_unknown_level_and_a_negative_weight():
     assert err.value.problems[0][0].startswith("training.bc_anchor")
     spec = load_spec(spec_path, ["training.bc_anchor=2.5"])
     assert spec.training.anchor_coef(1) == spec.training.anchor_coef(6) == 2.5
+
+
+def test_clone_candidates_name_an_unknown_level_and_a_count_under_one():
+    spec_path = ROOT / "specs" / "level1-6.yaml"
+    with pytest.raises(SpecError, match=r"training.bc_candidates: level 9 is not"):
+        load_spec(spec_path, ["training.bc_candidates={9: 3}"])
+    with pytest.raises(SpecError) as err:
+        load_spec(spec_path, ["training.bc_candidates=0"])
+    assert err.value.problems[0][0].startswith("training.bc_candidates")
+    spec = load_spec(spec_path, ["training.bc_candidates={2: 4}"])
+    assert spec.training.clone_candidates(2) == 4 and spec.training.clone_candidates(1) == 1

@@ -9,6 +9,7 @@ hashes everything that produced the job (spec sections, job parameters, the pare
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -74,6 +75,7 @@ _CONDITIONED_CLONE = {"bc_prior", _PER_LEVEL}
 _OVER_ACCEL = "bc_over_accel_weight"
 _ONCOMING = "oncoming_min_mps"  # of bc_prior, per level
 _ANCHOR = "bc_anchor"
+_CANDIDATES = "bc_candidates"
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
@@ -98,6 +100,10 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     anchor = spec.training.anchor_coef(job.level)
     if anchor and (job.parent is not None or spec.training.warm_start == "rule_bc"):
         payload["training"][_ANCHOR] = anchor
+    # a job warm-started from a clone (a pair inherits its base's through the parent key)
+    k = spec.training.clone_candidates(job.level)
+    if k != 1 and job.parent is None and spec.training.warm_start == "rule_bc":
+        payload["training"][_CANDIDATES] = [k, spec.training.bc_candidate_episodes]
     if job.algo == "pemn":
         onc = spec.training.bc_prior.oncoming_min(job.level)
         if onc != ONCOMING_MIN_MPS:  # this level's only, as the weight above
@@ -121,7 +127,8 @@ def _key_exclude(algo: str) -> dict:
         drop = dict.fromkeys(_CONDITIONED_CLONE, True)
     else:
         drop = {_PER_LEVEL: True, "bc_prior": {_ONCOMING}}
-    return drop | {_SELECT: True, _OVER_ACCEL: True, _ANCHOR: True}
+    later = (_SELECT, _OVER_ACCEL, _ANCHOR, _CANDIDATES, "bc_candidate_episodes")
+    return drop | dict.fromkeys(later, True)
 
 
 def job_dir(out: Path, job: Job, key: str) -> Path:
@@ -173,10 +180,58 @@ def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
     return out / "population" / f"level={level}" / f"bc-{kind}-{key}"
 
 
-def warm_start(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
+def warm_start(
+    spec: Spec, level: int, policy: Policy, out: Path
+) -> tuple[list[float], dict | None]:
     """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
     and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
-    starts from it (the PeMN base and the three baselines)."""
+    starts from it (the PeMN base and the three baselines). With ``training.bc_candidates``
+    k > 1 on this level, k clones are fitted (seeds training.seed x k + i, each cached as with
+    that seed) and the best on validation maps is kept. Returns the kept clone's mean squared
+    error by DAgger round and, with candidates, the record of their scores and the choice."""
+    tr = spec.training
+    k = tr.clone_candidates(level)
+    if k == 1:
+        return _fit_clone(spec, level, policy, out), None
+    from .evaluate import by_alpha, grid_rollouts
+
+    episodes = tr.bc_candidate_episodes
+    cands, best = [], None
+    for i in range(k):
+        seed = tr.seed * k + i
+        cspec = spec.model_copy(update={"training": tr.model_copy(update={"seed": seed})})
+        cand = copy.deepcopy(policy)
+        mse = _fit_clone(cspec, level, cand, out)
+        d = clone_dir(cspec, level, cand, out)
+        score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
+        if score_file.is_file():
+            score = json.loads(score_file.read_text())
+        else:  # on this seed's validation maps, the same for every candidate
+            g = grid_rollouts(spec, level, cand, episodes, tr.seed, split="val")
+            score = {"success": float(g.success.mean()), "collision": float(g.collision.mean()),
+                     "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
+            _write_atomic(score_file, json.dumps(score))
+        cands.append({"clone": d.name, "seed": seed, **score})
+        log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,
+                 score["success"], score["collision"])  # fmt: skip
+        rank = (score["success"], -score["collision"])
+        if best is None or rank > best[0]:
+            best = (rank, cand, mse, d.name)
+    policy.load_state_dict(best[1].state_dict())
+    record = {"split": "val", "seed": tr.seed, "episodes_per_pair": episodes,
+              "score": "mean success (ties: collision)", "candidates": cands,
+              "chosen": best[3]}  # fmt: skip
+    return best[2], record
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
+    """Load the level's cached clone of ``spec`` into the policy, or fit and cache it."""
     tr = spec.training
     samples = tr.clone_samples(policy.conditioned, level)
     weight = tr.over_accel_weight(level)
@@ -211,11 +266,11 @@ def run_job(
     t0 = time.perf_counter()
     tr = spec.training
     trainer = Trainer(spec, job.level, job.algo, alphas=job.alphas, seed=tr.seed)
-    bc_mse = None
+    bc_mse = clones = None
     if parent_dir is not None:
         trainer.policy.load_state_dict(load_policy(parent_dir).state_dict())
     elif tr.warm_start == "rule_bc":
-        bc_mse = warm_start(spec, job.level, trainer.policy, out)
+        bc_mse, clones = warm_start(spec, job.level, trainer.policy, out)
     # A warm-started actor keeps the observation statistics it was fitted with: letting PPO's
     # rollouts move them changes the actor's function without a gradient step. Level 2's
     # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
@@ -237,6 +292,7 @@ def run_job(
         "policy": trainer.policy.meta(),
         "agent_steps": trainer.agent_steps,
         "bc_mse": bc_mse,
+        "clone_selection": clones,
         "seconds": time.perf_counter() - t0,
         "final": rows[-1] if rows else None,
         "selection": selection,

@@ -425,3 +425,78 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     assert held_reported > 0.0
     # an actor that does not move is at distance 0 from its anchor, car by car
     assert drift(100.0, lr=1e-12)[1] < 1e-8
+
+
+def test_bc_candidates_key_the_clone_started_jobs_of_its_levels_only(spec, tmp_path):
+    """``training.bc_candidates`` {1: k} retrains level 1's jobs that start from a clone (the
+    base and the baselines; a pair through its parent's key), not the clones themselves
+    (each candidate is cached as the clone of its own seed) and nothing on other levels; 1 is
+    the key from before the setting existed."""
+    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.ppo import Policy
+
+    def with_(k, episodes=100):
+        return spec.model_copy(update={"training": spec.training.model_copy(
+            update={"bc_candidates": k, "bc_candidate_episodes": episodes})})  # fmt: skip
+
+    unset, one, level1 = with_(1), with_({1: 1}, 50), with_({1: 3})
+    assert level1.training.clone_candidates(1) == 3
+    assert level1.training.clone_candidates(3) == 1 == unset.training.clone_candidates(1)
+    for level, changed in ((1, True), (3, False)):
+        base, pair = plan(spec, [level], algos=["pemn"])[:2]
+        for job in [base] + [baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]:
+            assert job_key(one, job, None) == job_key(unset, job, None)
+            assert (job_key(level1, job, None) != job_key(unset, job, None)) is changed
+        assert job_key(level1, pair, "parent") == job_key(unset, pair, "parent")
+        if changed:  # the number of validation episodes is part of the choice
+            assert job_key(with_({1: 3}, 50), base, None) != job_key(level1, base, None)
+        for cond in (True, False):
+            pol = Policy("pemn" if cond else "ippo", 8, 2, [16], cond, -0.5)
+            assert clone_dir(level1, level, pol, tmp_path) == clone_dir(unset, level, pol, tmp_path)
+
+
+def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
+    """With k candidates the warm start fits the clones of seeds seed x k ... seed x k + k - 1
+    (cached as those seeds' clones), scores each on validation maps, and loads the one with
+    the highest success; the scores are cached beside each clone, so a changed score changes
+    the choice and the policy then holds that other clone's weights."""
+    from pemn_datagen.rl.population import clone_dir, warm_start
+    from pemn_datagen.rl.ppo import Policy
+
+    tr = smoke.training.model_copy(
+        update={"bc_candidates": {1: 2}, "bc_candidate_episodes": 2, "seed": 3}
+    )
+    sp = smoke.model_copy(update={"training": tr})
+
+    def fresh() -> Policy:
+        torch.manual_seed(0)
+        return Trainer(sp, 1, "pemn", alphas=None, seed=0, num_envs=8).policy
+
+    pol = fresh()
+    mse, record = warm_start(sp, 1, pol, tmp_path)
+    seeds = [c["seed"] for c in record["candidates"]]
+    assert seeds == [6, 7]  # seed 3 x 2 + (0, 1)
+    dirs = {}
+    for c in record["candidates"]:
+        own = sp.model_copy(update={"training": tr.model_copy(update={"seed": c["seed"]})})
+        d = clone_dir(own, 1, pol, tmp_path)
+        assert d.name == c["clone"] and (d / "bc.json").is_file()
+        dirs[c["seed"]] = d
+    best = max(record["candidates"], key=lambda c: (c["success"], -c["collision"]))
+    assert record["chosen"] == best["clone"]
+
+    def holds(d) -> bool:
+        state = torch.load(d / "actor.pt", weights_only=True)
+        now = pol.state_dict()
+        return all(torch.equal(v, now[k]) for k, v in state.items())
+
+    assert holds(dirs[best["seed"]])
+    # make the other candidate the best on record: the choice follows the cached scores
+    other = next(c for c in record["candidates"] if c["clone"] != best["clone"])
+    score_file = next(dirs[other["seed"]].glob("val-seed3-episodes2.json"))
+    score_file.write_text(json.dumps({"success": 2.0, "collision": 0.0,
+                                      "collision_by_alpha": [0.0, 0.0]}))  # fmt: skip
+    pol = fresh()
+    _, again = warm_start(sp, 1, pol, tmp_path)
+    assert again["chosen"] == other["clone"]
+    assert holds(dirs[other["seed"]]) and not holds(dirs[best["seed"]])
