@@ -193,7 +193,7 @@ def warm_start(
     k = tr.clone_candidates(level)
     if k == 1:
         return _fit_clone(spec, level, policy, out), None
-    from .evaluate import by_alpha, grid_rollouts
+    from .evaluate import clone_score
 
     episodes = tr.bc_candidate_episodes
     cands, best = [], None
@@ -203,13 +203,14 @@ def warm_start(
         cand = copy.deepcopy(policy)
         mse = _fit_clone(cspec, level, cand, out)
         d = clone_dir(cspec, level, cand, out)
-        score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
+        # on this seed's validation maps, the same for every candidate
+        maps = episodes * (1 if cand.conditioned else len(spec.personality.alphas) ** 2)
+        what = "episodes" if cand.conditioned else "maps"  # per pair / of one alpha-blind pair
+        score_file = d / f"val-seed{tr.seed}-{what}{maps}.json"
         if score_file.is_file():
             score = json.loads(score_file.read_text())
-        else:  # on this seed's validation maps, the same for every candidate
-            g = grid_rollouts(spec, level, cand, episodes, tr.seed, split="val")
-            score = {"success": float(g.success.mean()), "collision": float(g.collision.mean()),
-                     "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
+        else:
+            score = clone_score(spec, level, cand, episodes, tr.seed)
             _write_atomic(score_file, json.dumps(score))
         cands.append({"clone": d.name, "seed": seed, **score})
         log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,

@@ -500,3 +500,10 @@ def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
     _, again = warm_start(sp, 1, pol, tmp_path)
     assert again["chosen"] == other["clone"]
     assert holds(dirs[other["seed"]]) and not holds(dirs[best["seed"]])
+    # a plain actor ignores alpha: it is scored on one pair, on as many distinct maps
+    torch.manual_seed(0)
+    plain = Trainer(sp, 1, "ippo", alphas=None, seed=0, num_envs=8).policy
+    _, rec = warm_start(sp, 1, plain, tmp_path)
+    assert [c["collision_by_alpha"] for c in rec["candidates"]] == [[], []]
+    for c in rec["candidates"]:
+        assert (tmp_path / "population" / "level=1" / c["clone"] / "val-seed3-maps8.json").is_file()
