@@ -360,12 +360,14 @@ class TrainingSpec(_Strict):
     bc_prior: RulePriorSpec = RulePriorSpec()
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
     bc_candidates: Annotated[int, Field(ge=1)] | dict[int, Annotated[int, Field(ge=1)]] = 1
-    """Clones to fit for each warm start (ours; 1: one clone, the paper has none): with k,
-    the clones of training.seed x k ... x k + k - 1 are fitted (and cached, each as with that
-    seed) and the one with the highest mean episode success over the personality grid on
-    this seed's validation maps is kept (ties: fewer collisions). One count for every level,
-    or {level: count} (a level not listed: 1). The clone's fit varies with its seed: three
-    level-1 clones of 4M samples scored 0.988 / 0.984 / 0.931 (README "Training")."""
+    """Personality-conditioned (PeMN) clones to fit for a level's base (ours; 1: one clone,
+    the paper has none): with k, the clones of training.seed x k ... x k + k - 1 are fitted
+    (and cached, each as with that seed) and the one with the highest mean episode success
+    over the personality grid on this seed's validation maps is kept (ties: fewer
+    collisions). One count for every level, or {level: count} (a level not listed: 1). The
+    baselines' clones imitate one personality-blind driver and are fitted once. The
+    conditioned clone's fit varies with its seed: three level-1 clones of 4M samples scored
+    0.987 / 0.989 / 0.948 (README "Training")."""
     bc_candidate_episodes: Annotated[int, Field(ge=1)] = 100
     """Validation episodes a personality pair to score each clone candidate on."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"

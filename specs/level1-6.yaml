@@ -63,17 +63,18 @@ training:
   bc_samples: 2000000
   # the PeMN clone's samples, per level: with 2M, level 6's collision trend came out reversed;
   # 4M fixed it and made levels 3 and 5 safer at the cooperative end, but did worse on levels
-  # 2 and 4 (one seed each, README "Training"); level 1: 4M with three candidates (below)
+  # 2 and 4 (one seed each, README "Training"); level 1: 4M with two candidates (below)
   bc_samples_conditioned: {1: 4000000, 3: 4000000, 5: 4000000, 6: 4000000}
   # level 1: the clone's error toward accelerating costs 10x its error toward braking (a
   # clone cannot fit the rule's brake-or-go step; with plain MSE the waiting cooperative car
   # set off early: (0, 0) collision 0.16); chosen from 1 / 4 / 10 on validation maps
   # (README "Training"); other levels not tried yet
   bc_over_accel_weight: {1: 10.0}
-  # ours: fit this many clones (seeds k x seed + 0 ... k - 1) and keep the one with the best
-  # validation success. Level 1: of three 4M clones, two are safe and near monotone in alpha,
-  # one gave way poorly (alpha 0 collision 0.146; README "Training"); other levels: 1
-  bc_candidates: {1: 3}
+  # ours: fit this many PeMN clones (seeds k x seed + 0 ... k - 1) and keep the one with the
+  # best validation success. Level 1: of three 4M clones, two were safe and near monotone in
+  # alpha, one gave way poorly (alpha 0 collision 0.146; README "Training"); two, not three,
+  # to keep the population under 90 min; other levels: 1
+  bc_candidates: {1: 2}
   bc_epochs: 12                  # 2 underfits the give-way decision (level 3: 8 % vs 88 %)
   # ours: the conditioned clone imitates a rule driver whose alpha sets its give-way margin
   # (2 s - 6 s x alpha), how long it holds its right of way (20 m x alpha) and its speed;

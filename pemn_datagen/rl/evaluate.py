@@ -138,19 +138,12 @@ def grid_rollouts(
 
 
 def clone_score(spec: Spec, level: int, policy: Policy, episodes: int, seed: int = 0) -> dict:
-    """A warm start's validation score (``training.bc_candidates``): mean episode success and
-    agent collision rate over the personality grid, ``episodes`` a pair, and the collision
-    rate by alpha. A plain actor ignores alpha, so every pair would drive the same maps alike:
-    it drives one pair on as many distinct maps instead (``collision_by_alpha`` then empty)."""
-    if policy.conditioned:
-        g = grid_rollouts(spec, level, policy, episodes, seed, split="val")
-        return {"success": float(g.success.mean()), "collision": float(g.collision.mean()),
-                "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
-    maps = episodes * len(spec.personality.alphas) ** 2
-    status, present, _ = pair_rollouts(spec, level, policy, [(0.0, 0.0)], maps, seed, "val")
-    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
-    success = all_goal_episodes(status, present).mean()
-    return {"success": float(success), "collision": float(coll.mean()), "collision_by_alpha": []}
+    """A conditioned clone's validation score (``training.bc_candidates``): mean episode
+    success and agent collision rate over the personality grid, ``episodes`` a pair, and the
+    collision rate by alpha."""
+    g = grid_rollouts(spec, level, policy, episodes, seed, split="val")
+    return {"success": float(g.success.mean()), "collision": float(g.collision.mean()),
+            "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
 
 
 def by_alpha(table: np.ndarray) -> list[float]:

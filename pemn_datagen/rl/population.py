@@ -100,10 +100,6 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     anchor = spec.training.anchor_coef(job.level)
     if anchor and (job.parent is not None or spec.training.warm_start == "rule_bc"):
         payload["training"][_ANCHOR] = anchor
-    # a job warm-started from a clone (a pair inherits its base's through the parent key)
-    k = spec.training.clone_candidates(job.level)
-    if k != 1 and job.parent is None and spec.training.warm_start == "rule_bc":
-        payload["training"][_CANDIDATES] = [k, spec.training.bc_candidate_episodes]
     if job.algo == "pemn":
         onc = spec.training.bc_prior.oncoming_min(job.level)
         if onc != ONCOMING_MIN_MPS:  # this level's only, as the weight above
@@ -113,6 +109,10 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         n = spec.training.clone_samples(True, job.level)
         if n != spec.training.bc_samples:
             payload["training"][_PER_LEVEL] = n
+        # the base's clone (a pair inherits it through the parent key): this level's only
+        k = spec.training.clone_candidates(job.level)
+        if k != 1 and job.parent is None and spec.training.warm_start == "rule_bc":
+            payload["training"][_CANDIDATES] = [k, spec.training.bc_candidate_episodes]
         if spec.training.select is not None:  # the base: its own settings only
             sel = spec.training.select.model_dump(mode="json")
             keep = _BASE_SELECT if job.alphas is None else sel
@@ -185,12 +185,13 @@ def warm_start(
 ) -> tuple[list[float], dict | None]:
     """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
     and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
-    starts from it (the PeMN base and the three baselines). With ``training.bc_candidates``
-    k > 1 on this level, k clones are fitted (seeds training.seed x k + i, each cached as with
-    that seed) and the best on validation maps is kept. Returns the kept clone's mean squared
-    error by DAgger round and, with candidates, the record of their scores and the choice."""
+    starts from it (the PeMN base and the three baselines). For the personality-conditioned
+    clone with ``training.bc_candidates`` k > 1 on this level, k clones are fitted (seeds
+    training.seed x k + i, each cached as with that seed) and the best on validation maps is
+    kept. Returns the kept clone's mean squared error by DAgger round and, with candidates,
+    the record of their scores and the choice."""
     tr = spec.training
-    k = tr.clone_candidates(level)
+    k = tr.clone_candidates(level) if policy.conditioned else 1
     if k == 1:
         return _fit_clone(spec, level, policy, out), None
     from .evaluate import clone_score
@@ -204,9 +205,7 @@ def warm_start(
         mse = _fit_clone(cspec, level, cand, out)
         d = clone_dir(cspec, level, cand, out)
         # on this seed's validation maps, the same for every candidate
-        maps = episodes * (1 if cand.conditioned else len(spec.personality.alphas) ** 2)
-        what = "episodes" if cand.conditioned else "maps"  # per pair / of one alpha-blind pair
-        score_file = d / f"val-seed{tr.seed}-{what}{maps}.json"
+        score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
         if score_file.is_file():
             score = json.loads(score_file.read_text())
         else:

@@ -427,9 +427,9 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     assert drift(100.0, lr=1e-12)[1] < 1e-8
 
 
-def test_bc_candidates_key_the_clone_started_jobs_of_its_levels_only(spec, tmp_path):
-    """``training.bc_candidates`` {1: k} retrains level 1's jobs that start from a clone (the
-    base and the baselines; a pair through its parent's key), not the clones themselves
+def test_bc_candidates_key_the_pemn_jobs_of_its_levels_only(spec, tmp_path):
+    """``training.bc_candidates`` {1: k} retrains level 1's PeMN base (a pair through its
+    parent's key), not the baselines (their clone is fitted once), not the clones themselves
     (each candidate is cached as the clone of its own seed) and nothing on other levels; 1 is
     the key from before the setting existed."""
     from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
@@ -444,10 +444,11 @@ def test_bc_candidates_key_the_clone_started_jobs_of_its_levels_only(spec, tmp_p
     assert level1.training.clone_candidates(3) == 1 == unset.training.clone_candidates(1)
     for level, changed in ((1, True), (3, False)):
         base, pair = plan(spec, [level], algos=["pemn"])[:2]
-        for job in [base] + [baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]:
-            assert job_key(one, job, None) == job_key(unset, job, None)
-            assert (job_key(level1, job, None) != job_key(unset, job, None)) is changed
+        assert job_key(one, base, None) == job_key(unset, base, None)
+        assert (job_key(level1, base, None) != job_key(unset, base, None)) is changed
         assert job_key(level1, pair, "parent") == job_key(unset, pair, "parent")
+        for job in [baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]:
+            assert job_key(level1, job, None) == job_key(unset, job, None)
         if changed:  # the number of validation episodes is part of the choice
             assert job_key(with_({1: 3}, 50), base, None) != job_key(level1, base, None)
         for cond in (True, False):
@@ -500,10 +501,8 @@ def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
     _, again = warm_start(sp, 1, pol, tmp_path)
     assert again["chosen"] == other["clone"]
     assert holds(dirs[other["seed"]]) and not holds(dirs[best["seed"]])
-    # a plain actor ignores alpha: it is scored on one pair, on as many distinct maps
+    # the baselines' alpha-blind clone is fitted once, as with the spec's own seed
     torch.manual_seed(0)
     plain = Trainer(sp, 1, "ippo", alphas=None, seed=0, num_envs=8).policy
-    _, rec = warm_start(sp, 1, plain, tmp_path)
-    assert [c["collision_by_alpha"] for c in rec["candidates"]] == [[], []]
-    for c in rec["candidates"]:
-        assert (tmp_path / "population" / "level=1" / c["clone"] / "val-seed3-maps8.json").is_file()
+    assert warm_start(sp, 1, plain, tmp_path)[1] is None
+    assert (clone_dir(sp, 1, plain, tmp_path) / "bc.json").is_file()
