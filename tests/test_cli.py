@@ -65,3 +65,19 @@ def test_rule_check_prints_the_personality_prior_table():
     coll = [float(x) for x in rows[2].split("|")[1].split()]  # (0,0) ... (1,1), (0,1), (1,0)
     assert len(coll) == 8
     assert coll[0] == 0.0 and coll[5] > coll[0], r.stdout
+
+
+def test_the_openmp_start_up_thread_count_defaults_to_the_scripts_one():
+    """Importing the package defaults OMP_NUM_THREADS to 1 (what scripts/*.sh export: the
+    OpenMP runtime's start-up count changes torch's float results) and keeps a user's own."""
+    import os
+
+    code = "import os, pemn_datagen; print(os.environ['OMP_NUM_THREADS'])"
+    for env_value, want in ((None, "1"), ("2", "2")):
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        if env_value is not None:
+            env["OMP_NUM_THREADS"] = env_value
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env=env, cwd=ROOT, timeout=60)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.strip() == want
