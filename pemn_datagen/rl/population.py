@@ -242,14 +242,21 @@ def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
         state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
         policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
         return json.loads((d / "bc.json").read_text())["mse"]
+    # the fit starts from the actor a Trainer of the clone's seed starts with, whatever policy
+    # it is loaded into: a candidate of another seed's base is the same as that seed's clone
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(tr.seed)
+        start = Policy(policy.algo, policy.obs_dim, policy.n_agents, policy.hidden,
+                       policy.conditioned, tr.ppo.init_log_std)  # fmt: skip
     mse = behaviour_clone(
-        spec, level, policy, samples, tr.bc_epochs, seed=tr.seed,
+        spec, level, start, samples, tr.bc_epochs, seed=tr.seed,
         num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds, over_accel_weight=weight,
     )  # fmt: skip
     tmp = d.with_name(d.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    state = {k: v for k, v in policy.state_dict().items() if k.startswith(keep)}
+    state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
+    policy.load_state_dict(state, strict=False)
     torch.save(state, tmp / "actor.pt")
     (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
     shutil.rmtree(d, ignore_errors=True)
