@@ -508,9 +508,9 @@ def train_ego(
     else:
         logs = train_logs(root, pop, level, max_logs, seed)
     trainer = EgoTrainer(spec, level, mode, traffic, logs, seed)
-    bc_mse = clones = None
-    if spec.training.warm_start == "rule_bc":
-        bc_mse, clones = warm_start(spec, level, trainer.policy, out)
+    bc_mse = None
+    if spec.training.warm_start == "rule_bc":  # the ego's actor is plain: one clone, no choice
+        bc_mse = warm_start(spec, level, trainer.policy, out)[0]
     # as in population.run_job: a warm-started actor keeps the observation statistics it was
     # fitted with (moving them wrecks the clone without a gradient step)
     trainer.update_norm = spec.training.warm_start == "none"
@@ -534,7 +534,6 @@ def train_ego(
         "agent_steps": trainer.agent_steps,
         "episodes": trainer.env.episodes_started,
         "bc_mse": bc_mse,
-        "clone_selection": clones,
         "seconds": time.perf_counter() - t0,
         "final": rows[-1] if rows else None,
     }  # fmt: skip
