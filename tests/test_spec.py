@@ -108,34 +108,27 @@ def test_a_per_level_clone_count_names_an_unknown_level():
     assert spec.training.clone_samples(True, 6) == 10
 
 
-def test_a_per_level_prior_setting_names_an_unknown_level_and_a_bad_value():
+@pytest.mark.parametrize(
+    "field, unknown_level, bad, good, holds",
+    [
+        ("bc_prior.oncoming_min_mps", "{9: 8.0}", "0.1", "6.0",
+         lambda tr: tr.bc_prior.rule_config(4).oncoming_min_mps == 6.0),
+        ("bc_anchor", "{7: 3.0}", "-1", "2.5",
+         lambda tr: tr.anchor_coef(1) == tr.anchor_coef(6) == 2.5),
+        ("bc_candidates", "{9: 3}", "0", "{2: 4}",
+         lambda tr: tr.clone_candidates(2) == 4 and tr.clone_candidates(1) == 1),
+    ],
+)  # fmt: skip
+def test_a_per_level_setting_names_an_unknown_level_and_a_bad_value(
+    field, unknown_level, bad, good, holds
+):
+    """The prior's oncoming-speed floor, the PPO anchor and the clone candidates: a level the
+    spec lacks and an out-of-range value are named by their dotted path."""
     spec_path = ROOT / "specs" / "level1-6.yaml"
-    with pytest.raises(SpecError, match=r"training.bc_prior.oncoming_min_mps: level 9 is not"):
-        load_spec(spec_path, ["training.bc_prior.oncoming_min_mps={9: 8.0}"])
+    level = unknown_level.strip("{}").split(":")[0]
+    with pytest.raises(SpecError, match=rf"training.{field}: level {level} is not"):
+        load_spec(spec_path, [f"training.{field}={unknown_level}"])
     with pytest.raises(SpecError) as err:
-        load_spec(spec_path, ["training.bc_prior.oncoming_min_mps=0.1"])
-    assert err.value.problems[0][0].startswith("training.bc_prior.oncoming_min_mps")
-    spec = load_spec(spec_path, ["training.bc_prior.oncoming_min_mps=6.0"])
-    assert spec.training.bc_prior.rule_config(4).oncoming_min_mps == 6.0
-
-
-def test_the_ppo_anchor_names_an_unknown_level_and_a_negative_weight():
-    spec_path = ROOT / "specs" / "level1-6.yaml"
-    with pytest.raises(SpecError, match=r"training.bc_anchor: level 7 is not"):
-        load_spec(spec_path, ["training.bc_anchor={7: 3.0}"])
-    with pytest.raises(SpecError) as err:
-        load_spec(spec_path, ["training.bc_anchor=-1"])
-    assert err.value.problems[0][0].startswith("training.bc_anchor")
-    spec = load_spec(spec_path, ["training.bc_anchor=2.5"])
-    assert spec.training.anchor_coef(1) == spec.training.anchor_coef(6) == 2.5
-
-
-def test_clone_candidates_name_an_unknown_level_and_a_count_under_one():
-    spec_path = ROOT / "specs" / "level1-6.yaml"
-    with pytest.raises(SpecError, match=r"training.bc_candidates: level 9 is not"):
-        load_spec(spec_path, ["training.bc_candidates={9: 3}"])
-    with pytest.raises(SpecError) as err:
-        load_spec(spec_path, ["training.bc_candidates=0"])
-    assert err.value.problems[0][0].startswith("training.bc_candidates")
-    spec = load_spec(spec_path, ["training.bc_candidates={2: 4}"])
-    assert spec.training.clone_candidates(2) == 4 and spec.training.clone_candidates(1) == 1
+        load_spec(spec_path, [f"training.{field}={bad}"])
+    assert err.value.problems[0][0].startswith(f"training.{field}")
+    assert holds(load_spec(spec_path, [f"training.{field}={good}"]).training)

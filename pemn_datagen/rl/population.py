@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from ..data.manifest import atomic_write_text
 from ..spec import ONCOMING_MIN_MPS, Spec
 from .ppo import IterStats, Policy, Trainer, behaviour_clone
 
@@ -210,7 +211,7 @@ def warm_start(
             score = json.loads(score_file.read_text())
         else:
             score = clone_score(spec, level, cand, episodes, tr.seed)
-            _write_atomic(score_file, json.dumps(score))
+            atomic_write_text(score_file, json.dumps(score))
         cands.append({"clone": d.name, "seed": seed, **score})
         log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,
                  score["success"], score["collision"])  # fmt: skip
@@ -224,44 +225,37 @@ def warm_start(
     return best[2], record
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
-    """Load the level's cached clone of ``spec`` into the policy, or fit and cache it."""
+    """Load the level's cached clone of ``spec`` into the policy, fitting and caching it
+    first if there is none; returns its mean squared error by DAgger round."""
     tr = spec.training
-    samples = tr.clone_samples(policy.conditioned, level)
-    weight = tr.over_accel_weight(level)
     d = clone_dir(spec, level, policy, out)
     # what cloning fits: the normaliser and the actor's mean; the policy keeps its own log_std
     keep = ("norm.", "actor.mean.")
-    if (d / "bc.json").is_file():
-        state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
-        policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
-        return json.loads((d / "bc.json").read_text())["mse"]
-    # the fit starts from the actor a Trainer of the clone's seed starts with, whatever policy
-    # it is loaded into: a candidate of another seed's base is the same as that seed's clone
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(tr.seed)
-        start = Policy(policy.algo, policy.obs_dim, policy.n_agents, policy.hidden,
-                       policy.conditioned, tr.ppo.init_log_std)  # fmt: skip
-    mse = behaviour_clone(
-        spec, level, start, samples, tr.bc_epochs, seed=tr.seed,
-        num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds, over_accel_weight=weight,
-    )  # fmt: skip
-    tmp = d.with_name(d.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
-    policy.load_state_dict(state, strict=False)
-    torch.save(state, tmp / "actor.pt")
-    (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
-    shutil.rmtree(d, ignore_errors=True)
-    os.replace(tmp, d)
-    return mse
+    if not (d / "bc.json").is_file():
+        # the fit starts from the actor a Trainer of the clone's seed starts with, whatever
+        # policy it is loaded into: a candidate of another seed's base is that seed's clone
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(tr.seed)
+            start = Policy(policy.algo, policy.obs_dim, policy.n_agents, policy.hidden,
+                           policy.conditioned, tr.ppo.init_log_std)  # fmt: skip
+        samples = tr.clone_samples(policy.conditioned, level)
+        mse = behaviour_clone(
+            spec, level, start, samples, tr.bc_epochs, seed=tr.seed,
+            num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
+            over_accel_weight=tr.over_accel_weight(level),
+        )  # fmt: skip
+        tmp = d.with_name(d.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
+        torch.save(state, tmp / "actor.pt")
+        (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
+        shutil.rmtree(d, ignore_errors=True)
+        os.replace(tmp, d)
+    state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
+    policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
+    return json.loads((d / "bc.json").read_text())["mse"]
 
 
 def run_job(
