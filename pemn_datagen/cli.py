@@ -237,27 +237,55 @@ def grid(
     level: LevelOpt = None,
     episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per pair")] = 100,
     out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+    json_: Annotated[
+        Path | None, typer.Option("--json", help="Also write the tables here (JSON)")
+    ] = None,
     set_: SetOpt = None,
 ) -> None:
-    """Evaluate the population over the personality grid: 6x6 success and collision tables."""
-    from .rl.evaluate import by_alpha, grid_tables
+    """Evaluate the population over the personality grid: 6x6 success and collision tables,
+    the collision rate by alpha with standard errors, and its trend in alpha."""
+    import json
+
+    from .data.manifest import atomic_write_text
+    from .rl.evaluate import alpha_trend, by_alpha, by_alpha_se, grid_tables
 
     s = _spec(spec, set_)
+    if json_ is not None and json_.is_dir():
+        _fail(f"--json: {json_} is a directory; give a file path")
+    report = {}
     for lv in _levels(s, level):
         try:
-            alphas, succ, coll, sources = grid_tables(out, s, lv, episodes)
+            g = grid_tables(out, s, lv, episodes)
         except FileNotFoundError as err:
             _fail(str(err))
-        n_ft = sum(1 for x in sources if not x.startswith("pemn-base"))
+        n_ft = sum(1 for x in g.sources if not x.startswith("pemn-base"))
         typer.echo(f"level {lv}: {episodes} held-out episodes per pair; {n_ft} of "
-                   f"{len(sources)} pairs fine-tuned, the rest the conditioned base")  # fmt: skip
-        for title, table in (("success", succ), ("collision", coll)):
+                   f"{len(g.sources)} pairs fine-tuned, the rest the conditioned base")  # fmt: skip
+        for title, table in (("success", g.success), ("collision", g.collision)):
             typer.echo(f"{title:9} (rows alpha_left, columns alpha_right)")
-            typer.echo("        " + " ".join(f"{a:5.1f}" for a in alphas))
-            for a, row in zip(alphas, table, strict=True):
+            typer.echo("        " + " ".join(f"{a:5.1f}" for a in g.alphas))
+            for a, row in zip(g.alphas, table, strict=True):
                 typer.echo(f"  {a:4.1f}  " + " ".join(f"{x:5.2f}" for x in row))
-        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(alphas, by_alpha(coll), strict=True))
+        rate, se = by_alpha(g.collision), by_alpha_se(g.collision_se)
+        slope, slope_se = alpha_trend(g.alphas, g.collision, g.collision_se)
+        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(g.alphas, rate, strict=True))
         typer.echo(f"collision of the pairs with each alpha (its row and column): {pairs}")
+        errs = " ".join(f"{a:.1f}:{e:.3f}" for a, e in zip(g.alphas, se, strict=True))
+        typer.echo(f"  standard error (episodes as the unit): {errs}")
+        rises = sum(b > a for a, b in zip(rate, rate[1:], strict=False))
+        typer.echo(f"  trend: {slope:+.4f} +- {slope_se:.4f} per unit of the pair's mean alpha "
+                   f"(least squares over the {g.collision.size} pairs, +- one standard error); "
+                   f"{rises} of {len(rate) - 1} steps in alpha rise")  # fmt: skip
+        report[str(lv)] = {
+            "episodes": episodes, "alphas": g.alphas, "sources": g.sources,
+            "success": g.success.tolist(), "collision": g.collision.tolist(),
+            "collision_se": g.collision_se.tolist(), "collision_by_alpha": rate,
+            "collision_by_alpha_se": se, "collision_slope": slope, "collision_slope_se": slope_se,
+        }  # fmt: skip
+    if json_ is not None:
+        json_.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(json_, json.dumps({"spec": s.name, "levels": report}, indent=1))
+        typer.echo(f"wrote {json_}")
 
 
 @app.command()

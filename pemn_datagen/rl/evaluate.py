@@ -170,22 +170,72 @@ def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tup
                             "PeMN base; run `pemn-datagen train` first")  # fmt: skip
 
 
-def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0):
-    """Success and collision rates (agent level) over the personality grid: rows alpha of
-    the left car, columns the right car's. Returns (alphas, success, collision, sources)."""
+class GridTables(NamedTuple):
+    """The population over the personality grid (rows the left car's alpha): per-pair
+    agent-level goal (success) and collision rates (n, n), the collision rate's standard error
+    (episodes as the unit), and the job that drove each pair (row-major)."""
+
+    alphas: list[float]
+    success: np.ndarray
+    collision: np.ndarray
+    collision_se: np.ndarray
+    sources: list[str]
+
+
+def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
+    """Success and collision rates over the personality grid on held-out test maps, each pair
+    driven by its population policy (``pair_policy``)."""
     grid = spec.personality.alphas
     n = len(grid)
-    succ, coll = np.zeros((n, n)), np.zeros((n, n))
+    succ, coll, se = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
     sources = []
     n_end = spec.level(level).spawn.agents_per_end
+    maps = held_out_maps(spec, level, episodes, seed=seed, split="test")
     for i, al in enumerate(grid):
         for j, ar in enumerate(grid):
             pol, name = pair_policy(out, spec, level, (al, ar))
             sources.append(name)
-            alphas = [al] * n_end + [ar] * n_end
-            o = evaluate(spec, level, [pol] * (2 * n_end), alphas, episodes, seed)
-            succ[i, j], coll[i, j] = o.rate("goal"), o.rate("collision")
-    return grid, succ, coll, sources
+            alphas = np.array([[al] * n_end + [ar] * n_end])
+            status, present, _ = rollout_status(spec, level, maps, policy_fn([pol] * 2 * n_end),
+                                                alphas=alphas)  # fmt: skip
+            succ[i, j] = ((status == K.GOAL) & present).sum() / max(present.sum(), 1)
+            coll[i, j], se[i, j] = ratio_rate((status == K.COLLISION) & present, present)
+    return GridTables(list(grid), succ, coll, se, sources)
+
+
+def ratio_rate(hits: np.ndarray, present: np.ndarray) -> tuple[float, float]:
+    """The agent-level rate sum(hits) / sum(present) over episodes (rows) and its standard
+    error with episodes as the unit (the cars of one episode are not independent: a collision
+    usually takes two), by the ratio estimator's linearisation."""
+    h, m = hits.sum(1).astype(float), present.sum(1).astype(float)
+    rate = h.sum() / max(m.sum(), 1.0)
+    e = len(h)
+    if e < 2:
+        return float(rate), float("nan")
+    resid = (h - rate * m) / max(m.mean(), 1e-12)
+    return float(rate), float(np.sqrt((resid**2).sum() / (e * (e - 1))))
+
+
+def by_alpha_se(se: np.ndarray) -> list[float]:
+    """Standard errors of ``by_alpha`` for an (n, n) table of independent cells' errors."""
+    n = len(se)
+    out = []
+    for i in range(n):
+        w = np.zeros((n, n))
+        w[i] += 1.0
+        w[:, i] += 1.0  # the pair (i, i) counts twice
+        out.append(float(np.sqrt(((w / (2 * n)) ** 2 * se**2).sum())))
+    return out
+
+
+def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of an (n, n) pair table on the pair's mean alpha, over its n x n
+    cells, and the slope's standard error from the cells' (treated as independent)."""
+    a = np.asarray(alphas, float)
+    x = ((a[:, None] + a[None, :]) / 2).ravel()
+    dx = x - x.mean()
+    w = dx / (dx**2).sum()
+    return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
 
 
 def population_policy(

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pemn_datagen.rl.evaluate import evaluate
+from pemn_datagen.rl.evaluate import alpha_trend, by_alpha, evaluate
 from pemn_datagen.rl.nets import Critic
 from pemn_datagen.rl.population import load_policy, plan, train_population
 from pemn_datagen.rl.ppo import Trainer, gae
@@ -108,6 +108,24 @@ def test_train_cli_writes_resumable_jobs_and_safe_checkpoints(tmp_path):
     bad = subprocess.run(cmd[:5] + ["--pair", "0.5,1.5"], capture_output=True, text=True,
                          cwd=ROOT, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "--pair: personality must lie in [0, 1]" in bad.stderr
+    # the grid over the trained population: the fine-tuned pair drives (0, 1), the base the rest
+    js = tmp_path / "grid" / "level1.json"
+    g = subprocess.run([sys.executable, "-m", "pemn_datagen.cli", "grid", "specs/smoke.yaml",
+                        "--level", "1", "--episodes", "3", "--out", str(out), "--json", str(js)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
+    assert g.returncode == 0, g.stderr
+    assert "1 of 4 pairs fine-tuned" in g.stdout and "trend:" in g.stdout, g.stdout
+    lv = json.loads(js.read_text())["levels"]["1"]
+    assert [s.rsplit("-", 1)[0] for s in lv["sources"]] == [
+        "pemn-base", "pemn-0.0-1.0", "pemn-base", "pemn-base"]  # fmt: skip
+    coll, se = np.array(lv["collision"]), np.array(lv["collision_se"])
+    assert coll.shape == se.shape == (2, 2) and ((coll >= 0) & (coll <= 1)).all()
+    assert lv["collision_by_alpha"] == pytest.approx(by_alpha(coll))
+    assert lv["collision_slope"] == pytest.approx(alpha_trend([0.0, 1.0], coll, se)[0])
+    bad = subprocess.run([sys.executable, "-m", "pemn_datagen.cli", "grid", "specs/smoke.yaml",
+                          "--out", str(out), "--json", str(tmp_path)],
+                         capture_output=True, text=True, cwd=ROOT, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and "--json: " in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_evaluate_rule_and_policies(smoke):

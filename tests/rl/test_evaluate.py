@@ -1,0 +1,65 @@
+"""The grid's statistics: agent-level rates with episode-level standard errors, and the
+collision trend in alpha."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pemn_datagen.rl.evaluate import alpha_trend, by_alpha, by_alpha_se, ratio_rate
+
+
+def test_ratio_rate_with_equal_cars_per_episode_is_the_mean_and_its_standard_error():
+    rng = np.random.default_rng(0)
+    hits = rng.random((50, 2)) < 0.3
+    present = np.ones((50, 2), bool)
+    rate, se = ratio_rate(hits, present)
+    frac = hits.mean(1)
+    assert rate == pytest.approx(frac.mean())
+    assert se == pytest.approx(frac.std(ddof=1) / np.sqrt(50))
+
+
+def test_ratio_rate_standard_error_matches_the_spread_of_repeated_draws():
+    # two cars an episode that collide together (as they do): the car count overstates the
+    # information, the episode count does not
+    rng = np.random.default_rng(1)
+    rates, ses = [], []
+    for _ in range(2000):
+        both = rng.random(200) < 0.05
+        one = rng.random(200) < 0.02
+        hits = np.stack([both | one, both], 1)
+        present = np.ones_like(hits)
+        present[rng.random(200) < 0.1, 1] = False  # some single-car episodes
+        hits &= present
+        r, s = ratio_rate(hits, present)
+        rates.append(r)
+        ses.append(s)
+    assert np.mean(ses) == pytest.approx(np.std(rates), rel=0.05)
+    naive = np.sqrt(np.mean(rates) * (1 - np.mean(rates)) / 380)  # cars as independent
+    assert np.std(rates) > 1.2 * naive
+
+
+def test_ratio_rate_of_one_episode_has_no_standard_error():
+    rate, se = ratio_rate(np.array([[True, False]]), np.ones((1, 2), bool))
+    assert rate == 0.5 and np.isnan(se)
+
+
+def test_alpha_trend_recovers_the_slope_of_a_table_linear_in_the_pairs_mean_alpha():
+    a = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    x = (np.add.outer(a, a)) / 2
+    slope, se = alpha_trend(a, 0.01 + 0.03 * x, np.full((6, 6), 0.002))
+    assert slope == pytest.approx(0.03)
+    dx = x.ravel() - x.mean()
+    assert se == pytest.approx(0.002 / np.sqrt((dx**2).sum()))
+    # only the left car's alpha matters: over the grid the two alphas are uncorrelated, so the
+    # slope is the left car's (raising both alphas by one raises the table by 0.02)
+    left = np.repeat(np.array(a)[:, None], 6, 1)
+    assert alpha_trend(a, 0.02 * left, np.zeros((6, 6)))[0] == pytest.approx(0.02)
+    assert alpha_trend(a, np.full((6, 6), 0.05), np.zeros((6, 6)))[0] == pytest.approx(0.0)
+
+
+def test_by_alpha_se_matches_the_spread_of_by_alpha_over_noisy_tables():
+    rng = np.random.default_rng(2)
+    se = rng.uniform(0.001, 0.01, (6, 6))
+    draws = np.array([by_alpha(0.05 + se * rng.standard_normal((6, 6))) for _ in range(4000)])
+    assert np.allclose(by_alpha_se(se), draws.std(0), rtol=0.06)
