@@ -235,7 +235,9 @@ def train(
 def grid(
     spec: SpecArg,
     level: LevelOpt = None,
-    episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per pair")] = 100,
+    episodes: Annotated[
+        int, typer.Option(min=2, help="Held-out episodes per pair (standard errors need 2)")
+    ] = 100,
     out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
     json_: Annotated[
         Path | None, typer.Option("--json", help="Also write the tables here (JSON)")
