@@ -198,7 +198,7 @@ def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0)
             alphas = np.array([[al] * n_end + [ar] * n_end])
             status, present, _ = rollout_status(spec, level, maps, policy_fn([pol] * 2 * n_end),
                                                 alphas=alphas)  # fmt: skip
-            succ[i, j] = ((status == K.GOAL) & present).sum() / max(present.sum(), 1)
+            succ[i, j] = ratio_rate((status == K.GOAL) & present, present)[0]
             coll[i, j], se[i, j] = ratio_rate((status == K.COLLISION) & present, present)
     return GridTables(list(grid), succ, coll, se, sources)
 
@@ -217,15 +217,11 @@ def ratio_rate(hits: np.ndarray, present: np.ndarray) -> tuple[float, float]:
 
 
 def by_alpha_se(se: np.ndarray) -> list[float]:
-    """Standard errors of ``by_alpha`` for an (n, n) table of independent cells' errors."""
-    n = len(se)
-    out = []
-    for i in range(n):
-        w = np.zeros((n, n))
-        w[i] += 1.0
-        w[:, i] += 1.0  # the pair (i, i) counts twice
-        out.append(float(np.sqrt(((w / (2 * n)) ** 2 * se**2).sum())))
-    return out
+    """Standard errors of ``by_alpha`` for an (n, n) table of independent cells' errors: alpha
+    i's mean weighs its row and column 1 / 2n each and the pair (i, i) 2 / 2n, so that cell's
+    variance counts 4 times: once in the row sum, once in the column sum, twice more here."""
+    v = np.asarray(se, float) ** 2
+    return (np.sqrt(v.sum(1) + v.sum(0) + 2 * np.diag(v)) / (2 * len(v))).tolist()
 
 
 def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float]:
