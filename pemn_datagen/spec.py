@@ -16,7 +16,15 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 Geometry = Literal["straight", "arc", "s_bend"]
 Algorithm = Literal["pemn", "ippo", "mappo", "mfpo"]
@@ -25,9 +33,58 @@ Split = Literal["train", "val", "test"]
 NonNeg = Annotated[float, Field(ge=0)]
 Pos = Annotated[float, Field(gt=0)]
 
+# Upper bounds of every size and count. Each is far above what specs/level1-6.yaml uses (the
+# number in brackets) yet far below what exhausts memory or time after hours of training; the
+# sizes that multiply into one array are also checked together (MEMORY_MAX_BYTES below).
+LEVEL_MAX = 1000  # a level's number: an identifier (1 ... 6), written into paths and tables
+LEVELS_MAX = 100  # levels in one spec (6): each trains its own population
+HORIZON_MAX = 10_000  # steps an episode lasts at most (900 = 90 s; 10_000 = 1000 s at 10 Hz)
+OBSTACLES_MAX = 100  # obstacles on one map (6); the road length bounds it further
+POINTS_MAX = 20_000  # centreline points of one road, length / point_spacing (161)
+BUDGET_MAX = 400_000_000  # agent-steps of one base or baseline (4M; ~1-3 h at 40-100k/s)
+PAIR_BUDGET_MAX = 40_000_000  # agent-steps of one pair's fine-tune (200k; a level has 36)
+NUM_ENVS_MAX = 16_384  # parallel environments (512)
+BC_SAMPLES_MAX = 40_000_000  # behaviour-cloning agent-steps (4M: 1.7 GB of observations)
+BC_ROUNDS_MAX = 100  # DAgger rounds (5)
+EPOCHS_MAX = 200  # passes over the collected samples / a rollout (12 / 2)
+CANDIDATES_MAX = 16  # clones fitted per level (2), each a full behaviour-cloning run
+EPISODES_MAX = 10_000  # episodes per pair and split, or per validation score (200)
+ROLLOUT_STEPS_MAX = 4096  # engine steps per PPO rollout (64)
+MINIBATCH_MAX = 1_048_576  # samples per gradient step (16_384)
+HIDDEN_MAX = 4096  # units of one hidden layer (64)
+HIDDEN_LAYERS_MAX = 8  # hidden layers (2)
+ITERS_MAX = 10_000  # PPO iterations between snapshots / of critic warm-up (10 / 4)
+SEED_LIMIT = 2**24  # map_seed() packs a seed into 24 bits: seeds are in [0, 2**24)
+MEMORY_MAX_BYTES = 32 * 2**30  # the largest single array a spec may imply (level1-6: 1.7 GB)
+NAME_MAX = 100  # characters of a spec's name (the directory datasets/<name>)
+
+_EXPONENT_TEXT = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+\s*")
+
+
+def _whole_number(v: object) -> object:
+    """Runs before an int field's own checks: a bool is no count; an integral float (YAML's
+    ``1.0e+30``) becomes that int, so the field's bound names the limit rather than an
+    overflow; text in exponent form (YAML 1.1 reads ``1e30``, without dot or sign, as a
+    string) is rejected with that explanation."""
+    if isinstance(v, bool):
+        raise ValueError(f"expected a whole number, got {v}")
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and _EXPONENT_TEXT.fullmatch(v):
+        raise ValueError(
+            f"expected a whole number, got the text {v!r} (YAML reads 1e9 without a dot as a "
+            "string): write its digits, e.g. 1000000000"
+        )
+    return v
+
+
+_WHOLE = BeforeValidator(_whole_number)
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: .inf or .nan in any float field is rejected (a length, a speed,
+    # a reward: none has a meaning there, and inf overflows math.ceil in the map sampler)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _ordered(v: tuple[float, float]) -> tuple[float, float]:
@@ -65,12 +122,26 @@ class RoadSpec(_Strict):
             raise ValueError("list at least one geometry: straight, arc or s_bend")
         return v
 
+    @model_validator(mode="after")
+    def _bounded_polylines(self) -> RoadSpec:
+        points = math.ceil(self.length_m[1] / self.point_spacing_m) + 1
+        if points > POINTS_MAX:
+            raise ValueError(
+                f"@point_spacing_m: {self.point_spacing_m} m along roads of up to "
+                f"{self.length_m[1]} m makes {points} centreline points, over the limit of "
+                f"{POINTS_MAX} (each environment holds every point of its map)"
+            )
+        return self
+
 
 class ObstacleSpec(_Strict):
     """Obstacles (parked cars, skips, barriers) on alternating sides, blocking the centre line."""
 
-    count: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (2, 2)
-    """Number of obstacles per map (inclusive range)."""
+    count: tuple[
+        Annotated[int, _WHOLE, Field(ge=0, le=OBSTACLES_MAX)],
+        Annotated[int, _WHOLE, Field(ge=0, le=OBSTACLES_MAX)],
+    ] = (2, 2)
+    """Number of obstacles per map (inclusive range; at most OBSTACLES_MAX = 100)."""
     length_m: tuple[Pos, Pos] = (4.5, 5.5)
     """Obstacle length along the road [m]."""
     free_width_m: tuple[Pos, Pos] = (3.2, 3.4)
@@ -88,8 +159,8 @@ class ObstacleSpec(_Strict):
 class SpawnSpec(_Strict):
     """Where, when and how fast cars enter, from each end."""
 
-    agents_per_end: Annotated[int, Field(ge=1, le=4)] = 1
-    """Cars entering from each end (they queue behind one another)."""
+    agents_per_end: Annotated[int, _WHOLE, Field(ge=1, le=4)] = 1
+    """Cars entering from each end (they queue behind one another; at most 4)."""
     offset_m: tuple[NonNeg, NonNeg] = (4.0, 12.0)
     """Distance of the first car's centre from its road end [m]."""
     spacing_m: Pos = 12.0
@@ -109,12 +180,15 @@ class SpawnSpec(_Strict):
 class LevelSpec(_Strict):
     """One difficulty level: distributions that a map seed is drawn from."""
 
-    level: Annotated[int, Field(ge=1)]
+    level: Annotated[int, _WHOLE, Field(ge=1, le=LEVEL_MAX)]
+    """The level's number, 1 ... LEVEL_MAX = 1000 (it names directories and table rows)."""
     road: RoadSpec = RoadSpec()
     obstacles: ObstacleSpec = ObstacleSpec()
     spawn: SpawnSpec = SpawnSpec()
-    horizon_steps: Annotated[int, Field(ge=10)] = 400
-    """Episode length limit (timeout) [steps of engine.dt_s]."""
+    horizon_steps: Annotated[int, _WHOLE, Field(ge=10, le=HORIZON_MAX)] = 400
+    """Episode length limit (timeout) [steps of engine.dt_s], at most HORIZON_MAX = 10000: a
+    recorded shard holds 256 episodes x (horizon + 1) steps x cars (~51 bytes each, with
+    generation.lidar 4 per ray more)."""
 
     @model_validator(mode="after")
     def _solvable_layout(self) -> LevelSpec:
@@ -170,28 +244,29 @@ class EngineSpec(_Strict):
     """Car length; half of it is the bicycle model's wheelbase, as in highway-env [m]."""
     car_width_m: Pos = 2.0
     """Car width [m]."""
-    lidar_rays: Annotated[int, Field(ge=4, le=720)] = 72
+    lidar_rays: Annotated[int, _WHOLE, Field(ge=4, le=720)] = 72
+    """Lidar rays in the observation (at most 720: 0.5 deg apart)."""
     lidar_range_m: Pos = 50.0
-    route_points: Annotated[int, Field(ge=1, le=32)] = 5
-    """Centreline points ahead in the observation."""
+    route_points: Annotated[int, _WHOLE, Field(ge=1, le=32)] = 5
+    """Centreline points ahead in the observation (at most 32)."""
     route_spacing_m: Pos = 5.0
-    nearest_cars: Annotated[int, Field(ge=1, le=8)] = 1
-    """Other cars whose relative pose and velocity are in the observation."""
+    nearest_cars: Annotated[int, _WHOLE, Field(ge=1, le=8)] = 1
+    """Other cars whose relative pose and velocity are in the observation (at most 8)."""
     car_sensing_range_m: Pos = 120.0
     """Other cars within this distance are in the observation (lidar or not: a car must see
     an oncoming car before a blind bend to decide in time whether to wait) [m]."""
-    route_zones: Annotated[int, Field(ge=0, le=8)] = 2
+    route_zones: Annotated[int, _WHOLE, Field(ge=0, le=8)] = 2
     """The next obstacle zones along the route in the observation, from the map (where each
     starts and ends, whether it blocks the car's own lane, how far the nearest oncoming car
     is from it). The lidar alone cannot see a zone behind a bend, and the car that must
-    give way decides on exactly these distances. 0: the paper's observation."""
+    give way decides on exactly these distances. 0: the paper's observation. At most 8."""
     goal_margin_m: NonNeg = 6.0
     """A car reaches its goal this far before the far end of the road [m]."""
     deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0
     """All cars in play moved less than deadlock_distance_m for this long: deadlock. null: off."""
     deadlock_distance_m: Pos = 1.0
-    threads: Annotated[int, Field(ge=1, le=256)] = 2
-    """numba threads for the step kernel."""
+    threads: Annotated[int, _WHOLE, Field(ge=1, le=256)] = 2
+    """numba threads for the step kernel (at most 256)."""
 
 
 class RewardSpec(_Strict):
@@ -220,6 +295,24 @@ class PersonalitySpec(_Strict):
     def _nonempty(cls, v: list[float]) -> list[float]:
         if not v:
             raise ValueError("list at least one alpha in [0, 1]")
+        # shard, episode and job names print alpha with one decimal (build.Shard.tag,
+        # rl.population.Job.name): two alphas that print alike would share their files
+        seen: dict[str, int] = {}
+        problems = []
+        for i, a in enumerate(v):
+            tag = f"{a:.1f}"
+            j = seen.setdefault(tag, i)
+            if j == i:
+                continue
+            if v[j] == a:
+                problems.append(f"alpha {a} is listed twice (alphas[{j}] and alphas[{i}])")
+            else:
+                problems.append(
+                    f"alphas {v[j]} (alphas[{j}]) and {a} (alphas[{i}]) both print as {tag} in "
+                    "shard and job names, which give alpha one decimal: make them differ there"
+                )
+        if problems:
+            raise ValueError("\n".join(problems))
         return v
 
 
@@ -233,20 +326,29 @@ class PPOSpec(_Strict):
     """Discount; 0.99 sees ~10 s ahead, a meeting takes 10-20 s (the paper: 0.9, ~1 s)."""
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     clip: Pos = 0.2
-    epochs: Annotated[int, Field(ge=1)] = 2
-    """Passes over each rollout (2: the update is compute-bound on 2 cores, see README)."""
-    minibatch: Annotated[int, Field(ge=64)] = 16384
-    """Samples (agent-steps) per gradient step."""
-    rollout_steps: Annotated[int, Field(ge=4)] = 64
-    """Engine steps per rollout; a rollout holds rollout_steps x num_envs x cars samples."""
+    epochs: Annotated[int, _WHOLE, Field(ge=1, le=EPOCHS_MAX)] = 2
+    """Passes over each rollout (2: the update is compute-bound on 2 cores, see README; at
+    most EPOCHS_MAX = 200)."""
+    minibatch: Annotated[int, _WHOLE, Field(ge=64, le=MINIBATCH_MAX)] = 16384
+    """Samples (agent-steps) per gradient step (at most MINIBATCH_MAX = 2**20)."""
+    rollout_steps: Annotated[int, _WHOLE, Field(ge=4, le=ROLLOUT_STEPS_MAX)] = 64
+    """Engine steps per rollout; a rollout holds rollout_steps x num_envs x cars samples (at
+    most ROLLOUT_STEPS_MAX = 4096; the rollout's observations are checked against
+    MEMORY_MAX_BYTES)."""
     ent_coef: NonNeg = 0.0
     vf_coef: NonNeg = 0.5
     max_grad_norm: Pos = 0.5
-    hidden: list[Annotated[int, Field(ge=4)]] = [64, 64]
+    hidden: Annotated[
+        list[Annotated[int, _WHOLE, Field(ge=4, le=HIDDEN_MAX)]],
+        Field(min_length=1, max_length=HIDDEN_LAYERS_MAX),
+    ] = [64, 64]
+    """Hidden layer widths: 1 ... HIDDEN_LAYERS_MAX = 8 layers (the critics read hidden[0])
+    of 4 ... HIDDEN_MAX = 4096 units."""
     init_log_std: float = -2.0
     """Initial log standard deviation of the Gaussian policy (per action)."""
-    value_warmup_iters: Annotated[int, Field(ge=0)] = 4
-    """Iterations at the start that fit the critic only (protects a warm-started actor)."""
+    value_warmup_iters: Annotated[int, _WHOLE, Field(ge=0, le=ITERS_MAX)] = 4
+    """Iterations at the start that fit the critic only (protects a warm-started actor; at
+    most ITERS_MAX = 10000)."""
 
 
 ONCOMING_MIN_MPS = 0.5
@@ -297,6 +399,10 @@ class RulePriorSpec(_Strict):
         )
 
 
+PairBudget = Annotated[int, _WHOLE, Field(ge=0, le=PAIR_BUDGET_MAX)]
+"""Agent-steps of a pair's fine-tune, at most PAIR_BUDGET_MAX."""
+
+
 class SelectSpec(_Strict):
     """Checkpoint selection on validation maps for the PeMN population (ours). The base keeps
     the snapshot (the clone, every ``every_iters`` PPO iterations, the last) with the highest
@@ -305,17 +411,19 @@ class SelectSpec(_Strict):
     rule driver there may fine-tune longer: pair_max_budget_agent_steps). Success = every
     car reaches its goal. The test maps that the grid and Table 1 report are never used."""
 
-    every_iters: Annotated[int, Field(ge=1)] = 10
-    """PPO iterations between the base's snapshots."""
-    episodes: Annotated[int, Field(ge=1)] = 50
-    """Validation episodes per personality pair for each base snapshot."""
-    pair_episodes: Annotated[int, Field(ge=1)] = 200
-    """Validation episodes for each of a pair's checkpoints (the base, each fine-tune chunk)."""
-    pair_max_budget_agent_steps: Annotated[int, Field(ge=0)] | None = None
+    every_iters: Annotated[int, _WHOLE, Field(ge=1, le=ITERS_MAX)] = 10
+    """PPO iterations between the base's snapshots (at most ITERS_MAX = 10000)."""
+    episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 50
+    """Validation episodes per personality pair for each base snapshot (at most
+    EPISODES_MAX = 10000)."""
+    pair_episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 200
+    """Validation episodes for each of a pair's checkpoints (the base, each fine-tune chunk;
+    at most EPISODES_MAX = 10000)."""
+    pair_max_budget_agent_steps: PairBudget | None = None
     """A pair whose best checkpoint so far succeeds less often than the rule driver it was
     cloned from (with the personality prior, on the same validation maps, less
-    rule_tolerance) fine-tunes another pair_budget_agent_steps, up to this total; None: one
-    chunk."""
+    rule_tolerance) fine-tunes another pair_budget_agent_steps, up to this total (at most
+    PAIR_BUDGET_MAX = 40M); None: one chunk."""
     rule_tolerance: Annotated[float, Field(ge=0, le=1)] = 0.02
 
 
@@ -323,33 +431,44 @@ class TrainingSpec(_Strict):
     """Population training."""
 
     algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
-    budget_agent_steps: Annotated[int, Field(ge=1)] = 4_000_000
+    """The policies to train and roll out: at least one, each once."""
+    budget_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] = 4_000_000
     """Agent-steps for each level's personality-conditioned base policy and each baseline
-    (after the behaviour-cloning warm start)."""
-    pair_budget_agent_steps: Annotated[int, Field(ge=0)] = 300_000
-    """Agent-steps of each personality pair's fine-tune from the base policy."""
-    baseline_budget_agent_steps: Annotated[int | None, Field(ge=1)] = None
-    """Agent-steps of each baseline (IPPO, MAPPO, MFPO); None: budget_agent_steps."""
-    num_envs: Annotated[int, Field(ge=1)] = 512
-    seed: Annotated[int, Field(ge=0)] = 0
-    threads: Annotated[int, Field(ge=1, le=64)] = 2
-    """torch and numba threads for training."""
+    (after the behaviour-cloning warm start; at most BUDGET_MAX = 400M)."""
+    pair_budget_agent_steps: PairBudget = 300_000
+    """Agent-steps of each personality pair's fine-tune from the base policy (at most
+    PAIR_BUDGET_MAX = 40M: a level fine-tunes one per pair)."""
+    baseline_budget_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] | None = None
+    """Agent-steps of each baseline (IPPO, MAPPO, MFPO; at most BUDGET_MAX = 400M); None:
+    budget_agent_steps."""
+    num_envs: Annotated[int, _WHOLE, Field(ge=1, le=NUM_ENVS_MAX)] = 512
+    """Parallel environments (at most NUM_ENVS_MAX = 16384; the rollout's observations are
+    checked against MEMORY_MAX_BYTES)."""
+    seed: Annotated[int, _WHOLE, Field(ge=0, lt=SEED_LIMIT)] = 0
+    """Training seed, in [0, 2**24): it seeds the training engines' map streams (map_seed),
+    with bc_candidates k as seed x k ... seed x k + k - 1."""
+    threads: Annotated[int, _WHOLE, Field(ge=1, le=64)] = 2
+    """torch and numba threads for training (at most 64)."""
     warm_start: Literal["rule_bc", "none"] = "rule_bc"
     """rule_bc: behaviour-clone the rule driver before PPO (ours); none: from scratch."""
-    bc_samples: Annotated[int, Field(ge=0)] = 1_000_000
-    """Rule-driver agent-steps to clone."""
+    bc_samples: Annotated[int, _WHOLE, Field(ge=0, le=BC_SAMPLES_MAX)] = 1_000_000
+    """Rule-driver agent-steps to clone (at most BC_SAMPLES_MAX = 40M; they are held in
+    memory, an observation each: checked against MEMORY_MAX_BYTES)."""
     bc_samples_conditioned: (
-        Annotated[int, Field(ge=0)] | dict[int, Annotated[int, Field(ge=0)]] | None
+        Annotated[int, Field(ge=0, le=BC_SAMPLES_MAX)]
+        | dict[int, Annotated[int, Field(ge=0, le=BC_SAMPLES_MAX)]]
+        | None
     ) = None
     """Agent-steps for the personality-conditioned (PeMN) clone, which imitates a rule driver
     that changes with alpha: one count for every level, or {level: count} (a level not
-    listed uses bc_samples); None: bc_samples."""
-    bc_rounds: Annotated[int, Field(ge=1)] = 5
-    """DAgger rounds: the first records the rule driver, the rest the clone driving."""
-    bc_epochs: Annotated[int, Field(ge=1)] = 12
+    listed uses bc_samples); None: bc_samples. At most BC_SAMPLES_MAX = 40M."""
+    bc_rounds: Annotated[int, _WHOLE, Field(ge=1, le=BC_ROUNDS_MAX)] = 5
+    """DAgger rounds: the first records the rule driver, the rest the clone driving (at most
+    BC_ROUNDS_MAX = 100)."""
+    bc_epochs: Annotated[int, _WHOLE, Field(ge=1, le=EPOCHS_MAX)] = 12
     """Passes over the collected samples after each DAgger round (2 underfits the rule's
     give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
-    12 in 88 %)."""
+    12 in 88 %; at most EPOCHS_MAX = 200)."""
     bc_over_accel_weight: (
         Annotated[float, Field(ge=1.0)] | dict[int, Annotated[float, Field(ge=1.0)]]
     ) = 1.0
@@ -359,7 +478,10 @@ class TrainingSpec(_Strict):
     and an error toward going is a collision where one toward braking is a delay."""
     bc_prior: RulePriorSpec = RulePriorSpec()
     """The personality prior of the conditioned clone (the baselines' clones have none)."""
-    bc_candidates: Annotated[int, Field(ge=1)] | dict[int, Annotated[int, Field(ge=1)]] = 1
+    bc_candidates: (
+        Annotated[int, Field(ge=1, le=CANDIDATES_MAX)]
+        | dict[int, Annotated[int, Field(ge=1, le=CANDIDATES_MAX)]]
+    ) = 1
     """Personality-conditioned (PeMN) clones to fit for a level's base (ours; 1: one clone,
     the paper has none): with k, the clones of training.seed x k ... x k + k - 1 are fitted
     (and cached, each as with that seed) and the one with the highest mean episode success
@@ -367,9 +489,11 @@ class TrainingSpec(_Strict):
     collisions). One count for every level, or {level: count} (a level not listed: 1). The
     baselines' clones imitate one personality-blind driver and are fitted once. The
     conditioned clone's fit varies with its seed: three level-1 clones of 4M samples scored
-    0.987 / 0.989 / 0.948 (README "Training")."""
-    bc_candidate_episodes: Annotated[int, Field(ge=1)] = 100
-    """Validation episodes a personality pair to score each clone candidate on."""
+    0.987 / 0.989 / 0.948 (README "Training"). At most CANDIDATES_MAX = 16 (each is a full
+    behaviour-cloning run)."""
+    bc_candidate_episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 100
+    """Validation episodes a personality pair to score each clone candidate on (at most
+    EPISODES_MAX = 10000)."""
     alpha_sampling: Literal["grid", "uniform"] = "grid"
     """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
     bc_anchor: NonNeg | dict[int, NonNeg] = 0.0
@@ -380,6 +504,26 @@ class TrainingSpec(_Strict):
     ppo: PPOSpec = PPOSpec()
     select: SelectSpec | None = None
     """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""
+
+    @field_validator("bc_samples_conditioned", "bc_candidates", mode="before")
+    @classmethod
+    def _whole_per_level(cls, v: object) -> object:
+        # _whole_number on the count or each level's (here, not in the union's members: that
+        # keeps the error paths' member names short, "constrained-int")
+        if isinstance(v, dict):
+            return {k: _whole_number(x) for k, x in v.items()}
+        return None if v is None else _whole_number(v)
+
+    @field_validator("algorithms")
+    @classmethod
+    def _algorithms_once(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("list at least one algorithm: pemn, ippo, mappo or mfpo")
+        twice = sorted({a for a in v if v.count(a) > 1})
+        if twice:
+            # a baseline's shards and jobs are named by the algorithm alone: they would collide
+            raise ValueError(f"list each algorithm once; listed more than once: {twice}")
+        return v
 
     def anchor_coef(self, level: int) -> float:
         """The PPO anchor's weight on a level (bc_anchor)."""
@@ -402,6 +546,20 @@ class TrainingSpec(_Strict):
         return self.bc_samples if n is None else n
 
 
+def _observation_floats(engine: EngineSpec) -> int:
+    """Floats in a car's observation: ``sim.kernels.obs_size`` of the engine's settings,
+    restated here (the spec does not import the numba kernels; tests/test_spec.py checks
+    that the two agree)."""
+    e = engine
+    return e.lidar_rays + 10 + 2 * e.route_points + 7 * e.nearest_cars + 4 * e.route_zones
+
+
+_SHARD_EPISODES = 256
+"""Episodes a shard records at once (``build.SHARD_EPISODES``; tests/test_spec.py checks)."""
+_RECORD_BYTES = 51
+"""Bytes a recorded step holds per car (``data.record``: 12 float32 and 3 bool columns)."""
+
+
 def _at_level(value, level: int):
     """A per-level setting's value on a level: ``value`` itself, or from a {level: value}
     dict (None for a level it does not list)."""
@@ -411,26 +569,67 @@ def _at_level(value, level: int):
 class GenerationSpec(_Strict):
     """Rollouts written to the dataset."""
 
-    episodes_per_pair: dict[Split, Annotated[int, Field(ge=0)]] = {
+    episodes_per_pair: dict[Split, Annotated[int, _WHOLE, Field(ge=0, le=EPISODES_MAX)]] = {
         "train": 200,
         "val": 20,
         "test": 20,
     }
-    seed: int = 0
+    """Episodes each policy pair writes per split (0 or a split left out: none), at most
+    EPISODES_MAX = 10000; at least one split must write some."""
+    seed: Annotated[int, _WHOLE, Field(ge=0, lt=SEED_LIMIT)] = 0
+    """Seed of the dataset's map streams, in [0, 2**24) (map_seed packs it into 24 bits)."""
     lidar: bool = False
     """Also write each car's lidar ranges per step (the steps table's ``lidar`` column: about
     72 floats a row, several times the size of the rest)."""
 
+    @model_validator(mode="after")
+    def _writes_something(self) -> GenerationSpec:
+        if not any(self.episodes_per_pair.values()):
+            raise ValueError(
+                "@episodes_per_pair: no split writes an episode, the dataset would be empty: "
+                "give at least one of train, val, test a positive count"
+            )
+        return self
+
+
+_NAME = re.compile(r"[A-Za-z0-9._-]+")
+
 
 class Spec(_Strict):
     name: str = "pemn"
+    """The dataset's name, its directory datasets/<name>: 1 ... NAME_MAX = 100 letters,
+    digits, '.', '_' or '-' (not '.' or '..')."""
     seed: int = 0
     engine: EngineSpec = EngineSpec()
     reward: RewardSpec = RewardSpec()
     levels: list[LevelSpec]
+    """1 ... LEVELS_MAX = 100 levels, each number once."""
     personality: PersonalitySpec = PersonalitySpec()
     training: TrainingSpec = TrainingSpec()
     generation: GenerationSpec = GenerationSpec()
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, v: str) -> str:
+        if not v:
+            raise ValueError("give the dataset a name (it is the directory datasets/<name>)")
+        if len(v) > NAME_MAX:
+            raise ValueError(f"a name of at most {NAME_MAX} characters, got {len(v)}")
+        if not _NAME.fullmatch(v) or v in (".", ".."):
+            raise ValueError(
+                f"{v!r} is not a safe directory name (datasets/<name>): use letters, digits, "
+                "'.', '_' and '-' only (no '/', spaces or '..')"
+            )
+        return v
+
+    @field_validator("levels")
+    @classmethod
+    def _some_levels(cls, v: list[LevelSpec]) -> list[LevelSpec]:
+        if not v:
+            raise ValueError("list at least one level: a spec without levels trains nothing")
+        if len(v) > LEVELS_MAX:
+            raise ValueError(f"at most {LEVELS_MAX} levels, got {len(v)}")
+        return v
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Spec:
@@ -476,9 +675,66 @@ class Spec(_Strict):
                         f"@training.{field}: level {lv} is not one of the spec's "
                         f"levels {sorted(seen)}"
                     )
+        problems += self._seed_problems() + self._memory_problems()
         if problems:
             raise ValueError("\n".join(problems))
         return self
+
+    def _seed_problems(self) -> list[str]:
+        tr = self.training
+        if tr.warm_start != "rule_bc" or "pemn" not in tr.algorithms:
+            return []
+        k = max(tr.clone_candidates(lv.level) for lv in self.levels)
+        last = tr.seed * k + k - 1
+        if last < SEED_LIMIT:
+            return []
+        return [
+            f"@training.seed: with bc_candidates {k} the clones' seeds run up to seed x {k} + "
+            f"{k - 1} = {last}, past the largest map-stream seed {SEED_LIMIT - 1}"
+        ]
+
+    def _memory_problems(self) -> list[str]:
+        """The largest arrays the spec implies, each against MEMORY_MAX_BYTES: a PPO
+        rollout's observations, the behaviour-cloning samples, a recorded shard."""
+        tr, e = self.training, self.engine
+        obs = _observation_floats(e)
+        cars = max(2 * lv.spawn.agents_per_end for lv in self.levels)
+        limit = f"over the limit of {MEMORY_MAX_BYTES / 2**30:.0f} GiB"
+        problems = []
+        t1 = tr.ppo.rollout_steps + 1
+        size = t1 * tr.num_envs * cars * obs * 4
+        if size > MEMORY_MAX_BYTES:
+            problems.append(
+                f"@training.num_envs: a rollout of {t1} steps x {tr.num_envs} envs x {cars} cars "
+                f"x {obs} observation floats takes {size / 2**30:.1f} GiB, {limit}: lower "
+                "training.num_envs, training.ppo.rollout_steps or the observation's size"
+            )
+        if tr.warm_start == "rule_bc":
+            counts = [("bc_samples", tr.bc_samples)]
+            if "pemn" in tr.algorithms:
+                counts += [
+                    ("bc_samples_conditioned", tr.clone_samples(True, lv.level))
+                    for lv in self.levels
+                ]
+            field, n = max(counts, key=lambda c: c[1])
+            size = n * (obs + 3) * 4  # observation, label (2) and alpha of each sample
+            if size > MEMORY_MAX_BYTES:
+                problems.append(
+                    f"@training.{field}: {n} samples of {obs} observation floats take "
+                    f"{size / 2**30:.1f} GiB, {limit}: clone fewer samples or shrink the "
+                    "observation"
+                )
+        per_step = _RECORD_BYTES + (4 * e.lidar_rays if self.generation.lidar else 0)
+        batch = min(_SHARD_EPISODES, max(self.generation.episodes_per_pair.values()))
+        for i, lv in enumerate(self.levels):
+            a, t1 = 2 * lv.spawn.agents_per_end, lv.horizon_steps + 1
+            size = batch * t1 * a * per_step
+            if size > MEMORY_MAX_BYTES:
+                problems.append(
+                    f"@levels[{i}].horizon_steps: a recorded shard of {batch} episodes x {t1} "
+                    f"steps x {a} cars x {per_step} bytes takes {size / 2**30:.1f} GiB, {limit}"
+                )
+        return problems
 
     def level(self, level: int) -> LevelSpec:
         for lv in self.levels:
@@ -488,18 +744,29 @@ class Spec(_Strict):
         raise ValueError(f"level: unknown level {level!r}; this spec defines levels {known}")
 
     def spec_hash(self) -> str:
-        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return spec_dict_hash(self.model_dump(mode="json"))
+
+
+def spec_dict_hash(spec_dict: object) -> str:
+    """The spec hash of a resolved spec as plain data (``Spec.model_dump(mode="json")``):
+    what ``Spec.spec_hash`` returns, and what a manifest's stored spec must hash to."""
+    blob = json.dumps(spec_dict, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 class SpecError(ValueError):
-    """A spec that fails validation; ``problems`` lists (dotted path, message)."""
+    """A spec that fails validation; ``problems`` lists (dotted path, message). One problem
+    reads as one line (``spec.yaml: (file): not UTF-8 text ...``), several as a count and
+    one indented line each."""
 
     def __init__(self, source: str, problems: list[tuple[str, str]]):
         self.source = source
         self.problems = problems
-        lines = [f"{source}: {len(problems)} problem(s)"]
-        lines += [f"  {path}: {msg}" for path, msg in problems]
+        if len(problems) == 1:
+            lines = [f"{source}: {problems[0][0]}: {problems[0][1]}"]
+        else:
+            lines = [f"{source}: {len(problems)} problem(s)"]
+            lines += [f"  {path}: {msg}" for path, msg in problems]
         super().__init__("\n".join(lines))
 
 
@@ -533,7 +800,8 @@ def _problems(err: ValidationError) -> list[tuple[str, str]]:
 
 def parse_spec(data: object, source: str = "<spec>") -> Spec:
     if not isinstance(data, dict):
-        raise SpecError(source, [("(top level)", "a spec is a mapping of sections")])
+        got = "an empty document" if data is None else f"a {type(data).__name__}"
+        raise SpecError(source, [("(top level)", f"a spec is a mapping of sections, got {got}")])
     try:
         return Spec.model_validate(data)
     except ValidationError as err:
@@ -558,11 +826,16 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
         if not parts:
             problems.append(("--set", f"expected dotted.path=value, got {item!r}"))
             continue
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            problems.append((path, f"not a valid YAML value: {getattr(err, 'problem', err)}"))
+            continue
         node = data
         try:
             for key in parts[:-1]:
                 node = node.setdefault(key, {}) if isinstance(key, str) else node[key]
-            node[parts[-1]] = yaml.safe_load(raw)
+            node[parts[-1]] = value
         except (IndexError, KeyError, TypeError, AttributeError):
             problems.append((path, "no such place in the spec to set"))
     if problems:
@@ -573,10 +846,19 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
 def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
     """Load and validate a spec file, with optional ``dotted.path=value`` overrides."""
     p = Path(path)
+    if p.is_dir():
+        raise SpecError(str(p), [("(file)", "is a directory, not a spec file")])
     if not p.is_file():
         raise SpecError(str(p), [("(file)", "no such spec file")])
     try:
-        data = yaml.safe_load(p.read_text())
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        bad = f"byte {err.object[err.start]:#04x} at offset {err.start}"
+        raise SpecError(str(p), [("(file)", f"not UTF-8 text: {bad}")]) from None
+    except OSError as err:
+        raise SpecError(str(p), [("(file)", f"cannot read it: {err.strerror or err}")]) from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "(file)"

@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pemn_datagen.spec import SpecError, load_spec, parse_spec
+from pemn_datagen import spec as spec_module
+from pemn_datagen.spec import EngineSpec, Spec, SpecError, load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,3 +133,264 @@ def test_a_per_level_setting_names_an_unknown_level_and_a_bad_value(
         load_spec(spec_path, [f"training.{field}={bad}"])
     assert err.value.problems[0][0].startswith(f"training.{field}")
     assert holds(load_spec(spec_path, [f"training.{field}={good}"]).training)
+
+
+# --- bounds, names, collisions and unreadable files: rejected before anything trains ------
+
+_LEVEL = {"level": 1}
+
+
+def _with(**sections) -> dict:
+    """The smallest valid spec (one default level) with some sections replaced."""
+    return {"levels": [dict(_LEVEL)], **sections}
+
+
+@pytest.mark.parametrize(
+    "data, path, words",
+    [
+        # 1. the name is the directory datasets/<name>
+        (_with(name="../../escaped"), "name", "not a safe directory name"),
+        (_with(name="/tmp/abs"), "name", "not a safe directory name"),
+        (_with(name=""), "name", "give the dataset a name"),
+        (_with(name="."), "name", "not a safe directory name"),
+        (_with(name=".."), "name", "not a safe directory name"),
+        (_with(name="a b"), "name", "not a safe directory name"),
+        (_with(name="x" * 101), "name", "at most 100 characters"),
+        # 2. names that would collide: alphas at one decimal, algorithms, levels
+        (_with(personality={"alphas": [0.0, 0.2, 0.2]}), "personality.alphas", "listed twice"),
+        (
+            _with(personality={"alphas": [0.0, 0.05, 0.1]}),
+            "personality.alphas",
+            "0.05 (alphas[1]) and 0.1 (alphas[2]) both print as 0.1",
+        ),
+        (_with(training={"algorithms": ["pemn", "ippo", "pemn"]}), "training.algorithms", "once"),
+        ({"levels": [_LEVEL, _LEVEL]}, "levels[1].level", "also defined at levels[0]"),
+        # 3. sizes that exhaust memory or time after training
+        ({"levels": [{"level": 1, "horizon_steps": 10**9}]}, "levels[0].horizon_steps", "10000"),
+        ({"levels": [{"level": 1e30}]}, "levels[0].level", "less than or equal to 1000"),
+        ({"levels": [{"level": 10**30}]}, "levels[0].level", "less than or equal to 1000"),
+        ({"levels": [{"level": "1e30"}]}, "levels[0].level", "write its digits"),
+        ({"levels": [{"level": True}]}, "levels[0].level", "whole number"),
+        (
+            _with(generation={"episodes_per_pair": {"train": 1e9}}),
+            "generation.episodes_per_pair.train",
+            "less than or equal to 10000",
+        ),
+        (
+            {"levels": [{"level": 1, "obstacles": {"count": [2, 10**6]}}]},
+            "levels[0].obstacles.count[1]",
+            "less than or equal to 100",
+        ),
+        (
+            {"levels": [{"level": 1, "road": {"point_spacing_m": 1e-6}}]},
+            "levels[0].road.point_spacing_m",
+            "centreline points",
+        ),
+        (
+            {"levels": [{"level": 1, "spawn": {"agents_per_end": 100}}]},
+            "levels[0].spawn.agents_per_end",
+            "less than or equal to 4",
+        ),
+        (_with(engine={"lidar_rays": 10**6}), "engine.lidar_rays", "720"),
+        (
+            _with(training={"budget_agent_steps": 10**12}),
+            "training.budget_agent_steps",
+            "400000000",
+        ),
+        (
+            _with(training={"pair_budget_agent_steps": 10**12}),
+            "training.pair_budget_agent_steps",
+            "40000000",
+        ),
+        (
+            _with(training={"baseline_budget_agent_steps": 10**12}),
+            "training.baseline_budget_agent_steps",
+            "400000000",
+        ),
+        (_with(training={"num_envs": 10**6}), "training.num_envs", "16384"),
+        (_with(training={"bc_samples": 10**12}), "training.bc_samples", "40000000"),
+        (_with(training={"bc_rounds": 10**6}), "training.bc_rounds", "100"),
+        (_with(training={"bc_epochs": 10**6}), "training.bc_epochs", "200"),
+        (_with(training={"bc_candidate_episodes": 10**9}), "training.bc_candidate_episodes", ""),
+        (_with(training={"bc_candidates": "1e9"}), "training.bc_candidates", "write its digits"),
+        (
+            _with(training={"bc_samples_conditioned": {1: 10**12}}),
+            "training.bc_samples_conditioned.dict[int,constrained-int][1]",
+            "40000000",
+        ),
+        (_with(training={"ppo": {"epochs": 10**6}}), "training.ppo.epochs", "200"),
+        (_with(training={"ppo": {"minibatch": 10**9}}), "training.ppo.minibatch", "1048576"),
+        (_with(training={"ppo": {"rollout_steps": 10**6}}), "training.ppo.rollout_steps", "4096"),
+        (_with(training={"ppo": {"hidden": [10**6]}}), "training.ppo.hidden[0]", "4096"),
+        (_with(training={"ppo": {"hidden": []}}), "training.ppo.hidden", "at least 1"),
+        (_with(training={"ppo": {"hidden": [64] * 9}}), "training.ppo.hidden", "at most 8"),
+        (
+            _with(training={"ppo": {"value_warmup_iters": 10**9}}),
+            "training.ppo.value_warmup_iters",
+            "",
+        ),
+        (_with(training={"select": {"every_iters": 10**9}}), "training.select.every_iters", ""),
+        (_with(training={"select": {"episodes": 10**9}}), "training.select.episodes", ""),
+        (_with(training={"select": {"pair_episodes": 10**9}}), "training.select.pair_episodes", ""),
+        (
+            _with(training={"select": {"pair_max_budget_agent_steps": 10**12}}),
+            "training.select.pair_max_budget_agent_steps",
+            "40000000",
+        ),
+        # products of bounded sizes: one array over MEMORY_MAX_BYTES
+        (
+            _with(training={"num_envs": 16384, "ppo": {"rollout_steps": 4096}}),
+            "training.num_envs",
+            "GiB, over the limit",
+        ),
+        (
+            _with(engine={"lidar_rays": 720}, training={"bc_samples": 40_000_000}),
+            "training.bc_samples",
+            "GiB, over the limit",
+        ),
+        (
+            {
+                "levels": [{"level": 1, "horizon_steps": 10_000, "spawn": {"agents_per_end": 4}}],
+                "engine": {"lidar_rays": 720},
+                "generation": {"lidar": True},
+            },
+            "levels[0].horizon_steps",
+            "GiB, over the limit",
+        ),
+        # seeds that map_seed() rejects after training (24 bits)
+        (_with(generation={"seed": 2**24}), "generation.seed", "less than 16777216"),
+        (_with(generation={"seed": -1}), "generation.seed", "greater than or equal to 0"),
+        (_with(training={"seed": 2**24}), "training.seed", "less than 16777216"),
+        (
+            _with(training={"seed": 2**23, "bc_candidates": 2}),
+            "training.seed",
+            "past the largest map-stream seed",
+        ),
+        # non-finite floats
+        (_with(reward={"goal": float("nan")}), "reward.goal", "finite"),
+        (
+            {"levels": [{"level": 1, "road": {"length_m": [150, float("inf")]}}]},
+            "levels[0].road.length_m[1]",
+            "finite",
+        ),
+        # 4. a spec that trains or writes nothing
+        ({"levels": []}, "levels", "at least one level"),
+        (_with(training={"algorithms": []}), "training.algorithms", "at least one algorithm"),
+        (
+            _with(generation={"episodes_per_pair": {"train": 0, "val": 0, "test": 0}}),
+            "generation.episodes_per_pair",
+            "no split writes an episode",
+        ),
+        (_with(generation={"episodes_per_pair": {}}), "generation.episodes_per_pair", "no split"),
+    ],
+)
+def test_bad_spec_names_its_dotted_path(data, path, words):
+    probs = _problems(data)
+    hits = [msg for p, msg in probs if p == path]
+    assert hits, probs
+    assert any(words in msg for msg in hits), probs
+
+
+def test_the_smallest_spec_and_real_sizes_well_under_the_bounds_validate():
+    """The default spec (one default level) is valid; so is level1-6 with its sizes raised
+    ten-fold: the bounds leave real use room."""
+    parse_spec(_with())
+    parse_spec(_with(name="a.b_c-1", generation={"episodes_per_pair": {"train": 0, "val": 1}}))
+    # every optional count may be given as null explicitly (as a dumped spec has it)
+    nulls = {
+        "baseline_budget_agent_steps": None,
+        "bc_samples_conditioned": None,
+        "select": {"pair_max_budget_agent_steps": None},
+    }
+    assert parse_spec(_with(training=nulls)).training.baseline_budget_agent_steps is None
+    # a dumped spec (every default written out) validates back (build.run_shard does this)
+    full = parse_spec(_with(training={"select": {}}))
+    assert Spec.model_validate(full.model_dump(mode="json")) == full
+    ten_fold = [
+        *[
+            f"levels[{i}].horizon_steps={h}"
+            for i, h in enumerate([5000, 6000, 6000, 7000, 8000, 9000])
+        ],
+        "training.budget_agent_steps=40000000",
+        "training.pair_budget_agent_steps=2000000",
+        "training.baseline_budget_agent_steps=15000000",
+        "training.num_envs=5120",
+        "training.bc_samples=20000000",
+        "training.bc_samples_conditioned={1: 40000000, 3: 40000000, 5: 40000000, 6: 40000000}",
+        "training.bc_candidates={1: 16}",
+        "training.bc_epochs=120",
+        "training.ppo.rollout_steps=640",
+        "training.ppo.minibatch=163840",
+        "training.ppo.hidden=[640, 640]",
+        "generation.episodes_per_pair={train: 2000, val: 200, test: 200}",
+        "personality.alphas=[0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]",
+        "generation.lidar=true",
+    ]
+    s = load_spec(ROOT / "specs" / "level1-6.yaml", ten_fold)
+    assert s.levels[5].horizon_steps == 9000
+
+
+def test_every_shipped_spec_still_validates():
+    """Trained checkpoints are keyed by the spec hash: the bounds added no field and changed
+    no default, and every spec under specs/ still validates (the hashes before and after the
+    bounds are compared by hand: spec_hash() is not pinned here)."""
+    paths = sorted((ROOT / "specs").glob("*.yaml"))
+    assert paths
+    for path in paths:
+        s = load_spec(path)
+        assert len(s.spec_hash()) == 16
+        # the dump validates back to the same spec (what build.run_shard and replay do)
+        assert Spec.model_validate(s.model_dump(mode="json")).spec_hash() == s.spec_hash()
+
+
+def test_the_memory_estimates_match_the_code_they_restate():
+    from pemn_datagen import build
+    from pemn_datagen.data import record
+    from pemn_datagen.sim import kernels
+
+    for engine in (EngineSpec(), EngineSpec(lidar_rays=720, route_points=32, nearest_cars=8)):
+        want = kernels.obs_size(
+            engine.lidar_rays, engine.route_points, engine.nearest_cars, engine.route_zones
+        )
+        assert spec_module._observation_floats(engine) == want
+    assert spec_module._SHARD_EPISODES == build.SHARD_EPISODES
+    assert spec_module._RECORD_BYTES == 4 * len(record.FLOAT_COLUMNS) + len(record.BOOL_COLUMNS)
+
+
+def test_an_override_that_is_not_yaml_names_its_path():
+    with pytest.raises(SpecError) as err:
+        load_spec(ROOT / "specs" / "smoke.yaml", ["name='unclosed"])
+    assert err.value.problems[0][0] == "name"
+    assert "not a valid YAML value" in err.value.problems[0][1]
+
+
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (b"\xff\xfe name: x\n", "not UTF-8 text: byte 0xff at offset 0"),
+        (b"- a\n- b\n", "a spec is a mapping of sections, got a list"),
+        (b"just text\n", "a spec is a mapping of sections, got a str"),
+        (b"", "a spec is a mapping of sections, got an empty document"),
+        (b"levels: [\n", "not valid YAML"),
+        (b"levels:\n  - level: 1e30\n", "levels[0].level: expected a whole number"),
+        (None, "no such spec file"),
+        ("dir", "is a directory, not a spec file"),
+    ],
+)
+def test_validate_cli_says_what_is_wrong_with_the_file_in_one_line(tmp_path, content, words):
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+
+    path = tmp_path / "spec.yaml"
+    if content == "dir":
+        path.mkdir()
+    elif content is not None:
+        path.write_bytes(content)
+    r = CliRunner().invoke(app, ["validate", str(path)])
+    assert r.exit_code == 2, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exception
+    assert "Traceback" not in r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"{path}: ") and words in lines[0], lines[0]
