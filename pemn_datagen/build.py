@@ -4,8 +4,13 @@ manifest last, render the report.
 Stages: (1) population: every job of ``rl.population.plan`` (finished jobs are reused);
 (2) rollouts: one shard per (level, split, policy pair, chunk of at most
 ``SHARD_EPISODES`` episodes) -> four Parquet tables and one MCAP file, each written to a
-temp name and renamed; a shard whose five files exist is finished and skipped on a rerun;
-(3) ``manifest.json`` with every file's sha256, written last; (4) ``report/``.
+temp name and renamed, then the shard's record ``shards/level=<L>/<stem>.json`` (each
+file's size, sha256 and rows); a rerun reuses a shard only when its files still match its
+record, and rebuilds it otherwise; (3) ``manifest.json`` with every file's sha256 (the
+shards' from their records), written last and replaced atomically; (4) ``report/``.
+
+The output directory is checked and locked first (``outdir``): a build writes only into an
+absent or empty directory or one of its own, one build at a time.
 
 Shards run on an executor: ``local`` (a process pool, one thread per worker) or ``ray``
 (the same function as Ray tasks). Every shard is a pure function of (spec, shard), so the
@@ -15,11 +20,12 @@ dataset does not depend on the executor, the worker count or interruptions.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -27,17 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .data.manifest import MANIFEST, DatasetError, file_entry, is_temp, sha256_file
+from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
 from .sim.engine import map_seed
 from .spec import Spec
 
+__all__ = ["BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards"]
+
+log = logging.getLogger(__name__)
 TABLES = ("steps", "agents", "episodes", "maps")
 SHARD_EPISODES = 256  # episodes per shard at most: one recorded batch
-BUILD_FILE = "build.json"  # written first: which spec this directory is being built for
-MANIFEST = "manifest.json"
-
-
-class BuildError(Exception):
-    """A build that cannot go on, with a message naming the path at fault."""
 
 
 @dataclass(frozen=True)
@@ -65,8 +70,10 @@ class Shard:
         out["mcap"] = root / "mcap" / f"level={self.level}" / f"{self.stem}.mcap"
         return out
 
-    def done(self, root: Path) -> bool:
-        return all(p.is_file() for p in self.files(root).values())
+    def record(self, root: Path) -> Path:
+        """The shard's record: its files' entries, written after them (before them, the
+        same file lists their paths with ``"complete": false``)."""
+        return root / RECORDS / f"level={self.level}" / f"{self.stem}.json"
 
     def episode_ids(self) -> list[str]:
         return [
@@ -102,7 +109,7 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
 @dataclass
 class ShardResult:
     shard: Shard
-    files: dict[str, str]  # table -> path relative to root
+    entries: list[dict]  # the manifest entries of its five files (data.manifest.file_entry)
     episodes: int
     agent_steps: int
     outcomes: dict[str, int]
@@ -142,6 +149,9 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         alphas = np.full(n_agents, np.nan, np.float32)
     else:
         alphas = np.array([shard.alphas[0]] * n_end + [shard.alphas[1]] * n_end, np.float32)
+    files = shard.files(rootp)
+    rels = [p.relative_to(rootp).as_posix() for p in files.values()]
+    _write_record(shard.record(rootp), [{"path": r} for r in rels], complete=False)
     t1 = time.perf_counter()
     batch = record(
         spec, shard.level, shard.split, maps, policy_fn([pol] * n_agents), alphas[None],
@@ -149,13 +159,14 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         lidar=spec.generation.lidar,
     )  # fmt: skip
     t2 = time.perf_counter()
-    files = shard.files(rootp)
     for t, table in batch_tables(batch).items():
         files[t].parent.mkdir(parents=True, exist_ok=True)
         write_parquet(table, files[t])
     t3 = time.perf_counter()
     files["mcap"].parent.mkdir(parents=True, exist_ok=True)
     write_mcap(batch, files["mcap"])
+    entries = [file_entry(rootp, p) for p in files.values()]
+    _write_record(shard.record(rootp), entries, complete=True)
     t4 = time.perf_counter()
     present = batch.present
     outcomes = {
@@ -164,12 +175,56 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     }
     return ShardResult(
         shard=shard,
-        files={k: p.relative_to(rootp).as_posix() for k, p in files.items()},
+        entries=entries,
         episodes=batch.num_episodes,
         agent_steps=batch.agent_steps(),
         outcomes=outcomes,
         seconds={"setup": t1 - t0, "rollout": t2 - t1, "parquet": t3 - t2, "mcap": t4 - t3},
     )
+
+
+def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
+    from .data.manifest import atomic_write_text
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"complete": complete, "files": entries}
+    atomic_write_text(path, json.dumps(doc, sort_keys=True, indent=1) + "\n")
+
+
+def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[dict] | None, str]:
+    """The entries of a finished shard whose five files match what was recorded when they
+    were written (its record, or else the entries ``known`` from the previous manifest of
+    the same spec), re-hashed now; else (None, why it must be rebuilt: "" when it was never
+    finished)."""
+    want = [p.relative_to(root).as_posix() for p in shard.files(root).values()]
+    rec = shard.record(root)
+    doc = None
+    if rec.is_file():
+        try:
+            doc = json.loads(rec.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None, f"{rec.relative_to(root).as_posix()}: unreadable shard record"
+    if isinstance(doc, dict) and doc.get("complete") is True:
+        recorded = {e.get("path"): e for e in doc.get("files", []) if isinstance(e, dict)}
+    elif all(r in known for r in want) and doc is None:
+        recorded = {r: known[r] for r in want}  # a dataset written before shard records
+    else:
+        return None, ""
+    entries = []
+    for rel in want:
+        e, p = recorded.get(rel), root / rel
+        if e is None:
+            return None, f"{rel}: not in the shard's record"
+        if not p.is_file():
+            return None, f"{rel}: missing"
+        if p.stat().st_size != e.get("bytes"):
+            return None, f"{rel}: {p.stat().st_size} bytes, {e.get('bytes')} when written"
+        if sha256_file(p) != e.get("sha256"):
+            return None, f"{rel}: sha256 differs from when it was written"
+        entries.append(e)
+    if doc is None:
+        _write_record(rec, entries, complete=True)
+    return entries, ""
 
 
 # ---------------------------------------------------------------------------- executors
@@ -275,49 +330,35 @@ class BuildSummary:
     outcomes: dict[str, int] = field(default_factory=dict)
     shards_run: int = 0
     shards_skipped: int = 0
+    shards_rebuilt: list[str] = field(default_factory=list)  # why each damaged one was
     stage_seconds: dict[str, float] = field(default_factory=dict)
     bytes: dict[str, int] = field(default_factory=dict)
 
 
-def check_root(root: Path, spec: Spec, overwrite: bool) -> None:
-    """Refuse a directory that holds (or is being built for) a dataset of another spec."""
-    for name in (MANIFEST, BUILD_FILE):
-        f = root / name
-        if not f.is_file():
-            continue
-        try:
-            other = json.loads(f.read_text()).get("spec_hash")
-        except (OSError, ValueError) as err:
-            raise BuildError(f"{f}: unreadable ({err}); use --overwrite to replace it") from err
-        if other != spec.spec_hash():
-            if not overwrite:
-                raise BuildError(
-                    f"{root}: holds a dataset of another spec (hash {other}, this spec "
-                    f"{spec.spec_hash()}); choose another --out or pass --overwrite"
-                )
-            clear_dataset(root)
-            return
-
-
-def clear_dataset(root: Path) -> None:
-    """Remove a dataset's data (tables, MCAP, report, manifest); trained population jobs
-    are keyed by their config hash and stay reusable."""
-    for name in (*TABLES, "mcap", "report"):
-        shutil.rmtree(root / name, ignore_errors=True)
-    for name in (MANIFEST, BUILD_FILE):
-        (root / name).unlink(missing_ok=True)
-
-
 def _remove_temp_files(root: Path) -> None:
-    """Files (and population job directories) an interrupted build left half-written."""
-    for name in (*TABLES, "mcap", "report"):
+    """Files and population job directories an interrupted build left half-written (names
+    of the exact form ``data.manifest.temp_path`` makes, and nothing else)."""
+    for name in (*TABLES, "mcap", "report", RECORDS):
         d = root / name
         if d.is_dir():
-            for p in d.rglob("*.tmp*"):
-                if p.is_file():
+            for p in d.rglob("*"):
+                if is_temp(p) and p.is_file():
                     p.unlink()
-    for d in (root / "population").glob("level=*/*.tmp"):
-        shutil.rmtree(d, ignore_errors=True)
+    for d in (root / "population").glob("level=*/*"):
+        if is_temp(d) and d.is_dir():
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _previous_manifest(root: Path, spec: Spec) -> dict | None:
+    """The manifest a previous build of this spec left in ``root`` (None: none, another
+    spec's, or unreadable: then nothing of it is trusted)."""
+    from .data.manifest import read_manifest
+
+    try:
+        doc = read_manifest(root)
+    except DatasetError:
+        return None
+    return doc if doc.get("spec_hash") == spec.spec_hash() else None
 
 
 def build(
@@ -333,19 +374,28 @@ def build(
 ) -> BuildSummary:
     """Build the dataset of ``spec`` into ``root`` (resuming an interrupted build).
     ``progress(stage, done, total, text)`` is called as work finishes."""
-    from .data.manifest import write_manifest
-    from .rl.population import plan, train_population
-
     if executor not in ("local", "ray"):
         raise BuildError(f"--executor: unknown executor {executor!r}; use local or ray")
     workers = workers or os.cpu_count() or 1
     root = Path(root).absolute()  # shard paths are joined to it; manifest paths are relative
-    check_root(root, spec, overwrite)
+    owner(root)  # a foreign directory is refused before anything is written into it
     root.mkdir(parents=True, exist_ok=True)
-    from .data.manifest import atomic_write_text
+    with locked(root):
+        claim(root, spec.spec_hash(), overwrite)
+        return _build(spec, root, executor, workers, address, levels, progress, report)
 
-    atomic_write_text(root / BUILD_FILE, json.dumps({"spec_hash": spec.spec_hash()}) + "\n")
-    (root / MANIFEST).unlink(missing_ok=True)  # the manifest is rewritten last
+
+def _build(
+    spec: Spec, root: Path, executor: str, workers: int, address: str | None,
+    levels: list[int] | None, progress: Callable[[str, int, int, str], None] | None,
+    report: bool,
+) -> BuildSummary:  # fmt: skip
+    from .data.manifest import write_manifest
+    from .rl.population import CheckpointError, plan, train_population
+
+    previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
+    known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}
+    write_marker(root, spec.spec_hash())
     _remove_temp_files(root)
     summary = BuildSummary(root)
     say = progress or (lambda *a: None)
@@ -361,17 +411,35 @@ def build(
         say("population", n_done[0], len(jobs), f"level {job.level} {job.name}: {status}")
 
     _limit_threads(spec.training.threads)
-    job_dirs = list(train_population(spec, root, jobs, on_job).values())
+    try:
+        job_dirs = list(train_population(spec, root, jobs, on_job).values())
+    except CheckpointError as err:
+        raise BuildError(f"{err}; nothing of the dataset was deleted") from None
+    # a job file that the previous manifest lists with other bytes is refused here, before
+    # any rollout loads it
+    population_entries = _population_entries(root, job_dirs, known)
     summary.stage_seconds["population"] = time.perf_counter() - t0
 
     # 2. rollouts
     t0 = time.perf_counter()
     shards = plan_shards(spec, levels)
-    todo = [s for s in shards if not s.done(root)]
+    entries: dict[str, list[dict]] = {}
+    todo = []
+    for s in shards:
+        found, why = check_shard(root, s, known)
+        if found is not None:
+            entries[s.stem + f"@{s.level}"] = found
+            continue
+        if why:
+            log.warning("%s: damaged (%s); rebuilding the shard", s.stem, why)
+            say("rollouts", len(entries), len(shards), f"rebuilding {s.stem}: {why}")
+            summary.shards_rebuilt.append(why)
+        todo.append(s)
     summary.shards_skipped = len(shards) - len(todo)
     part_seconds: dict[str, float] = {}
 
     def on_done(r: ShardResult) -> None:
+        entries[r.shard.stem + f"@{r.shard.level}"] = r.entries
         summary.shards_run += 1
         summary.episodes += r.episodes
         summary.agent_steps += r.agent_steps
@@ -382,31 +450,48 @@ def build(
         done = summary.shards_skipped + summary.shards_run
         say("rollouts", done, len(shards), f"{r.shard.stem} (level {r.shard.level})")
 
-    if executor == "ray":
-        run_ray(spec, root, todo, workers, on_done, address)
-    else:
-        run_local(spec, root, todo, workers, on_done)
+    try:
+        if executor == "ray":
+            run_ray(spec, root, todo, workers, on_done, address)
+        else:
+            run_local(spec, root, todo, workers, on_done)
+    except CheckpointError as err:
+        raise BuildError(f"{err}; nothing of the dataset was deleted") from None
     summary.stage_seconds["rollouts"] = time.perf_counter() - t0
     summary.stage_seconds.update({f"rollouts.{k}": v for k, v in part_seconds.items()})
 
     # 3. manifest, last of the data
     t0 = time.perf_counter()
-    files = sorted(_dataset_files(root, shards, job_dirs))
+    shard_entries = [e for s in shards for e in entries[s.stem + f"@{s.level}"]]
+    files = shard_entries + population_entries
+    files += [file_entry(root, s.record(root)) for s in shards]
     counts = _counts(root, shards)
     summary.episodes, summary.agent_steps = counts["episodes"], counts["agent_steps"]
     summary.outcomes = counts["outcomes"]
-    for p in files:
-        kind = p.relative_to(root).parts[0]
-        summary.bytes[kind] = summary.bytes.get(kind, 0) + p.stat().st_size
+    for e in files:
+        kind = e["path"].split("/")[0]
+        summary.bytes[kind] = summary.bytes.get(kind, 0) + e["bytes"]
     summary.stage_seconds["manifest"] = time.perf_counter() - t0
+    run = {"shards": len(shards), "executor": executor, "workers": workers}
+    timings, extra = dict(summary.stage_seconds), dict(run)
+    if previous is not None:
+        # the stage timings stay those of the build that wrote the dataset; each rerun's
+        # are added after them
+        timings = previous.get("timings") or timings
+        extra = {k: v for k, v in (previous.get("extra") or {}).items() if k != "reruns"}
+        reruns = list((previous.get("extra") or {}).get("reruns") or [])
+        reruns.append(run | {"shards_run": summary.shards_run,
+                             "shards_rebuilt": len(summary.shards_rebuilt),
+                             "timings": dict(summary.stage_seconds)})  # fmt: skip
+        extra["reruns"] = reruns
     write_manifest(
         root,
         spec.model_dump(mode="json"),
         spec.spec_hash(),
         files,
         {k: v for k, v in counts.items() if k != "outcomes"} | {"outcomes": counts["outcomes"]},
-        dict(summary.stage_seconds),
-        {"shards": len(shards), "executor": executor, "workers": workers},
+        timings,
+        extra,
     )
     # 4. the report, after the manifest: a report that fails loses no data
     if report:
@@ -422,34 +507,41 @@ def build(
     return summary
 
 
-def _dataset_files(root: Path, shards: Iterable[Shard], job_dirs: list[Path]) -> list[Path]:
-    """The shards' files, the planned population jobs' files and the warm-start caches of
-    their levels (a job of an older recipe left in population/ is not part of the dataset)."""
-    files = [p for s in shards for p in s.files(root).values()]
+def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]) -> list[dict]:
+    """Manifest entries of the planned population jobs' files and the warm-start caches of
+    their levels (a job of another spec or recipe left in population/ is not part of the
+    dataset). A file that the previous manifest of this spec lists with other bytes is
+    damaged: refused, never re-hashed into the new manifest."""
     levels = {d.parent for d in job_dirs}
     dirs = list(job_dirs) + [b for lv in levels for b in lv.glob("bc-*") if b.is_dir()]
+    out = []
     for d in dirs:
-        if ".tmp" not in d.name:
-            files += [p for p in d.rglob("*") if p.is_file()]
-    return files
+        if is_temp(d):
+            continue
+        for p in sorted(q for q in d.rglob("*") if q.is_file()):
+            try:
+                e = file_entry(root, p)
+            except DatasetError as err:
+                raise BuildError(f"{err}; remove its job directory {d} to retrain it") from None
+            old = known.get(e["path"])
+            if old is not None and (old.get("sha256"), old.get("bytes")) != (
+                e["sha256"],
+                e["bytes"],
+            ):
+                raise BuildError(
+                    f"{p}: differs from the dataset's manifest (damaged or replaced); remove "
+                    f"its job directory {d} to retrain it. Nothing was deleted"
+                )
+            out.append(e)
+    return out
 
 
 def _counts(root: Path, shards: list[Shard]) -> dict:
-    """Episode, agent-step and outcome totals read back from the written agents tables."""
-    import polars as pl
+    """Episode, agent-step and outcome totals read back from the written tables."""
+    from .data.manifest import table_counts
 
-    agents = [str(s.files(root)["agents"]) for s in shards]
-    steps = [str(s.files(root)["steps"]) for s in shards]
-    if not agents:
-        return {"episodes": 0, "agent_steps": 0, "outcomes": {}}
-    a = pl.scan_parquet(agents).select("episode_id", "outcome").collect()
-    n_steps = pl.scan_parquet(steps).select(pl.col("valid").sum()).collect().item()
-    oc = a.drop_nulls("outcome").group_by("outcome").len().sort("outcome")
-    return {
-        "episodes": a["episode_id"].n_unique(),
-        "agent_steps": int(n_steps),
-        "outcomes": dict(zip(oc["outcome"].to_list(), oc["len"].to_list(), strict=True)),
-    }
+    files = [s.files(root) for s in shards]
+    return table_counts([f["agents"] for f in files], [f["steps"] for f in files])
 
 
 def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
@@ -459,6 +551,8 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
         ("agent-steps", f"{summary.agent_steps:,}"),
         ("shards run / reused", f"{summary.shards_run} / {summary.shards_skipped}"),
     ]
+    if summary.shards_rebuilt:
+        rows.append(("shards rebuilt (damaged)", f"{len(summary.shards_rebuilt)}"))
     for k in ("goal", "collision", "offroad", "deadlock", "timeout"):
         rows.append((f"outcome {k}", f"{summary.outcomes.get(k, 0) / agents:.3f}"))
     for k, v in sorted(summary.bytes.items()):

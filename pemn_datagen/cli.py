@@ -194,7 +194,8 @@ def train(
         TimeRemainingColumn,
     )
 
-    from .rl.population import plan, train_population
+    from .outdir import BuildError, claim, locked, owner, write_marker
+    from .rl.population import CheckpointError, plan, train_population
 
     s = _spec(spec, set_)
     levels = _levels(s, level)
@@ -227,7 +228,15 @@ def train(
                 f"coll {st.rate('collision'):.2f} {st.sps:,.0f} sps"))  # fmt: skip
 
         t0 = time.perf_counter()
-        train_population(s, out, jobs, on_job, on_iter)
+        try:
+            owner(out)  # a foreign directory is refused before anything is written into it
+            out.mkdir(parents=True, exist_ok=True)
+            with locked(out):
+                if claim(out, None, False) is None:
+                    write_marker(out, None)
+                train_population(s, out, jobs, on_job, on_iter)
+        except (BuildError, CheckpointError) as err:
+            _fail(f"error: {err}", 1)
     typer.echo(f"population: {len(jobs)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
 
 
@@ -353,7 +362,10 @@ def verify(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
     """Re-check a dataset against its manifest: every file present, of its size and sha256."""
     from .data.manifest import verify as verify_dataset
 
-    problems = verify_dataset(root)
+    notes: list[str] = []
+    problems = verify_dataset(root, notes)
+    for n in notes:
+        typer.echo(f"note: {n}", err=True)
     if problems:
         for p in problems:
             typer.echo(p, err=True)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import html
 import json
 import math
-import os
 import re
 import sys
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
+from .data.manifest import atomic_output, atomic_write_text  # noqa: E402
 from .plot import ROLE_COLOURS  # noqa: E402
 from .scenario import box_corners  # noqa: E402
 
@@ -96,11 +96,14 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 
 
 def _scan(root: Path, table: str) -> pl.LazyFrame | None:
-    """Lazy scan of one hive-partitioned table, or None when it has no Parquet files."""
+    """Lazy scan of one hive-partitioned table, or None when it has no Parquet files: the
+    dataset's own files only (``<table>/level=<L>/part-*.parquet``; a file of another name
+    put there is not read)."""
     d = root / table
-    if not d.is_dir() or next(d.rglob("*.parquet"), None) is None:
+    files = sorted(p for p in d.glob("level=*/part-*.parquet") if p.is_file())
+    if not files:
         return None
-    return pl.scan_parquet(d, hive_partitioning=True)
+    return pl.scan_parquet([str(p) for p in files], hive_partitioning=True)
 
 
 def _project(lf: pl.LazyFrame | None, columns: dict[str, Any]) -> pl.LazyFrame:
@@ -277,25 +280,15 @@ def rate_by(pa: pl.DataFrame, key: str, outcome: str = "collision") -> pl.DataFr
 # ----------------------------------------------------------------------------- writing
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def _write_text(path: Path, text: str) -> None:
-    tmp = _tmp_name(path)
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write_text(path, text)
 
 
 def _save(fig: Figure, path: Path) -> Path:
     """Save a figure as PNG atomically and close it."""
-    tmp = _tmp_name(path)
     try:
-        fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None})
-        os.replace(tmp, path)
+        with atomic_output(path, durable=False) as tmp:
+            fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None})
     finally:
         plt.close(fig)
         tmp.unlink(missing_ok=True)
@@ -1088,13 +1081,24 @@ def render_report(root: Path) -> Path:
         f"<title>Report: {_e(root.resolve().name)}</title><style>{CSS}</style></head>\n"
         "<body>\n" + "\n".join(p for p in body if p) + "\n</body></html>\n"
     )
-    for stale in out.iterdir():
-        ours = _FIGURE_NAME.match(stale.name) or stale.name == EGO_FIGURE
-        if ours and stale.name not in written:
+    for stale in report_files(out):
+        if stale.name not in written and stale.name != "index.html":
             stale.unlink()
     index = out / "index.html"
     _write_text(index, page)
     return index
+
+
+def report_files(out: Path) -> list[Path]:
+    """The files of a report directory that the report writes (its page and figures, by
+    their names); anything else there is not the report's."""
+    if not out.is_dir():
+        return []
+    return sorted(
+        p
+        for p in out.iterdir()
+        if p.is_file() and (_FIGURE_NAME.match(p.name) or p.name in (EGO_FIGURE, "index.html"))
+    )
 
 
 def report_main(root: str | Path) -> int:

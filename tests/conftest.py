@@ -17,3 +17,13 @@ def spec() -> Spec:
 @pytest.fixture(scope="session")
 def smoke() -> Spec:
     return load_spec(ROOT / "specs" / "smoke.yaml")
+
+
+@pytest.fixture(scope="session")
+def built(tmp_path_factory) -> Path:
+    """The smoke spec built once (with its report): tests read it, or copy it to change it."""
+    from pemn_datagen.build import build
+
+    root = tmp_path_factory.mktemp("smoke") / "ds"
+    build(load_spec(ROOT / "specs" / "smoke.yaml"), root, workers=1)
+    return root

@@ -35,13 +35,6 @@ def data_hashes(root: Path) -> dict[str, str]:
     return out
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("smoke") / "ds"
-    build(load_spec(SMOKE), root, workers=1)
-    return root
-
-
 def test_build_writes_a_verified_dataset(built: Path):
     spec = load_spec(SMOKE)
     manifest = json.loads((built / MANIFEST).read_text())

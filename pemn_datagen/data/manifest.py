@@ -1,9 +1,11 @@
 """Atomic writes, the dataset manifest and its verification.
 
-Every data file is written to a temp name in its own directory (``<name>.tmp-<pid>-<hex>``)
-and renamed into place, so a killed build never leaves a file that looks finished. The
-manifest (``manifest.json``) is written last: it lists every file with its size, sha256
-and row count, and :func:`verify` checks a dataset directory against it.
+Every data file is written to a temp name in its own directory
+(``<name>.pemn-tmp-<pid>-<8 hex digits>``, see :func:`temp_path`) and renamed into place,
+so a killed build never leaves a file that looks finished; only names of that exact form
+are ever cleaned up as temp files. The manifest (``manifest.json``) is written last: it
+lists every file with its size, sha256 and row count, and :func:`verify` checks a dataset
+directory against it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,15 +31,23 @@ __all__ = [
     "atomic_write_text",
     "file_entry",
     "is_temp",
+    "safe_relpath",
     "sha256_file",
+    "table_counts",
+    "temp_path",
     "verify",
     "write_manifest",
 ]
 
 MANIFEST = "manifest.json"
 DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
-DATA_SUFFIXES = (".parquet", ".mcap")
-TEMP_MARK = ".tmp"  # temp files (ours: ``.tmp-<pid>-<hex>``; population: ``.tmp``)
+# bookkeeping files at a dataset's root besides the manifest: the build marker (which spec
+# the directory is being built for), the build lock
+ROOT_FILES = ("build.json", "build.lock")
+# written after the manifest by other commands, and not vouched for by it
+DERIVED_DIRS = ("report", "ego")
+TEMP_MARK = ".pemn-tmp-"
+_TEMP_NAME = re.compile(r"^.+\.pemn-tmp-\d+-[0-9a-f]{8}$")
 _CHUNK = 1 << 20
 
 
@@ -58,9 +69,28 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def is_temp(path: Path) -> bool:
-    """A file or directory left behind by an interrupted atomic write."""
-    return TEMP_MARK in path.name
+def temp_path(path: str | os.PathLike[str]) -> Path:
+    """A fresh temp name beside ``path`` for an atomic write (a file or a directory):
+    ``<name>.pemn-tmp-<pid>-<8 hex digits>``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
+
+
+def is_temp(path: str | os.PathLike[str]) -> bool:
+    """A file or directory left behind by an interrupted atomic write (its name has the
+    exact form :func:`temp_path` makes)."""
+    return _TEMP_NAME.match(Path(path).name) is not None
+
+
+def safe_relpath(rel: object) -> str | None:
+    """``rel`` if it is a relative posix path that stays inside the directory it is taken
+    from (no ``..``, not absolute, no backslash, no empty part), else None."""
+    if not isinstance(rel, str) or not rel or "\\" in rel or rel.startswith("/"):
+        return None
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") for p in parts) or ":" in parts[0]:
+        return None
+    return rel
 
 
 def _fsync_dir(d: Path) -> None:
@@ -78,7 +108,7 @@ def atomic_output(path: str | os.PathLike[str], durable: bool = True) -> Iterato
     """Yield a temp path beside ``path``; when the block succeeds, the temp file replaces
     ``path`` (fsynced first if ``durable``); when it raises, the temp file is removed."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}{TEMP_MARK}-{os.getpid()}-{secrets.token_hex(4)}")
+    tmp = temp_path(path)
     try:
         yield tmp
         if durable:
@@ -147,20 +177,61 @@ def file_entry(root: Path, path: Path) -> dict:
     }
 
 
+def table_counts(agents: list[Path], steps: list[Path]) -> dict:
+    """Episode, agent-step and outcome totals read from agents and steps tables: the
+    manifest's ``counts``, recomputed the same way by :func:`verify`."""
+    import polars as pl
+
+    if not agents:
+        return {"episodes": 0, "agent_steps": 0, "outcomes": {}}
+    a = pl.scan_parquet([str(p) for p in agents], hive_partitioning=False)
+    a = a.select("episode_id", "outcome").collect()
+    n_steps = 0
+    if steps:
+        lf = pl.scan_parquet([str(p) for p in steps], hive_partitioning=False)
+        n_steps = lf.select(pl.col("valid").sum()).collect().item()
+    oc = a.drop_nulls("outcome").group_by("outcome").len().sort("outcome")
+    return {
+        "episodes": a["episode_id"].n_unique(),
+        "agent_steps": int(n_steps or 0),
+        "outcomes": dict(zip(oc["outcome"].to_list(), oc["len"].to_list(), strict=True)),
+    }
+
+
+def _totals(entries: list[dict]) -> dict:
+    by_kind: dict[str, dict[str, int]] = {}
+    for e in entries:
+        k = by_kind.setdefault(e["path"].split("/")[0], {"files": 0, "bytes": 0, "rows": 0})
+        k["files"] += 1
+        k["bytes"] += e["bytes"]
+        k["rows"] += e["rows"] or 0
+    return {
+        "files": len(entries),
+        "bytes": sum(e["bytes"] for e in entries),
+        "by_kind": by_kind,
+    }
+
+
 def write_manifest(
     root: str | os.PathLike[str],
     spec_dict: dict,
     spec_hash: str,
-    files: list[Path],
+    files: list[Path | dict],
     counts: dict,
     timings: dict,
     extra: dict,
 ) -> Path:
     """Write ``root/manifest.json`` (atomically; call it after every data file is in
-    place). ``files`` are paths under ``root``; returns the manifest path."""
+    place). ``files`` are paths under ``root`` (hashed here) or ready entries of
+    :func:`file_entry` (hashed when their file was written); returns the manifest path."""
     root = Path(root)
     entries = []
     for p in files:
+        if isinstance(p, dict):
+            if safe_relpath(p.get("path")) is None:
+                raise DatasetError(root, f"write_manifest: not a path inside the root: {p!r}")
+            entries.append(p)
+            continue
         p = Path(p)
         p = p if p.is_absolute() else root / p
         try:
@@ -170,13 +241,8 @@ def write_manifest(
     entries.sort(key=lambda e: e["path"])
     paths = [e["path"] for e in entries]
     if len(set(paths)) != len(paths):
-        raise DatasetError(root, "write_manifest: a file is listed twice")
-    by_kind: dict[str, dict[str, int]] = {}
-    for e in entries:
-        k = by_kind.setdefault(e["path"].split("/")[0], {"files": 0, "bytes": 0, "rows": 0})
-        k["files"] += 1
-        k["bytes"] += e["bytes"]
-        k["rows"] += e["rows"] or 0
+        dup = next(x for x in paths if paths.count(x) > 1)
+        raise DatasetError(root, f"write_manifest: a file is listed twice ({dup})")
     version = package_version()
     doc = {
         "schema_version": SCHEMA_VERSION,
@@ -186,11 +252,7 @@ def write_manifest(
         "spec_hash": spec_hash,
         "files": entries,
         "counts": counts,
-        "totals": {
-            "files": len(entries),
-            "bytes": sum(e["bytes"] for e in entries),
-            "by_kind": by_kind,
-        },
+        "totals": _totals(entries),
         "timings": timings,
         "extra": extra,
     }
@@ -199,13 +261,33 @@ def write_manifest(
     return out
 
 
+def read_manifest(root: str | os.PathLike[str]) -> dict:
+    """The manifest of a dataset directory as a dict with a ``files`` list; raises
+    :class:`DatasetError` naming ``manifest.json`` when it is missing or malformed."""
+    mpath = Path(root) / MANIFEST
+    if not mpath.is_file():
+        raise DatasetError(mpath, "missing")
+    try:
+        doc = json.loads(mpath.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError is a ValueError
+        raise DatasetError(mpath, f"unreadable ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise DatasetError(mpath, f"unreadable (a JSON {type(doc).__name__}, not an object)")
+    if not isinstance(doc.get("files"), list):
+        raise DatasetError(mpath, "unreadable ('files' is missing or not a list)")
+    return doc
+
+
 def _check_entry(root: Path, e: dict) -> list[str]:
     rel = e.get("path")
     if not isinstance(rel, str):
         return [f"{MANIFEST}: file entry without a path: {e!r}"]
+    if safe_relpath(rel) is None:
+        return [f"{MANIFEST}: file entry {rel!r} is not a path inside the dataset"]
     p = root / rel
-    if not p.is_file():
-        return [f"{rel}: missing (listed in {MANIFEST})"]
+    if p.is_symlink() or not p.is_file():
+        what = "a symbolic link" if p.is_symlink() else "missing"
+        return [f"{rel}: {what} (listed in {MANIFEST})"]
     size = p.stat().st_size
     if size != e.get("bytes"):
         how = "truncated" if size < (e.get("bytes") or 0) else "grown"
@@ -215,55 +297,121 @@ def _check_entry(root: Path, e: dict) -> list[str]:
     if p.suffix == ".parquet" and rel.split("/", 1)[0] in DATA_DIRS:
         try:
             check_parquet(p)
-            rows, _ = _parquet_counts(p)
+            rows, episodes = _parquet_counts(p)
         except DatasetError as exc:
             return [f"{rel}: {exc.message}"]
         except Exception as exc:  # a corrupt file that still hashes as listed
             return [f"{rel}: unreadable Parquet ({exc})"]
         if e.get("rows") is not None and rows != e["rows"]:
             return [f"{rel}: {rows} rows, manifest says {e['rows']}"]
+        if e.get("episodes") is not None and episodes != e["episodes"]:
+            return [f"{rel}: {episodes} episodes, manifest says {e['episodes']}"]
     return []
 
 
-def verify(root: str | os.PathLike[str]) -> list[str]:
-    """Check a dataset directory against its manifest: one line per problem, each naming
-    the file (missing, truncated, altered, unreadable, unlisted, leftover temp file).
-    An empty list means the dataset is intact."""
-    root = Path(root)
-    mpath = root / MANIFEST
-    if not mpath.is_file():
-        return [f"{MANIFEST}: missing in {root}"]
+def _spec_hash(spec_dict: object) -> str:
+    from ..spec import spec_dict_hash
+
+    return spec_dict_hash(spec_dict)
+
+
+def _check_summary(root: Path, doc: dict, entries: list[dict]) -> list[str]:
+    """The manifest's own fields against what they summarise: the stored spec against the
+    stored spec hash, the totals against the file entries, the counts against the tables."""
+    problems = []
     try:
-        doc = json.loads(mpath.read_text(encoding="utf-8"))
-        entries = doc["files"]
-        if not isinstance(entries, list):
-            raise TypeError("'files' is not a list")
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        return [f"{MANIFEST}: unreadable ({exc})"]
+        ok = _spec_hash(doc.get("spec")) == doc.get("spec_hash")
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        problems.append(f"{MANIFEST}: edited: its spec does not match its spec_hash")
+    if doc.get("totals") != _totals(entries):
+        problems.append(f"{MANIFEST}: edited: its totals do not match its file entries")
+    counts = doc.get("counts")
+    if not isinstance(counts, dict):
+        return problems + [f"{MANIFEST}: edited: 'counts' is not an object"]
+    tables = {t: [root / e["path"] for e in entries if e["path"].startswith(f"{t}/")]
+              for t in ("agents", "steps")}  # fmt: skip
+    try:
+        real = table_counts(tables["agents"], tables["steps"])
+    except Exception as exc:  # the tables' own problems are reported per file
+        return problems + [f"{MANIFEST}: counts not checked: the tables are unreadable ({exc})"]
+    for k in ("episodes", "agent_steps", "outcomes"):
+        if k in counts and counts[k] != real[k]:
+            problems.append(
+                f"{MANIFEST}: edited: counts.{k} is {counts[k]!r}, the tables hold {real[k]!r}"
+            )
+    return problems
+
+
+def _unused_job(rel: str, listed_dirs: set[str]) -> str | None:
+    """The population job directory (``population/level=L/<job>``) of an unlisted file
+    when no file of that directory is listed: a job of another spec or recipe, which may
+    share the directory (jobs are keyed by what produced them). None otherwise."""
+    parts = rel.split("/")
+    if len(parts) >= 4 and parts[0] == "population" and parts[1].startswith("level="):
+        job = "/".join(parts[:3])
+        if job not in listed_dirs:
+            return job
+    return None
+
+
+def verify(root: str | os.PathLike[str], notes: list[str] | None = None) -> list[str]:
+    """Check a dataset directory against its manifest: one line per problem, each naming
+    the file (missing, truncated, altered, unreadable, unlisted, leftover temp file) or the
+    manifest field that was edited. An empty list means the dataset is intact.
+
+    Everything under the root is checked but the bookkeeping files beside the manifest
+    (``build.json``, ``build.lock``) and the outputs written after it (``report/``,
+    ``ego/``). Population jobs that no listed file belongs to (jobs of another spec, kept
+    because they stay reusable) are not problems: they are appended to ``notes`` if given.
+    """
+    root = Path(root)
+    try:
+        doc = read_manifest(root)
+    except DatasetError as exc:
+        if not (root / MANIFEST).is_file():
+            return [f"{MANIFEST}: missing in {root}"]
+        return [f"{MANIFEST}: {exc.message}"]
+    entries = doc["files"]
     problems = []
     if doc.get("schema_version") != SCHEMA_VERSION:
         problems.append(
             f"{MANIFEST}: schema version {doc.get('schema_version')!r} is not supported "
             f"(this pemn-datagen reads version {SCHEMA_VERSION})"
         )
-    listed = set()
+    listed: set[str] = set()
+    good: list[dict] = []
     for e in entries:
         if isinstance(e, dict):
-            listed.add(e.get("path"))
-            problems += _check_entry(root, e)
+            listed.add(e.get("path"))  # type: ignore[arg-type]
+            found = _check_entry(root, e)
+            problems += found
+            if not found:
+                good.append(e)
         else:
             problems.append(f"{MANIFEST}: malformed file entry {e!r}")
-    for d in DATA_DIRS:
-        if not (root / d).is_dir():
-            continue
-        for p in sorted((root / d).rglob("*")):
-            rel = p.relative_to(root).as_posix()
-            if is_temp(p):
+    if len(good) == len(entries):
+        problems += _check_summary(root, doc, good)
+    listed_dirs = {"/".join(r.split("/")[:3]) for r in listed if isinstance(r, str)}
+    unused: dict[str, int] = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        d = Path(dirpath)
+        rel_dir = d.relative_to(root).as_posix()
+        if rel_dir == ".":
+            dirnames[:] = [x for x in dirnames if x not in DERIVED_DIRS]
+        for name in sorted(filenames) + sorted(x for x in dirnames if is_temp(Path(x))):
+            rel = name if rel_dir == "." else f"{rel_dir}/{name}"
+            if rel in listed or (rel_dir == "." and name in (MANIFEST, *ROOT_FILES)):
                 continue
-            if p.is_file() and p.suffix in DATA_SUFFIXES and rel not in listed:
-                problems.append(f"{rel}: data file not listed in {MANIFEST}")
-    for p in sorted(root.rglob(f"*{TEMP_MARK}*")):
-        rel = p.relative_to(root)
-        if is_temp(p) and not any(TEMP_MARK in part for part in rel.parts[:-1]):
-            problems.append(f"{rel.as_posix()}: leftover temp file (interrupted write)")
-    return problems
+            if is_temp(Path(name)):
+                problems.append(f"{rel}: leftover temp file (interrupted write)")
+            elif (job := _unused_job(rel, listed_dirs)) is not None:
+                unused[job] = unused.get(job, 0) + 1
+            else:
+                problems.append(f"{rel}: not listed in {MANIFEST}")
+        dirnames[:] = sorted(x for x in dirnames if not is_temp(Path(x)))
+    if notes is not None:
+        notes += [f"{j}: a population job not part of this dataset ({n} files)"
+                  for j, n in sorted(unused.items())]  # fmt: skip
+    return sorted(problems, key=lambda x: (x.startswith(MANIFEST), x))

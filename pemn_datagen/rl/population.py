@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..data.manifest import atomic_write_text
+from ..data.manifest import atomic_output, atomic_write_text, temp_path
 from ..spec import ONCOMING_MIN_MPS, Spec
 from .ppo import IterStats, Policy, Trainer, behaviour_clone
 
@@ -136,23 +136,47 @@ def job_dir(out: Path, job: Job, key: str) -> Path:
     return out / "population" / f"level={job.level}" / f"{job.name}-{key}"
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded; the message names the file and why."""
+
+
 def save_policy(policy: Policy, path: Path) -> None:
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(policy.state_dict(), tmp)
-    os.replace(tmp, path)
+    with atomic_output(path, durable=False) as tmp:
+        torch.save(policy.state_dict(), tmp)
+
+
+def load_state(path: Path) -> dict:
+    """A checkpoint's state dict, loaded safely (plain tensors only, ``weights_only``);
+    :class:`CheckpointError` naming the file when it cannot be."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds for a damaged or foreign file
+        why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{path}: cannot load the checkpoint ({why[:300]})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a state dict (a {type(state).__name__})")
+    return state
 
 
 def load_policy(job_path: str | Path) -> Policy:
-    """A finished job's policy (safe load: plain tensors only)."""
+    """A finished job's policy (safe load: plain tensors only); :class:`CheckpointError`
+    naming the file when its ``job.json`` or ``policy.pt`` cannot be read."""
     d = Path(job_path)
     meta_file = d / "job.json"
     if not meta_file.is_file():
         raise FileNotFoundError(f"{d}: no job.json: not a finished population job")
-    meta = json.loads(meta_file.read_text())["policy"]
-    pol = Policy(meta["algo"], meta["obs_dim"], meta["n_agents"], meta["hidden"],
-                 meta["conditioned"], 0.0)  # fmt: skip
-    state = torch.load(d / "policy.pt", map_location="cpu", weights_only=True)
-    pol.load_state_dict(state)
+    try:
+        meta = json.loads(meta_file.read_text())["policy"]
+        pol = Policy(meta["algo"], meta["obs_dim"], meta["n_agents"], meta["hidden"],
+                     meta["conditioned"], 0.0)  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{meta_file}: unreadable job description ({err!r})") from None
+    state = load_state(d / "policy.pt")
+    try:
+        pol.load_state_dict(state)
+    except (RuntimeError, ValueError, TypeError) as err:
+        why = str(err).strip().splitlines()[0]
+        raise CheckpointError(f"{d / 'policy.pt'}: does not fit the policy ({why[:300]})") from None
     pol.eval()
     return pol
 
@@ -245,15 +269,14 @@ def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
             num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
             over_accel_weight=tr.over_accel_weight(level),
         )  # fmt: skip
-        tmp = d.with_name(d.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = temp_path(d)
         tmp.mkdir(parents=True)
         state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
         torch.save(state, tmp / "actor.pt")
         (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
         shutil.rmtree(d, ignore_errors=True)
         os.replace(tmp, d)
-    state = torch.load(d / "actor.pt", map_location="cpu", weights_only=True)
+    state = load_state(d / "actor.pt")
     policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
     return json.loads((d / "bc.json").read_text())["mse"]
 
@@ -395,8 +418,7 @@ def _keep_best(
 def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:
     """A finished job's directory, written atomically: ``policy.pt``, ``curve.parquet`` and
     ``job.json`` (last) in a temp directory, then renamed to ``final``."""
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = temp_path(final)
     tmp.mkdir(parents=True)
     save_policy(policy, tmp / "policy.pt")
     if rows:
