@@ -288,3 +288,17 @@ def test_verify_cli_prints_notes_and_problems(copy: Path):
     (copy / "stray.bin").unlink()
     r = _cli("verify", str(copy))
     assert r.returncode == 0 and r.stdout.strip().endswith(": ok"), r.stderr
+
+
+def test_the_dataset_spec_that_ego_and_replay_trust_is_checked(copy: Path):
+    from pemn_datagen.sim.replay import ReplayError, dataset_spec
+
+    assert dataset_spec(copy).spec_hash() == load_spec(SMOKE).spec_hash()
+    doc = json.loads((copy / MANIFEST).read_text())
+    doc["spec"]["levels"] = doc["spec"]["levels"][:1]
+    (copy / MANIFEST).write_text(json.dumps(doc))
+    with pytest.raises(ReplayError, match="edited: its spec does not match its spec_hash"):
+        dataset_spec(copy)
+    (copy / MANIFEST).write_text("[]")
+    with pytest.raises(ReplayError, match="not an object"):
+        dataset_spec(copy)

@@ -27,7 +27,6 @@ engine's float64 state (vx, vy, yaw_rate, s, d) to float32 rounding (the log hol
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import weakref
 from collections.abc import Callable, Sequence
@@ -135,13 +134,28 @@ def logs_from_batch(batch: EpisodeBatch) -> list[ReplayLog]:
 
 
 def dataset_spec(root: str | PathLike[str]) -> Spec:
-    """The spec a finished dataset was built from (its ``manifest.json``)."""
+    """The spec a finished dataset was built from (its ``manifest.json``), checked against
+    the manifest's spec hash (an edited spec is refused)."""
+    from pydantic import ValidationError
+
+    from ..data.manifest import DatasetError, read_manifest
+    from ..spec import spec_dict_hash
+
     path = Path(root) / "manifest.json"
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ReplayError(f"{path}: cannot read the dataset's spec ({exc}); pass spec=") from exc
-    return Spec.model_validate(doc["spec"])
+        doc = read_manifest(root)
+    except DatasetError as exc:
+        raise ReplayError(f"{exc}: cannot read the dataset's spec; pass spec=") from None
+    if spec_dict_hash(doc.get("spec")) != doc.get("spec_hash"):
+        raise ReplayError(
+            f"{path}: edited: its spec does not match its spec_hash (pemn-datagen verify)"
+        )
+    try:
+        return Spec.model_validate(doc["spec"])
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise ReplayError(f"{path}: its spec is not valid here ({where}: {first['msg']})") from None
 
 
 def load_episode(root: str | PathLike[str], episode_id: str, spec: Spec | None = None) -> ReplayLog:
