@@ -308,7 +308,10 @@ def build(
     executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
     workers: Annotated[int | None, typer.Option(min=1, help="Worker processes / Ray CPUs")] = None,
     address: Annotated[str | None, typer.Option(help="Ray cluster address")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace a dataset of another spec")] = False,
+    overwrite: Annotated[
+        bool,
+        typer.Option(help="Replace a dataset of another spec (removes only its own files)"),
+    ] = False,
     level: LevelOpt = None,
     set_: SetOpt = None,
 ) -> None:
@@ -530,10 +533,24 @@ def ego_eval(
         typer.echo(f"wrote {render_report(dataset)} (with the Table 1 section)", err=True)
 
 
+def _named_errors() -> tuple[type[Exception], ...]:
+    """Errors whose message names the file at fault: shown as one line (imported only when
+    an exception reaches main, so that a plain command does not import torch)."""
+    from .data.manifest import DatasetError
+    from .rl.population import CheckpointError
+
+    return DatasetError, CheckpointError
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         app()
+    except SystemExit:
+        raise
+    except _named_errors() as err:
+        typer.echo(f"error: {err}", err=True)
+        sys.exit(1)
     except OSError as err:  # disk full, permission denied, ...: one line naming the path
         where = f"{err.filename}: " if err.filename else ""
         typer.echo(f"error: {where}{err.strerror or err}", err=True)

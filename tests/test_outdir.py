@@ -72,6 +72,9 @@ def test_a_foreign_directory_is_refused_and_left_as_it_was(tmp_path: Path, overw
         r = _cli("build", str(SMOKE), "--out", str(d), *(["--overwrite"] if overwrite else []))
         line = _one_error_line(r)
         assert str(d) in line and "nothing was written" in line
+    if not overwrite:  # train writes population/ into --out: the same rule
+        line = _one_error_line(_cli("train", str(SMOKE), "--out", str(app)))
+        assert str(app) in line and "nothing was written" in line
     assert _tree(app) == before
     assert _tree(plain) == {"draft.txt": b"keep me"}
 
