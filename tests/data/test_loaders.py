@@ -15,7 +15,6 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from pemn_datagen.build import build
 from pemn_datagen.data.loaders import (
     STATE_FEATURES,
     EpisodeDataset,
@@ -30,27 +29,13 @@ from pemn_datagen.data.loaders import (
 )
 from pemn_datagen.data.manifest import sha256_file
 from pemn_datagen.data.schema import OUTCOMES, VERSION_KEY, DatasetError
-from pemn_datagen.spec import load_spec
 
-SMOKE = Path(__file__).resolve().parents[2] / "specs" / "smoke.yaml"
-# small budgets and one baseline (the content need not be good driving: the tests read
-# the tables back independently), and 2 cars per end on level 1, so that level-1 episodes
-# have 3 neighbours and level-3 episodes 1
-OVERRIDES = [
-    "training.bc_samples=1000",
-    "training.budget_agent_steps=1000",
-    "training.pair_budget_agent_steps=500",
-    "training.algorithms=[pemn,ippo]",
-    "levels[0].spawn.agents_per_end=2",
-]
 X, Y, YAW, SPEED, VX, VY = (STATE_FEATURES.index(c) for c in ("x", "y", "yaw", "speed", "vx", "vy"))
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("loaders") / "ds"
-    build(load_spec(SMOKE, OVERRIDES), out, workers=1, report=False)
-    return out
+def root(loaders_root: Path) -> Path:
+    return loaders_root
 
 
 @pytest.fixture(scope="module")

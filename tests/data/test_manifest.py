@@ -141,11 +141,12 @@ def test_verify_extra_and_temp_files(dataset, tables):
     extra.parent.mkdir(parents=True)
     write_parquet(tables["episodes"], extra)
     (dataset / "mcap" / "level=1" / "stray.mcap").write_bytes(b"x")
-    (dataset / "steps" / "level=1" / f"{STEM}.parquet.pemn-tmp-123-abcd0123").write_bytes(b"h")
+    tmp = f"steps/level=1/{STEM}.parquet.pemn-tmp-123-abcd0123"
+    (dataset / tmp).write_bytes(b"h")
     assert verify(dataset) == [
         "episodes/level=3/part-extra.parquet: not listed in manifest.json",
         "mcap/level=1/stray.mcap: not listed in manifest.json",
-        f"steps/level=1/{STEM}.parquet.pemn-tmp-123-abcd0123: leftover temp file (interrupted write)",
+        f"{tmp}: leftover temp file (interrupted write)",
     ]
 
 
