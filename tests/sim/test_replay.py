@@ -207,7 +207,7 @@ def _write_dataset(root, batches, spec=None):
             p.parent.mkdir(parents=True, exist_ok=True)
             write_parquet(table, p, durable=False)
     if spec is not None:
-        doc = {"spec": spec.model_dump(mode="json")}
+        doc = {"spec": spec.model_dump(mode="json"), "spec_hash": spec.spec_hash(), "files": []}
         (root / "manifest.json").write_text(json.dumps(doc))
 
 
