@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.manifest import MANIFEST, DatasetError, file_entry, is_temp, sha256_file
+from .data.manifest import MANIFEST, DatasetError, file_entry
+from .io import is_temp, sha256_file
 from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
 from .sim.engine import map_seed
 from .spec import Spec
@@ -184,7 +185,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
 
 
 def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
-    from .data.manifest import atomic_write_text
+    from .io import atomic_write_text
 
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"complete": complete, "files": entries}
@@ -337,7 +338,7 @@ class BuildSummary:
 
 def _remove_temp_files(root: Path) -> None:
     """Files and population job directories an interrupted build left half-written (names
-    of the exact form ``data.manifest.temp_path`` makes, and nothing else)."""
+    of the exact form ``io.temp_path`` makes, and nothing else)."""
     for name in (*TABLES, "mcap", "report", RECORDS):
         d = root / name
         if d.is_dir():

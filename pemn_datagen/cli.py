@@ -257,8 +257,9 @@ def grid(
     the collision rate by alpha with standard errors, and its trend in alpha."""
     import json
 
-    from .data.manifest import atomic_write_text
-    from .rl.evaluate import alpha_trend, by_alpha, by_alpha_se, grid_tables
+    from .io import atomic_write_text
+    from .rl.evaluate import grid_tables
+    from .stats import alpha_trend, by_alpha, by_alpha_se
 
     s = _spec(spec, set_)
     if json_ is not None and json_.is_dir():

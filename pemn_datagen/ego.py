@@ -39,8 +39,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
-import json
 import logging
 import math
 import os
@@ -52,6 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .io import atomic_output, atomic_write_text, content_key, is_temp
 from .rl.nets import Critic, other_cars, valid_rows
 from .rl.ppo import IterStats, Policy, Trainer
 from .scenario import RoadMap
@@ -60,6 +59,7 @@ from .sim.engine import NarrowRoadEngine, StepOutput
 from .sim.replay import ReplayError, ReplayLog, apply, dataset_spec, load_episodes
 from .sim.rollout import held_out_maps
 from .spec import Spec
+from .stats import wilson
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +71,6 @@ CSV_COLUMNS = (
     "efficiency", "collision", "offroad", "deadlock", "timeout", "ego_minutes", "seed",
     "method_checkpoint", "traffic_checkpoint",
 )  # fmt: skip
-_Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 _ENDED = (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
 
 
@@ -432,7 +431,7 @@ def ego_key(
         # ego's own critic inputs (session 5's first update fell back to MAPPO's masked ones)
         "recipe": 3,
     }  # fmt: skip
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+    return content_key(payload)
 
 
 DEFAULT_BUDGET = 4_000_000
@@ -554,7 +553,7 @@ def load_ego(
 
     d = ego_dir(root, spec, level, mode, budget, seed, max_logs)
     if not (d / "job.json").is_file():
-        others = sorted(p.name for p in d.parent.glob(f"ours-{mode}-*") if ".tmp" not in p.name)
+        others = sorted(p.name for p in d.parent.glob(f"ours-{mode}-*") if not is_temp(p))
         seen = f" (other ego jobs there: {', '.join(others)})" if others else ""
         n = budget or default_budget(spec or population_spec(root))
         flags = f"--level {level} --mode {mode} --budget {n}"
@@ -567,21 +566,6 @@ def load_ego(
 
 
 # ---------------------------------------------------------------------------- evaluation
-def wilson(k: int, n: int, z: float = _Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k / n (nan, nan for n = 0)."""
-    if n == 0:
-        return math.nan, math.nan
-    if not 0 <= k <= n:
-        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
-    p = k / n
-    den = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    lo = 0.0 if k == 0 else max(0.0, centre - half)
-    hi = 1.0 if k == n else min(1.0, centre + half)
-    return lo, hi
-
-
 @dataclass
 class CellResult:
     """Ego outcome counts of one (level, traffic, method) cell."""
@@ -762,13 +746,9 @@ def write_table(rows: Sequence[dict], path: str | os.PathLike[str]) -> tuple[Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     md = path.with_suffix(".md")
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_output(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
-    tmp_md = md.with_name(md.name + ".tmp")
-    tmp_md.write_text(table_markdown(rows))
-    os.replace(tmp_md, md)
+    atomic_write_text(md, table_markdown(rows))
     return path, md

@@ -18,7 +18,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .data.manifest import MANIFEST, ROOT_FILES, atomic_write_text, is_temp, safe_relpath
+from .data.manifest import MANIFEST, ROOT_FILES, safe_relpath
+from .io import atomic_write_text, is_temp
 
 BUILD_FILE, LOCK_FILE = ROOT_FILES
 TOOL = "pemn-datagen"

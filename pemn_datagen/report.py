@@ -31,9 +31,10 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
-from .data.manifest import atomic_output, atomic_write_text  # noqa: E402
+from .io import atomic_output, atomic_write_text  # noqa: E402
 from .plot import ROLE_COLOURS  # noqa: E402
 from .scenario import box_corners  # noqa: E402
+from .stats import wilson  # noqa: E402
 
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 PEMN = "pemn"
@@ -168,18 +169,6 @@ def pair_agents(agents: pl.DataFrame, episodes: pl.DataFrame) -> pl.DataFrame:
 # ----------------------------------------------------------------------------- statistics
 
 
-def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion k / n (NaN for n = 0)."""
-    if n <= 0:
-        return math.nan, math.nan
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    # rounding can put a bound a hair past p at p = 0 or 1; a bound never excludes p
-    return max(0.0, min(centre - half, p)), min(1.0, max(centre + half, p))
-
-
 def _rate_exprs() -> list[pl.Expr]:
     return [((pl.col("outcome") == o).sum() / pl.len()).cast(pl.Float64).alias(o) for o in OUTCOMES]
 
@@ -269,7 +258,7 @@ def rate_by(pa: pl.DataFrame, key: str, outcome: str = "collision") -> pl.DataFr
         .agg(pl.len().alias("n"), (pl.col("outcome") == outcome).sum().alias("k"))
         .sort(key)
     )
-    ci = [wilson_interval(k, n) for k, n in zip(g["k"], g["n"], strict=True)]
+    ci = [wilson(k, n) for k, n in zip(g["k"], g["n"], strict=True)]
     return g.with_columns(
         (pl.col("k") / pl.col("n")).alias("rate"),
         pl.Series("lo", [c[0] for c in ci], dtype=pl.Float64),

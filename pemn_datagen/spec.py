@@ -8,8 +8,6 @@ with its dotted path (``levels[2].road.width_m: ...``).
 from __future__ import annotations
 
 import copy
-import hashlib
-import json
 import math
 import re
 from pathlib import Path
@@ -25,6 +23,8 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
+from .io import content_key
 
 Geometry = Literal["straight", "arc", "s_bend"]
 Algorithm = Literal["pemn", "ippo", "mappo", "mfpo"]
@@ -750,8 +750,7 @@ class Spec(_Strict):
 def spec_dict_hash(spec_dict: object) -> str:
     """The spec hash of a resolved spec as plain data (``Spec.model_dump(mode="json")``):
     what ``Spec.spec_hash`` returns, and what a manifest's stored spec must hash to."""
-    blob = json.dumps(spec_dict, sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return content_key(spec_dict, 16)
 
 
 class SpecError(ValueError):

@@ -15,7 +15,8 @@ import polars as pl
 import pytest
 
 from pemn_datagen.build import BUILD_FILE, MANIFEST, BuildError, build, plan_shards
-from pemn_datagen.data.manifest import sha256_file, verify
+from pemn_datagen.data.manifest import verify
+from pemn_datagen.io import sha256_file
 from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]

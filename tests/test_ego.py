@@ -157,13 +157,6 @@ def test_ego_critic_sees_the_other_car_and_loads_as_mappo():
 
 
 # ------------------------------------------------------------------ evaluation
-def test_wilson_interval():
-    assert G.wilson(0, 10)[0] == 0.0 and G.wilson(10, 10)[1] == 1.0
-    lo, hi = G.wilson(5, 10)
-    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
-    assert all(math.isnan(x) for x in G.wilson(0, 0))
-
-
 def test_ego_table_has_every_cell(dataset, ours, smoke, tmp_path):
     levels = _levels(smoke)
     rows = G.ego_table(dataset, None, levels, episodes=5, seed=0, budget=BUDGET)

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 from pemn_datagen.build import BUILD_FILE, MANIFEST, BuildError, build, plan_shards
-from pemn_datagen.data.manifest import sha256_file, verify
+from pemn_datagen.data.manifest import verify
+from pemn_datagen.io import sha256_file
 from pemn_datagen.outdir import locked
 from pemn_datagen.spec import load_spec
 from tests.test_build import data_hashes

@@ -19,7 +19,7 @@ import polars as pl
 import pytest
 from PIL import Image
 
-from pemn_datagen.report import render_report, report_main, wilson_interval
+from pemn_datagen.report import render_report, report_main
 
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 ROAD_LEN, HALF_W, DT, STEPS = 150.0, 3.6, 0.2, 100
@@ -312,13 +312,6 @@ def test_tables_match_data(dataset: tuple[Path, dict[int, list], Path]) -> None:
     ]
 
 
-def test_wilson_interval() -> None:
-    lo, hi = wilson_interval(3, 10)
-    assert (lo, hi) == pytest.approx((0.10779, 0.60322), abs=1e-4)  # the textbook values
-    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == pytest.approx(1.0)
-    assert all(math.isnan(v) for v in wilson_interval(0, 0))
-
-
 def test_level_without_pairs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     levels = {3: [("rule", None, "ippo", None, 2, "train")]}
     build_dataset(tmp_path, levels)
@@ -384,14 +377,3 @@ def test_page_renders_in_chromium(
     m = re.search(r"<title>loaded (\d+) of (\d+)</title>", dom)
     assert m, dom[:500]
     assert int(m.group(1)) == int(m.group(2)) == n_img > 0
-
-
-def test_wilson_bounds_never_exclude_the_rate():
-    """At k = 0 and k = n rounding used to put a bound past p (a negative error bar that
-    matplotlib refused, which stopped a build before its manifest)."""
-    from pemn_datagen.report import wilson_interval
-
-    for n in (1, 3, 7, 40, 41, 97, 200, 1000):
-        for k in range(n + 1):
-            lo, hi = wilson_interval(k, n)
-            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)

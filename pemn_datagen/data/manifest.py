@@ -1,40 +1,30 @@
-"""Atomic writes, the dataset manifest and its verification.
+"""The dataset manifest and its verification.
 
-Every data file is written to a temp name in its own directory
-(``<name>.pemn-tmp-<pid>-<8 hex digits>``, see :func:`temp_path`) and renamed into place,
-so a killed build never leaves a file that looks finished; only names of that exact form
-are ever cleaned up as temp files. The manifest (``manifest.json``) is written last: it
-lists every file with its size, sha256 and row count, and :func:`verify` checks a dataset
-directory against it.
+Every data file is written atomically (``pemn_datagen.io``); the manifest
+(``manifest.json``) is written last: it lists every file with its size, sha256 and row
+count, and :func:`verify` checks a dataset directory against it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
-import re
-import secrets
-from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow as pa
 
+from ..io import atomic_write_text, is_temp, sha256_file
 from .schema import SCHEMA_VERSION, DatasetError, check_parquet
 
 __all__ = [
     "DATA_DIRS",
     "MANIFEST",
     "DatasetError",
-    "atomic_output",
-    "atomic_write_text",
     "file_entry",
-    "is_temp",
+    "read_manifest",
     "safe_relpath",
-    "sha256_file",
     "table_counts",
-    "temp_path",
     "verify",
     "write_manifest",
 ]
@@ -46,9 +36,6 @@ DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
 ROOT_FILES = ("build.json", "build.lock")
 # written after the manifest by other commands, and not vouched for by it
 DERIVED_DIRS = ("report", "ego")
-TEMP_MARK = ".pemn-tmp-"
-_TEMP_NAME = re.compile(r"^.+\.pemn-tmp-\d+-[0-9a-f]{8}$")
-_CHUNK = 1 << 20
 
 
 def package_version() -> str:
@@ -60,28 +47,6 @@ def package_version() -> str:
         return "0+unknown"
 
 
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def temp_path(path: str | os.PathLike[str]) -> Path:
-    """A fresh temp name beside ``path`` for an atomic write (a file or a directory):
-    ``<name>.pemn-tmp-<pid>-<8 hex digits>``."""
-    path = Path(path)
-    return path.with_name(f"{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
-
-
-def is_temp(path: str | os.PathLike[str]) -> bool:
-    """A file or directory left behind by an interrupted atomic write (its name has the
-    exact form :func:`temp_path` makes)."""
-    return _TEMP_NAME.match(Path(path).name) is not None
-
-
 def safe_relpath(rel: object) -> str | None:
     """``rel`` if it is a relative posix path that stays inside the directory it is taken
     from (no ``..``, not absolute, no backslash, no empty part), else None."""
@@ -91,44 +56,6 @@ def safe_relpath(rel: object) -> str | None:
     if any(p in ("", ".", "..") for p in parts) or ":" in parts[0]:
         return None
     return rel
-
-
-def _fsync_dir(d: Path) -> None:
-    if os.name != "posix":
-        return
-    fd = os.open(d, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike[str], durable: bool = True) -> Iterator[Path]:
-    """Yield a temp path beside ``path``; when the block succeeds, the temp file replaces
-    ``path`` (fsynced first if ``durable``); when it raises, the temp file is removed."""
-    path = Path(path)
-    tmp = temp_path(path)
-    try:
-        yield tmp
-        if durable:
-            fd = os.open(tmp, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        os.replace(tmp, path)
-        if durable:
-            _fsync_dir(path.parent)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    with atomic_output(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
 
 
 def _parquet_counts(path: Path) -> tuple[int, int | None]:

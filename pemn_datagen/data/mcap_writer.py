@@ -60,8 +60,8 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from numba import types as nt
 
 from .. import __version__
+from ..io import atomic_output
 from ..sim import kernels as K
-from .manifest import atomic_output
 from .record import EpisodeBatch
 
 __all__ = ["GAP_NS", "TOPIC_CARS", "TOPIC_EPISODE", "TOPIC_MAP", "read_mcap_summary",

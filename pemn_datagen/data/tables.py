@@ -16,8 +16,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..io import atomic_output
 from ..sim import kernels as K
-from .manifest import atomic_output
 from .record import FLOAT_COLUMNS, EpisodeBatch
 from .schema import (
     AGENTS,

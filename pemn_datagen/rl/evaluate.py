@@ -12,6 +12,7 @@ from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import Outcomes, all_goal_episodes, held_out_maps, rollout_status, run_episodes
 from ..sim.rule import RuleDriver
 from ..spec import Spec
+from ..stats import by_alpha, ratio_rate
 from .ppo import Policy
 
 Driver = Policy | str  # a trained policy, or "rule"
@@ -146,13 +147,6 @@ def clone_score(spec: Spec, level: int, policy: Policy, episodes: int, seed: int
             "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
 
 
-def by_alpha(table: np.ndarray) -> list[float]:
-    """For each alpha of the grid, the mean of an (n, n) pair table over the pairs that
-    include it: its row and its column, the pair of two such cars counted in both."""
-    n = len(table)
-    return [(table[i].sum() + table[:, i].sum()) / (2 * n) for i in range(n)]
-
-
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:
     """The population's policy for a personality pair: its fine-tune if trained, else the
     level's conditioned base (given the pair's alphas as input). Returns (policy, job name)."""
@@ -201,37 +195,6 @@ def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0)
             succ[i, j] = ratio_rate((status == K.GOAL) & present, present)[0]
             coll[i, j], se[i, j] = ratio_rate((status == K.COLLISION) & present, present)
     return GridTables(list(grid), succ, coll, se, sources)
-
-
-def ratio_rate(hits: np.ndarray, present: np.ndarray) -> tuple[float, float]:
-    """The agent-level rate sum(hits) / sum(present) over episodes (rows) and its standard
-    error with episodes as the unit (the cars of one episode are not independent: a collision
-    usually takes two), by the ratio estimator's linearisation."""
-    h, m = hits.sum(1).astype(float), present.sum(1).astype(float)
-    rate = h.sum() / max(m.sum(), 1.0)
-    e = len(h)
-    if e < 2:
-        return float(rate), float("nan")
-    resid = (h - rate * m) / max(m.mean(), 1e-12)
-    return float(rate), float(np.sqrt((resid**2).sum() / (e * (e - 1))))
-
-
-def by_alpha_se(se: np.ndarray) -> list[float]:
-    """Standard errors of ``by_alpha`` for an (n, n) table of independent cells' errors: alpha
-    i's mean weighs its row and column 1 / 2n each and the pair (i, i) 2 / 2n, so that cell's
-    variance counts 4 times: once in the row sum, once in the column sum, twice more here."""
-    v = np.asarray(se, float) ** 2
-    return (np.sqrt(v.sum(1) + v.sum(0) + 2 * np.diag(v)) / (2 * len(v))).tolist()
-
-
-def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float]:
-    """Least-squares slope of an (n, n) pair table on the pair's mean alpha, over its n x n
-    cells, and the slope's standard error from the cells' (treated as independent)."""
-    a = np.asarray(alphas, float)
-    x = ((a[:, None] + a[None, :]) / 2).ravel()
-    dx = x - x.mean()
-    w = dx / (dx**2).sum()
-    return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
 
 
 def population_policy(

@@ -10,11 +10,8 @@ hashes everything that produced the job (spec sections, job parameters, the pare
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import logging
-import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -24,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..data.manifest import atomic_output, atomic_write_text, temp_path
+from ..io import atomic_dir, atomic_output, atomic_write_text, content_key
 from ..spec import ONCOMING_MIN_MPS, Spec
 from .ppo import IterStats, Policy, Trainer, behaviour_clone
 
@@ -118,8 +115,7 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
             sel = spec.training.select.model_dump(mode="json")
             keep = _BASE_SELECT if job.alphas is None else sel
             payload["training"][_SELECT] = {k: sel[k] for k in keep}
-    blob = json.dumps(payload, sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:12]
+    return content_key(payload)
 
 
 def _key_exclude(algo: str) -> dict:
@@ -201,7 +197,7 @@ def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
     weight = tr.over_accel_weight(level)
     if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
         payload["over_accel_weight"] = weight
-    key = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+    key = content_key(payload)
     return out / "population" / f"level={level}" / f"bc-{kind}-{key}"
 
 
@@ -269,13 +265,10 @@ def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]
             num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
             over_accel_weight=tr.over_accel_weight(level),
         )  # fmt: skip
-        tmp = temp_path(d)
-        tmp.mkdir(parents=True)
         state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
-        torch.save(state, tmp / "actor.pt")
-        (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
-        shutil.rmtree(d, ignore_errors=True)
-        os.replace(tmp, d)
+        with atomic_dir(d) as tmp:
+            torch.save(state, tmp / "actor.pt")
+            (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
     state = load_state(d / "actor.pt")
     policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
     return json.loads((d / "bc.json").read_text())["mse"]
@@ -418,15 +411,11 @@ def _keep_best(
 def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:
     """A finished job's directory, written atomically: ``policy.pt``, ``curve.parquet`` and
     ``job.json`` (last) in a temp directory, then renamed to ``final``."""
-    tmp = temp_path(final)
-    tmp.mkdir(parents=True)
-    save_policy(policy, tmp / "policy.pt")
-    if rows:
-        pq.write_table(pa.Table.from_pylist(rows), tmp / "curve.parquet", compression="zstd")
-    (tmp / "job.json").write_text(json.dumps(meta, indent=2))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    with atomic_dir(final) as tmp:
+        save_policy(policy, tmp / "policy.pt")
+        if rows:
+            pq.write_table(pa.Table.from_pylist(rows), tmp / "curve.parquet", compression="zstd")
+        (tmp / "job.json").write_text(json.dumps(meta, indent=2))
     return final
 
 

@@ -27,8 +27,8 @@ from pemn_datagen.data.loaders import (
     selection,
     shards,
 )
-from pemn_datagen.data.manifest import sha256_file
 from pemn_datagen.data.schema import OUTCOMES, VERSION_KEY, DatasetError
+from pemn_datagen.io import sha256_file
 
 X, Y, YAW, SPEED, VX, VY = (STATE_FEATURES.index(c) for c in ("x", "y", "yaw", "speed", "vx", "vy"))
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -11,17 +10,11 @@ import pyarrow as pa
 import pytest
 from mcap.writer import Writer
 
-from pemn_datagen.data.manifest import (
-    MANIFEST,
-    DatasetError,
-    atomic_write_text,
-    sha256_file,
-    verify,
-    write_manifest,
-)
+from pemn_datagen.data.manifest import MANIFEST, DatasetError, verify, write_manifest
 from pemn_datagen.data.record import record
 from pemn_datagen.data.schema import SCHEMA_VERSION
 from pemn_datagen.data.tables import batch_tables, write_parquet
+from pemn_datagen.io import sha256_file
 from pemn_datagen.sim.rollout import held_out_maps
 from pemn_datagen.sim.rule import RuleDriver
 
@@ -181,12 +174,3 @@ def test_write_manifest_refuses_outside_and_unreadable(tmp_path, smoke):
     with pytest.raises(DatasetError, match="bad.parquet: unreadable Parquet"):
         write_manifest(root, {}, "h", [bad], {}, {}, {})
     assert not (root / MANIFEST).exists()
-
-
-def test_atomic_write_text_and_sha(tmp_path):
-    p = tmp_path / "note.txt"
-    atomic_write_text(p, "hello\n")
-    atomic_write_text(p, "hello again\n")
-    assert p.read_text() == "hello again\n"
-    assert [q.name for q in tmp_path.iterdir()] == ["note.txt"]
-    assert sha256_file(p) == hashlib.sha256(b"hello again\n").hexdigest()

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from pemn_datagen.rl.evaluate import alpha_trend, by_alpha, evaluate
+from pemn_datagen.rl.evaluate import evaluate
 from pemn_datagen.rl.nets import Critic
 from pemn_datagen.rl.population import load_policy, plan, train_population
 from pemn_datagen.rl.ppo import Trainer, gae
 from pemn_datagen.spec import SelectSpec
+from pemn_datagen.stats import alpha_trend, by_alpha
 
 ROOT = Path(__file__).resolve().parents[2]
 

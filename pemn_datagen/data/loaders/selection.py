@@ -17,7 +17,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
-from ..manifest import MANIFEST, sha256_file
+from ...io import sha256_file
+from ..manifest import MANIFEST
 from ..schema import OUTCOMES, SCHEMA_VERSION, STEPS, DatasetError, check_parquet
 
 #: the float32 columns of the ``steps`` table that a view can return as channels

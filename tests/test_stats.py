@@ -1,12 +1,14 @@
-"""The grid's statistics: agent-level rates with episode-level standard errors, and the
-collision trend in alpha."""
+"""Rates and intervals (``pemn_datagen.stats``): the Wilson interval, agent-level rates with
+episode-level standard errors, and the collision trend in alpha."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
-from pemn_datagen.rl.evaluate import alpha_trend, by_alpha, by_alpha_se, ratio_rate
+from pemn_datagen.stats import alpha_trend, by_alpha, by_alpha_se, ratio_rate, wilson
 
 
 def test_ratio_rate_with_equal_cars_per_episode_is_the_mean_and_its_standard_error():
@@ -63,3 +65,21 @@ def test_by_alpha_se_matches_the_spread_of_by_alpha_over_noisy_tables():
     se = rng.uniform(0.001, 0.01, (6, 6))
     draws = np.array([by_alpha(0.05 + se * rng.standard_normal((6, 6))) for _ in range(4000)])
     assert np.allclose(by_alpha_se(se), draws.std(0), rtol=0.06)
+
+
+def test_wilson_textbook_values_and_edges():
+    assert wilson(3, 10) == pytest.approx((0.10779, 0.60322), abs=1e-4)
+    assert wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0
+    assert all(math.isnan(v) for v in wilson(0, 0))
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        wilson(5, 4)
+
+
+def test_wilson_bounds_never_exclude_the_rate():
+    """At k = 0 and k = n rounding used to put a bound past p (a negative error bar that
+    matplotlib refused, which stopped a build before its manifest)."""
+    for n in (1, 3, 7, 40, 41, 97, 200, 1000):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)

@@ -1,0 +1,63 @@
+"""Rates and their uncertainty: the Wilson interval of a proportion, an agent-level rate's
+standard error with episodes as the unit, and summaries of an (n, n) personality-pair table
+(the mean by alpha, its standard errors, the trend in the pair's mean alpha)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a binomial proportion k / n; (nan, nan)
+    for n = 0. The bounds never exclude k / n (rounding could at k = 0 or k = n)."""
+    if n <= 0:
+        return math.nan, math.nan
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, min(centre - half, p)), min(1.0, max(centre + half, p))
+
+
+def ratio_rate(hits: np.ndarray, present: np.ndarray) -> tuple[float, float]:
+    """The agent-level rate sum(hits) / sum(present) over episodes (rows) and its standard
+    error with episodes as the unit (the cars of one episode are not independent: a collision
+    usually takes two), by the ratio estimator's linearisation."""
+    h, m = hits.sum(1).astype(float), present.sum(1).astype(float)
+    rate = h.sum() / max(m.sum(), 1.0)
+    e = len(h)
+    if e < 2:
+        return float(rate), float("nan")
+    resid = (h - rate * m) / max(m.mean(), 1e-12)
+    return float(rate), float(np.sqrt((resid**2).sum() / (e * (e - 1))))
+
+
+def by_alpha(table: np.ndarray) -> list[float]:
+    """For each alpha of the grid, the mean of an (n, n) pair table over the pairs that
+    include it: its row and its column, the pair of two such cars counted in both."""
+    n = len(table)
+    return [(table[i].sum() + table[:, i].sum()) / (2 * n) for i in range(n)]
+
+
+def by_alpha_se(se: np.ndarray) -> list[float]:
+    """Standard errors of ``by_alpha`` for an (n, n) table of independent cells' errors: alpha
+    i's mean weighs its row and column 1 / 2n each and the pair (i, i) 2 / 2n, so that cell's
+    variance counts 4 times: once in the row sum, once in the column sum, twice more here."""
+    v = np.asarray(se, float) ** 2
+    return (np.sqrt(v.sum(1) + v.sum(0) + 2 * np.diag(v)) / (2 * len(v))).tolist()
+
+
+def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of an (n, n) pair table on the pair's mean alpha, over its n x n
+    cells, and the slope's standard error from the cells' (treated as independent)."""
+    a = np.asarray(alphas, float)
+    x = ((a[:, None] + a[None, :]) / 2).ravel()
+    dx = x - x.mean()
+    w = dx / (dx**2).sum()
+    return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
