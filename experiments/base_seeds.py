@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pemn_datagen.rl.clone import warm_start
 from pemn_datagen.rl.evaluate import grid_rollouts
-from pemn_datagen.rl.population import warm_start
 from pemn_datagen.rl.ppo import Trainer
 from pemn_datagen.spec import load_spec
 from pemn_datagen.stats import by_alpha

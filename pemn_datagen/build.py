@@ -1,7 +1,7 @@
 """``pemn-datagen build``: train the population, roll it out into shards, write the
 manifest last, render the report.
 
-Stages: (1) population: every job of ``rl.population.plan`` (finished jobs are reused);
+Stages: (1) population: every job of ``rl.jobs.plan`` (finished jobs are reused);
 (2) rollouts: one shard per (level, split, policy pair, chunk of at most
 ``SHARD_EPISODES`` episodes) -> four Parquet tables and one MCAP file, each written to a
 temp name and renamed, then the shard's record ``shards/level=<L>/<stem>.json`` (each
@@ -392,7 +392,9 @@ def _build(
     report: bool,
 ) -> BuildSummary:  # fmt: skip
     from .data.manifest import write_manifest
-    from .rl.population import CheckpointError, plan, train_population
+    from .rl.checkpoints import CheckpointError
+    from .rl.jobs import plan
+    from .rl.population import train_population
 
     previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
     known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}

@@ -195,7 +195,9 @@ def train(
     )
 
     from .outdir import BuildError, claim, locked, owner, write_marker
-    from .rl.population import CheckpointError, plan, train_population
+    from .rl.checkpoints import CheckpointError
+    from .rl.jobs import plan
+    from .rl.population import train_population
 
     s = _spec(spec, set_)
     levels = _levels(s, level)
@@ -538,7 +540,7 @@ def _named_errors() -> tuple[type[Exception], ...]:
     """Errors whose message names the file at fault: shown as one line (imported only when
     an exception reaches main, so that a plain command does not import torch)."""
     from .data.manifest import DatasetError
-    from .rl.population import CheckpointError
+    from .rl.checkpoints import CheckpointError
 
     return DatasetError, CheckpointError
 

@@ -309,7 +309,7 @@ class EgoEnv:
 class EgoCritic(Critic):
     """The ego's centralised critic: V(o_ego, o_others), one stream (its own reward).
 
-    The MAPPO critic's layout (so :func:`~.rl.population.load_policy` reads an ego
+    The MAPPO critic's layout (so :func:`~.rl.checkpoints.load_policy` reads an ego
     checkpoint as a ``mappo`` policy), but the other cars' observations are not masked by
     ``valid``, which in ego training marks the ego alone (the cars that train): they enter
     as the engine wrote them, zeros for a car not in play (pending, finished, absent), and
@@ -444,7 +444,7 @@ success over the personality traffic, 200 held-out episodes per cell): with a ba
 
 def default_budget(spec: Spec) -> int:
     """Ego agent-steps by default: :data:`DEFAULT_BUDGET`, or a baseline's budget if larger."""
-    from .rl.population import baseline_job
+    from .rl.jobs import baseline_job
 
     return max(DEFAULT_BUDGET, baseline_job(spec, 0, "ippo").budget)
 
@@ -488,7 +488,8 @@ def train_ego(
     (default :func:`default_budget`); ``max_logs``: recorded episodes replayed (replay
     mode). ``out_dir`` (default ``root``): where ``ego/`` and the warm start's cached clone
     go (:func:`ego_table` reads ``root``). A finished job is reused unless ``overwrite``."""
-    from .rl.population import warm_start, write_job
+    from .rl.checkpoints import write_job
+    from .rl.clone import warm_start
 
     root = _check_root(Path(root))
     pop = population_spec(root, spec)
@@ -549,7 +550,7 @@ def load_ego(
     max_logs: int | None = 2048,
 ) -> tuple[Policy, Path]:
     """A finished ego job's policy and directory; :class:`EgoError` if it is not there."""
-    from .rl.population import load_policy
+    from .rl.checkpoints import load_policy
 
     d = ego_dir(root, spec, level, mode, budget, seed, max_logs)
     if not (d / "job.json").is_file():

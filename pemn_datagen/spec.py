@@ -296,7 +296,7 @@ class PersonalitySpec(_Strict):
         if not v:
             raise ValueError("list at least one alpha in [0, 1]")
         # shard, episode and job names print alpha with one decimal (build.Shard.tag,
-        # rl.population.Job.name): two alphas that print alike would share their files
+        # rl.jobs.Job.name): two alphas that print alike would share their files
         seen: dict[str, int] = {}
         problems = []
         for i, a in enumerate(v):

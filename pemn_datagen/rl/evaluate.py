@@ -150,7 +150,8 @@ def clone_score(spec: Spec, level: int, policy: Policy, episodes: int, seed: int
 def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:
     """The population's policy for a personality pair: its fine-tune if trained, else the
     level's conditioned base (given the pair's alphas as input). Returns (policy, job name)."""
-    from .population import Job, job_dir, job_key, load_policy
+    from .checkpoints import load_policy
+    from .jobs import Job, job_dir, job_key
 
     tr = spec.training
     base = Job(level, "pemn", None, tr.budget_agent_steps)
@@ -203,7 +204,8 @@ def population_policy(
     """A trained policy of the population: PeMN for a personality pair (see pair_policy),
     or a baseline (``algo`` ippo / mappo / mfpo, ``alphas`` None). Returns (policy, job
     directory name, which is the checkpoint id)."""
-    from .population import baseline_job, job_dir, job_key, load_policy
+    from .checkpoints import load_policy
+    from .jobs import baseline_job, job_dir, job_key
 
     if algo == "pemn":
         if alphas is None:

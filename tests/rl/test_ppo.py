@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.evaluate import evaluate
+from pemn_datagen.rl.jobs import plan
 from pemn_datagen.rl.nets import Critic
-from pemn_datagen.rl.population import load_policy, plan, train_population
+from pemn_datagen.rl.population import train_population
 from pemn_datagen.rl.ppo import Trainer, gae
 from pemn_datagen.spec import SelectSpec
 from pemn_datagen.stats import alpha_trend, by_alpha
@@ -141,7 +143,7 @@ def test_the_conditioned_clone_settings_key_pemn_jobs_only(spec):
     """Changing ``training.bc_prior`` or ``training.bc_samples_conditioned`` retrains the PeMN
     jobs of the levels it changes, not the baselines; unset, the count is bc_samples and the
     key is the one from before the setting existed."""
-    from pemn_datagen.rl.population import baseline_job, job_key
+    from pemn_datagen.rl.jobs import baseline_job, job_key
 
     tr = spec.training
     n = tr.bc_samples
@@ -267,7 +269,7 @@ def test_checkpoint_selection_keeps_the_best_validation_checkpoint(smoke, tmp_pa
 
 
 def test_checkpoint_selection_keys_pemn_jobs_only_and_only_when_set(spec):
-    from pemn_datagen.rl.population import baseline_job, job_key
+    from pemn_datagen.rl.jobs import baseline_job, job_key
 
     sel = spec.model_copy(update={"training": spec.training.model_copy(
         update={"select": SelectSpec()})})  # fmt: skip
@@ -287,7 +289,8 @@ def test_checkpoint_selection_keys_pemn_jobs_only_and_only_when_set(spec):
 def test_over_accel_weight_keys_the_clones_and_jobs_of_its_levels_only(spec, tmp_path):
     """``training.bc_over_accel_weight`` {1: w} retrains level 1's clones and jobs (PeMN and
     baselines) and nothing on other levels; a weight of 1 is the key from before it existed."""
-    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.clone import clone_dir
+    from pemn_datagen.rl.jobs import baseline_job, job_key
     from pemn_datagen.rl.ppo import Policy
 
     def with_(weight):
@@ -346,7 +349,8 @@ def test_oncoming_min_keys_the_conditioned_clone_and_pemn_jobs_of_its_levels_onl
     conditioned clone imitates: it retrains that clone and level 1's PeMN jobs, not the
     baselines (their clone has no prior) and nothing on other levels; 0.5 is the key from
     before the setting existed."""
-    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.clone import clone_dir
+    from pemn_datagen.rl.jobs import baseline_job, job_key
     from pemn_datagen.rl.ppo import Policy
 
     def with_(value):
@@ -375,7 +379,8 @@ def test_bc_anchor_keys_every_job_of_its_levels_only(spec, tmp_path):
     """``training.bc_anchor`` {1: w} retrains level 1's jobs (PeMN and baselines: the anchor
     is part of the PPO core), not its clones (they are fitted before PPO) and nothing on
     other levels; 0 is the key from before the setting existed."""
-    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.clone import clone_dir
+    from pemn_datagen.rl.jobs import baseline_job, job_key
     from pemn_datagen.rl.ppo import Policy
 
     def with_(weight):
@@ -451,7 +456,8 @@ def test_bc_candidates_key_the_pemn_jobs_of_its_levels_only(spec, tmp_path):
     parent's key), not the baselines (their clone is fitted once), not the clones themselves
     (each candidate is cached as the clone of its own seed) and nothing on other levels; 1 is
     the key from before the setting existed."""
-    from pemn_datagen.rl.population import baseline_job, clone_dir, job_key
+    from pemn_datagen.rl.clone import clone_dir
+    from pemn_datagen.rl.jobs import baseline_job, job_key
     from pemn_datagen.rl.ppo import Policy
 
     def with_(k, episodes=100):
@@ -480,7 +486,7 @@ def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
     (cached as those seeds' clones), scores each on validation maps, and loads the one with
     the highest success; the scores are cached beside each clone, so a changed score changes
     the choice and the policy then holds that other clone's weights."""
-    from pemn_datagen.rl.population import clone_dir, warm_start
+    from pemn_datagen.rl.clone import clone_dir, warm_start
     from pemn_datagen.rl.ppo import Policy
 
     tr = smoke.training.model_copy(
@@ -530,7 +536,7 @@ def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
 def test_a_clone_depends_on_its_seed_only_not_on_the_policy_it_is_loaded_into(smoke, tmp_path):
     """A clone is cached by its seed, so its fit must start from the actor a Trainer of that
     seed starts with, also when it is fitted for another seed's base (a candidate)."""
-    from pemn_datagen.rl.population import _fit_clone
+    from pemn_datagen.rl.clone import _fit_clone
     from pemn_datagen.rl.ppo import behaviour_clone
 
     tr = smoke.training.model_copy(update={"seed": 3})

@@ -1,0 +1,117 @@
+"""The warm start: the rule driver behaviour-cloned into a policy's actor and normaliser,
+cached per level and actor kind (``population/level=<L>/bc-<kind>-<key>/``), with the best
+of several candidate clones kept where the spec asks for them."""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+from pathlib import Path
+
+import torch
+
+from ..io import atomic_dir, atomic_write_text, content_key
+from ..spec import ONCOMING_MIN_MPS, Spec
+from .checkpoints import load_state
+from .jobs import _ONCOMING
+from .ppo import Policy, behaviour_clone
+
+log = logging.getLogger(__name__)
+
+
+def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
+    """Where the warm start of this level and actor kind is cached, keyed by what it fits."""
+    tr = spec.training
+    kind = "conditioned" if policy.conditioned else "plain"
+    samples = tr.clone_samples(policy.conditioned, level)
+    payload = {
+        "engine": spec.engine.model_dump(mode="json"),
+        "level": spec.level(level).model_dump(mode="json"),
+        "personality": spec.personality.model_dump(mode="json"),
+        "bc": [samples, tr.bc_epochs, tr.bc_rounds, tr.seed, tr.num_envs, tr.threads],
+        "net": [policy.obs_dim, policy.hidden, policy.conditioned, tr.ppo.init_log_std],
+    }
+    if policy.conditioned:
+        payload["prior"] = tr.bc_prior.model_dump(mode="json", exclude={_ONCOMING})
+        onc = tr.bc_prior.oncoming_min(level)
+        if onc != ONCOMING_MIN_MPS:  # in the key only when set, as the weight below
+            payload["prior"][_ONCOMING] = onc
+    weight = tr.over_accel_weight(level)
+    if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
+        payload["over_accel_weight"] = weight
+    key = content_key(payload)
+    return out / "population" / f"level={level}" / f"bc-{kind}-{key}"
+
+
+def warm_start(
+    spec: Spec, level: int, policy: Policy, out: Path
+) -> tuple[list[float], dict | None]:
+    """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
+    and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
+    starts from it (the PeMN base and the three baselines). For the personality-conditioned
+    clone with ``training.bc_candidates`` k > 1 on this level, k clones are fitted (seeds
+    training.seed x k + i, each cached as with that seed) and the best on validation maps is
+    kept. Returns the kept clone's mean squared error by DAgger round and, with candidates,
+    the record of their scores and the choice."""
+    tr = spec.training
+    k = tr.clone_candidates(level) if policy.conditioned else 1
+    if k == 1:
+        return _fit_clone(spec, level, policy, out), None
+    from .evaluate import clone_score
+
+    episodes = tr.bc_candidate_episodes
+    cands, best = [], None
+    for i in range(k):
+        seed = tr.seed * k + i
+        cspec = spec.model_copy(update={"training": tr.model_copy(update={"seed": seed})})
+        cand = copy.deepcopy(policy)
+        mse = _fit_clone(cspec, level, cand, out)
+        d = clone_dir(cspec, level, cand, out)
+        # on this seed's validation maps, the same for every candidate
+        score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
+        if score_file.is_file():
+            score = json.loads(score_file.read_text())
+        else:
+            score = clone_score(spec, level, cand, episodes, tr.seed)
+            atomic_write_text(score_file, json.dumps(score))
+        cands.append({"clone": d.name, "seed": seed, **score})
+        log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,
+                 score["success"], score["collision"])  # fmt: skip
+        rank = (score["success"], -score["collision"])
+        if best is None or rank > best[0]:
+            best = (rank, cand, mse, d.name)
+    policy.load_state_dict(best[1].state_dict())
+    record = {"split": "val", "seed": tr.seed, "episodes_per_pair": episodes,
+              "score": "mean success (ties: collision)", "candidates": cands,
+              "chosen": best[3]}  # fmt: skip
+    return best[2], record
+
+
+def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
+    """Load the level's cached clone of ``spec`` into the policy, fitting and caching it
+    first if there is none; returns its mean squared error by DAgger round."""
+    tr = spec.training
+    d = clone_dir(spec, level, policy, out)
+    # what cloning fits: the normaliser and the actor's mean; the policy keeps its own log_std
+    keep = ("norm.", "actor.mean.")
+    if not (d / "bc.json").is_file():
+        # the fit starts from the actor a Trainer of the clone's seed starts with, whatever
+        # policy it is loaded into: a candidate of another seed's base is that seed's clone
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(tr.seed)
+            start = Policy(policy.algo, policy.obs_dim, policy.n_agents, policy.hidden,
+                           policy.conditioned, tr.ppo.init_log_std)  # fmt: skip
+        samples = tr.clone_samples(policy.conditioned, level)
+        mse = behaviour_clone(
+            spec, level, start, samples, tr.bc_epochs, seed=tr.seed,
+            num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
+            over_accel_weight=tr.over_accel_weight(level),
+        )  # fmt: skip
+        state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
+        with atomic_dir(d) as tmp:
+            torch.save(state, tmp / "actor.pt")
+            (tmp / "bc.json").write_text(json.dumps({"mse": mse, "samples": samples}))
+    state = load_state(d / "actor.pt")
+    policy.load_state_dict({k: v for k, v in state.items() if k.startswith(keep)}, strict=False)
+    return json.loads((d / "bc.json").read_text())["mse"]
