@@ -17,6 +17,7 @@ from pathlib import Path
 
 from pemn_datagen.rl.evaluate import grid_rollouts
 from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim.rule import prior_config
 from pemn_datagen.spec import load_spec
 from pemn_datagen.stats import by_alpha
 
@@ -33,7 +34,7 @@ def main() -> None:
     args = ap.parse_args()
     spec = load_spec(args.spec)
     over = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.set)}
-    cfg = dataclasses.replace(spec.training.bc_prior.rule_config(args.level), **over)
+    cfg = dataclasses.replace(prior_config(spec.training.bc_prior, args.level), **over)
     eps = args.episodes
     t0 = time.perf_counter()
     c, succ, status, present, steps = grid_rollouts(spec, args.level, "rule", eps, rule_config=cfg)

@@ -111,7 +111,7 @@ def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int 
     """Rule drivers with the spec's personality prior (``training.bc_prior``): collision and
     both-goal rates of each diagonal pair and of the two most mixed ones."""
     from .sim.rollout import held_out_maps, run_episodes
-    from .sim.rule import RuleDriver
+    from .sim.rule import RuleDriver, prior_config
 
     grid = spec.personality.alphas
     pairs = [(a, a) for a in grid] + [(grid[0], grid[-1]), (grid[-1], grid[0])]
@@ -119,7 +119,7 @@ def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int 
     typer.echo("level | " + " ".join(f"({a:.1f},{b:.1f})" for a, b in pairs) + "   collision")
     for lv in levels:
         maps_ = held_out_maps(spec, lv, n, seed=seed)
-        driver = RuleDriver(spec.training.bc_prior.rule_config(lv))
+        driver = RuleDriver(prior_config(spec.training.bc_prior, lv))
         res = [
             run_episodes(spec, lv, maps_, driver, alphas=list(p), threads=threads) for p in pairs
         ]

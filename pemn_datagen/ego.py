@@ -50,13 +50,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .data.logs import dataset_spec, load_episodes
 from .io import atomic_output, atomic_write_text, content_key, is_temp
 from .rl.nets import Critic, other_cars, valid_rows
 from .rl.ppo import IterStats, Policy, Trainer
 from .scenario import RoadMap
 from .sim import kernels as K
 from .sim.engine import NarrowRoadEngine, StepOutput
-from .sim.replay import ReplayError, ReplayLog, apply, dataset_spec, load_episodes
+from .sim.replay import ReplayError, ReplayLog, apply
 from .sim.rollout import held_out_maps
 from .spec import Spec
 from .stats import wilson

@@ -386,18 +386,6 @@ class RulePriorSpec(_Strict):
         v = _at_level(self.oncoming_min_mps, level)
         return ONCOMING_MIN_MPS if v is None else float(v)
 
-    def rule_config(self, level: int):
-        """The rule driver with this prior on a level."""
-        from .sim.rule import RuleConfig
-
-        return RuleConfig(
-            personality=self.strength,
-            margin_span_s=self.margin_span_s,
-            commit_span_m=self.commit_span_m,
-            cruise_span=self.cruise_span,
-            oncoming_min_mps=self.oncoming_min(level),
-        )
-
 
 PairBudget = Annotated[int, _WHOLE, Field(ge=0, le=PAIR_BUDGET_MAX)]
 """Agent-steps of a pair's fine-tune, at most PAIR_BUDGET_MAX."""

@@ -295,7 +295,8 @@ def test_verify_cli_prints_notes_and_problems(copy: Path):
 
 
 def test_the_dataset_spec_that_ego_and_replay_trust_is_checked(copy: Path):
-    from pemn_datagen.sim.replay import ReplayError, dataset_spec
+    from pemn_datagen.data.logs import dataset_spec
+    from pemn_datagen.sim.replay import ReplayError
 
     assert dataset_spec(copy).spec_hash() == load_spec(SMOKE).spec_hash()
     doc = json.loads((copy / MANIFEST).read_text())

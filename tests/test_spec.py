@@ -6,6 +6,7 @@ import pytest
 import yaml
 
 from pemn_datagen import spec as spec_module
+from pemn_datagen.sim.rule import prior_config
 from pemn_datagen.spec import EngineSpec, Spec, SpecError, load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,7 +114,7 @@ def test_a_per_level_clone_count_names_an_unknown_level():
     "field, unknown_level, bad, good, holds",
     [
         ("bc_prior.oncoming_min_mps", "{9: 8.0}", "0.1", "6.0",
-         lambda tr: tr.bc_prior.rule_config(4).oncoming_min_mps == 6.0),
+         lambda tr: prior_config(tr.bc_prior, 4).oncoming_min_mps == 6.0),
         ("bc_anchor", "{7: 3.0}", "-1", "2.5",
          lambda tr: tr.anchor_coef(1) == tr.anchor_coef(6) == 2.5),
         ("bc_candidates", "{9: 3}", "0", "{2: 4}",

@@ -10,7 +10,7 @@ import numpy as np
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import Outcomes, all_goal_episodes, held_out_maps, rollout_status, run_episodes
-from ..sim.rule import RuleDriver
+from ..sim.rule import RuleDriver, prior_config
 from ..spec import Spec
 from ..stats import by_alpha, ratio_rate
 from .ppo import Policy
@@ -104,7 +104,7 @@ def pair_rollouts(
     n_end = spec.level(level).spawn.agents_per_end
     alphas = np.repeat(np.array(pairs, np.float64), n_end, axis=1)  # (P, A)
     alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
-    cfg = rule_config or spec.training.bc_prior.rule_config(level)
+    cfg = rule_config or prior_config(spec.training.bc_prior, level)
     drive = policy_fn([policy] * 2 * n_end, cfg)
     return rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
 

@@ -24,7 +24,7 @@ import torch
 
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
-from ..sim.rule import RuleDriver
+from ..sim.rule import RuleDriver, prior_config
 from ..spec import Spec
 from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
 
@@ -436,7 +436,7 @@ def behaviour_clone(
     ``over_accel_weight`` weighs the squared acceleration error where the clone accelerates
     harder than the rule driver (``training.bc_over_accel_weight``; 1: mean squared error)."""
     eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
-    drv = RuleDriver(spec.training.bc_prior.rule_config(level) if policy.conditioned else None)
+    drv = RuleDriver(prior_config(spec.training.bc_prior, level) if policy.conditioned else None)
     rng = np.random.default_rng(seed)
     grid = np.array(spec.personality.alphas)
     eng.alpha[...] = grid[rng.integers(len(grid), size=eng.alpha.shape)]

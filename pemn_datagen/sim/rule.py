@@ -28,6 +28,7 @@ import numba
 import numba as nb
 import numpy as np
 
+from ..spec import RulePriorSpec
 from . import kernels as K
 from .engine import NarrowRoadEngine
 
@@ -95,6 +96,17 @@ class RuleConfig:
             ],
             dtype=np.float64,
         )
+
+
+def prior_config(prior: RulePriorSpec, level: int) -> RuleConfig:
+    """The rule driver with a personality prior (``training.bc_prior``) on a level."""
+    return RuleConfig(
+        personality=prior.strength,
+        margin_span_s=prior.margin_span_s,
+        commit_span_m=prior.commit_span_m,
+        cruise_span=prior.cruise_span,
+        oncoming_min_mps=prior.oncoming_min(level),
+    )
 
 
 _jit = nb.njit(cache=True, nogil=True)

@@ -15,6 +15,7 @@ from pemn_datagen.rl.jobs import plan
 from pemn_datagen.rl.nets import Critic
 from pemn_datagen.rl.population import train_population
 from pemn_datagen.rl.ppo import Trainer, gae
+from pemn_datagen.sim.rule import prior_config
 from pemn_datagen.spec import SelectSpec
 from pemn_datagen.stats import alpha_trend, by_alpha
 
@@ -231,7 +232,7 @@ def test_pair_success_batches_pairs_as_one_rollout_each_would(smoke):
     pairs = [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
     got = pair_success(smoke, 1, "rule", pairs, episodes=12, seed=0, split="val")
     maps = held_out_maps(smoke, 1, 12, seed=0, split="val")
-    drive = policy_fn(["rule", "rule"], smoke.training.bc_prior.rule_config(1))
+    drive = policy_fn(["rule", "rule"], prior_config(smoke.training.bc_prior, 1))
     for share, pair in zip(got, pairs, strict=True):
         o = run_episodes(smoke, 1, maps, drive, alphas=np.array(pair)[None])
         assert share == pytest.approx(o.episode_success), pair
@@ -359,8 +360,8 @@ def test_oncoming_min_keys_the_conditioned_clone_and_pemn_jobs_of_its_levels_onl
             update={"bc_prior": prior})})  # fmt: skip
 
     unset, default, level1 = with_(0.5), with_({1: 0.5}), with_({1: 8.0})
-    assert level1.training.bc_prior.rule_config(1).oncoming_min_mps == 8.0
-    assert level1.training.bc_prior.rule_config(3).oncoming_min_mps == 0.5
+    assert prior_config(level1.training.bc_prior, 1).oncoming_min_mps == 8.0
+    assert prior_config(level1.training.bc_prior, 3).oncoming_min_mps == 0.5
     for level in (1, 3):
         pemn = plan(spec, [level], algos=["pemn"])[:1]
         base = [baseline_job(spec, level, a) for a in ("ippo", "mappo", "mfpo")]

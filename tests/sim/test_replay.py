@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from pemn_datagen.data import logs as L
 from pemn_datagen.data.record import EpisodeBatch, record
 from pemn_datagen.data.tables import batch_tables, write_parquet
 from pemn_datagen.sim import kernels as K
@@ -87,7 +88,7 @@ def _assert_same_recording(orig: EpisodeBatch, rep: EpisodeBatch) -> None:
 @pytest.mark.parametrize("name", ["rule1", "rule3", "events"])
 def test_full_replay_reproduces_the_log(name, smoke, request):
     orig = request.getfixturevalue(name)
-    rep = R.record_replay(smoke, R.logs_from_batch(orig), threads=1)
+    rep = L.record_replay(smoke, L.logs_from_batch(orig), threads=1)
     _assert_same_recording(orig, rep)
     assert rep.policy == ["replay", "replay"]
 
@@ -101,7 +102,7 @@ def test_events_cover_every_ending(events, rule1):
 
 
 def test_replayed_car_follows_its_log_not_its_actions(smoke, events):
-    logs = R.logs_from_batch(events)
+    logs = L.logs_from_batch(events)
     eng = NarrowRoadEngine(smoke, 1, 2, autoreset=False, threads=1)
     eng.reset(maps=[log.map for log in logs])
     for e, log in enumerate(logs):
@@ -124,13 +125,13 @@ def test_replayed_car_follows_its_log_not_its_actions(smoke, events):
 def test_rule_ego_against_a_yielding_partner_reaches_its_goal(smoke, rule1, rule3):
     tried = 0
     for orig in (rule1, rule3):
-        logs = R.logs_from_batch(orig)
+        logs = L.logs_from_batch(orig)
         for e, log in enumerate(logs):
             partner = int(orig.labels["yielder"][e])
             if partner < 0:
                 continue
             ego = 1 - partner
-            rep = R.record_replay(smoke, [log], RuleDriver(), agents=[partner], threads=1)
+            rep = L.record_replay(smoke, [log], RuleDriver(), agents=[partner], threads=1)
             assert rep.policy[partner] == "replay" and rep.policy[ego] == "rule"
             assert rep.outcome[0, ego] == K.GOAL == orig.outcome[e, ego]
             # the partner is the log; the ego, the same driver against it, drives as it did
@@ -164,8 +165,8 @@ def test_ego_collision_with_a_replayed_car_counts_for_the_ego(smoke):
     orig = record(smoke, 1, "train", maps, RuleDriver(), np.nan, ["rule"] * 2, [""] * 2,
                   _ids("L1-train-clear", 2), threads=1)  # fmt: skip
     assert (orig.outcome == K.GOAL).all()  # no collision in the log
-    logs = R.logs_from_batch(orig)
-    rep = R.record_replay(smoke, logs, _pursue(1, 0), agents=[1], policy_name="pursuit",
+    logs = L.logs_from_batch(orig)
+    rep = L.record_replay(smoke, logs, _pursue(1, 0), agents=[1], policy_name="pursuit",
                           threads=1)  # fmt: skip
     assert (rep.outcome[:, 0] == K.COLLISION).all()
     assert rep.labels["collision_with"][:, 0].tolist() == ["car", "car"]
@@ -184,7 +185,7 @@ def test_ego_collision_with_a_replayed_car_counts_for_the_ego(smoke):
 
 
 def test_ego_observes_replayed_cars(smoke, rule1):
-    log = R.logs_from_batch(rule1)[0]
+    log = L.logs_from_batch(rule1)[0]
     live = NarrowRoadEngine(smoke, 1, 1, autoreset=False, threads=1)
     live.reset(maps=[log.map])
     rep = NarrowRoadEngine(smoke, 1, 1, autoreset=False, threads=1)
@@ -214,8 +215,8 @@ def _write_dataset(root, batches, spec=None):
 def test_load_episode_from_parquet_and_replay(smoke, rule1, rule3, tmp_path):
     _write_dataset(tmp_path, [rule1, rule3], smoke)
     for orig in (rule1, rule3):
-        logs = R.load_episodes(tmp_path, list(reversed(orig.episode_id)))[::-1]
-        for log, want in zip(logs, R.logs_from_batch(orig), strict=True):
+        logs = L.load_episodes(tmp_path, list(reversed(orig.episode_id)))[::-1]
+        for log, want in zip(logs, L.logs_from_batch(orig), strict=True):
             assert log.episode_id == want.episode_id and log.level == orig.level
             for f in ("pose", "command", "valid", "collided", "offroad", "present", "outcome",
                       "outcome_step"):  # fmt: skip
@@ -223,28 +224,28 @@ def test_load_episode_from_parquet_and_replay(smoke, rule1, rule3, tmp_path):
             assert log.map.seed == want.map.seed
             assert np.array_equal(log.map.centerline, want.map.centerline)
             assert np.array_equal(log.map.spawn, want.map.spawn)
-        _assert_same_recording(orig, R.record_replay(smoke, logs, threads=1))
-    one = R.load_episode(tmp_path, rule3.episode_id[2], spec=smoke)
+        _assert_same_recording(orig, L.record_replay(smoke, logs, threads=1))
+    one = L.load_episode(tmp_path, rule3.episode_id[2], spec=smoke)
     assert one.level == 3 and one.num_steps == rule3.num_steps[2]
     with pytest.raises(R.ReplayError, match="no episode 'nope'"):
-        R.load_episode(tmp_path, "nope")
+        L.load_episode(tmp_path, "nope")
 
 
 def test_load_refuses_a_map_the_seed_does_not_reproduce(smoke, rule1, events, tmp_path):
     edited = dataclasses.replace(rule1, maps=[_clear_road(m) for m in rule1.maps])
     _write_dataset(tmp_path / "a", [edited])
     with pytest.raises(R.ReplayError, match="does not reproduce the recorded map"):
-        R.load_episode(tmp_path / "a", edited.episode_id[0], spec=smoke)
+        L.load_episode(tmp_path / "a", edited.episode_id[0], spec=smoke)
     with pytest.raises(R.ReplayError, match="manifest.json"):
-        R.load_episode(tmp_path / "a", edited.episode_id[0])
+        L.load_episode(tmp_path / "a", edited.episode_id[0])
     _write_dataset(tmp_path / "b", [events])  # start steps edited
     with pytest.raises(R.ReplayError, match=r"start steps \[0, 0\]\) differ from map seed"):
-        R.load_episode(tmp_path / "b", events.episode_id[0], spec=smoke)
+        L.load_episode(tmp_path / "b", events.episode_id[0], spec=smoke)
 
 
 # ------------------------------------------------------------------ engine bookkeeping
 def test_set_replay_checks_and_reset_clears(smoke, rule1):
-    log = R.logs_from_batch(rule1)[0]
+    log = L.logs_from_batch(rule1)[0]
     eng = NarrowRoadEngine(smoke, 1, 1, autoreset=True, threads=1)
     eng.reset(maps=[log.map])
     kin = log.kin(0)
@@ -274,7 +275,7 @@ def test_set_replay_checks_and_reset_clears(smoke, rule1):
 
 
 def test_apply_refuses_another_map(smoke, rule1):
-    logs = R.logs_from_batch(rule1)
+    logs = L.logs_from_batch(rule1)
     eng = NarrowRoadEngine(smoke, 1, 1, autoreset=False, threads=1)
     eng.reset(maps=[logs[1].map])
     with pytest.raises(R.ReplayError, match="not on the map"):

@@ -7,7 +7,7 @@ import pytest
 
 from pemn_datagen.data.record import record
 from pemn_datagen.sim.rollout import held_out_maps, run_episodes, solo
-from pemn_datagen.sim.rule import RuleConfig, RuleDriver
+from pemn_datagen.sim.rule import RuleConfig, RuleDriver, prior_config
 
 
 @pytest.mark.parametrize("level", [1, 6])
@@ -38,7 +38,7 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     ones, and in a mixed pair the cooperative car is the one that yields; at strength 0 alpha
     changes nothing."""
     maps = held_out_maps(spec, 3, 80)
-    prior = RuleDriver(spec.training.bc_prior.rule_config(3))
+    prior = RuleDriver(prior_config(spec.training.bc_prior, 3))
     coop = run_episodes(spec, 3, maps, prior, alphas=[0.0, 0.0])
     selfish = run_episodes(spec, 3, maps, prior, alphas=[1.0, 1.0])
     assert coop.rate("collision") == 0.0, coop.counts
@@ -68,8 +68,8 @@ def test_a_car_giving_way_expects_a_clear_oncoming_car_to_keep_coming(spec):
     maps = held_out_maps(spec, 1, 300)
     floor = spec.training.bc_prior.oncoming_min(1)
     assert floor > 0.5  # the default spec sets it on level 1
-    base = dataclasses.replace(spec.training.bc_prior.rule_config(1), oncoming_min_mps=0.5)
-    now, before = RuleDriver(spec.training.bc_prior.rule_config(1)), RuleDriver(base)
+    base = dataclasses.replace(prior_config(spec.training.bc_prior, 1), oncoming_min_mps=0.5)
+    now, before = RuleDriver(prior_config(spec.training.bc_prior, 1)), RuleDriver(base)
     for pair in ([1.0, 0.0], [0.0, 1.0]):
         old = run_episodes(spec, 1, maps, before, alphas=pair)
         new = run_episodes(spec, 1, maps, now, alphas=pair)
