@@ -1,0 +1,157 @@
+"""The background traffic an ego drives against (a population policy, or recorded episodes
+replayed), and the checks of the dataset it comes from."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..data.logs import dataset_spec
+from ..rl.ppo import Policy
+from ..scenario import RoadMap
+from ..sim import kernels as K
+from ..sim.engine import NarrowRoadEngine
+from ..sim.replay import ReplayError
+from ..spec import Spec
+
+MODES = ("replay", "reactive")
+BASELINES = ("ippo", "mappo", "mfpo")
+PAPER_LEVELS = (1, 3, 6)
+_ENDED = (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
+
+
+class EgoError(Exception):
+    """An ego job or table that cannot run as asked; the message names the path at fault and
+    says what to run."""
+
+
+# ---------------------------------------------------------------------------- the dataset
+def _check_root(root: Path) -> Path:
+    root = Path(root)
+    if not root.is_dir():
+        raise EgoError(
+            f"{root}: no such dataset directory; build one with "
+            f"`pemn-datagen build SPEC --out {root}`"
+        )
+    return root
+
+
+def population_spec(root: str | os.PathLike[str], spec: Spec | None = None) -> Spec:
+    """The spec the dataset's population was trained with: its manifest's, else ``spec``."""
+    root = _check_root(Path(root))
+    if (root / "manifest.json").is_file():
+        try:
+            return dataset_spec(root)
+        except ReplayError as err:
+            raise EgoError(str(err)) from err
+    if spec is None:
+        raise EgoError(
+            f"{root}: not a finished dataset (no manifest.json); finish "
+            f"`pemn-datagen build SPEC --out {root}` or pass the spec"
+        )
+    return spec
+
+
+def _check_level(spec: Spec, level: int) -> None:
+    try:
+        spec.level(level)
+    except ValueError as err:
+        raise EgoError(str(err)) from err
+
+
+def _check_compatible(spec: Spec, pop: Spec, level: int) -> None:
+    """The ego must drive the engine and level that the population was trained on."""
+    _check_level(spec, level)
+    _check_level(pop, level)
+    if spec.engine != pop.engine or spec.level(level) != pop.level(level):
+        raise EgoError(
+            f"spec: the engine or level {level} differs from the dataset's (the background "
+            "policies and logs are of the dataset's); override only training or reward settings"
+        )
+
+
+# ---------------------------------------------------------------------------- traffic
+@dataclass(frozen=True)
+class Traffic:
+    """One kind of background traffic: a population policy and the personality it is given."""
+
+    name: str  # "0.2" (a personality of the grid) or "ippo", "mappo", "mfpo"
+    policy: Policy
+    alpha: float  # the background cars' personality input and mixing (1.0: baselines)
+    checkpoint: str  # the population job directory the policy comes from
+
+
+def traffic_name(kind: float | str) -> str:
+    """ "0.2" for a personality, the algorithm's name for a baseline."""
+    return kind if isinstance(kind, str) else f"{float(kind):.1f}"
+
+
+def load_traffic(
+    root: str | os.PathLike[str], spec: Spec, level: int, kinds: Sequence[float | str]
+) -> list[Traffic]:
+    """Background traffic of the population at ``root`` (trained with ``spec``): a float is
+    a personality (the PeMN policy of the pair (alpha, alpha)), a string a baseline."""
+    from ..rl.evaluate import population_policy
+
+    out = []
+    for kind in kinds:
+        try:
+            if isinstance(kind, str):
+                if kind not in BASELINES:
+                    raise EgoError(f"traffic: unknown kind {kind!r}; use a personality or one "
+                                   f"of {', '.join(BASELINES)}")  # fmt: skip
+                pol, ckpt = population_policy(root, spec, level, kind, None)
+                alpha = 1.0
+            else:
+                alpha = float(kind)
+                pol, ckpt = population_policy(root, spec, level, "pemn", (alpha, alpha))
+        except FileNotFoundError as err:
+            raise EgoError(f"{err} (run `pemn-datagen build` for this dataset)") from err
+        out.append(Traffic(traffic_name(kind), pol, alpha, ckpt))
+    return out
+
+
+class MixedDriver:
+    """An actor (engine -> actions (E, A, 2)) in which car (e, a) is driven by
+    ``policies[who[e, a]]`` (deterministic: the policy's mean) and cars with ``who`` -1 get
+    zeros (replayed or absent cars, whose actions the engine ignores). Each policy is called
+    once per step, on the cars it drives."""
+
+    def __init__(self, policies: Sequence[Policy], who: np.ndarray):
+        self.policies = list(policies)
+        self.who = who
+
+    def __call__(self, eng: NarrowRoadEngine) -> np.ndarray:
+        out = np.zeros((eng.num_envs, eng.num_agents, 2), np.float32)
+        for k, pol in enumerate(self.policies):
+            m = self.who == k
+            if m.any():
+                out[m] = pol.act(eng.obs[m], eng.alpha[m])
+        return out
+
+
+def _first_of_end(eng: NarrowRoadEngine, env: int, left: bool) -> int:
+    """The first present car of an end (of the other end if none is present there)."""
+    for want in (left, not left):
+        cars = np.flatnonzero(eng.present[env] & ((eng.direction[env] > 0) == want))
+        if len(cars):
+            return int(cars[0])
+    raise EgoError(f"env {env}: no car on the map")
+
+
+def _restart(eng: NarrowRoadEngine, envs: np.ndarray, maps: Sequence[RoadMap] | None) -> None:
+    """Start new episodes in ``envs`` now (the engine's auto-reset, on demand): on ``maps``,
+    else on the next maps of the engine's seed stream."""
+    eng.replay[envs] = False
+    if maps is None:
+        eng._draw_maps(envs)
+    else:
+        for e, m in zip(envs, maps, strict=True):
+            eng.load_map(int(e), m)
+    mask = np.zeros(eng.num_envs, np.bool_)
+    mask[envs] = True
+    eng._reset_kernel(mask)
