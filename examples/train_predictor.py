@@ -211,7 +211,7 @@ def train(train_ds: TrajectoryWindows, personality: bool, seed: int,
 
 
 def build_data(work: Path) -> Path:
-    from pemn_datagen.build import build
+    from pemn_datagen.pipeline.build import build
     from pemn_datagen.spec import load_spec
 
     root = work / "base"

@@ -65,7 +65,7 @@ def maps(
     seed: Annotated[int, typer.Option(help="Map seed (the same seed for every level)")] = 0,
 ) -> None:
     """Draw one sampled map of every level to a PNG."""
-    from .plot import save_level_maps
+    from .pipeline.plot import save_level_maps
     from .scenario import sample_map
 
     s = _spec(spec)
@@ -194,7 +194,7 @@ def train(
         TimeRemainingColumn,
     )
 
-    from .outdir import BuildError, claim, locked, owner, write_marker
+    from .pipeline.outdir import BuildError, claim, locked, owner, write_marker
     from .rl.checkpoints import CheckpointError
     from .rl.jobs import plan
     from .rl.population import train_population
@@ -331,7 +331,7 @@ def build(
     )
     from rich.table import Table
 
-    from .build import BuildError, build, summary_rows
+    from .pipeline.build import BuildError, build, summary_rows
 
     s = _spec(spec, set_)
     levels = _levels(s, level) if level else None
@@ -382,7 +382,7 @@ def verify(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
 @app.command()
 def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
     """Render the dataset's HTML report (report/index.html) from its tables."""
-    from .report import render_report
+    from .pipeline.report import render_report
 
     if not (root / "agents").is_dir():
         _fail(f"{root}: no agents tables; not a dataset directory (run build first)")
@@ -531,7 +531,7 @@ def ego_eval(
     typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} cells, "
                f"{time.perf_counter() - t0:.0f} s)", err=True)  # fmt: skip
     if csv_path.resolve() == (dataset / "ego" / "table.csv").resolve():
-        from .report import render_report
+        from .pipeline.report import render_report
 
         typer.echo(f"wrote {render_report(dataset)} (with the Table 1 section)", err=True)
 

@@ -22,7 +22,7 @@ def smoke() -> Spec:
 @pytest.fixture(scope="session")
 def built(tmp_path_factory) -> Path:
     """The smoke spec built once (with its report): tests read it, or copy it to change it."""
-    from pemn_datagen.build import build
+    from pemn_datagen.pipeline.build import build
 
     root = tmp_path_factory.mktemp("smoke") / "ds"
     build(load_spec(ROOT / "specs" / "smoke.yaml"), root, workers=1)

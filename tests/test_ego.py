@@ -16,8 +16,8 @@ import torch
 from typer.testing import CliRunner
 
 from pemn_datagen import ego as G
-from pemn_datagen.build import build
 from pemn_datagen.cli import app
+from pemn_datagen.pipeline.build import build
 from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.ppo import Policy
 from pemn_datagen.sim import kernels as K

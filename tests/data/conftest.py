@@ -20,7 +20,7 @@ LOADER_OVERRIDES = [
 @pytest.fixture(scope="session")
 def loaders_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The loaders' dataset, built once: read it, never change it."""
-    from pemn_datagen.build import build
+    from pemn_datagen.pipeline.build import build
     from pemn_datagen.spec import load_spec
 
     out = tmp_path_factory.mktemp("loaders") / "ds"

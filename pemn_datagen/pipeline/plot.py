@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
-from .scenario import RoadMap, box_corners  # noqa: E402
+from ..scenario import RoadMap, box_corners  # noqa: E402
 
 ROLE_COLOURS = {"left": "tab:blue", "right": "tab:red"}
 

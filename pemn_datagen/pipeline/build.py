@@ -33,11 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.manifest import MANIFEST, DatasetError, file_entry
-from .io import is_temp, sha256_file
+from ..data.manifest import MANIFEST, DatasetError, file_entry
+from ..io import is_temp, sha256_file
+from ..sim.engine import map_seed
+from ..spec import Spec
 from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
-from .sim.engine import map_seed
-from .spec import Spec
 
 __all__ = ["BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards"]
 
@@ -127,12 +127,12 @@ def _limit_threads(n: int) -> None:
 
 def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> ShardResult:
     """Roll one shard out and write its five files (each atomically). Pure in (spec, shard)."""
-    from .data.mcap_writer import write_mcap
-    from .data.record import record
-    from .data.tables import batch_tables, write_parquet
-    from .rl.evaluate import policy_fn, population_policy
-    from .scenario import sample_map
-    from .sim import kernels as K
+    from ..data.mcap_writer import write_mcap
+    from ..data.record import record
+    from ..data.tables import batch_tables, write_parquet
+    from ..rl.evaluate import policy_fn, population_policy
+    from ..scenario import sample_map
+    from ..sim import kernels as K
 
     _limit_threads(threads)
     spec = Spec.model_validate(spec_dict)
@@ -185,7 +185,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
 
 
 def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
-    from .io import atomic_write_text
+    from ..io import atomic_write_text
 
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"complete": complete, "files": entries}
@@ -353,7 +353,7 @@ def _remove_temp_files(root: Path) -> None:
 def _previous_manifest(root: Path, spec: Spec) -> dict | None:
     """The manifest a previous build of this spec left in ``root`` (None: none, another
     spec's, or unreadable: then nothing of it is trusted)."""
-    from .data.manifest import read_manifest
+    from ..data.manifest import read_manifest
 
     try:
         doc = read_manifest(root)
@@ -391,10 +391,10 @@ def _build(
     levels: list[int] | None, progress: Callable[[str, int, int, str], None] | None,
     report: bool,
 ) -> BuildSummary:  # fmt: skip
-    from .data.manifest import write_manifest
-    from .rl.checkpoints import CheckpointError
-    from .rl.jobs import plan
-    from .rl.population import train_population
+    from ..data.manifest import write_manifest
+    from ..rl.checkpoints import CheckpointError
+    from ..rl.jobs import plan
+    from ..rl.population import train_population
 
     previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
     known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}
@@ -541,7 +541,7 @@ def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]
 
 def _counts(root: Path, shards: list[Shard]) -> dict:
     """Episode, agent-step and outcome totals read back from the written tables."""
-    from .data.manifest import table_counts
+    from ..data.manifest import table_counts
 
     files = [s.files(root) for s in shards]
     return table_counts([f["agents"] for f in files], [f["steps"] for f in files])

@@ -19,7 +19,7 @@ import polars as pl
 import pytest
 from PIL import Image
 
-from pemn_datagen.report import render_report, report_main
+from pemn_datagen.pipeline.report import render_report, report_main
 
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 ROAD_LEN, HALF_W, DT, STEPS = 150.0, 3.6, 0.2, 100

@@ -31,10 +31,10 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
-from .io import atomic_output, atomic_write_text  # noqa: E402
+from ..io import atomic_output, atomic_write_text  # noqa: E402
+from ..scenario import box_corners  # noqa: E402
+from ..stats import wilson  # noqa: E402
 from .plot import ROLE_COLOURS  # noqa: E402
-from .scenario import box_corners  # noqa: E402
-from .stats import wilson  # noqa: E402
 
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 PEMN = "pemn"

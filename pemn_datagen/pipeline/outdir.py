@@ -18,8 +18,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .data.manifest import MANIFEST, ROOT_FILES, safe_relpath
-from .io import atomic_write_text, is_temp
+from ..data.manifest import MANIFEST, ROOT_FILES, safe_relpath
+from ..io import atomic_write_text, is_temp
 
 BUILD_FILE, LOCK_FILE = ROOT_FILES
 TOOL = "pemn-datagen"
@@ -114,7 +114,7 @@ def owner(root: Path) -> Owner | None:
 
 def write_marker(root: Path, spec_hash: str | None) -> None:
     """Say in ``root`` that it is ours, being built for ``spec_hash`` (None: ``train``)."""
-    from .data.manifest import package_version
+    from ..data.manifest import package_version
 
     doc = {"tool": TOOL, "version": package_version(), "spec_hash": spec_hash}
     atomic_write_text(root / BUILD_FILE, json.dumps(doc) + "\n")
