@@ -1,0 +1,113 @@
+"""The report's HTML helpers: escaping, tables, images, the manifest summary."""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from .figures import png_size  # noqa: E402
+from .tables import OUTCOMES  # noqa: E402
+
+# ----------------------------------------------------------------------------- HTML
+
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,Helvetica,Arial,sans-serif;
+ max-width:1180px;margin:0 auto;padding:1.2rem 1.6rem 3rem;color:#222;line-height:1.45;
+ background:#fff}
+h1{font-size:1.65rem;margin:.2rem 0 .4rem}
+h2{font-size:1.3rem;border-bottom:2px solid #ddd;padding-bottom:.2rem;margin-top:2.2rem}
+h3{font-size:1.05rem;margin:1.4rem 0 .3rem}
+p.lead{color:#555;margin-top:0}
+nav{margin:.6rem 0 1rem;font-size:.95rem}nav a{margin-right:.9rem}
+table{border-collapse:collapse;font-size:.86rem;margin:.5rem 0 1.2rem}
+caption{text-align:left;font-size:.85rem;color:#555;padding-bottom:.25rem}
+th,td{border:1px solid #d0d0d0;padding:.22rem .55rem}
+th{background:#f2f2f2;font-weight:600}
+td.num{text-align:right;font-variant-numeric:tabular-nums}
+tbody tr:nth-child(even){background:#fafafa}
+figure{margin:.6rem 0 1rem}
+figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:.84rem;color:#555;margin-top:.2rem}
+.row{display:flex;flex-wrap:wrap;gap:1rem;align-items:flex-start}
+.row figure{flex:1 1 420px;margin:.4rem 0}
+.note{background:#fff8e1;border-left:4px solid #f0b400;padding:.4rem .8rem}
+dl.meta{display:grid;grid-template-columns:max-content 1fr;gap:.1rem 1.2rem;font-size:.88rem}
+dl.meta dt{font-weight:600}dl.meta dd{margin:0;font-family:ui-monospace,monospace}
+"""
+
+
+def _e(x: Any) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def fmt_rate(r: float | None) -> str:
+    """A rate as shown in the tables: percent with one decimal, a dash for none."""
+    return "–" if r is None or r != r else f"{100 * r:.1f}%"
+
+
+def _table(
+    headers: list[str], rows: list[list[tuple[str, bool]]], table_id: str, caption: str
+) -> str:
+    """An HTML table; each cell is (text, numeric)."""
+    head = "".join(f"<th>{_e(h)}</th>" for h in headers)
+    body = "".join(
+        "<tr>"
+        + "".join(f'<td class="num">{_e(c)}</td>' if num else f"<td>{_e(c)}</td>" for c, num in r)
+        + "</tr>"
+        for r in rows
+    )
+    return (
+        f'<table id="{_e(table_id)}"><caption>{_e(caption)}</caption>'
+        f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    )
+
+
+def _outcome_html(t: pl.DataFrame, table_id: str, caption: str) -> str:
+    headers = ["policy", "split", *OUTCOMES, "episodes", "agents"]
+    rows = [
+        [(r["policy"], False), (r["split"], False)]
+        + [(fmt_rate(r[o]), True) for o in OUTCOMES]
+        + [(str(r["episodes"]), True), (str(r["agents"]), True)]
+        for r in t.iter_rows(named=True)
+    ]
+    if not rows:
+        return '<p class="note">No agents with an outcome.</p>'
+    return _table(headers, rows, table_id, caption)
+
+
+def _img(name: str, alt: str, caption: str, out: Path) -> str:
+    w, h = png_size(out / name)
+    return (
+        f'<figure><img src="{_e(name)}" alt="{_e(alt)}" width="{w}" height="{h}" '
+        f'loading="eager"><figcaption>{caption}</figcaption></figure>'
+    )
+
+
+def _manifest_html(root: Path) -> str:
+    path = root / "manifest.json"
+    if not path.is_file():
+        return ""
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        return f'<p class="note">manifest.json could not be read: {_e(err)}</p>'
+    if not isinstance(m, dict):
+        return ""
+    items: list[tuple[str, Any]] = []
+    for k, v in m.items():
+        if isinstance(v, (str, int, float, bool)) or v is None:
+            items.append((k, v))
+        elif isinstance(v, dict):
+            items += [
+                (f"{k}.{k2}", v2)
+                for k2, v2 in v.items()
+                if isinstance(v2, (str, int, float, bool)) or v2 is None
+            ]
+    first = ("spec_hash", "version", "spec_name", "name", "created")
+    items.sort(key=lambda kv: (0, first.index(kv[0])) if kv[0] in first else (1, 0))
+    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in items[:40])
+    return f'<h3>Manifest</h3><dl class="meta">{dl}</dl>' if dl else ""
