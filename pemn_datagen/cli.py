@@ -65,64 +65,46 @@ def maps(
     seed: Annotated[int, typer.Option(help="Map seed (the same seed for every level)")] = 0,
 ) -> None:
     """Draw one sampled map of every level to a PNG."""
-    from .pipeline.plot import save_level_maps
+    from .pipeline.plot import map_title, save_level_maps
     from .scenario import sample_map
 
     s = _spec(spec)
-    drawn, titles = [], []
-    for lv in s.levels:
-        m = sample_map(lv, s.engine, seed)
-        drawn.append(m)
-        p = m.params
-        titles.append(
-            f"level {lv.level}: {p['geometry']}, {p['length_m']:.0f} m, width "
-            f"{p['width_m']:.1f} m, {p['num_obstacles']} obstacles, turn {p['turn_deg']:.0f} deg, "
-            f"bottleneck {p['bottleneck_depth_m']:.2f} m (seed {seed})"
-        )
+    drawn = [sample_map(lv, s.engine, seed) for lv in s.levels]
+    titles = [map_title(lv.level, m, seed) for lv, m in zip(s.levels, drawn, strict=True)]
     path = save_level_maps(drawn, out, titles)
     typer.echo(f"wrote {path}")
 
 
 def _outcome_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int | None) -> None:
-    from .sim.rollout import held_out_maps, run_episodes, solo
-    from .sim.rule import RuleDriver
+    from .pipeline.checks import rule_check
 
-    driver = RuleDriver()
     typer.echo(
         f"rule drivers on {n} held-out (test split) maps per level, seed {seed}\n"
         "level | lone: goal  coll  off   | pair: both-goal  goal  coll  off   dead  tout | "
         "mean steps | s"
     )
     for lv in levels:
-        t0 = time.perf_counter()
-        maps_ = held_out_maps(spec, lv, n, seed=seed)
-        lone = run_episodes(spec, lv, solo(maps_), driver, threads=threads)
-        pair = run_episodes(spec, lv, maps_, driver, threads=threads)
+        r = rule_check(spec, lv, n, seed, threads)
+        lone, pair = r.lone, r.pair
         typer.echo(
             f"{lv:5d} |       {lone.rate('goal'):.3f} {lone.rate('collision'):.3f} "
             f"{lone.rate('offroad'):.3f} |       {pair.episode_success:.3f}     "
             f"{pair.rate('goal'):.3f} {pair.rate('collision'):.3f} {pair.rate('offroad'):.3f} "
             f"{pair.rate('deadlock'):.3f} {pair.rate('timeout'):.3f} | {pair.mean_steps:10.0f} | "
-            f"{time.perf_counter() - t0:.1f}"
+            f"{r.seconds:.1f}"
         )
 
 
 def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int | None) -> None:
     """Rule drivers with the spec's personality prior (``training.bc_prior``): collision and
     both-goal rates of each diagonal pair and of the two most mixed ones."""
-    from .sim.rollout import held_out_maps, run_episodes
-    from .sim.rule import RuleDriver, prior_config
+    from .pipeline.checks import prior_check, prior_pairs
 
-    grid = spec.personality.alphas
-    pairs = [(a, a) for a in grid] + [(grid[0], grid[-1]), (grid[-1], grid[0])]
+    pairs = prior_pairs(spec)
     typer.echo(f"\nwith the personality prior {spec.training.bc_prior.model_dump()}")
     typer.echo("level | " + " ".join(f"({a:.1f},{b:.1f})" for a, b in pairs) + "   collision")
     for lv in levels:
-        maps_ = held_out_maps(spec, lv, n, seed=seed)
-        driver = RuleDriver(prior_config(spec.training.bc_prior, lv))
-        res = [
-            run_episodes(spec, lv, maps_, driver, alphas=list(p), threads=threads) for p in pairs
-        ]
+        res = prior_check(spec, lv, n, seed, threads)
         typer.echo(f"{lv:5d} | " + " ".join(f"{r.rate('collision'):9.3f}" for r in res))
         typer.echo("      | " + " ".join(f"{r.episode_success:9.3f}" for r in res) + "   both-goal")
 
@@ -260,8 +242,7 @@ def grid(
     import json
 
     from .io import atomic_write_text
-    from .rl.evaluate import grid_tables
-    from .stats import alpha_trend, by_alpha, by_alpha_se
+    from .pipeline.checks import population_grid
 
     s = _spec(spec, set_)
     if json_ is not None and json_.is_dir():
@@ -269,33 +250,30 @@ def grid(
     report = {}
     for lv in _levels(s, level):
         try:
-            g = grid_tables(out, s, lv, episodes)
+            g = population_grid(out, s, lv, episodes)
         except FileNotFoundError as err:
             _fail(str(err))
-        n_ft = sum(1 for x in g.sources if not x.startswith("pemn-base"))
-        typer.echo(f"level {lv}: {episodes} held-out episodes per pair; {n_ft} of "
-                   f"{len(g.sources)} pairs fine-tuned, the rest the conditioned base")  # fmt: skip
-        for title, table in (("success", g.success), ("collision", g.collision)):
+        alphas, rate, se = g["alphas"], g["collision_by_alpha"], g["collision_by_alpha_se"]
+        n_ft = sum(1 for x in g["sources"] if not x.startswith("pemn-base"))
+        n_pairs = len(g["sources"])
+        typer.echo(f"level {lv}: {episodes} held-out episodes per pair; {n_ft} of {n_pairs} "
+                   "pairs fine-tuned, the rest the conditioned base")  # fmt: skip
+        for title in ("success", "collision"):
             typer.echo(f"{title:9} (rows alpha_left, columns alpha_right)")
-            typer.echo("        " + " ".join(f"{a:5.1f}" for a in g.alphas))
-            for a, row in zip(g.alphas, table, strict=True):
+            typer.echo("        " + " ".join(f"{a:5.1f}" for a in alphas))
+            for a, row in zip(alphas, g[title], strict=True):
                 typer.echo(f"  {a:4.1f}  " + " ".join(f"{x:5.2f}" for x in row))
-        rate, se = by_alpha(g.collision), by_alpha_se(g.collision_se)
-        slope, slope_se = alpha_trend(g.alphas, g.collision, g.collision_se)
-        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(g.alphas, rate, strict=True))
+        pairs = " ".join(f"{a:.1f}:{c:.3f}" for a, c in zip(alphas, rate, strict=True))
         typer.echo(f"collision of the pairs with each alpha (its row and column): {pairs}")
-        errs = " ".join(f"{a:.1f}:{e:.3f}" for a, e in zip(g.alphas, se, strict=True))
+        errs = " ".join(f"{a:.1f}:{e:.3f}" for a, e in zip(alphas, se, strict=True))
         typer.echo(f"  standard error (episodes as the unit): {errs}")
         rises = sum(b > a for a, b in zip(rate, rate[1:], strict=False))
+        cells = len(alphas) ** 2
+        slope, slope_se = g["collision_slope"], g["collision_slope_se"]
         typer.echo(f"  trend: {slope:+.4f} +- {slope_se:.4f} per unit of the pair's mean alpha "
-                   f"(least squares over the {g.collision.size} pairs, +- one standard error); "
-                   f"{rises} of {len(rate) - 1} steps in alpha rise")  # fmt: skip
-        report[str(lv)] = {
-            "episodes": episodes, "alphas": g.alphas, "sources": g.sources,
-            "success": g.success.tolist(), "collision": g.collision.tolist(),
-            "collision_se": g.collision_se.tolist(), "collision_by_alpha": rate,
-            "collision_by_alpha_se": se, "collision_slope": slope, "collision_slope_se": slope_se,
-        }  # fmt: skip
+                   f"(least squares over the {cells} pairs, +- one standard error); {rises} of "
+                   f"{len(rate) - 1} steps in alpha rise")  # fmt: skip
+        report[str(lv)] = g
     if json_ is not None:
         json_.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(json_, json.dumps({"spec": s.name, "levels": report}, indent=1))

@@ -1,4 +1,5 @@
-"""Figures of maps and trajectories (matplotlib, Agg backend; no screen needed)."""
+"""Figures of sampled maps (matplotlib, Agg backend; no screen needed): the ``maps`` command
+and the colours the report shares."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from ..io import atomic_output  # noqa: E402
 from ..scenario import RoadMap, box_corners  # noqa: E402
 
 ROLE_COLOURS = {"left": "tab:blue", "right": "tab:red"}
@@ -36,16 +38,19 @@ def draw_map(ax, road: RoadMap, car_size: tuple[float, float] = (5.0, 2.0)) -> N
     ax.autoscale_view()
 
 
-def draw_trajectories(ax, xy: np.ndarray, valid: np.ndarray, roles: list[str]) -> None:
-    """xy (T, A, 2), valid (T, A)."""
-    for a, role in enumerate(roles):
-        pts = xy[valid[:, a], a]
-        if len(pts):
-            ax.plot(pts[:, 0], pts[:, 1], "-", color=ROLE_COLOURS[role], lw=1.2)
-            ax.plot(pts[-1, 0], pts[-1, 1], "o", color=ROLE_COLOURS[role], ms=3)
+def map_title(level: int, road: RoadMap, seed: int) -> str:
+    """One line describing a sampled map: geometry, length, width, obstacles, turn and
+    bottleneck, and its seed."""
+    p = road.params
+    return (
+        f"level {level}: {p['geometry']}, {p['length_m']:.0f} m, width {p['width_m']:.1f} m, "
+        f"{p['num_obstacles']} obstacles, turn {p['turn_deg']:.0f} deg, bottleneck "
+        f"{p['bottleneck_depth_m']:.2f} m (seed {seed})"
+    )
 
 
 def save_level_maps(maps: list[RoadMap], path: str | Path, titles: list[str]) -> Path:
+    """The maps one above the other, each with its title, as a PNG at ``path``."""
     n = len(maps)
     fig, axes = plt.subplots(n, 1, figsize=(14, 2.6 * n))
     for ax, m, title in zip(np.atleast_1d(axes), maps, titles, strict=True):
@@ -55,6 +60,7 @@ def save_level_maps(maps: list[RoadMap], path: str | Path, titles: list[str]) ->
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_output(path, durable=False) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return path
