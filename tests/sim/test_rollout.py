@@ -1,0 +1,45 @@
+"""The rollout primitive: held-out maps per split, one end's cars alone, outcome counts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim.rollout import (
+    all_goal_episodes,
+    held_out_maps,
+    rollout_status,
+    run_episodes,
+    solo,
+)
+from pemn_datagen.sim.rule import RuleDriver
+
+
+def test_held_out_maps_are_reproducible_and_disjoint_by_split(smoke):
+    a = held_out_maps(smoke, 1, 5, seed=3, split="test")
+    b = held_out_maps(smoke, 1, 5, seed=3, split="test")
+    v = held_out_maps(smoke, 1, 5, seed=3, split="val")
+    assert [m.seed for m in a] == [m.seed for m in b]
+    assert not {m.seed for m in a} & {m.seed for m in v}
+    assert all(np.array_equal(x.obstacles, y.obstacles) for x, y in zip(a, b, strict=True))
+
+
+def test_solo_keeps_one_end_only(smoke):
+    maps = held_out_maps(smoke, 1, 3)
+    for end, sign in (("left", 1), ("right", -1)):
+        for m in solo(maps, end):
+            assert m.present.any()
+            assert np.all(m.present == (np.sign(m.direction) == sign))
+
+
+def test_run_episodes_counts_what_rollout_status_returns(smoke):
+    maps = held_out_maps(smoke, 1, 12)
+    status, present, steps = rollout_status(smoke, 1, maps, RuleDriver(), threads=1)
+    out = run_episodes(smoke, 1, maps, RuleDriver(), threads=1)
+    assert out.episodes == 12 and out.agents == int(present.sum())
+    for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
+        assert out.counts[K.OUTCOME_NAMES[code]] == int(((status == code) & present).sum())
+    assert sum(out.counts.values()) == out.agents  # every present car ended one way
+    assert out.all_goal == int(all_goal_episodes(status, present).sum())
+    assert out.mean_steps == float(steps.mean()) and (steps > 0).all()
+    assert 0.0 <= out.episode_success <= 1.0
