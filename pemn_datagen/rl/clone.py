@@ -20,7 +20,7 @@ from .ppo import Policy, behaviour_clone
 log = logging.getLogger(__name__)
 
 
-def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
+def clone_dir(spec: Spec, level: int, policy: Policy, root: Path) -> Path:
     """Where the warm start of this level and actor kind is cached, keyed by what it fits."""
     tr = spec.training
     kind = "conditioned" if policy.conditioned else "plain"
@@ -41,11 +41,11 @@ def clone_dir(spec: Spec, level: int, policy: Policy, out: Path) -> Path:
     if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
         payload["over_accel_weight"] = weight
     key = content_key(payload)
-    return out / "population" / f"level={level}" / f"bc-{kind}-{key}"
+    return root / "population" / f"level={level}" / f"bc-{kind}-{key}"
 
 
 def warm_start(
-    spec: Spec, level: int, policy: Policy, out: Path
+    spec: Spec, level: int, policy: Policy, root: Path
 ) -> tuple[list[float], dict | None]:
     """Behaviour-clone the rule driver into the policy's actor and normaliser, once per level
     and actor kind: the clone is cached (``bc-<kind>-<key>/``) and shared by every job that
@@ -57,7 +57,7 @@ def warm_start(
     tr = spec.training
     k = tr.clone_candidates(level) if policy.conditioned else 1
     if k == 1:
-        return _fit_clone(spec, level, policy, out), None
+        return _fit_clone(spec, level, policy, root), None
     from .evaluate import clone_score
 
     episodes = tr.bc_candidate_episodes
@@ -66,8 +66,8 @@ def warm_start(
         seed = tr.seed * k + i
         cspec = spec.model_copy(update={"training": tr.model_copy(update={"seed": seed})})
         cand = copy.deepcopy(policy)
-        mse = _fit_clone(cspec, level, cand, out)
-        d = clone_dir(cspec, level, cand, out)
+        mse = _fit_clone(cspec, level, cand, root)
+        d = clone_dir(cspec, level, cand, root)
         # on this seed's validation maps, the same for every candidate
         score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
         if score_file.is_file():
@@ -88,11 +88,11 @@ def warm_start(
     return best[2], record
 
 
-def _fit_clone(spec: Spec, level: int, policy: Policy, out: Path) -> list[float]:
+def _fit_clone(spec: Spec, level: int, policy: Policy, root: Path) -> list[float]:
     """Load the level's cached clone of ``spec`` into the policy, fitting and caching it
     first if there is none; returns its mean squared error by DAgger round."""
     tr = spec.training
-    d = clone_dir(spec, level, policy, out)
+    d = clone_dir(spec, level, policy, root)
     # what cloning fits: the normaliser and the actor's mean; the policy keeps its own log_std
     keep = ("norm.", "actor.mean.")
     if not (d / "bc.json").is_file():

@@ -147,7 +147,7 @@ def clone_score(spec: Spec, level: int, policy: Policy, episodes: int, seed: int
             "collision_by_alpha": by_alpha(g.collision)}  # fmt: skip
 
 
-def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:
+def pair_policy(root, spec: Spec, level: int, alphas: tuple[float, float]) -> tuple[Policy, str]:
     """The population's policy for a personality pair: its fine-tune if trained, else the
     level's conditioned base (given the pair's alphas as input). Returns (policy, job name)."""
     from .checkpoints import load_policy
@@ -158,10 +158,10 @@ def pair_policy(out, spec: Spec, level: int, alphas: tuple[float, float]) -> tup
     base_key = job_key(spec, base, None)
     pair = Job(level, "pemn", tuple(alphas), tr.pair_budget_agent_steps, "pemn-base")
     for job, key in ((pair, job_key(spec, pair, base_key)), (base, base_key)):
-        d = job_dir(out, job, key)
+        d = job_dir(root, job, key)
         if (d / "job.json").is_file():
             return load_policy(d), d.name
-    raise FileNotFoundError(f"{job_dir(out, base, base_key)}: level {level} has no trained "
+    raise FileNotFoundError(f"{job_dir(root, base, base_key)}: level {level} has no trained "
                             "PeMN base; run `pemn-datagen train` first")  # fmt: skip
 
 
@@ -177,7 +177,7 @@ class GridTables(NamedTuple):
     sources: list[str]
 
 
-def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
+def grid_tables(root, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
     """Success and collision rates over the personality grid on held-out test maps, each pair
     driven by its population policy (``pair_policy``)."""
     grid = spec.personality.alphas
@@ -188,7 +188,7 @@ def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0)
     maps = held_out_maps(spec, level, episodes, seed=seed, split="test")
     for i, al in enumerate(grid):
         for j, ar in enumerate(grid):
-            pol, name = pair_policy(out, spec, level, (al, ar))
+            pol, name = pair_policy(root, spec, level, (al, ar))
             sources.append(name)
             alphas = np.array([[al] * n_end + [ar] * n_end])
             status, present, _ = rollout_status(spec, level, maps, policy_fn([pol] * 2 * n_end),
@@ -199,7 +199,7 @@ def grid_tables(out, spec: Spec, level: int, episodes: int = 100, seed: int = 0)
 
 
 def population_policy(
-    out, spec: Spec, level: int, algo: str, alphas: tuple[float, float] | None
+    root, spec: Spec, level: int, algo: str, alphas: tuple[float, float] | None
 ) -> tuple[Policy, str]:
     """A trained policy of the population: PeMN for a personality pair (see pair_policy),
     or a baseline (``algo`` ippo / mappo / mfpo, ``alphas`` None). Returns (policy, job
@@ -210,9 +210,9 @@ def population_policy(
     if algo == "pemn":
         if alphas is None:
             raise ValueError("population_policy: PeMN needs a personality pair")
-        return pair_policy(out, spec, level, alphas)
+        return pair_policy(root, spec, level, alphas)
     job = baseline_job(spec, level, algo)
-    d = job_dir(out, job, job_key(spec, job, None))
+    d = job_dir(root, job, job_key(spec, job, None))
     if not (d / "job.json").is_file():
         raise FileNotFoundError(f"{d}: level {level} has no trained {algo}; train it first")
     return load_policy(d), d.name

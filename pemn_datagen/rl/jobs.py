@@ -2,7 +2,7 @@
 fine-tune of it for every personality pair of the grid, and the IPPO, MAPPO and MFPO
 baselines; each job's key and directory.
 
-Each job lives in ``<out>/population/level=<L>/<name>-<key>/`` (see ``rl.checkpoints``). The
+Each job lives in ``<root>/population/level=<L>/<name>-<key>/`` (see ``rl.checkpoints``). The
 key hashes everything that produced the job (spec sections, job parameters, the parent's
 key), so a rerun finds a finished job and a changed recipe trains a new one.
 """
@@ -116,5 +116,5 @@ def _key_exclude(algo: str) -> dict:
     return drop | dict.fromkeys(later, True)
 
 
-def job_dir(out: Path, job: Job, key: str) -> Path:
-    return out / "population" / f"level={job.level}" / f"{job.name}-{key}"
+def job_dir(root: Path, job: Job, key: str) -> Path:
+    return root / "population" / f"level={job.level}" / f"{job.name}-{key}"

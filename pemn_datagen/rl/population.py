@@ -20,11 +20,11 @@ log = logging.getLogger(__name__)
 
 
 def run_job(
-    spec: Spec, job: Job, out: Path, parent_dir: Path | None, key: str,
+    spec: Spec, job: Job, root: Path, parent_dir: Path | None, key: str,
     on_iter: Callable[[IterStats], None] | None = None,
 ) -> Path:  # fmt: skip
     """Train one job and write its directory atomically (a temp dir, renamed when done)."""
-    final = job_dir(out, job, key)
+    final = job_dir(root, job, key)
     t0 = time.perf_counter()
     tr = spec.training
     trainer = Trainer(spec, job.level, job.algo, alphas=job.alphas, seed=tr.seed)
@@ -32,7 +32,7 @@ def run_job(
     if parent_dir is not None:
         trainer.policy.load_state_dict(load_policy(parent_dir).state_dict())
     elif tr.warm_start == "rule_bc":
-        bc_mse, clones = warm_start(spec, job.level, trainer.policy, out)
+        bc_mse, clones = warm_start(spec, job.level, trainer.policy, root)
     # A warm-started actor keeps the observation statistics it was fitted with: letting PPO's
     # rollouts move them changes the actor's function without a gradient step. Level 2's
     # clone pair reached both goals in 97 % of held-out episodes; after 4M steps of PPO with
@@ -154,7 +154,7 @@ def _keep_best(
 
 
 def train_population(
-    spec: Spec, out: Path, jobs: list[Job],
+    spec: Spec, root: Path, jobs: list[Job],
     on_job: Callable[[Job, str], None] | None = None,
     on_iter: Callable[[IterStats], None] | None = None,
 ) -> dict[str, Path]:  # fmt: skip
@@ -169,13 +169,13 @@ def train_population(
             parent_key = done[(job.level, job.parent)]
             parent_dir = dirs[f"level{job.level}/{job.parent}"]
         key = job_key(spec, job, parent_key)
-        d = job_dir(out, job, key)
+        d = job_dir(root, job, key)
         if (d / "job.json").is_file():
             status = "skipped (done)"
         else:
             if on_job:
                 on_job(job, "training")
-            d = run_job(spec, job, out, parent_dir, key, on_iter)
+            d = run_job(spec, job, root, parent_dir, key, on_iter)
             status = "trained"
         if on_job:
             on_job(job, status)
