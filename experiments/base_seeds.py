@@ -1,5 +1,5 @@
 """The level's personality-conditioned PeMN base by seed: its clone, then PPO with the
-spec's base budget, each scored over the personality grid on validation maps (session 9).
+spec's base budget, each scored over the personality grid on validation maps.
 
     python experiments/base_seeds.py --level 1 --seeds 0 1 2 [--set training.ppo.lr=1e-4]
     python experiments/base_seeds.py --level 1 --clone-set training.bc_samples_conditioned=4000000

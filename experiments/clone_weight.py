@@ -1,5 +1,5 @@
 """The conditioned clone alone, fitted with an over-acceleration weight, over the personality
-grid on validation maps (session 7, level 1).
+grid on validation maps (level 1).
 
     python experiments/clone_weight.py --level 1 --weight 10 [--episodes 100]
     python experiments/clone_weight.py --level 1 --rule        # the rule driver it imitates

@@ -1,5 +1,5 @@
 """The rule driver with the spec's personality prior over the whole personality grid, on
-validation maps, with RuleConfig fields overridden (session 8: the oncoming-speed floor).
+validation maps, with RuleConfig fields overridden (the study of the oncoming-speed floor).
 
     python experiments/rule_grid.py --level 1 [--episodes 200] [--set oncoming_min_mps=8]
 

@@ -257,7 +257,7 @@ def ego_key(
         "ego": {"mode": mode, "budget": budget, "seed": seed,
                 "max_logs": max_logs if mode == "replay" else None},
         # 2: a warm-started ego keeps its observation statistics; 3: the PPO update uses the
-        # ego's own critic inputs (session 5's first update fell back to MAPPO's masked ones)
+        # ego's own critic inputs (an earlier update fell back to MAPPO's masked ones)
         "recipe": 3,
     }  # fmt: skip
     return content_key(payload)
