@@ -21,6 +21,7 @@ traffic baseline, a partner for curricula, and the proof that every level is sol
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -76,26 +77,20 @@ class RuleConfig:
     for each other. 0.5: always its own speed."""
 
     def vector(self) -> np.ndarray:
-        return np.array(
-            [
-                self.cruise_mps,
-                self.swerve_mps,
-                self.decel,
-                self.ramp_m,
-                self.clearance_m,
-                self.time_margin_s,
-                self.follow_gap_m,
-                self.look_min_m,
-                self.look_per_mps,
-                self.look_base_m,
-                self.personality,
-                self.margin_span_s,
-                self.commit_span_m,
-                self.cruise_span,
-                self.oncoming_min_mps,
-            ],
-            dtype=np.float64,
-        )
+        """The fields in their order, as the kernel reads them (indices below)."""
+        return np.array([getattr(self, f.name) for f in dataclasses.fields(self)], np.float64)
+
+
+# the kernel's indices into RuleConfig.vector(), each found by its field's name
+_FIELDS = [f.name for f in dataclasses.fields(RuleConfig)]
+(C_CRUISE, C_SWERVE, C_DECEL, C_RAMP, C_CLEAR, C_TMARGIN, C_FOLLOW, C_LOOK_MIN, C_LOOK_PER,
+ C_LOOK_BASE, C_PERSONALITY, C_MARGIN_SPAN, C_COMMIT_SPAN, C_CRUISE_SPAN, C_ONCOMING) = (
+    _FIELDS.index(n) for n in (
+        "cruise_mps", "swerve_mps", "decel", "ramp_m", "clearance_m", "time_margin_s",
+        "follow_gap_m", "look_min_m", "look_per_mps", "look_base_m", "personality",
+        "margin_span_s", "commit_span_m", "cruise_span", "oncoming_min_mps",
+    )
+)  # fmt: skip
 
 
 def prior_config(prior: RulePriorSpec, level: int) -> RuleConfig:
@@ -204,15 +199,8 @@ def rule_kernel(
 ):
     n_env = kin.shape[0]
     n_agents = kin.shape[1]
-    cruise, swerve, decel, ramp, clear, tmargin, follow = (
-        cfg[0],
-        cfg[1],
-        cfg[2],
-        cfg[3],
-        cfg[4],
-        cfg[5],
-        cfg[6],
-    )
+    cruise, swerve, decel, ramp = cfg[C_CRUISE], cfg[C_SWERVE], cfg[C_DECEL], cfg[C_RAMP]
+    clear, tmargin, follow = cfg[C_CLEAR], cfg[C_TMARGIN], cfg[C_FOLLOW]
     half_l = 0.5 * prm[K.P_CAR_L]
     wheelbase = prm[K.P_CAR_L]
     margin = half_l + clear
@@ -229,10 +217,11 @@ def rule_kernel(
             v = kin[e, a, 3]
             sgn = float(direction[e, a])
             al = alpha[e, a]
-            tmargin_a = tmargin - cfg[10] * cfg[11] * al
-            insist = cfg[10] * cfg[12] * al
-            cruise_a = cruise * (1.0 + cfg[10] * cfg[13] * (al - 0.5))
-            onc_min = 0.5 + (cfg[14] - 0.5) * (1.0 - cfg[10] * al)
+            p = cfg[C_PERSONALITY]
+            tmargin_a = tmargin - p * cfg[C_MARGIN_SPAN] * al
+            insist = p * cfg[C_COMMIT_SPAN] * al
+            cruise_a = cruise * (1.0 + p * cfg[C_CRUISE_SPAN] * (al - 0.5))
+            onc_min = 0.5 + (cfg[C_ONCOMING] - 0.5) * (1.0 - p * al)
             j = seg[e, a]
             s_c, d_c, tt = K.frenet(x, y, cl[e], cs[e], j)
             # --- which obstacle zones must this car wait for? ---
@@ -298,7 +287,7 @@ def rule_kernel(
                         stop_s = gap
             # --- lateral target and pure pursuit ---
             lane_d = -sgn * 0.5 * K._half_width_at(hw[e], j, tt)
-            look = max(cfg[7], cfg[8] * v + cfg[9])
+            look = max(cfg[C_LOOK_MIN], cfg[C_LOOK_PER] * v + cfg[C_LOOK_BASE])
             s_look = s_c + sgn * look
             jl = min(max(int(s_look / (length[e] / n_seg[e])), 0), n_seg[e] - 1)
             hw_l = hw[e, jl]
