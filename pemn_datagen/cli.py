@@ -242,7 +242,7 @@ def grid(
     import json
 
     from .io import atomic_write_text
-    from .pipeline.checks import population_grid
+    from .pipeline.checks import grid_report
 
     s = _spec(spec, set_)
     if json_ is not None and json_.is_dir():
@@ -250,7 +250,7 @@ def grid(
     report = {}
     for lv in _levels(s, level):
         try:
-            g = population_grid(out, s, lv, episodes)
+            g = grid_report(out, s, lv, episodes)
         except FileNotFoundError as err:
             _fail(str(err))
         alphas, rate, se = g["alphas"], g["collision_by_alpha"], g["collision_by_alpha_se"]

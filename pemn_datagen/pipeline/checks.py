@@ -8,8 +8,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..rl.evaluate import grid_tables
-from ..sim.rollout import Outcomes, held_out_maps, run_episodes, solo
+from ..rl.evaluate import population_grid
+from ..sim.rollout import Outcomes, held_out_maps, rollout, solo
 from ..sim.rule import RuleDriver, prior_config
 from ..spec import Spec
 from ..stats import alpha_trend, by_alpha, by_alpha_se
@@ -32,8 +32,8 @@ def rule_check(
     t0 = time.perf_counter()
     driver = RuleDriver()
     maps = held_out_maps(spec, level, n, seed=seed)
-    lone = run_episodes(spec, level, solo(maps), driver, threads=threads)
-    pair = run_episodes(spec, level, maps, driver, threads=threads)
+    lone = rollout(spec, level, solo(maps), driver, threads=threads).outcomes()
+    pair = rollout(spec, level, maps, driver, threads=threads).outcomes()
     return RuleCheck(level, lone, pair, time.perf_counter() - t0)
 
 
@@ -51,16 +51,16 @@ def prior_check(
     maps = held_out_maps(spec, level, n, seed=seed)
     driver = RuleDriver(prior_config(spec.training.bc_prior, level))
     return [
-        run_episodes(spec, level, maps, driver, alphas=list(p), threads=threads)
+        rollout(spec, level, maps, driver, alphas=list(p), threads=threads).outcomes()
         for p in prior_pairs(spec)
     ]
 
 
-def population_grid(root: Path, spec: Spec, level: int, episodes: int, seed: int = 0) -> dict:
+def grid_report(root: Path, spec: Spec, level: int, episodes: int, seed: int = 0) -> dict:
     """The population over the personality grid on held-out test maps: per-pair success and
     collision tables, the collision rate by alpha with standard errors (episodes as the
     unit) and its least-squares trend in the pair's mean alpha (``grid --json``)."""
-    g = grid_tables(root, spec, level, episodes, seed)
+    g = population_grid(root, spec, level, episodes, seed)
     rate, se = by_alpha(g.collision), by_alpha_se(g.collision_se)
     slope, slope_se = alpha_trend(g.alphas, g.collision, g.collision_se)
     return {

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
-from ..sim.rollout import Outcomes, all_goal_episodes, held_out_maps, rollout_status, run_episodes
+from ..sim.rollout import Outcomes, Rollout, held_out_maps, rollout
 from ..sim.rule import RuleDriver, prior_config
 from ..spec import Spec
 from ..stats import by_alpha, ratio_rate
@@ -66,7 +66,9 @@ def evaluate(
     if len(drivers) != n_agents or len(alphas) != n_agents:
         raise ValueError(f"drivers, alphas: need one per car ({n_agents}), got "
                          f"{len(drivers)} and {len(alphas)}")  # fmt: skip
-    return run_episodes(spec, level, maps, policy_fn(drivers), alphas=np.asarray(alphas)[None])
+    return rollout(
+        spec, level, maps, policy_fn(drivers), alphas=np.asarray(alphas)[None]
+    ).outcomes()
 
 
 def pair_success(
@@ -83,8 +85,8 @@ def pair_success(
     batched rollout of len(pairs) x episodes episodes, every pair on the same maps.
     ``policy`` "rule": the rule driver with the personality prior (``training.bc_prior``)
     that the conditioned clone imitates."""
-    status, present, _ = pair_rollouts(spec, level, policy, pairs, episodes, seed, split)
-    return all_goal_episodes(status, present).reshape(len(pairs), episodes).mean(1)
+    got = pair_rollouts(spec, level, policy, pairs, episodes, seed, split)
+    return got.all_goal().reshape(len(pairs), episodes).mean(1)
 
 
 def pair_rollouts(
@@ -96,8 +98,8 @@ def pair_rollouts(
     seed: int = 0,
     split: str = "val",
     rule_config=None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``rollout_status`` of every personality pair on the same ``episodes`` held-out maps,
+) -> Rollout:
+    """``sim.rollout.rollout`` of every personality pair on the same ``episodes`` held-out maps,
     in one batch: pair p's episodes are rows p x episodes ... (p + 1) x episodes - 1.
     ``rule_config``: the "rule" cars' config (default: the level's personality prior)."""
     maps = held_out_maps(spec, level, episodes, seed=seed, split=split)
@@ -106,7 +108,7 @@ def pair_rollouts(
     alphas = np.repeat(alphas, episodes, axis=0)  # (P x episodes, A)
     cfg = rule_config or prior_config(spec.training.bc_prior, level)
     drive = policy_fn([policy] * 2 * n_end, cfg)
-    return rollout_status(spec, level, maps * len(pairs), drive, alphas=alphas)
+    return rollout(spec, level, maps * len(pairs), drive, alphas=alphas)
 
 
 class GridRollouts(NamedTuple):
@@ -129,12 +131,11 @@ def grid_rollouts(
     grid = spec.personality.alphas
     n = len(grid)
     pairs = [(a, b) for a in grid for b in grid]
-    status, present, steps = pair_rollouts(
-        spec, level, policy, pairs, episodes, seed, split, rule_config
-    )  # fmt: skip
+    got = pair_rollouts(spec, level, policy, pairs, episodes, seed, split, rule_config)
+    status, present, steps = got
     coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
     coll = coll.reshape(n, n, episodes).mean(2)
-    succ = all_goal_episodes(status, present).reshape(n, n, episodes).mean(2)
+    succ = got.all_goal().reshape(n, n, episodes).mean(2)
     return GridRollouts(coll, succ, status, present, steps)
 
 
@@ -177,7 +178,7 @@ class GridTables(NamedTuple):
     sources: list[str]
 
 
-def grid_tables(root, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
+def population_grid(root, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
     """Success and collision rates over the personality grid on held-out test maps, each pair
     driven by its population policy (``pair_policy``)."""
     grid = spec.personality.alphas
@@ -191,7 +192,7 @@ def grid_tables(root, spec: Spec, level: int, episodes: int = 100, seed: int = 0
             pol, name = pair_policy(root, spec, level, (al, ar))
             sources.append(name)
             alphas = np.array([[al] * n_end + [ar] * n_end])
-            status, present, _ = rollout_status(spec, level, maps, policy_fn([pol] * 2 * n_end),
+            status, present, _ = rollout(spec, level, maps, policy_fn([pol] * 2 * n_end),
                                                 alphas=alphas)  # fmt: skip
             succ[i, j] = ratio_rate((status == K.GOAL) & present, present)[0]
             coll[i, j], se[i, j] = ratio_rate((status == K.COLLISION) & present, present)

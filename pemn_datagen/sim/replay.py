@@ -15,7 +15,7 @@ The ego takes the start and goal of the recorded car of its slot and is driven b
 the replayed cars follow their logs exactly, end as their logs ended, and are bodies the
 ego can collide with (such a collision counts for the ego only). :class:`ReplayDriver` does
 the installing from inside any rollout loop that takes an actor (``record``,
-``run_episodes``); ``data.logs.record_replay`` records a replayed batch with the recorder.
+``sim.rollout.rollout``); ``data.logs.record_replay`` records a replayed batch with the recorder.
 
 The dataset stores poses in float32 with yaw wrapped to [-pi, pi); :meth:`ReplayLog.kin`
 turns them into engine poses that the recorder writes back bit for bit, so replaying every

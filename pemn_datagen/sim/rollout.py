@@ -1,11 +1,13 @@
 """Roll policies out on a fixed set of maps and count outcomes: the evaluation primitive
-that the rule-driver check, the demo and later the trainer's evaluation share."""
+(:func:`rollout`) that the rule-driver check, the trainer's evaluation, the population's
+grid and the ego's table share."""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,38 +53,38 @@ def solo(maps: list[RoadMap], end: str = "left") -> list[RoadMap]:
     return out
 
 
-def run_episodes(
+class Rollout(NamedTuple):
+    """One episode per map, run to its end: each car's final status (E, A), which cars were
+    present (E, A) and each episode's length in steps (E,)."""
+
+    status: np.ndarray
+    present: np.ndarray
+    steps: np.ndarray
+
+    def all_goal(self) -> np.ndarray:
+        """(E,) whether every present car of each episode reached its goal (episode success)."""
+        return np.all((self.status == K.GOAL) | ~self.present, axis=1)
+
+    def outcomes(self) -> Outcomes:
+        """The per-agent outcome counts (absent cars excluded)."""
+        status, present = self.status, self.present
+        counts = {
+            K.OUTCOME_NAMES[code]: int(((status == code) & present).sum())
+            for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
+        }
+        return Outcomes(counts, int(present.sum()), len(status), int(self.all_goal().sum()),
+                        float(self.steps.mean()))  # fmt: skip
+
+
+def rollout(
     spec: Spec,
     level: int,
     maps: list[RoadMap],
     policy: Policy,
     alphas: object = 0.5,
     threads: int | None = None,
-) -> Outcomes:
-    """One episode per map, all in one batch; returns the outcome counts."""
-    status, present, steps = rollout_status(spec, level, maps, policy, alphas, threads)
-    counts: dict[str, int] = {}
-    for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
-        counts[K.OUTCOME_NAMES[code]] = int(((status == code) & present).sum())
-    all_goal = int(all_goal_episodes(status, present).sum())
-    return Outcomes(counts, int(present.sum()), len(maps), all_goal, float(steps.mean()))
-
-
-def all_goal_episodes(status: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(E,) whether every present car of each episode reached its goal (episode success)."""
-    return np.all((status == K.GOAL) | ~present, axis=1)
-
-
-def rollout_status(
-    spec: Spec,
-    level: int,
-    maps: list[RoadMap],
-    policy: Policy,
-    alphas: object = 0.5,
-    threads: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One episode per map, all in one batch; returns each car's final status (E, A), which
-    cars were present (E, A) and each episode's length in steps (E,)."""
+) -> Rollout:
+    """One episode per map, all in one batch, each run to its end."""
     eng = NarrowRoadEngine(spec, level, len(maps), autoreset=False, alphas=alphas, threads=threads)
     eng.reset(maps=maps)
     finished = np.zeros(len(maps), bool)
@@ -92,4 +94,4 @@ def rollout_status(
         newly = out.env_done & ~finished
         steps[newly] = eng.t[newly]
         finished |= out.env_done
-    return eng.status.copy(), eng.present.copy(), steps
+    return Rollout(eng.status.copy(), eng.present.copy(), steps)

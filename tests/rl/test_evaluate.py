@@ -21,13 +21,13 @@ def test_pair_success_batches_pairs_as_one_rollout_each_would(smoke):
     """pair_success runs every pair in one batch; each pair's share equals the per-pair
     evaluation on the same maps (the rule driver with the personality prior)."""
     from pemn_datagen.rl.evaluate import pair_success, policy_fn
-    from pemn_datagen.sim.rollout import held_out_maps, run_episodes
+    from pemn_datagen.sim.rollout import held_out_maps, rollout
 
     pairs = [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
     got = pair_success(smoke, 1, "rule", pairs, episodes=12, seed=0, split="val")
     maps = held_out_maps(smoke, 1, 12, seed=0, split="val")
     drive = policy_fn(["rule", "rule"], prior_config(smoke.training.bc_prior, 1))
     for share, pair in zip(got, pairs, strict=True):
-        o = run_episodes(smoke, 1, maps, drive, alphas=np.array(pair)[None])
+        o = rollout(smoke, 1, maps, drive, alphas=np.array(pair)[None]).outcomes()
         assert share == pytest.approx(o.episode_success), pair
     assert got.shape == (3,) and 0.0 < got.mean() <= 1.0

@@ -5,13 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pemn_datagen.sim import kernels as K
-from pemn_datagen.sim.rollout import (
-    all_goal_episodes,
-    held_out_maps,
-    rollout_status,
-    run_episodes,
-    solo,
-)
+from pemn_datagen.sim.rollout import held_out_maps, rollout, solo
 from pemn_datagen.sim.rule import RuleDriver
 
 
@@ -32,14 +26,17 @@ def test_solo_keeps_one_end_only(smoke):
             assert np.all(m.present == (np.sign(m.direction) == sign))
 
 
-def test_run_episodes_counts_what_rollout_status_returns(smoke):
+def test_outcomes_count_what_the_rollout_returns(smoke):
     maps = held_out_maps(smoke, 1, 12)
-    status, present, steps = rollout_status(smoke, 1, maps, RuleDriver(), threads=1)
-    out = run_episodes(smoke, 1, maps, RuleDriver(), threads=1)
+    status, present, steps = rollout(smoke, 1, maps, RuleDriver(), threads=1)
+    got = rollout(smoke, 1, maps, RuleDriver(), threads=1)
+    out = got.outcomes()
+    assert np.array_equal(got.status, status)  # deterministic
     assert out.episodes == 12 and out.agents == int(present.sum())
     for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
         assert out.counts[K.OUTCOME_NAMES[code]] == int(((status == code) & present).sum())
     assert sum(out.counts.values()) == out.agents  # every present car ended one way
-    assert out.all_goal == int(all_goal_episodes(status, present).sum())
+    assert out.all_goal == int(got.all_goal().sum())
+    assert np.array_equal(got.all_goal(), np.all((status == K.GOAL) | ~present, axis=1))
     assert out.mean_steps == float(steps.mean()) and (steps > 0).all()
     assert 0.0 <= out.episode_success <= 1.0

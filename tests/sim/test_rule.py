@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pemn_datagen.data.record import record
-from pemn_datagen.sim.rollout import held_out_maps, run_episodes, solo
+from pemn_datagen.sim.rollout import held_out_maps, rollout, solo
 from pemn_datagen.sim.rule import RuleConfig, RuleDriver, prior_config
 
 
@@ -16,11 +16,11 @@ def test_rule_drivers_solve_held_out_maps(spec, level):
 
     (The full 500-map table over all levels is `pemn-datagen rule-check`.)"""
     maps = held_out_maps(spec, level, 60)
-    lone = run_episodes(spec, level, solo(maps), RuleDriver())
+    lone = rollout(spec, level, solo(maps), RuleDriver()).outcomes()
     assert lone.rate("goal") >= 0.98, lone.counts
-    lone_r = run_episodes(spec, level, solo(maps, "right"), RuleDriver())
+    lone_r = rollout(spec, level, solo(maps, "right"), RuleDriver()).outcomes()
     assert lone_r.rate("goal") >= 0.98, lone_r.counts
-    pair = run_episodes(spec, level, maps, RuleDriver())
+    pair = rollout(spec, level, maps, RuleDriver()).outcomes()
     assert pair.episode_success >= 0.9, pair.counts
     assert pair.rate("deadlock") == 0.0
 
@@ -28,8 +28,8 @@ def test_rule_drivers_solve_held_out_maps(spec, level):
 def test_someone_waits_when_they_meet(spec):
     """Two rule drivers take longer than one: the meeting is a real interaction."""
     maps = held_out_maps(spec, 2, 40)
-    lone = run_episodes(spec, 2, solo(maps), RuleDriver())
-    pair = run_episodes(spec, 2, maps, RuleDriver())
+    lone = rollout(spec, 2, solo(maps), RuleDriver()).outcomes()
+    pair = rollout(spec, 2, maps, RuleDriver()).outcomes()
     assert pair.mean_steps > lone.mean_steps
 
 
@@ -39,8 +39,8 @@ def test_personality_prior_changes_who_yields_and_who_crashes(spec):
     changes nothing."""
     maps = held_out_maps(spec, 3, 80)
     prior = RuleDriver(prior_config(spec.training.bc_prior, 3))
-    coop = run_episodes(spec, 3, maps, prior, alphas=[0.0, 0.0])
-    selfish = run_episodes(spec, 3, maps, prior, alphas=[1.0, 1.0])
+    coop = rollout(spec, 3, maps, prior, alphas=[0.0, 0.0]).outcomes()
+    selfish = rollout(spec, 3, maps, prior, alphas=[1.0, 1.0]).outcomes()
     assert coop.rate("collision") == 0.0, coop.counts
     assert selfish.rate("collision") >= 0.1, selfish.counts
 
@@ -71,11 +71,11 @@ def test_a_car_giving_way_expects_a_clear_oncoming_car_to_keep_coming(spec):
     base = dataclasses.replace(prior_config(spec.training.bc_prior, 1), oncoming_min_mps=0.5)
     now, before = RuleDriver(prior_config(spec.training.bc_prior, 1)), RuleDriver(base)
     for pair in ([1.0, 0.0], [0.0, 1.0]):
-        old = run_episodes(spec, 1, maps, before, alphas=pair)
-        new = run_episodes(spec, 1, maps, now, alphas=pair)
+        old = rollout(spec, 1, maps, before, alphas=pair).outcomes()
+        new = rollout(spec, 1, maps, now, alphas=pair).outcomes()
         assert old.counts["collision"] >= 4, old.counts  # measured: 10 and 10 cars
         assert new.counts["collision"] == 0, new.counts
-    old = run_episodes(spec, 1, maps, before, alphas=[0.0, 0.0])
-    new = run_episodes(spec, 1, maps, now, alphas=[0.0, 0.0])
+    old = rollout(spec, 1, maps, before, alphas=[0.0, 0.0]).outcomes()
+    new = rollout(spec, 1, maps, now, alphas=[0.0, 0.0]).outcomes()
     assert new.episode_success >= old.episode_success - 0.02, (old.counts, new.counts)
     assert new.counts["deadlock"] == 0, new.counts
