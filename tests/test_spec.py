@@ -345,7 +345,7 @@ def test_every_shipped_spec_still_validates():
 
 
 def test_the_memory_estimates_match_the_code_they_restate():
-    from pemn_datagen import build
+    from pemn_datagen.pipeline import build
     from pemn_datagen.data import record
     from pemn_datagen.sim import kernels
 
