@@ -70,8 +70,8 @@ def _timed(step, seconds: float) -> tuple[int, float]:
 
 
 def _run_highway(seconds: float, threads: int) -> dict:
+    from pemn_datagen.config import load_spec
     from pemn_datagen.envs.highway import make_highway_env
-    from pemn_datagen.spec import load_spec
 
     spec = load_spec(SPEC_PATH)
     base = _rss_mib()
@@ -100,8 +100,8 @@ def _run_highway(seconds: float, threads: int) -> dict:
 
 
 def _run_engine(seconds: float, threads: int, num_envs: int) -> dict:
+    from pemn_datagen.config import load_spec
     from pemn_datagen.sim.engine import NarrowRoadEngine
-    from pemn_datagen.spec import load_spec
 
     spec = load_spec(SPEC_PATH)
     base = _rss_mib()
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.threads is None:
-        from pemn_datagen.spec import load_spec
+        from pemn_datagen.config import load_spec
 
         args.threads = load_spec(SPEC_PATH).engine.threads
     # the child processes inherit this: numba's pool sized to --threads

@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 def _generate(root: str, spec_path: str, level: int, n_shards: int, workers: int) -> dict:
+    from pemn_datagen.config import load_spec
     from pemn_datagen.pipeline.build import plan_shards, run_local
-    from pemn_datagen.spec import load_spec
 
     spec = load_spec(spec_path)
     shards = [s for s in plan_shards(spec, [level]) if s.split == "train"][:n_shards]

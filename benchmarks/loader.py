@@ -58,8 +58,8 @@ TABLES = ("steps", "agents", "episodes", "maps")
 # ----------------------------------------------------------------------------- data
 def build_base(work: Path) -> Path:
     """The smoke spec with more episodes, built once (no report) into ``work/base``."""
+    from pemn_datagen.config import load_spec
     from pemn_datagen.pipeline.build import build
-    from pemn_datagen.spec import load_spec
 
     root = work / "base"
     if not (root / "manifest.json").is_file():

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import torch
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.rl.ppo import Trainer
-from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -211,8 +211,8 @@ def train(train_ds: TrajectoryWindows, personality: bool, seed: int,
 
 
 def build_data(work: Path) -> Path:
+    from pemn_datagen.config import load_spec
     from pemn_datagen.pipeline.build import build
-    from pemn_datagen.spec import load_spec
 
     root = work / "base"
     if not (root / "manifest.json").is_file():

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.rl.clone import warm_start
 from pemn_datagen.rl.evaluate import grid_rollouts
 from pemn_datagen.rl.ppo import Trainer
-from pemn_datagen.spec import load_spec
 from pemn_datagen.stats import by_alpha
 
 ROOT = Path(__file__).resolve().parents[1]

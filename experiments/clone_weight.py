@@ -20,10 +20,10 @@ from pathlib import Path
 
 import torch
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.rl.evaluate import grid_rollouts
 from pemn_datagen.rl.ppo import Policy, behaviour_clone
 from pemn_datagen.sim.engine import NarrowRoadEngine
-from pemn_datagen.spec import load_spec
 from pemn_datagen.stats import by_alpha
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,10 +15,10 @@ import dataclasses
 import time
 from pathlib import Path
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.rl.evaluate import grid_rollouts
 from pemn_datagen.sim import kernels as K
 from pemn_datagen.sim.rule import prior_config
-from pemn_datagen.spec import load_spec
 from pemn_datagen.stats import by_alpha
 
 ROOT = Path(__file__).resolve().parents[1]

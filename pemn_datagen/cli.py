@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from .spec import Spec, SpecError, load_spec
+from .config import Spec, SpecError, load_spec
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 
@@ -380,8 +380,8 @@ DatasetArg = Annotated[Path, typer.Argument(help="A dataset directory (pemn-data
 
 def _ego_spec(root: Path, overrides: list[str] | None) -> Spec:
     """The dataset's spec (its manifest), with ``--set`` overrides applied."""
+    from .config import apply_overrides, parse_spec
     from .ego import EgoError, population_spec
-    from .spec import apply_overrides, parse_spec
 
     try:
         pop = population_spec(root)

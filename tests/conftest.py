@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from pemn_datagen.spec import Spec, load_spec
+from pemn_datagen.config import Spec, load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 

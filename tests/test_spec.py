@@ -5,9 +5,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pemn_datagen import spec as spec_module
+from pemn_datagen.config import EngineSpec, Spec, SpecError, load_spec, parse_spec
+from pemn_datagen.config import spec as spec_module
 from pemn_datagen.sim.rule import prior_config
-from pemn_datagen.spec import EngineSpec, Spec, SpecError, load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -345,8 +345,8 @@ def test_every_shipped_spec_still_validates():
 
 
 def test_the_memory_estimates_match_the_code_they_restate():
-    from pemn_datagen.pipeline import build
     from pemn_datagen.data import record
+    from pemn_datagen.pipeline import build
     from pemn_datagen.sim import kernels
 
     for engine in (EngineSpec(), EngineSpec(lidar_rays=720, route_points=32, nearest_cars=8)):

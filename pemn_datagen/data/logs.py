@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Spec
 from ..scenario import RoadMap, sample_map
 from ..sim import kernels as K
 from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
-from ..spec import Spec
 from .record import EpisodeBatch
 
 #: outcome string of the agents table -> engine status code
@@ -64,7 +64,7 @@ def dataset_spec(root: str | PathLike[str]) -> Spec:
     the manifest's spec hash (an edited spec is refused)."""
     from pydantic import ValidationError
 
-    from ..spec import spec_dict_hash
+    from ..config import spec_dict_hash
     from .manifest import DatasetError, read_manifest
 
     path = Path(root) / "manifest.json"

@@ -237,7 +237,7 @@ def _check_entry(root: Path, e: dict) -> list[str]:
 
 
 def _spec_hash(spec_dict: object) -> str:
-    from ..spec import spec_dict_hash
+    from ..config import spec_dict_hash
 
     return spec_dict_hash(spec_dict)
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
+from ..config import Spec
 from ..scenario import RoadMap
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
-from ..spec import Spec
 
 # per-(episode, step, agent) float32 columns, in the order of the ``steps`` table
 FLOAT_COLUMNS = (

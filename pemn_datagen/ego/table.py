@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Spec
 from ..io import atomic_output, atomic_write_text
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import held_out_maps
-from ..spec import Spec
 from ..stats import wilson
 from .traffic import (
     _ENDED,

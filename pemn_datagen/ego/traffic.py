@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Spec
 from ..data.logs import dataset_spec
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.replay import ReplayError
-from ..spec import Spec
 
 MODES = ("replay", "reactive")
 BASELINES = ("ippo", "mappo", "mfpo")

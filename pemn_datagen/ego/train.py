@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config import Spec
 from ..data.logs import load_episodes
 from ..io import content_key, is_temp
 from ..rl.nets import Critic, other_cars, valid_rows
@@ -21,7 +22,6 @@ from ..rl.ppo import IterStats, Policy, Trainer
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine, StepOutput
 from ..sim.replay import ReplayError, ReplayLog, apply
-from ..spec import Spec
 from .traffic import (
     MODES,
     EgoError,

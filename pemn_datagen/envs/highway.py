@@ -56,11 +56,11 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
+from ..config import EngineSpec, Spec, default_spec, load_spec
 from ..scenario import RoadMap, box_corners, project_polyline, sample_map
 from ..sim import kernels as K
 from ..sim import reference
 from ..sim.engine import check_alphas, map_seed
-from ..spec import EngineSpec, Spec, default_spec, load_spec
 
 ENV_ID = "pemn/NarrowRoad-v0"
 

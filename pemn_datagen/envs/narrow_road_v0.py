@@ -32,10 +32,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from ..config import Spec, default_spec, load_spec
 from ..scenario import box_corners
 from ..sim import kernels as K
 from ..sim.engine import SPLITS, NarrowRoadEngine, check_alphas, check_seed
-from ..spec import Spec, default_spec, load_spec
 
 SEED_MODULUS = 2**24
 """Engine seeds lie in [0, 2**24); larger or negative seeds are taken modulo this."""
@@ -66,7 +66,7 @@ class NarrowRoadParallelEnv(ParallelEnv):
         level: difficulty level, one of the spec's ``levels``.
         alphas: personality (selfishness, in [0, 1]): one number for every car, a
             ``(left, right)`` pair (per end), or one per agent in ``possible_agents`` order.
-        spec: a :class:`~pemn_datagen.spec.Spec`, a spec file path, or None for the default
+        spec: a :class:`~pemn_datagen.config.Spec`, a spec file path, or None for the default
             ``specs/level1-6.yaml``.
         split: map seed range, ``train``, ``val`` or ``test`` (disjoint maps).
         render_mode: None or ``"rgb_array"``.

@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Spec
 from ..data.manifest import MANIFEST, DatasetError, file_entry
 from ..io import is_temp, sha256_file
 from ..sim.engine import map_seed
-from ..spec import Spec
 from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
 
 __all__ = ["BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards"]

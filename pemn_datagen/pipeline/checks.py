@@ -8,10 +8,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..config import Spec
 from ..rl.evaluate import population_grid
 from ..sim.rollout import Outcomes, held_out_maps, rollout, solo
 from ..sim.rule import RuleDriver, prior_config
-from ..spec import Spec
 from ..stats import alpha_trend, by_alpha, by_alpha_se
 
 

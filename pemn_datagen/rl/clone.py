@@ -11,8 +11,8 @@ from pathlib import Path
 
 import torch
 
+from ..config import ONCOMING_MIN_MPS, Spec
 from ..io import atomic_dir, atomic_write_text, content_key
-from ..spec import ONCOMING_MIN_MPS, Spec
 from .checkpoints import load_state
 from .jobs import _ONCOMING
 from .ppo import Policy, behaviour_clone

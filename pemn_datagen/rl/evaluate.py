@@ -7,11 +7,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..config import Spec
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import Outcomes, Rollout, held_out_maps, rollout
 from ..sim.rule import RuleDriver, prior_config
-from ..spec import Spec
 from ..stats import by_alpha, ratio_rate
 from .ppo import Policy
 

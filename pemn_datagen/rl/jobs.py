@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..config import ONCOMING_MIN_MPS, Spec
 from ..io import content_key
-from ..spec import ONCOMING_MIN_MPS, Spec
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-from ..spec import Spec
+from ..config import Spec
 from .checkpoints import load_policy, write_job
 from .clone import warm_start
 from .jobs import Job, job_dir, job_key

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..config import Spec
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver, prior_config
-from ..spec import Spec
 from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
 
 log = logging.getLogger(__name__)

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
+from ..config import EngineSpec
 from ..scenario import RoadMap, box_corners
-from ..spec import EngineSpec
 from . import kernels as K
 
 

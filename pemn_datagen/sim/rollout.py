@@ -11,8 +11,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..config import Spec
 from ..scenario import RoadMap, sample_map
-from ..spec import Spec
 from . import kernels as K
 from .engine import NarrowRoadEngine, map_seed
 

@@ -29,7 +29,7 @@ import numba
 import numba as nb
 import numpy as np
 
-from ..spec import RulePriorSpec
+from ..config import RulePriorSpec
 from . import kernels as K
 from .engine import NarrowRoadEngine
 

@@ -20,8 +20,8 @@ LOADER_OVERRIDES = [
 @pytest.fixture(scope="session")
 def loaders_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The loaders' dataset, built once: read it, never change it."""
+    from pemn_datagen.config import load_spec
     from pemn_datagen.pipeline.build import build
-    from pemn_datagen.spec import load_spec
 
     out = tmp_path_factory.mktemp("loaders") / "ds"
     build(load_spec(SMOKE, LOADER_OVERRIDES), out, workers=1, report=False)

@@ -17,11 +17,11 @@ from typer.testing import CliRunner
 
 from pemn_datagen import ego as G
 from pemn_datagen.cli import app
+from pemn_datagen.config import Spec
 from pemn_datagen.pipeline.build import build
 from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.ppo import Policy
 from pemn_datagen.sim import kernels as K
-from pemn_datagen.spec import Spec
 
 BUDGET = 300  # ego agent-steps: a few PPO iterations of the smoke spec
 

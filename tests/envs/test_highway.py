@@ -20,13 +20,13 @@ import pytest
 from highway_env import utils
 from highway_env.vehicle.objects import Obstacle
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.envs import highway as hw_env
 from pemn_datagen.envs.highway import PemnVehicle, make_highway_env
 from pemn_datagen.scenario import RoadMap, box_corners, sample_map
 from pemn_datagen.sim import kernels as K
 from pemn_datagen.sim import reference
 from pemn_datagen.sim.engine import NarrowRoadEngine, map_seed
-from pemn_datagen.spec import load_spec
 
 SPEC = load_spec(Path(__file__).resolve().parents[2] / "specs" / "level1-6.yaml")
 ES = SPEC.engine

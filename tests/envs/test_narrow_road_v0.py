@@ -9,8 +9,8 @@ import pytest
 import yaml
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
+from pemn_datagen.config import default_spec, load_spec, parse_spec
 from pemn_datagen.envs import narrow_road_v0
-from pemn_datagen.spec import default_spec, load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ROOT / "specs" / "smoke.yaml"

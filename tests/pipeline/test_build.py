@@ -14,10 +14,10 @@ from pathlib import Path
 import polars as pl
 import pytest
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.data.manifest import verify
 from pemn_datagen.io import sha256_file
 from pemn_datagen.pipeline.build import BUILD_FILE, MANIFEST, BuildError, build, plan_shards
-from pemn_datagen.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ROOT / "specs" / "smoke.yaml"

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
+from pemn_datagen.config import load_spec
 from pemn_datagen.data.manifest import verify
 from pemn_datagen.io import sha256_file
 from pemn_datagen.pipeline.build import BUILD_FILE, MANIFEST, BuildError, build, plan_shards
 from pemn_datagen.pipeline.outdir import locked
-from pemn_datagen.spec import load_spec
 from tests.pipeline.test_build import data_hashes
 
 ROOT = Path(__file__).resolve().parents[2]

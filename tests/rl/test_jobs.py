@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from pemn_datagen.config import SelectSpec
 from pemn_datagen.rl.jobs import plan
 from pemn_datagen.sim.rule import prior_config
-from pemn_datagen.spec import SelectSpec
 
 
 def test_the_conditioned_clone_settings_key_pemn_jobs_only(spec):

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pemn_datagen.config import SelectSpec
 from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.jobs import plan
 from pemn_datagen.rl.population import train_population
-from pemn_datagen.spec import SelectSpec
 from pemn_datagen.stats import alpha_trend, by_alpha
 
 ROOT = Path(__file__).resolve().parents[2]

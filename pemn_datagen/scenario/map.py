@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import mapgen
-from .spec import EngineSpec, LevelSpec
+from ..config import EngineSpec, LevelSpec
+from . import sampler
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class RoadMap:
         """Left (d > 0) and right (d < 0) road edge polylines, each (P, 2)."""
         n = len(self.s)
         left, right = np.empty((n, 2)), np.empty((n, 2))
-        mapgen.edges_of(self.centerline, self.half_width, n, left, right)
+        sampler.edges_of(self.centerline, self.half_width, n, left, right)
         return left, right
 
     def obstacle_corners(self) -> np.ndarray:
@@ -137,10 +137,10 @@ def project_polyline(
 
 def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
     """Draw one map of ``level`` from ``seed`` (deterministic: same seed, same map; the
-    engine's auto-reset draws the same map from the same seed, see ``mapgen``)."""
-    state = mapgen.seed_state(seed, level.level)  # validates the seed
-    g = mapgen.level_params(level, engine)
-    n_pts, n_obs, n_agents = mapgen.buffer_sizes(level)
+    engine's auto-reset draws the same map from the same seed, see ``sampler``)."""
+    state = sampler.seed_state(seed, level.level)  # validates the seed
+    g = sampler.level_params(level, engine)
+    n_pts, n_obs, n_agents = sampler.buffer_sizes(level)
     pts = np.zeros((n_pts, 2))
     s = np.zeros(n_pts)
     hw = np.zeros(n_pts)
@@ -152,8 +152,8 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
     direction = np.zeros(n_agents, np.int8)
     start_step = np.zeros(n_agents, np.int32)
     present = np.zeros(n_agents, np.bool_)
-    scal = np.zeros(mapgen.N_SCALARS)
-    mapgen.sample_core(
+    scal = np.zeros(sampler.N_SCALARS)
+    sampler.sample_core(
         state,
         g,
         pts,
@@ -169,20 +169,20 @@ def sample_map(level: LevelSpec, engine: EngineSpec, seed: int) -> RoadMap:
         present,
         scal,
     )
-    n = int(scal[mapgen.M_NSEG]) + 1
-    k = int(scal[mapgen.M_NOBS])
-    length = float(scal[mapgen.M_LENGTH])
-    geometry = mapgen.GEOMETRIES[int(scal[mapgen.M_GEOM])]
+    n = int(scal[sampler.M_NSEG]) + 1
+    k = int(scal[sampler.M_NOBS])
+    length = float(scal[sampler.M_LENGTH])
+    geometry = sampler.GEOMETRIES[int(scal[sampler.M_GEOM])]
     params = {
         "geometry": geometry,
         "length_m": length,
-        "width_m": float(scal[mapgen.M_WIDTH]),
-        "width_variation_m": float(scal[mapgen.M_VAR]),
-        "bottleneck_depth_m": float(scal[mapgen.M_DEPTH]),
-        "turn_deg": math.degrees(scal[mapgen.M_TURN]),
+        "width_m": float(scal[sampler.M_WIDTH]),
+        "width_variation_m": float(scal[sampler.M_VAR]),
+        "bottleneck_depth_m": float(scal[sampler.M_DEPTH]),
+        "turn_deg": math.degrees(scal[sampler.M_TURN]),
         "num_obstacles": k,
-        "first_side": int(scal[mapgen.M_SIDE0]),
-        "solo": bool(scal[mapgen.M_SOLO]),
+        "first_side": int(scal[sampler.M_SIDE0]),
+        "solo": bool(scal[sampler.M_SOLO]),
     }
     return RoadMap(
         level=level.level,

@@ -1,0 +1,920 @@
+"""Typed models of ``specs/*.yaml``.
+
+Every section has defaults in code; a spec file only states what differs. Unknown keys are
+rejected. :func:`load_spec` raises :class:`SpecError` holding *every* problem at once, each
+with its dotted path (``levels[2].road.width_m: ...``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from ..io import content_key
+
+Geometry = Literal["straight", "arc", "s_bend"]
+Algorithm = Literal["pemn", "ippo", "mappo", "mfpo"]
+Split = Literal["train", "val", "test"]
+
+NonNeg = Annotated[float, Field(ge=0)]
+Pos = Annotated[float, Field(gt=0)]
+
+# Upper bounds of every size and count. Each is far above what specs/level1-6.yaml uses (the
+# number in brackets) yet far below what exhausts memory or time after hours of training; the
+# sizes that multiply into one array are also checked together (MEMORY_MAX_BYTES below).
+LEVEL_MAX = 1000  # a level's number: an identifier (1 ... 6), written into paths and tables
+LEVELS_MAX = 100  # levels in one spec (6): each trains its own population
+HORIZON_MAX = 10_000  # steps an episode lasts at most (900 = 90 s; 10_000 = 1000 s at 10 Hz)
+OBSTACLES_MAX = 100  # obstacles on one map (6); the road length bounds it further
+POINTS_MAX = 20_000  # centreline points of one road, length / point_spacing (161)
+BUDGET_MAX = 400_000_000  # agent-steps of one base or baseline (4M; ~1-3 h at 40-100k/s)
+PAIR_BUDGET_MAX = 40_000_000  # agent-steps of one pair's fine-tune (200k; a level has 36)
+NUM_ENVS_MAX = 16_384  # parallel environments (512)
+BC_SAMPLES_MAX = 40_000_000  # behaviour-cloning agent-steps (4M: 1.7 GB of observations)
+BC_ROUNDS_MAX = 100  # DAgger rounds (5)
+EPOCHS_MAX = 200  # passes over the collected samples / a rollout (12 / 2)
+CANDIDATES_MAX = 16  # clones fitted per level (2), each a full behaviour-cloning run
+EPISODES_MAX = 10_000  # episodes per pair and split, or per validation score (200)
+ROLLOUT_STEPS_MAX = 4096  # engine steps per PPO rollout (64)
+MINIBATCH_MAX = 1_048_576  # samples per gradient step (16_384)
+HIDDEN_MAX = 4096  # units of one hidden layer (64)
+HIDDEN_LAYERS_MAX = 8  # hidden layers (2)
+ITERS_MAX = 10_000  # PPO iterations between snapshots / of critic warm-up (10 / 4)
+SEED_LIMIT = 2**24  # map_seed() packs a seed into 24 bits: seeds are in [0, 2**24)
+MEMORY_MAX_BYTES = 32 * 2**30  # the largest single array a spec may imply (level1-6: 1.7 GB)
+NAME_MAX = 100  # characters of a spec's name (the directory datasets/<name>)
+
+_EXPONENT_TEXT = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+\s*")
+
+
+def _whole_number(v: object) -> object:
+    """Runs before an int field's own checks: a bool is no count; an integral float (YAML's
+    ``1.0e+30``) becomes that int, so the field's bound names the limit rather than an
+    overflow; text in exponent form (YAML 1.1 reads ``1e30``, without dot or sign, as a
+    string) is rejected with that explanation."""
+    if isinstance(v, bool):
+        raise ValueError(f"expected a whole number, got {v}")
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and _EXPONENT_TEXT.fullmatch(v):
+        raise ValueError(
+            f"expected a whole number, got the text {v!r} (YAML reads 1e9 without a dot as a "
+            "string): write its digits, e.g. 1000000000"
+        )
+    return v
+
+
+_WHOLE = BeforeValidator(_whole_number)
+
+
+__all__ = [
+    "BC_ROUNDS_MAX",
+    "BC_SAMPLES_MAX",
+    "BUDGET_MAX",
+    "CANDIDATES_MAX",
+    "DEFAULT_SPEC_PATH",
+    "EPISODES_MAX",
+    "EPOCHS_MAX",
+    "EngineSpec",
+    "GenerationSpec",
+    "HIDDEN_LAYERS_MAX",
+    "HIDDEN_MAX",
+    "HORIZON_MAX",
+    "ITERS_MAX",
+    "LEVELS_MAX",
+    "LEVEL_MAX",
+    "LevelSpec",
+    "MEMORY_MAX_BYTES",
+    "MINIBATCH_MAX",
+    "NAME_MAX",
+    "NUM_ENVS_MAX",
+    "OBSTACLES_MAX",
+    "ONCOMING_MIN_MPS",
+    "ObstacleSpec",
+    "PAIR_BUDGET_MAX",
+    "POINTS_MAX",
+    "PPOSpec",
+    "PersonalitySpec",
+    "ROLLOUT_STEPS_MAX",
+    "RewardSpec",
+    "RoadSpec",
+    "RulePriorSpec",
+    "SEED_LIMIT",
+    "SelectSpec",
+    "SpawnSpec",
+    "Spec",
+    "SpecError",
+    "TrainingSpec",
+    "apply_overrides",
+    "default_spec",
+    "load_spec",
+    "parse_spec",
+    "spec_dict_hash",
+]
+
+
+class _Strict(BaseModel):
+    # allow_inf_nan=False: .inf or .nan in any float field is rejected (a length, a speed,
+    # a reward: none has a meaning there, and inf overflows math.ceil in the map sampler)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _ordered(v: tuple[float, float]) -> tuple[float, float]:
+    if v[0] > v[1]:
+        raise ValueError(f"range must be [low, high] with low <= high, got [{v[0]}, {v[1]}]")
+    return v
+
+
+class RoadSpec(_Strict):
+    """Road geometry, each number a uniform range [low, high] sampled per map."""
+
+    geometry: list[Geometry] = ["straight"]
+    """Centreline shapes to draw from (uniformly): straight, one arc, or an S-bend."""
+    length_m: tuple[Pos, Pos] = (140.0, 160.0)
+    """Road length along the centreline [m]."""
+    width_m: tuple[Pos, Pos] = (7.0, 7.5)
+    """Nominal drivable width, kerb to kerb [m]."""
+    width_variation_m: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """Amplitude of a slow sinusoidal width variation [m]."""
+    bottleneck_depth_m: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """How much a smooth bottleneck in the middle third narrows the road [m]."""
+    turn_deg: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    """Arc: total heading change; S-bend: largest heading deviation [deg]."""
+    point_spacing_m: Pos = 2.0
+    """Spacing of the centreline and edge polylines [m]."""
+
+    _check = field_validator(
+        "length_m", "width_m", "width_variation_m", "bottleneck_depth_m", "turn_deg"
+    )(_ordered)
+
+    @field_validator("geometry")
+    @classmethod
+    def _nonempty(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("list at least one geometry: straight, arc or s_bend")
+        return v
+
+    @model_validator(mode="after")
+    def _bounded_polylines(self) -> RoadSpec:
+        points = math.ceil(self.length_m[1] / self.point_spacing_m) + 1
+        if points > POINTS_MAX:
+            raise ValueError(
+                f"@point_spacing_m: {self.point_spacing_m} m along roads of up to "
+                f"{self.length_m[1]} m makes {points} centreline points, over the limit of "
+                f"{POINTS_MAX} (each environment holds every point of its map)"
+            )
+        return self
+
+
+class ObstacleSpec(_Strict):
+    """Obstacles (parked cars, skips, barriers) on alternating sides, blocking the centre line."""
+
+    count: tuple[
+        Annotated[int, _WHOLE, Field(ge=0, le=OBSTACLES_MAX)],
+        Annotated[int, _WHOLE, Field(ge=0, le=OBSTACLES_MAX)],
+    ] = (2, 2)
+    """Number of obstacles per map (inclusive range; at most OBSTACLES_MAX = 100)."""
+    length_m: tuple[Pos, Pos] = (4.5, 5.5)
+    """Obstacle length along the road [m]."""
+    free_width_m: tuple[Pos, Pos] = (3.2, 3.4)
+    """Drivable width left beside an obstacle [m]: one car fits, two never do."""
+    gap_m: tuple[Pos, Pos] = (44.0, 52.0)
+    """Clear road between consecutive obstacles (the avoidance areas) [m]."""
+    first_side: Literal["random", "left", "right"] = "random"
+    """Side of the first obstacle, seen from the left car (then alternating)."""
+    end_margin_m: Pos = 30.0
+    """Obstacle-free road at each end, where cars spawn [m]."""
+
+    _check = field_validator("count", "length_m", "free_width_m", "gap_m")(_ordered)
+
+
+class SpawnSpec(_Strict):
+    """Where, when and how fast cars enter, from each end."""
+
+    agents_per_end: Annotated[int, _WHOLE, Field(ge=1, le=4)] = 1
+    """Cars entering from each end (they queue behind one another; at most 4)."""
+    offset_m: tuple[NonNeg, NonNeg] = (4.0, 12.0)
+    """Distance of the first car's centre from its road end [m]."""
+    spacing_m: Pos = 12.0
+    """Gap between queued cars from the same end [m]."""
+    speed_mps: tuple[NonNeg, NonNeg] = (3.0, 8.0)
+    """Initial speed [m/s]."""
+    delay_s: tuple[NonNeg, NonNeg] = (0.0, 1.5)
+    """Start delay: the car stands at its spawn until then [s]."""
+    lateral_jitter_m: Annotated[float, Field(ge=0)] = 0.3
+    """Uniform lateral offset around the lane centre, +- this [m]."""
+    solo_prob: Annotated[float, Field(ge=0, le=1)] = 0.0
+    """Probability that only one car (a random end) is on the road this episode."""
+
+    _check = field_validator("offset_m", "speed_mps", "delay_s")(_ordered)
+
+
+class LevelSpec(_Strict):
+    """One difficulty level: distributions that a map seed is drawn from."""
+
+    level: Annotated[int, _WHOLE, Field(ge=1, le=LEVEL_MAX)]
+    """The level's number, 1 ... LEVEL_MAX = 1000 (it names directories and table rows)."""
+    road: RoadSpec = RoadSpec()
+    obstacles: ObstacleSpec = ObstacleSpec()
+    spawn: SpawnSpec = SpawnSpec()
+    horizon_steps: Annotated[int, _WHOLE, Field(ge=10, le=HORIZON_MAX)] = 400
+    """Episode length limit (timeout) [steps of engine.dt_s], at most HORIZON_MAX = 10000: a
+    recorded shard holds 256 episodes x (horizon + 1) steps x cars (~51 bytes each, with
+    generation.lidar 4 per ray more)."""
+
+    @model_validator(mode="after")
+    def _solvable_layout(self) -> LevelSpec:
+        problems = []
+        r, o = self.road, self.obstacles
+        if o.count[1] > 0:
+            room = r.length_m[0] - 2 * o.end_margin_m
+            need = o.count[1] * o.length_m[1] + (o.count[1] - 1) * o.gap_m[0]
+            if need > room:
+                problems.append(
+                    f"@obstacles.count: {o.count[1]} obstacles of up to {o.length_m[1]} m with "
+                    f"gaps of at least {o.gap_m[0]} m need {need:.1f} m, but the shortest road "
+                    f"leaves {room:.1f} m between the end margins"
+                )
+            narrowest = r.width_m[0] - r.width_variation_m[1] - r.bottleneck_depth_m[1]
+            if o.free_width_m[1] >= narrowest / 2:
+                problems.append(
+                    f"@obstacles.free_width_m: up to {o.free_width_m[1]} m free leaves the centre "
+                    f"line open on the narrowest road ({narrowest:.2f} m): obstacles must block it"
+                )
+        if r.turn_deg[1] > 0:
+            # sharpest bend: the inner edge must not fold over (edge segments stay < 1.5 x)
+            rate = 2 * math.pi if "s_bend" in r.geometry else 1.0
+            kappa = math.radians(r.turn_deg[1]) * rate / r.length_m[0]
+            half = (r.width_m[1] + r.width_variation_m[1]) / 2
+            if kappa * half > 0.4:
+                problems.append(
+                    f"@road.turn_deg: a {r.turn_deg[1]} deg turn over {r.length_m[0]} m bends "
+                    f"to a radius of {1 / kappa:.1f} m, too sharp for a {2 * half:.1f} m road"
+                )
+        curved = any(g != "straight" for g in r.geometry)
+        if not curved and r.turn_deg[1] > 0:
+            problems.append("@road.turn_deg: only arc and s_bend geometries turn; set it to [0, 0]")
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+
+class EngineSpec(_Strict):
+    """The batched engine: vehicle model, sensors and episode rules."""
+
+    dt_s: Pos = 0.1
+    """Policy and integration step [s] (10 Hz, as recorded datasets use)."""
+    v_max_mps: Pos = 12.0
+    """Speed limit [m/s]."""
+    v_min_mps: Annotated[float, Field(le=0)] = 0.0
+    """Lowest speed [m/s]; negative allows reversing down to it."""
+    accel_max: Pos = 5.0
+    """Action 1.0 maps to this acceleration; -1.0 to its negative [m/s^2]."""
+    steer_max_rad: Annotated[float, Field(gt=0, lt=1.5)] = 0.7853981633974483
+    """Action 1.0 maps to this front-wheel angle [rad] (pi/4, as highway-env)."""
+    car_length_m: Pos = 5.0
+    """Car length; half of it is the bicycle model's wheelbase, as in highway-env [m]."""
+    car_width_m: Pos = 2.0
+    """Car width [m]."""
+    lidar_rays: Annotated[int, _WHOLE, Field(ge=4, le=720)] = 72
+    """Lidar rays in the observation (at most 720: 0.5 deg apart)."""
+    lidar_range_m: Pos = 50.0
+    route_points: Annotated[int, _WHOLE, Field(ge=1, le=32)] = 5
+    """Centreline points ahead in the observation (at most 32)."""
+    route_spacing_m: Pos = 5.0
+    nearest_cars: Annotated[int, _WHOLE, Field(ge=1, le=8)] = 1
+    """Other cars whose relative pose and velocity are in the observation (at most 8)."""
+    car_sensing_range_m: Pos = 120.0
+    """Other cars within this distance are in the observation (lidar or not: a car must see
+    an oncoming car before a blind bend to decide in time whether to wait) [m]."""
+    route_zones: Annotated[int, _WHOLE, Field(ge=0, le=8)] = 2
+    """The next obstacle zones along the route in the observation, from the map (where each
+    starts and ends, whether it blocks the car's own lane, how far the nearest oncoming car
+    is from it). The lidar alone cannot see a zone behind a bend, and the car that must
+    give way decides on exactly these distances. 0: the paper's observation. At most 8."""
+    goal_margin_m: NonNeg = 6.0
+    """A car reaches its goal this far before the far end of the road [m]."""
+    deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0
+    """All cars in play moved less than deadlock_distance_m for this long: deadlock. null: off."""
+    deadlock_distance_m: Pos = 1.0
+    threads: Annotated[int, _WHOLE, Field(ge=1, le=256)] = 2
+    """numba threads for the step kernel (at most 256)."""
+
+
+class RewardSpec(_Strict):
+    """Paper section 3.2: r_d = k1 progress + k2 v / v_max, terminal r_p, personality mixing."""
+
+    k1_progress: float = 0.1
+    """Reward per metre of progress along the route."""
+    k2_speed: float = 0.05
+    """Reward per step at full speed."""
+    goal: float = 20.0
+    collision: float = -30.0
+    offroad: float = -30.0
+    timeout: float = 0.0
+    deadlock: float = -10.0
+    """Ours, not the paper's (paper-faithful: 0, with engine.deadlock_time_s null)."""
+    coop_radius_m: Pos = 40.0
+    """Other agents within this distance share their dense reward."""
+
+
+class PersonalitySpec(_Strict):
+    alphas: list[Annotated[float, Field(ge=0, le=1)]] = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    """Grid of alpha (selfishness) for the left and the right car."""
+
+    @field_validator("alphas")
+    @classmethod
+    def _nonempty(cls, v: list[float]) -> list[float]:
+        if not v:
+            raise ValueError("list at least one alpha in [0, 1]")
+        # shard, episode and job names print alpha with one decimal (build.Shard.tag,
+        # rl.jobs.Job.name): two alphas that print alike would share their files
+        seen: dict[str, int] = {}
+        problems = []
+        for i, a in enumerate(v):
+            tag = f"{a:.1f}"
+            j = seen.setdefault(tag, i)
+            if j == i:
+                continue
+            if v[j] == a:
+                problems.append(f"alpha {a} is listed twice (alphas[{j}] and alphas[{i}])")
+            else:
+                problems.append(
+                    f"alphas {v[j]} (alphas[{j}]) and {a} (alphas[{i}]) both print as {tag} in "
+                    "shard and job names, which give alpha one decimal: make them differ there"
+                )
+        if problems:
+            raise ValueError("\n".join(problems))
+        return v
+
+
+class PPOSpec(_Strict):
+    """PPO hyperparameters (shared by PeMN and the baselines)."""
+
+    lr: Pos = 3e-4
+    """Adam learning rate (the paper: 1e-4)."""
+    lr_schedule: Literal["linear", "constant"] = "linear"
+    gamma: Annotated[float, Field(gt=0, le=1)] = 0.99
+    """Discount; 0.99 sees ~10 s ahead, a meeting takes 10-20 s (the paper: 0.9, ~1 s)."""
+    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
+    clip: Pos = 0.2
+    epochs: Annotated[int, _WHOLE, Field(ge=1, le=EPOCHS_MAX)] = 2
+    """Passes over each rollout (2: the update is compute-bound on 2 cores, see README; at
+    most EPOCHS_MAX = 200)."""
+    minibatch: Annotated[int, _WHOLE, Field(ge=64, le=MINIBATCH_MAX)] = 16384
+    """Samples (agent-steps) per gradient step (at most MINIBATCH_MAX = 2**20)."""
+    rollout_steps: Annotated[int, _WHOLE, Field(ge=4, le=ROLLOUT_STEPS_MAX)] = 64
+    """Engine steps per rollout; a rollout holds rollout_steps x num_envs x cars samples (at
+    most ROLLOUT_STEPS_MAX = 4096; the rollout's observations are checked against
+    MEMORY_MAX_BYTES)."""
+    ent_coef: NonNeg = 0.0
+    vf_coef: NonNeg = 0.5
+    max_grad_norm: Pos = 0.5
+    hidden: Annotated[
+        list[Annotated[int, _WHOLE, Field(ge=4, le=HIDDEN_MAX)]],
+        Field(min_length=1, max_length=HIDDEN_LAYERS_MAX),
+    ] = [64, 64]
+    """Hidden layer widths: 1 ... HIDDEN_LAYERS_MAX = 8 layers (the critics read hidden[0])
+    of 4 ... HIDDEN_MAX = 4096 units."""
+    init_log_std: float = -2.0
+    """Initial log standard deviation of the Gaussian policy (per action)."""
+    value_warmup_iters: Annotated[int, _WHOLE, Field(ge=0, le=ITERS_MAX)] = 4
+    """Iterations at the start that fit the critic only (protects a warm-started actor; at
+    most ITERS_MAX = 10000)."""
+
+
+ONCOMING_MIN_MPS = 0.5
+"""The rule driver's floor on an oncoming car's speed when it times its arrival [m/s]."""
+
+
+class RulePriorSpec(_Strict):
+    """How each car's alpha shapes the rule driver that the personality-conditioned clone
+    imitates (ours; see ``sim.rule.RuleConfig.personality``). With the paper's reward alone,
+    PPO from the personality-blind clone drives every pair alike; the prior gives selfish cars
+    a shorter give-way margin, a longer hold on their right of way and a higher cruise speed,
+    and PPO then fine-tunes each pair under its own reward. strength 0: no prior (the paper:
+    personality comes from the reward alone)."""
+
+    strength: Annotated[float, Field(ge=0, le=1)] = 1.0
+    margin_span_s: Annotated[float, Field(ge=0)] = 6.0
+    """Give-way margin lost at alpha 1 [s] (the base margin is 2 s)."""
+    commit_span_m: Annotated[float, Field(ge=0)] = 20.0
+    """How much further an oncoming car must be into a zone before a car of alpha 1 yields
+    its right of way [m]."""
+    cruise_span: Annotated[float, Field(ge=0, le=1)] = 0.25
+    """Cruise speed x (1 + cruise_span (alpha - 0.5))."""
+    oncoming_min_mps: (
+        Annotated[float, Field(ge=ONCOMING_MIN_MPS)]
+        | dict[int, Annotated[float, Field(ge=ONCOMING_MIN_MPS)]]
+    ) = ONCOMING_MIN_MPS
+    """When a car that must give way times a moving oncoming car's arrival, the slowest speed
+    it assumes that car keeps, at alpha 0 [m/s]; it falls linearly to 0.5 at alpha 1 (a
+    cooperative car expects the oncoming car to keep coming, a selfish one bets that it is
+    slow); 0.5: the car's current speed. One value, or {level: value} (a level not listed:
+    0.5). On level 1 the cooperative car otherwise timed a car just leaving an obstacle at
+    its swerving speed and cut in front of it (README "The rule-based driver")."""
+
+    def oncoming_min(self, level: int) -> float:
+        v = _at_level(self.oncoming_min_mps, level)
+        return ONCOMING_MIN_MPS if v is None else float(v)
+
+
+PairBudget = Annotated[int, _WHOLE, Field(ge=0, le=PAIR_BUDGET_MAX)]
+"""Agent-steps of a pair's fine-tune, at most PAIR_BUDGET_MAX."""
+
+
+class SelectSpec(_Strict):
+    """Checkpoint selection on validation maps for the PeMN population (ours). The base keeps
+    the snapshot (the clone, every ``every_iters`` PPO iterations, the last) with the highest
+    mean success over the personality grid; each pair keeps the best of the base and its
+    fine-tune's checkpoints on the pair's validation maps (a pair that falls short of its
+    rule driver there may fine-tune longer: pair_max_budget_agent_steps). Success = every
+    car reaches its goal. The test maps that the grid and Table 1 report are never used."""
+
+    every_iters: Annotated[int, _WHOLE, Field(ge=1, le=ITERS_MAX)] = 10
+    """PPO iterations between the base's snapshots (at most ITERS_MAX = 10000)."""
+    episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 50
+    """Validation episodes per personality pair for each base snapshot (at most
+    EPISODES_MAX = 10000)."""
+    pair_episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 200
+    """Validation episodes for each of a pair's checkpoints (the base, each fine-tune chunk;
+    at most EPISODES_MAX = 10000)."""
+    pair_max_budget_agent_steps: PairBudget | None = None
+    """A pair whose best checkpoint so far succeeds less often than the rule driver it was
+    cloned from (with the personality prior, on the same validation maps, less
+    rule_tolerance) fine-tunes another pair_budget_agent_steps, up to this total (at most
+    PAIR_BUDGET_MAX = 40M); None: one chunk."""
+    rule_tolerance: Annotated[float, Field(ge=0, le=1)] = 0.02
+
+
+class TrainingSpec(_Strict):
+    """Population training."""
+
+    algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
+    """The policies to train and roll out: at least one, each once."""
+    budget_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] = 4_000_000
+    """Agent-steps for each level's personality-conditioned base policy and each baseline
+    (after the behaviour-cloning warm start; at most BUDGET_MAX = 400M)."""
+    pair_budget_agent_steps: PairBudget = 300_000
+    """Agent-steps of each personality pair's fine-tune from the base policy (at most
+    PAIR_BUDGET_MAX = 40M: a level fine-tunes one per pair)."""
+    baseline_budget_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] | None = None
+    """Agent-steps of each baseline (IPPO, MAPPO, MFPO; at most BUDGET_MAX = 400M); None:
+    budget_agent_steps."""
+    num_envs: Annotated[int, _WHOLE, Field(ge=1, le=NUM_ENVS_MAX)] = 512
+    """Parallel environments (at most NUM_ENVS_MAX = 16384; the rollout's observations are
+    checked against MEMORY_MAX_BYTES)."""
+    seed: Annotated[int, _WHOLE, Field(ge=0, lt=SEED_LIMIT)] = 0
+    """Training seed, in [0, 2**24): it seeds the training engines' map streams (map_seed),
+    with bc_candidates k as seed x k ... seed x k + k - 1."""
+    threads: Annotated[int, _WHOLE, Field(ge=1, le=64)] = 2
+    """torch and numba threads for training (at most 64)."""
+    warm_start: Literal["rule_bc", "none"] = "rule_bc"
+    """rule_bc: behaviour-clone the rule driver before PPO (ours); none: from scratch."""
+    bc_samples: Annotated[int, _WHOLE, Field(ge=0, le=BC_SAMPLES_MAX)] = 1_000_000
+    """Rule-driver agent-steps to clone (at most BC_SAMPLES_MAX = 40M; they are held in
+    memory, an observation each: checked against MEMORY_MAX_BYTES)."""
+    bc_samples_conditioned: (
+        Annotated[int, Field(ge=0, le=BC_SAMPLES_MAX)]
+        | dict[int, Annotated[int, Field(ge=0, le=BC_SAMPLES_MAX)]]
+        | None
+    ) = None
+    """Agent-steps for the personality-conditioned (PeMN) clone, which imitates a rule driver
+    that changes with alpha: one count for every level, or {level: count} (a level not
+    listed uses bc_samples); None: bc_samples. At most BC_SAMPLES_MAX = 40M."""
+    bc_rounds: Annotated[int, _WHOLE, Field(ge=1, le=BC_ROUNDS_MAX)] = 5
+    """DAgger rounds: the first records the rule driver, the rest the clone driving (at most
+    BC_ROUNDS_MAX = 100)."""
+    bc_epochs: Annotated[int, _WHOLE, Field(ge=1, le=EPOCHS_MAX)] = 12
+    """Passes over the collected samples after each DAgger round (2 underfits the rule's
+    give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
+    12 in 88 %; at most EPOCHS_MAX = 200)."""
+    bc_over_accel_weight: (
+        Annotated[float, Field(ge=1.0)] | dict[int, Annotated[float, Field(ge=1.0)]]
+    ) = 1.0
+    """Weight of a clone's squared acceleration error where it accelerates harder than the
+    rule driver (1: plain mean squared error); one weight for every level, or {level:
+    weight} (a level not listed: 1). A clone cannot fit the rule's brake-or-go step exactly,
+    and an error toward going is a collision where one toward braking is a delay."""
+    bc_prior: RulePriorSpec = RulePriorSpec()
+    """The personality prior of the conditioned clone (the baselines' clones have none)."""
+    bc_candidates: (
+        Annotated[int, Field(ge=1, le=CANDIDATES_MAX)]
+        | dict[int, Annotated[int, Field(ge=1, le=CANDIDATES_MAX)]]
+    ) = 1
+    """Personality-conditioned (PeMN) clones to fit for a level's base (ours; 1: one clone,
+    the paper has none): with k, the clones of training.seed x k ... x k + k - 1 are fitted
+    (and cached, each as with that seed) and the one with the highest mean episode success
+    over the personality grid on this seed's validation maps is kept (ties: fewer
+    collisions). One count for every level, or {level: count} (a level not listed: 1). The
+    baselines' clones imitate one personality-blind driver and are fitted once. The
+    conditioned clone's fit varies with its seed: three level-1 clones of 4M samples scored
+    0.987 / 0.989 / 0.948 (README "Training"). At most CANDIDATES_MAX = 16 (each is a full
+    behaviour-cloning run)."""
+    bc_candidate_episodes: Annotated[int, _WHOLE, Field(ge=1, le=EPISODES_MAX)] = 100
+    """Validation episodes a personality pair to score each clone candidate on (at most
+    EPISODES_MAX = 10000)."""
+    alpha_sampling: Literal["grid", "uniform"] = "grid"
+    """Conditioned training draws each car's alpha per episode from the grid or U[0, 1]."""
+    bc_anchor: NonNeg | dict[int, NonNeg] = 0.0
+    """Weight of a penalty in each PPO update on the squared distance between the actor's
+    mean action and its warm start's (the clone for a level's base and its baselines, the
+    base for a pair's fine-tune), on the rollout's states (ours; 0: plain PPO, the paper);
+    one weight for every level, or {level: weight} (a level not listed: 0)."""
+    ppo: PPOSpec = PPOSpec()
+    select: SelectSpec | None = None
+    """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""
+
+    @field_validator("bc_samples_conditioned", "bc_candidates", mode="before")
+    @classmethod
+    def _whole_per_level(cls, v: object) -> object:
+        # _whole_number on the count or each level's (here, not in the union's members: that
+        # keeps the error paths' member names short, "constrained-int")
+        if isinstance(v, dict):
+            return {k: _whole_number(x) for k, x in v.items()}
+        return None if v is None else _whole_number(v)
+
+    @field_validator("algorithms")
+    @classmethod
+    def _algorithms_once(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("list at least one algorithm: pemn, ippo, mappo or mfpo")
+        twice = sorted({a for a in v if v.count(a) > 1})
+        if twice:
+            # a baseline's shards and jobs are named by the algorithm alone: they would collide
+            raise ValueError(f"list each algorithm once; listed more than once: {twice}")
+        return v
+
+    def anchor_coef(self, level: int) -> float:
+        """The PPO anchor's weight on a level (bc_anchor)."""
+        w = _at_level(self.bc_anchor, level)
+        return 0.0 if w is None else float(w)
+
+    def clone_candidates(self, level: int) -> int:
+        """How many clones a level's warm start chooses from (bc_candidates)."""
+        k = _at_level(self.bc_candidates, level)
+        return 1 if k is None else int(k)
+
+    def over_accel_weight(self, level: int) -> float:
+        """The clone's over-acceleration weight on a level (bc_over_accel_weight)."""
+        w = _at_level(self.bc_over_accel_weight, level)
+        return 1.0 if w is None else float(w)
+
+    def clone_samples(self, conditioned: bool, level: int) -> int:
+        """Agent-steps to clone on a level for a personality-conditioned or a plain actor."""
+        n = _at_level(self.bc_samples_conditioned, level) if conditioned else None
+        return self.bc_samples if n is None else n
+
+
+def _observation_floats(engine: EngineSpec) -> int:
+    """Floats in a car's observation: ``sim.kernels.obs_size`` of the engine's settings,
+    restated here (the spec does not import the numba kernels; tests/test_spec.py checks
+    that the two agree)."""
+    e = engine
+    return e.lidar_rays + 10 + 2 * e.route_points + 7 * e.nearest_cars + 4 * e.route_zones
+
+
+_SHARD_EPISODES = 256
+"""Episodes a shard records at once (``build.SHARD_EPISODES``; tests/test_spec.py checks)."""
+_RECORD_BYTES = 51
+"""Bytes a recorded step holds per car (``data.record``: 12 float32 and 3 bool columns)."""
+
+
+def _at_level(value, level: int):
+    """A per-level setting's value on a level: ``value`` itself, or from a {level: value}
+    dict (None for a level it does not list)."""
+    return value.get(level) if isinstance(value, dict) else value
+
+
+class GenerationSpec(_Strict):
+    """Rollouts written to the dataset."""
+
+    episodes_per_pair: dict[Split, Annotated[int, _WHOLE, Field(ge=0, le=EPISODES_MAX)]] = {
+        "train": 200,
+        "val": 20,
+        "test": 20,
+    }
+    """Episodes each policy pair writes per split (0 or a split left out: none), at most
+    EPISODES_MAX = 10000; at least one split must write some."""
+    seed: Annotated[int, _WHOLE, Field(ge=0, lt=SEED_LIMIT)] = 0
+    """Seed of the dataset's map streams, in [0, 2**24) (map_seed packs it into 24 bits)."""
+    lidar: bool = False
+    """Also write each car's lidar ranges per step (the steps table's ``lidar`` column: about
+    72 floats a row, several times the size of the rest)."""
+
+    @model_validator(mode="after")
+    def _writes_something(self) -> GenerationSpec:
+        if not any(self.episodes_per_pair.values()):
+            raise ValueError(
+                "@episodes_per_pair: no split writes an episode, the dataset would be empty: "
+                "give at least one of train, val, test a positive count"
+            )
+        return self
+
+
+_NAME = re.compile(r"[A-Za-z0-9._-]+")
+
+
+class Spec(_Strict):
+    name: str = "pemn"
+    """The dataset's name, its directory datasets/<name>: 1 ... NAME_MAX = 100 letters,
+    digits, '.', '_' or '-' (not '.' or '..')."""
+    seed: int = 0
+    engine: EngineSpec = EngineSpec()
+    reward: RewardSpec = RewardSpec()
+    levels: list[LevelSpec]
+    """1 ... LEVELS_MAX = 100 levels, each number once."""
+    personality: PersonalitySpec = PersonalitySpec()
+    training: TrainingSpec = TrainingSpec()
+    generation: GenerationSpec = GenerationSpec()
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, v: str) -> str:
+        if not v:
+            raise ValueError("give the dataset a name (it is the directory datasets/<name>)")
+        if len(v) > NAME_MAX:
+            raise ValueError(f"a name of at most {NAME_MAX} characters, got {len(v)}")
+        if not _NAME.fullmatch(v) or v in (".", ".."):
+            raise ValueError(
+                f"{v!r} is not a safe directory name (datasets/<name>): use letters, digits, "
+                "'.', '_' and '-' only (no '/', spaces or '..')"
+            )
+        return v
+
+    @field_validator("levels")
+    @classmethod
+    def _some_levels(cls, v: list[LevelSpec]) -> list[LevelSpec]:
+        if not v:
+            raise ValueError("list at least one level: a spec without levels trains nothing")
+        if len(v) > LEVELS_MAX:
+            raise ValueError(f"at most {LEVELS_MAX} levels, got {len(v)}")
+        return v
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Spec:
+        problems = []
+        seen: dict[int, int] = {}
+        car_w = self.engine.car_width_m
+        for i, lv in enumerate(self.levels):
+            if lv.level in seen:
+                first = seen[lv.level]
+                problems.append(
+                    f"@levels[{i}].level: level {lv.level} is also defined at levels[{first}]"
+                )
+            seen.setdefault(lv.level, i)
+            fw = lv.obstacles.free_width_m
+            if lv.obstacles.count[1] > 0 and fw[0] < car_w + 0.6:
+                problems.append(
+                    f"@levels[{i}].obstacles.free_width_m: {fw[0]} m beside an obstacle is too "
+                    f"narrow for a {car_w} m car (need at least {car_w + 0.6:.1f} m)"
+                )
+            if lv.obstacles.count[1] > 0 and fw[1] >= 2 * car_w:
+                problems.append(
+                    f"@levels[{i}].obstacles.free_width_m: {fw[1]} m would let two {car_w} m cars "
+                    f"pass beside an obstacle (must stay under {2 * car_w} m)"
+                )
+            if lv.road.width_m[0] - lv.road.bottleneck_depth_m[1] - lv.road.width_variation_m[1] < (
+                2 * car_w + 1.0
+            ):
+                problems.append(
+                    f"@levels[{i}].road.width_m: the narrowest road is under {2 * car_w + 1.0} m, "
+                    "too narrow for two cars to pass in the gaps"
+                )
+        per_level_fields = {
+            "bc_samples_conditioned": self.training.bc_samples_conditioned,
+            "bc_over_accel_weight": self.training.bc_over_accel_weight,
+            "bc_anchor": self.training.bc_anchor,
+            "bc_candidates": self.training.bc_candidates,
+            "bc_prior.oncoming_min_mps": self.training.bc_prior.oncoming_min_mps,
+        }
+        for field, per_level in per_level_fields.items():
+            for lv in per_level if isinstance(per_level, dict) else ():
+                if lv not in seen:
+                    problems.append(
+                        f"@training.{field}: level {lv} is not one of the spec's "
+                        f"levels {sorted(seen)}"
+                    )
+        problems += self._seed_problems() + self._memory_problems()
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+    def _seed_problems(self) -> list[str]:
+        tr = self.training
+        if tr.warm_start != "rule_bc" or "pemn" not in tr.algorithms:
+            return []
+        k = max(tr.clone_candidates(lv.level) for lv in self.levels)
+        last = tr.seed * k + k - 1
+        if last < SEED_LIMIT:
+            return []
+        return [
+            f"@training.seed: with bc_candidates {k} the clones' seeds run up to seed x {k} + "
+            f"{k - 1} = {last}, past the largest map-stream seed {SEED_LIMIT - 1}"
+        ]
+
+    def _memory_problems(self) -> list[str]:
+        """The largest arrays the spec implies, each against MEMORY_MAX_BYTES: a PPO
+        rollout's observations, the behaviour-cloning samples, a recorded shard."""
+        tr, e = self.training, self.engine
+        obs = _observation_floats(e)
+        cars = max(2 * lv.spawn.agents_per_end for lv in self.levels)
+        limit = f"over the limit of {MEMORY_MAX_BYTES / 2**30:.0f} GiB"
+        problems = []
+        t1 = tr.ppo.rollout_steps + 1
+        size = t1 * tr.num_envs * cars * obs * 4
+        if size > MEMORY_MAX_BYTES:
+            problems.append(
+                f"@training.num_envs: a rollout of {t1} steps x {tr.num_envs} envs x {cars} cars "
+                f"x {obs} observation floats takes {size / 2**30:.1f} GiB, {limit}: lower "
+                "training.num_envs, training.ppo.rollout_steps or the observation's size"
+            )
+        if tr.warm_start == "rule_bc":
+            counts = [("bc_samples", tr.bc_samples)]
+            if "pemn" in tr.algorithms:
+                counts += [
+                    ("bc_samples_conditioned", tr.clone_samples(True, lv.level))
+                    for lv in self.levels
+                ]
+            field, n = max(counts, key=lambda c: c[1])
+            size = n * (obs + 3) * 4  # observation, label (2) and alpha of each sample
+            if size > MEMORY_MAX_BYTES:
+                problems.append(
+                    f"@training.{field}: {n} samples of {obs} observation floats take "
+                    f"{size / 2**30:.1f} GiB, {limit}: clone fewer samples or shrink the "
+                    "observation"
+                )
+        per_step = _RECORD_BYTES + (4 * e.lidar_rays if self.generation.lidar else 0)
+        batch = min(_SHARD_EPISODES, max(self.generation.episodes_per_pair.values()))
+        for i, lv in enumerate(self.levels):
+            a, t1 = 2 * lv.spawn.agents_per_end, lv.horizon_steps + 1
+            size = batch * t1 * a * per_step
+            if size > MEMORY_MAX_BYTES:
+                problems.append(
+                    f"@levels[{i}].horizon_steps: a recorded shard of {batch} episodes x {t1} "
+                    f"steps x {a} cars x {per_step} bytes takes {size / 2**30:.1f} GiB, {limit}"
+                )
+        return problems
+
+    def level(self, level: int) -> LevelSpec:
+        for lv in self.levels:
+            if lv.level == level:
+                return lv
+        known = ", ".join(str(lv.level) for lv in self.levels)
+        raise ValueError(f"level: unknown level {level!r}; this spec defines levels {known}")
+
+    def spec_hash(self) -> str:
+        return spec_dict_hash(self.model_dump(mode="json"))
+
+
+def spec_dict_hash(spec_dict: object) -> str:
+    """The spec hash of a resolved spec as plain data (``Spec.model_dump(mode="json")``):
+    what ``Spec.spec_hash`` returns, and what a manifest's stored spec must hash to."""
+    return content_key(spec_dict, 16)
+
+
+class SpecError(ValueError):
+    """A spec that fails validation; ``problems`` lists (dotted path, message). One problem
+    reads as one line (``spec.yaml: (file): not UTF-8 text ...``), several as a count and
+    one indented line each."""
+
+    def __init__(self, source: str, problems: list[tuple[str, str]]):
+        self.source = source
+        self.problems = problems
+        if len(problems) == 1:
+            lines = [f"{source}: {problems[0][0]}: {problems[0][1]}"]
+        else:
+            lines = [f"{source}: {len(problems)} problem(s)"]
+            lines += [f"  {path}: {msg}" for path, msg in problems]
+        super().__init__("\n".join(lines))
+
+
+def _dotted(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _problems(err: ValidationError) -> list[tuple[str, str]]:
+    problems = []
+    for e in err.errors():
+        base = _dotted(e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        for line in msg.split("\n"):
+            if line.startswith("@"):
+                rel, _, text = line[1:].partition(": ")
+                if rel.startswith("levels["):
+                    path = rel
+                else:
+                    path = (base + "." if base != "(top level)" else "") + rel
+                problems.append((path, text))
+            else:
+                problems.append((base, line))
+    return problems
+
+
+def parse_spec(data: object, source: str = "<spec>") -> Spec:
+    if not isinstance(data, dict):
+        got = "an empty document" if data is None else f"a {type(data).__name__}"
+        raise SpecError(source, [("(top level)", f"a spec is a mapping of sections, got {got}")])
+    try:
+        return Spec.model_validate(data)
+    except ValidationError as err:
+        raise SpecError(source, _problems(err)) from None
+
+
+def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
+    """Apply ``dotted.path=value`` overrides (values parsed as YAML; ``levels[2].x`` indexes
+    a list) to a spec mapping, returning a new mapping."""
+    data = copy.deepcopy(data)
+    problems = []
+    for item in overrides:
+        path, sep, raw = item.partition("=")
+        parts: list[str | int] = []
+        for tok in path.split(".") if sep else []:
+            m = re.fullmatch(r"([A-Za-z_]\w*)((?:\[\d+\])*)", tok)
+            if not m:
+                parts = []
+                break
+            parts.append(m.group(1))
+            parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+        if not parts:
+            problems.append(("--set", f"expected dotted.path=value, got {item!r}"))
+            continue
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            problems.append((path, f"not a valid YAML value: {getattr(err, 'problem', err)}"))
+            continue
+        node = data
+        try:
+            for key in parts[:-1]:
+                node = node.setdefault(key, {}) if isinstance(key, str) else node[key]
+            node[parts[-1]] = value
+        except (IndexError, KeyError, TypeError, AttributeError):
+            problems.append((path, "no such place in the spec to set"))
+    if problems:
+        raise SpecError(source, problems)
+    return data
+
+
+def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
+    """Load and validate a spec file, with optional ``dotted.path=value`` overrides."""
+    p = Path(path)
+    if p.is_dir():
+        raise SpecError(str(p), [("(file)", "is a directory, not a spec file")])
+    if not p.is_file():
+        raise SpecError(str(p), [("(file)", "no such spec file")])
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        bad = f"byte {err.object[err.start]:#04x} at offset {err.start}"
+        raise SpecError(str(p), [("(file)", f"not UTF-8 text: {bad}")]) from None
+    except OSError as err:
+        raise SpecError(str(p), [("(file)", f"cannot read it: {err.strerror or err}")]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else "(file)"
+        raise SpecError(
+            str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]
+        ) from None
+    if overrides and isinstance(data, dict):
+        data = apply_overrides(data, overrides, str(p))
+    return parse_spec(data, str(p))
+
+
+DEFAULT_SPEC_PATH = Path(__file__).resolve().parents[2] / "specs" / "level1-6.yaml"
+
+
+def default_spec() -> Spec:
+    """The six-level spec ``specs/level1-6.yaml`` of this source tree.
+
+    It lives beside the package, not inside it: found in a checkout or an editable install,
+    not in a wheel, where callers pass ``spec=`` (a path or a :class:`Spec`) instead.
+    """
+    if not DEFAULT_SPEC_PATH.is_file():
+        raise FileNotFoundError(
+            f"spec: the default spec {DEFAULT_SPEC_PATH} is not there (installed without the "
+            "source tree?); pass spec= a spec file path or a Spec from load_spec()"
+        )
+    return load_spec(DEFAULT_SPEC_PATH)
