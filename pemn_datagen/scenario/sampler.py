@@ -31,17 +31,34 @@ N_SCALARS = 10
 
 
 def level_params(level: LevelSpec, engine: EngineSpec) -> np.ndarray:
+    """The level's distributions as the float64 vector the kernels read, each value written
+    at its named index (``G_*``), the geometry codes from ``G_GEOM`` on."""
     r, o, s = level.road, level.obstacles, level.spawn
-    first = {"random": 0.0, "right": -1.0, "left": 1.0}[o.first_side]
-    vals = [
-        *r.length_m, *r.width_m, *r.width_variation_m, *r.bottleneck_depth_m,
-        math.radians(r.turn_deg[0]), math.radians(r.turn_deg[1]), r.point_spacing_m,
-        *o.count, *o.length_m, *o.free_width_m, *o.gap_m, first, o.end_margin_m,
-        *s.offset_m, s.spacing_m, *s.speed_mps, *s.delay_s, s.lateral_jitter_m, s.solo_prob,
-        engine.dt_s, engine.goal_margin_m, level.level, len(r.geometry),
-    ]  # fmt: skip
-    vals += [GEOMETRIES.index(g) for g in r.geometry]
-    return np.array(vals, dtype=np.float64)
+    g = np.zeros(G_GEOM + len(r.geometry), np.float64)
+    g[G_LEN0], g[G_LEN1] = r.length_m
+    g[G_W0], g[G_W1] = r.width_m
+    g[G_VAR0], g[G_VAR1] = r.width_variation_m
+    g[G_DEPTH0], g[G_DEPTH1] = r.bottleneck_depth_m
+    g[G_TURN0], g[G_TURN1] = math.radians(r.turn_deg[0]), math.radians(r.turn_deg[1])
+    g[G_SPACING] = r.point_spacing_m
+    g[G_CNT0], g[G_CNT1] = o.count
+    g[G_OLEN0], g[G_OLEN1] = o.length_m
+    g[G_FREE0], g[G_FREE1] = o.free_width_m
+    g[G_GAP0], g[G_GAP1] = o.gap_m
+    g[G_FIRST] = {"random": 0.0, "right": -1.0, "left": 1.0}[o.first_side]
+    g[G_MARGIN] = o.end_margin_m
+    g[G_OFF0], g[G_OFF1] = s.offset_m
+    g[G_QUEUE] = s.spacing_m
+    g[G_SPD0], g[G_SPD1] = s.speed_mps
+    g[G_DEL0], g[G_DEL1] = s.delay_s
+    g[G_JIT] = s.lateral_jitter_m
+    g[G_SOLO] = s.solo_prob
+    g[G_DT] = engine.dt_s
+    g[G_GOAL] = engine.goal_margin_m
+    g[G_LEVEL] = level.level
+    g[G_NGEOM] = len(r.geometry)
+    g[G_GEOM:] = [GEOMETRIES.index(x) for x in r.geometry]
+    return g
 
 
 def buffer_sizes(level: LevelSpec) -> tuple[int, int, int]:
