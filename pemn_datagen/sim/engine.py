@@ -13,21 +13,28 @@ observation returned for them is the first of the new episode; the last one is i
 Log replay: ``set_replay(env, agent, poses, outcome, outcome_step)`` makes a car follow a
 recorded trajectory instead of its actions for the rest of the episode (see
 ``kernels.step_kernel`` and :mod:`.replay`); a reset clears it.
+
+State: ``eng.road`` (the maps), ``eng.cars`` (the cars), ``eng.outputs`` (what a step writes),
+``eng.logs`` (replay logs) and ``eng.config`` (parameters and sensor layout), the named tuples
+of :mod:`.state` that the kernels take. The older flat names (``eng.kin``, ``eng.cl``,
+``eng.status`` ...) read the same arrays (``_alias``).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import operator
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-from .. import mapgen
-from ..scenario import RoadMap, box_corners, sample_map
-from ..spec import Spec
+from ..config import Spec
+from ..scenario import RoadMap, box_corners, sample_map, sampler
 from . import kernels as K
+from .codes import COLLISION, DEADLOCK, GOAL, IN_PLAY, OFFROAD, PENDING, TIMEOUT, obs_size
+from .state import Cars, Config, Logs, Outputs, Params, Road
 
 log = logging.getLogger(__name__)
 
@@ -82,12 +89,70 @@ class StepOutput:
     reward_dense: np.ndarray  # float32: r_d alone
     reward_terminal: np.ndarray  # float32: r_p alone (goal, collision, ..., never mixed)
     done: np.ndarray  # bool: the agent's episode ended at this step
-    outcome: np.ndarray  # int8 status codes after the step (kernels.IN_PLAY ...), pre-reset
+    outcome: np.ndarray  # int8 status codes after the step (codes.IN_PLAY ...), pre-reset
     env_done: np.ndarray  # (E,) bool: the env's episode ended (and it was reset)
     final_obs: np.ndarray  # (E, A, D) float32 last observation before the reset
 
 
+class _Bound:
+    """A kernel called through its compiled function for the types of its first call's
+    arguments. Numba's dispatcher types every argument on every call, the arrays of a
+    named tuple one by one: some 8 us a step for the engine's state, more than a one-env
+    step computes. The engine's arguments keep their types (its arrays are made once, the
+    replay logs grow in shape only; actions, masks and env lists are coerced before the
+    call), which the compiled function relies on: it does not check them."""
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self.compiled = None
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            self.compiled = self.kernel.compile(tuple(numba.typeof(a) for a in args))
+        return self.compiled(*args)
+
+
+def _alias(path: str) -> property:
+    """A read-only name for an array of the engine's state: ``kin = _alias("cars.pose")``."""
+    return property(operator.attrgetter(path), doc=f"The engine's ``{path}``.")
+
+
 class NarrowRoadEngine:
+    # the flat names that other modules read the state's arrays by (the same arrays)
+    cl = _alias("road.centerline")
+    cs = _alias("road.centerline_s")
+    hw = _alias("road.half_width")
+    edge_l = _alias("road.edge_left")
+    edge_r = _alias("road.edge_right")
+    n_seg = _alias("road.n_segments")
+    obs_c = _alias("road.obstacle_corners")
+    n_obs = _alias("road.n_obstacles")
+    obs_s = _alias("road.obstacle_s")
+    obs_side = _alias("road.obstacle_side")
+    obs_free = _alias("road.obstacle_free")
+    length = _alias("road.length")
+    spawn = _alias("road.spawn")
+    start_step = _alias("road.start_step")
+    present = _alias("road.present")
+    direction = _alias("road.direction")
+    kin = _alias("cars.pose")
+    applied = _alias("cars.applied")
+    last_u = _alias("cars.last_action")
+    seg = _alias("cars.segment")
+    route_r = _alias("cars.progress")
+    status = _alias("cars.status")
+    outcome_step = _alias("cars.outcome_step")
+    collided = _alias("cars.collided")
+    offroad = _alias("cars.offroad")
+    alpha = _alias("cars.alpha")
+    t = _alias("cars.episode_step")
+    obs = _alias("outputs.obs")
+    final_obs = _alias("outputs.final_obs")
+    rew = _alias("outputs.reward")
+    env_done = _alias("outputs.env_done")
+    replay = _alias("logs.replay")
+    prm = _alias("config.params")
+
     def __init__(
         self,
         spec: Spec,
@@ -115,69 +180,29 @@ class NarrowRoadEngine:
         es = spec.engine
         self.num_envs = E = int(num_envs)
         self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
-        self.obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
+        self.obs_dim = obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
         # a tiny batch is faster on one thread than split; numba's thread count is a
         # per-calling-thread setting, so every kernel call sets this engine's own
         want = threads or es.threads
         self.threads = max(1, min(want if E >= 8 else 1, numba.config.NUMBA_NUM_THREADS))
-        P, O, _ = mapgen.buffer_sizes(self.level_spec)
-        self._g = mapgen.level_params(self.level_spec, es)
-        self._scal = np.zeros((E, mapgen.N_SCALARS), np.float64)
-        f64, f32 = np.float64, np.float32
-        # map buffers (one map per env)
-        self.cl = np.zeros((E, P, 2), f64)
-        self.cs = np.zeros((E, P), f64)
-        self.hw = np.ones((E, P), f64)
-        self.edge_l = np.zeros((E, P, 2), f64)
-        self.edge_r = np.zeros((E, P, 2), f64)
-        # last point of the straight edge run from each point (K.edge_runs), per side
-        self.edge_run = np.tile(np.arange(1, P + 1, dtype=np.int32), (E, 2, 1))
-        self.n_seg = np.ones(E, np.int32)
-        self.obs_c = np.zeros((E, O, 4, 2), f64)
-        self.n_obs = np.zeros(E, np.int32)
-        self.obs_s = np.zeros((E, O, 2), f64)  # s interval of each obstacle [m]
-        self.obs_side = np.zeros((E, O), np.int8)  # -1 blocks d < 0, +1 blocks d > 0
-        self.obs_free = np.zeros((E, O), f64)  # free width beside it [m]
-        self.length = np.ones(E, f64)
-        self.goal_r = np.ones(E, f64)
-        self.spawn = np.zeros((E, A, 4), f64)
-        self.start_step = np.zeros((E, A), np.int32)
-        self.present = np.ones((E, A), np.bool_)
-        self.direction = np.zeros((E, A), np.int8)
-        self.alpha = check_alphas(alphas, (E, A))
-        # agent state
-        self.kin = np.zeros((E, A, 4), f64)  # x, y, yaw, speed [m, m, rad, m/s]
-        self.applied = np.zeros((E, A, 2), f32)  # applied accel [m/s^2], steer [rad]
-        self.last_u = np.zeros((E, A, 2), f32)  # last normalised action
-        self.seg = np.zeros((E, A), np.int32)
-        self.route_r = np.zeros((E, A), f64)
-        self.status = np.full((E, A), K.ABSENT, np.int8)
-        self.outcome_step = np.full((E, A), -1, np.int32)
-        self.anchor = np.zeros((E, A, 2), f64)
-        self.anchor_step = np.zeros((E, A), np.int32)
-        self.collided = np.zeros((E, A), np.bool_)
-        self.offroad = np.zeros((E, A), np.bool_)
-        self.t = np.zeros(E, np.int32)
-        # outputs
-        self.obs = np.zeros((E, A, self.obs_dim), f32)
-        self.final_obs = np.zeros_like(self.obs)
-        self.rew = np.zeros((E, A), f32)
-        self.rew_self = np.zeros((E, A), f32)
-        self.rew_coop = np.zeros((E, A), f32)
-        self.rew_dense = np.zeros((E, A), f32)
-        self.rew_term = np.zeros((E, A), f32)
-        self.env_done = np.zeros(E, np.bool_)
-        self._prev_status = np.zeros((E, A), np.int8)
-        # log replay: which cars follow a log, and their logs (the pose and command buffers
-        # get their horizon + 1 rows on the first set_replay; one row until then)
-        self.replay = np.zeros((E, A), np.bool_)
-        self.log_pose = np.zeros((E, A, 1, 4), f64)  # x, y, yaw, speed after t steps
-        self.log_cmd = np.zeros((E, A, 1, 2), f32)  # accel [m/s^2], steer [rad] from t
-        self.log_outcome = np.full((E, A), K.ABSENT, np.int8)
-        self.log_outcome_step = np.full((E, A), -1, np.int32)
-        self.prm = self._params()
+        P, O, _ = sampler.buffer_sizes(self.level_spec)
+        self._map_params = sampler.level_params(self.level_spec, es)
+        self._map_scalars = np.zeros((E, sampler.N_SCALARS), np.float64)  # the sampler's scratch
+        self.road = Road.allocate(E, P, O, A)
+        self.cars = Cars.allocate(E, A, check_alphas(alphas, (E, A)))
+        self.outputs = Outputs.allocate(E, A, self.obs_dim)
+        self.logs = Logs.allocate(E, A)
         ang = 2 * np.pi * np.arange(es.lidar_rays) / es.lidar_rays
-        self.ray_dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        self.config = Config(
+            params=self._params(),
+            ray_dirs=np.stack([np.cos(ang), np.sin(ang)], axis=1),
+            route_points=es.route_points,
+            nearest=es.nearest_cars,
+        )
+        self._prev_status = np.zeros((E, A), np.int8)
+        self._reset_kernel_bound = _Bound(K.reset_kernel)
+        self._step_kernel_bound = _Bound(K.step_kernel)
+        self._edge_runs_bound = _Bound(K.edge_runs)
         self._explicit: dict[int, RoadMap] = {}  # maps given to reset(maps=...)
         self.map_seeds = np.full(E, -1, np.int64)
         self.episodes_started = 0
@@ -186,50 +211,49 @@ class NarrowRoadEngine:
     # ------------------------------------------------------------------ setup
     def _params(self) -> np.ndarray:
         es, rw, lv = self.spec.engine, self.spec.reward, self.level_spec
-        prm = np.zeros(K.N_PARAMS, np.float64)
-        prm[K.P_DT] = es.dt_s
-        prm[K.P_VMAX] = es.v_max_mps
-        prm[K.P_VMIN] = es.v_min_mps
-        prm[K.P_AMAX] = es.accel_max
-        prm[K.P_SMAX] = es.steer_max_rad
-        prm[K.P_CAR_L] = es.car_length_m
-        prm[K.P_CAR_W] = es.car_width_m
-        prm[K.P_RANGE] = es.lidar_range_m
-        prm[K.P_ROUTE_SP] = es.route_spacing_m
-        prm[K.P_DEAD_STEPS] = (
-            0 if es.deadlock_time_s is None else round(es.deadlock_time_s / es.dt_s)
-        )
-        prm[K.P_DEAD_DIST] = es.deadlock_distance_m
-        prm[K.P_HORIZON] = lv.horizon_steps
-        prm[K.P_K1] = rw.k1_progress
-        prm[K.P_K2] = rw.k2_speed
-        prm[K.P_R_GOAL] = rw.goal
-        prm[K.P_R_COLL] = rw.collision
-        prm[K.P_R_OFF] = rw.offroad
-        prm[K.P_R_TIMEOUT] = rw.timeout
-        prm[K.P_R_DEAD] = rw.deadlock
-        prm[K.P_RADIUS] = rw.coop_radius_m
-        prm[K.P_CAR_RANGE] = es.car_sensing_range_m
-        prm[K.P_ZONES] = es.route_zones
-        return prm
+        return Params(
+            dt=es.dt_s,
+            v_max=es.v_max_mps,
+            v_min=es.v_min_mps,
+            accel_max=es.accel_max,
+            steer_max=es.steer_max_rad,
+            car_length=es.car_length_m,
+            car_width=es.car_width_m,
+            lidar_range=es.lidar_range_m,
+            route_spacing=es.route_spacing_m,
+            deadlock_steps=0 if es.deadlock_time_s is None else round(es.deadlock_time_s / es.dt_s),
+            deadlock_distance=es.deadlock_distance_m,
+            horizon=lv.horizon_steps,
+            k1_progress=rw.k1_progress,
+            k2_speed=rw.k2_speed,
+            r_goal=rw.goal,
+            r_collision=rw.collision,
+            r_offroad=rw.offroad,
+            r_timeout=rw.timeout,
+            r_deadlock=rw.deadlock,
+            coop_radius=rw.coop_radius_m,
+            car_range=es.car_sensing_range_m,
+            zones=es.route_zones,
+        ).vector()
 
     def load_map(self, env: int, road: RoadMap) -> None:
         """Write a map into env ``env``'s buffers (takes effect at its next reset)."""
+        r = self.road
         n = len(road.s)
-        if n > self.cl.shape[1] or len(road.obstacles) > self.obs_c.shape[1]:
+        points, obstacles = r.centerline.shape[1], r.obstacle_corners.shape[1]
+        if n > points or len(road.obstacles) > obstacles:
             raise ValueError(
                 f"map: {n} points / {len(road.obstacles)} obstacles exceed this engine's "
-                f"buffers ({self.cl.shape[1]} / {self.obs_c.shape[1]}): sample it from level "
-                f"{self.level}"
+                f"buffers ({points} / {obstacles}): sample it from level {self.level}"
             )
         if road.num_agents != self.num_agents:
             raise ValueError(f"map: {road.num_agents} agents, engine has {self.num_agents}")
-        self.cl[env, :n] = road.centerline
-        self.cl[env, n:] = road.centerline[-1]
-        self.cs[env, :n] = road.s
-        self.cs[env, n:] = road.s[-1]
-        self.hw[env, :n] = road.half_width
-        self.hw[env, n:] = road.half_width[-1]
+        r.centerline[env, :n] = road.centerline
+        r.centerline[env, n:] = road.centerline[-1]
+        r.centerline_s[env, :n] = road.s
+        r.centerline_s[env, n:] = road.s[-1]
+        r.half_width[env, :n] = road.half_width
+        r.half_width[env, n:] = road.half_width[-1]
         left, right = road.edges()
         spacing = road.length / (n - 1)
         for edge in (left, right):
@@ -240,59 +264,42 @@ class NarrowRoadEngine:
                     f"{K.EDGE_SEG_MAX} x the {spacing:.2f} m centreline spacing: the road "
                     f"bends too sharply for its width (map seed {road.seed})"
                 )
-        self.edge_l[env, :n] = left
-        self.edge_r[env, :n] = right
-        self.n_seg[env] = n - 1
-        K.edge_runs(np.array([env], np.int64), self.edge_l, self.edge_r, self.n_seg, self.edge_run)
+        r.edge_left[env, :n] = left
+        r.edge_right[env, :n] = right
+        r.n_segments[env] = n - 1
+        self._edge_runs_bound(np.array([env], np.int64), r)
         no = len(road.obstacles)
-        self.n_obs[env] = no
+        r.n_obstacles[env] = no
         if no:
-            self.obs_c[env, :no] = box_corners(road.obstacles)
-            self.obs_s[env, :no] = road.obstacle_s
-            self.obs_side[env, :no] = road.obstacle_side
-            self.obs_free[env, :no] = road.free_width
-        self.length[env] = road.length
-        self.goal_r[env] = road.goal_r
-        self.spawn[env] = road.spawn
-        self.start_step[env] = road.start_step
-        self.present[env] = road.present
-        self.direction[env] = road.direction
+            r.obstacle_corners[env, :no] = box_corners(road.obstacles)
+            r.obstacle_s[env, :no] = road.obstacle_s
+            r.obstacle_side[env, :no] = road.obstacle_side
+            r.obstacle_free[env, :no] = road.free_width
+        r.length[env] = road.length
+        r.goal_progress[env] = road.goal_r
+        r.spawn[env] = road.spawn
+        r.start_step[env] = road.start_step
+        r.present[env] = road.present
+        r.direction[env] = road.direction
         self._explicit[env] = road
         self.map_seeds[env] = road.seed
 
     def _draw_maps(self, envs: np.ndarray) -> None:
         """The next maps of the seed stream, one per env in ``envs`` (in order)."""
-        envs = np.asarray(envs, np.int64)
+        envs = np.ascontiguousarray(envs, np.int64)
         seeds = [
             map_seed(self.split, self.seed, self.episodes_started + i) for i in range(len(envs))
         ]
         self.episodes_started += len(envs)
-        states = np.array([mapgen.seed_state(s, self.level) for s in seeds], np.uint64)
+        states = np.array([sampler.seed_state(s, self.level) for s in seeds], np.uint64)
         numba.set_num_threads(self.threads)
-        mapgen.sample_into(
-            envs,
-            states,
-            self._g,
-            self.cl,
-            self.cs,
-            self.hw,
-            self.edge_l,
-            self.edge_r,
-            self.n_seg,
-            self.obs_c,
-            self.n_obs,
-            self.obs_s,
-            self.obs_side,
-            self.obs_free,
-            self.length,
-            self.goal_r,
-            self.spawn,
-            self.start_step,
-            self.present,
-            self.direction,
-            self._scal,
-        )
-        K.edge_runs(envs, self.edge_l, self.edge_r, self.n_seg, self.edge_run)
+        r = self.road
+        sampler.sample_into(envs, states, self._map_params, r.centerline, r.centerline_s,
+                           r.half_width, r.edge_left, r.edge_right, r.n_segments,
+                           r.obstacle_corners, r.n_obstacles, r.obstacle_s, r.obstacle_side,
+                           r.obstacle_free, r.length, r.goal_progress, r.spawn, r.start_step,
+                           r.present, r.direction, self._map_scalars)  # fmt: skip
+        self._edge_runs_bound(envs, r)
         self.map_seeds[envs] = seeds
         for e in envs:
             self._explicit.pop(int(e), None)
@@ -309,44 +316,12 @@ class NarrowRoadEngine:
         return _MapView(self)
 
     def _reset_kernel(self, mask: np.ndarray) -> None:
+        """Start the episodes of the envs in ``mask`` on the maps in their buffers."""
+        mask = np.ascontiguousarray(mask, np.bool_)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"mask: expected shape ({self.num_envs},), got {mask.shape}")
         numba.set_num_threads(self.threads)
-        K.reset_kernel(
-            mask,
-            self.cl,
-            self.cs,
-            self.hw,
-            self.edge_l,
-            self.edge_r,
-            self.edge_run,
-            self.n_seg,
-            self.obs_c,
-            self.n_obs,
-            self.obs_s,
-            self.obs_side,
-            self.length,
-            self.goal_r,
-            self.spawn,
-            self.start_step,
-            self.present,
-            self.direction,
-            self.kin,
-            self.applied,
-            self.last_u,
-            self.seg,
-            self.route_r,
-            self.status,
-            self.outcome_step,
-            self.anchor,
-            self.anchor_step,
-            self.collided,
-            self.offroad,
-            self.t,
-            self.prm,
-            self.ray_dirs,
-            self.spec.engine.route_points,
-            self.spec.engine.nearest_cars,
-            self.obs,
-        )
+        self._reset_kernel_bound(mask, self.road, self.cars, self.logs, self.config, self.outputs)
 
     # ------------------------------------------------------------------ API
     def reset(self, maps: list[RoadMap] | None = None) -> np.ndarray:
@@ -359,9 +334,9 @@ class NarrowRoadEngine:
                 self.load_map(e, m)
         else:
             self._draw_maps(np.arange(self.num_envs))
-        self.replay[...] = False
+        self.logs.replay[...] = False
         self._reset_kernel(np.ones(self.num_envs, np.bool_))
-        return self.obs
+        return self.outputs.obs
 
     def set_replay(
         self,
@@ -378,7 +353,7 @@ class NarrowRoadEngine:
         the car's x, y, yaw, speed [m, m, rad, m/s] after t steps (row 0: its start pose;
         rows after it left the road are not read), T <= horizon + 1; on each step it is in
         play the car is put at the next row instead of integrating its action (which is
-        ignored), and it ends with status ``outcome`` (kernels.GOAL ... TIMEOUT) on step
+        ignored), and it ends with status ``outcome`` (codes.GOAL ... TIMEOUT) on step
         ``outcome_step``: the engine never judges it, but it is a body the other cars
         collide with and sense. ``commands`` (T, 2): accel [m/s^2] and steer [rad] applied
         from step t to t + 1 (shown as its ``applied``; zeros if not given).
@@ -387,12 +362,13 @@ class NarrowRoadEngine:
         env, agent = int(env), int(agent)
         if not (0 <= env < E and 0 <= agent < A):
             raise ValueError(f"set_replay: no car {agent} in env {env} ({E} envs, {A} agents)")
-        if self.t[env] != 0:
+        step = self.cars.episode_step[env]
+        if step != 0:
             raise ValueError(
-                f"set_replay: env {env} is at step {self.t[env]}; replay a log "
+                f"set_replay: env {env} is at step {step}; replay a log "
                 "from the start of an episode (after reset, before step)"
             )
-        if not self.present[env, agent]:
+        if not self.road.present[env, agent]:
             raise ValueError(f"set_replay: car {agent} of env {env} is absent from its map")
         T1 = self.level_spec.horizon_steps + 1
         pose = np.asarray(poses, np.float64)
@@ -407,17 +383,17 @@ class NarrowRoadEngine:
             raise ValueError(f"set_replay: commands must be ({T}, 2), got {cmd.shape}")
         cmd = cmd.astype(np.float32)
         outcome, outcome_step = int(outcome), int(outcome_step)
-        if outcome not in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
+        if outcome not in (GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT):
             raise ValueError(
                 f"set_replay: outcome must be an end status (GOAL ... TIMEOUT), got {outcome}"
             )
-        start = int(self.start_step[env, agent])
+        start = int(self.road.start_step[env, agent])
         if not 1 <= outcome_step < T:
             raise ValueError(
                 f"set_replay: outcome_step {outcome_step} outside the log's steps 1 .. {T - 1}"
             )
         horizon = self.level_spec.horizon_steps
-        if outcome_step <= start and (outcome != K.TIMEOUT or outcome_step != horizon):
+        if outcome_step <= start and (outcome != TIMEOUT or outcome_step != horizon):
             raise ValueError(
                 f"set_replay: car {agent} enters on step {start}, so it cannot "
                 f"end on step {outcome_step} but by the timeout on step "
@@ -431,27 +407,17 @@ class NarrowRoadEngine:
             raise ValueError(
                 f"set_replay: non-finite pose or command between steps {start} and {outcome_step}"
             )
-        if self.log_pose.shape[2] != T1:
-            self.log_pose = np.zeros((E, A, T1, 4), np.float64)
-            self.log_cmd = np.zeros((E, A, T1, 2), np.float32)
-        self.log_pose[env, agent, :T] = pose
-        self.log_pose[env, agent, T:] = pose[-1]
-        self.log_cmd[env, agent, :T] = cmd
-        self.log_cmd[env, agent, T:] = 0.0
-        self.log_outcome[env, agent] = outcome
-        self.log_outcome_step[env, agent] = outcome_step
-        self.replay[env, agent] = True
-
-    def clear_replay(self, env: int | None = None) -> None:
-        """Let the replayed cars of env ``env`` (all envs if None) be driven by their actions
-        again from the next step on (a reset does this too)."""
-        if env is None:
-            self.replay[...] = False
-        else:
-            self.replay[int(env)] = False
-
-    def set_alphas(self, alphas: object) -> None:
-        self.alpha[...] = check_alphas(alphas, (self.num_envs, self.num_agents))
+        if self.logs.pose.shape[2] != T1:
+            rows = Logs.allocate(E, A, T1)
+            self.logs = self.logs._replace(pose=rows.pose, command=rows.command)
+        logs = self.logs
+        logs.pose[env, agent, :T] = pose
+        logs.pose[env, agent, T:] = pose[-1]
+        logs.command[env, agent, :T] = cmd
+        logs.command[env, agent, T:] = 0.0
+        logs.outcome[env, agent] = outcome
+        logs.outcome_step[env, agent] = outcome_step
+        logs.replay[env, agent] = True
 
     def check_actions(self, actions: object) -> np.ndarray:
         arr = np.asarray(actions)
@@ -468,84 +434,39 @@ class NarrowRoadEngine:
 
     def step(self, actions: object) -> StepOutput:
         acts = self.check_actions(actions)
-        self._prev_status[...] = self.status
+        status, out = self.cars.status, self.outputs
+        self._prev_status[...] = status
         numba.set_num_threads(self.threads)
-        K.step_kernel(
-            acts,
-            self.cl,
-            self.cs,
-            self.hw,
-            self.edge_l,
-            self.edge_r,
-            self.edge_run,
-            self.n_seg,
-            self.obs_c,
-            self.n_obs,
-            self.obs_s,
-            self.obs_side,
-            self.length,
-            self.goal_r,
-            self.start_step,
-            self.direction,
-            self.alpha,
-            self.kin,
-            self.applied,
-            self.last_u,
-            self.seg,
-            self.route_r,
-            self.status,
-            self.outcome_step,
-            self.anchor,
-            self.anchor_step,
-            self.collided,
-            self.offroad,
-            self.t,
-            self.prm,
-            self.ray_dirs,
-            self.spec.engine.route_points,
-            self.spec.engine.nearest_cars,
-            self.obs,
-            self.rew,
-            self.rew_self,
-            self.rew_coop,
-            self.rew_dense,
-            self.rew_term,
-            self.env_done,
-            bool(self.replay.any()),
-            self.replay,
-            self.log_pose,
-            self.log_cmd,
-            self.log_outcome,
-            self.log_outcome_step,
-        )
-        live_before = (self._prev_status == K.IN_PLAY) | (self._prev_status == K.PENDING)
-        done = live_before & (self.status != K.IN_PLAY) & (self.status != K.PENDING)
-        outcome = self.status.copy()
-        if self.autoreset and self.env_done.any():
-            ids = np.flatnonzero(self.env_done)
-            self.final_obs[ids] = self.obs[ids]
-            self.replay[ids] = False  # a log belongs to the episode that ended
+        any_replay = bool(self.logs.replay.any())
+        self._step_kernel_bound(acts, self.road, self.cars, self.logs, any_replay, self.config, out)
+        live_before = (self._prev_status == IN_PLAY) | (self._prev_status == PENDING)
+        done = live_before & (status != IN_PLAY) & (status != PENDING)
+        outcome = status.copy()
+        if self.autoreset and out.env_done.any():
+            ids = np.flatnonzero(out.env_done)
+            out.final_obs[ids] = out.obs[ids]
+            self.logs.replay[ids] = False  # a log belongs to the episode that ended
             self._draw_maps(ids)
             self._mask[...] = False
             self._mask[ids] = True
             self._reset_kernel(self._mask)
         return StepOutput(
-            obs=self.obs,
-            reward=self.rew,
-            reward_self=self.rew_self,
-            reward_coop=self.rew_coop,
-            reward_dense=self.rew_dense,
-            reward_terminal=self.rew_term,
+            obs=out.obs,
+            reward=out.reward,
+            reward_self=out.reward_self,
+            reward_coop=out.reward_coop,
+            reward_dense=out.reward_dense,
+            reward_terminal=out.reward_terminal,
             done=done,
             outcome=outcome,
-            env_done=self.env_done.copy(),
-            final_obs=self.final_obs,
+            env_done=out.env_done.copy(),
+            final_obs=out.final_obs,
         )
 
     # ------------------------------------------------------------------ views
     def poses(self) -> np.ndarray:
         """(E, A, 4) x, y, yaw (wrapped to (-pi, pi]), speed."""
-        out = self.kin.copy()
+        out = self.cars.pose.copy()
         out[..., 2] = (out[..., 2] + math.pi) % (2 * math.pi) - math.pi
         return out
 

@@ -1,19 +1,16 @@
 """numba kernels of the batched engine: one fused step over all envs (``prange``).
 
-Shapes: E envs, A agents per env, P centreline points, O obstacles, R lidar rays,
-D observation size. Poses are integrated in float64 (four numbers a car, so that 200-step
-parity with highway-env holds to 1e-4 m); observations and rewards are float32.
+The kernels take the engine's state as the named tuples of :mod:`.state` (``Road``, ``Cars``,
+``Outputs``, ``Logs``, ``Config``; shapes are given there) and take their arrays out once, in
+:func:`_advance`; the functions called for every env or car take arrays. Poses are
+integrated in float64 (four numbers a car, so that 200-step parity with highway-env holds
+to 1e-4 m); observations and rewards are float32. Status codes and the observation layout
+are in :mod:`.codes` (and re-exported here, as are the parameter indices of :mod:`.state`).
 
-Agent status codes (``status``):
-    0 in play, 1 goal, 2 collision, 3 off road, 4 deadlock, 5 timeout,
-    6 absent (left out of a solo episode), 7 pending (not yet entered: start delay).
-A car that reached its goal leaves the road (no longer a body, invisible to sensors). A car
-that crashed or left the road stops where it is and stays a body: an obstacle for the rest.
-
-Log replay (``replay[e, a]``, only read when ``any_replay``): a replayed car is not
-integrated; on each step it is in play its pose is set from its log (``log_pose[e, a, t]``
-after t steps, its applied command from ``log_cmd[e, a, t - 1]``) and its status follows
-the log: it ends with ``log_outcome[e, a]`` on step ``log_outcome_step[e, a]``, and is never
+Log replay (``logs.replay[e, a]``, only read when ``any_replay``): a replayed car is not
+integrated; on each step it is in play its pose is set from its log (``logs.pose[e, a, t]``
+after t steps, its applied command from ``logs.command[e, a, t - 1]``) and its status follows
+the log: it ends with ``logs.outcome[e, a]`` on step ``logs.outcome_step[e, a]``, and is never
 judged by the engine (no collision, off-road, goal or deadlock test of its own). It is a body
 and is sensed like any car, so the other cars collide with it and see it; its dense reward is
 computed from its motion as for any car, its terminal reward from its recorded outcome.
@@ -26,48 +23,53 @@ import math
 import numba as nb
 import numpy as np
 
-from ..mapgen import corners_into as car_corners
+from ..scenario.sampler import corners_into as car_corners
 
-IN_PLAY, GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT, ABSENT, PENDING = range(8)
-OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", "absent", "none")
-
-# indices into the float64 parameter vector ``prm``
-(
-    P_DT,
-    P_VMAX,
-    P_VMIN,
+# the codes, layout and parameter indices, re-exported here for the modules that read them
+# as kernels.GOAL, kernels.P_CAR_L, ...
+from .codes import (
+    ABSENT,
+    CAR_FEATURES,
+    COLLISION,
+    DEADLOCK,
+    EGO_FEATURES,
+    GOAL,
+    IN_PLAY,
+    OFFROAD,
+    PENDING,
+    TIMEOUT,
+    ZONE_FAR,
+    ZONE_FEATURES,
+)
+from .codes import OUTCOME_NAMES as OUTCOME_NAMES
+from .codes import obs_size as obs_size
+from .state import N_PARAMS as N_PARAMS
+from .state import (
     P_AMAX,
-    P_SMAX,
     P_CAR_L,
+    P_CAR_RANGE,
     P_CAR_W,
-    P_RANGE,
-    P_ROUTE_SP,
-    P_DEAD_STEPS,
     P_DEAD_DIST,
+    P_DEAD_STEPS,
+    P_DT,
     P_HORIZON,
     P_K1,
     P_K2,
-    P_R_GOAL,
     P_R_COLL,
+    P_R_DEAD,
+    P_R_GOAL,
     P_R_OFF,
     P_R_TIMEOUT,
-    P_R_DEAD,
     P_RADIUS,
-    P_CAR_RANGE,
+    P_RANGE,
+    P_ROUTE_SP,
+    P_SMAX,
+    P_VMAX,
+    P_VMIN,
     P_ZONES,
-    N_PARAMS,
-) = range(23)
+)
 
-EGO_FEATURES = 10
 EDGE_SEG_MAX = 1.5  # no road-edge segment is longer than this times the centreline spacing
-CAR_FEATURES = 7
-ZONE_FEATURES = 4
-ZONE_FAR = 3.0  # a distance feature beyond this many lidar ranges reads as this
-
-
-def obs_size(rays: int, route_points: int, nearest: int, zones: int = 0) -> int:
-    return rays + EGO_FEATURES + 2 * route_points + CAR_FEATURES * nearest + ZONE_FEATURES * zones
-
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
 
@@ -275,14 +277,15 @@ def _collinear(ax, ay, bx, by, cx, cy):
 
 
 @nb.njit(cache=True, nogil=True)
-def edge_runs(envs, edge_l, edge_r, n_seg, out):
-    """For the envs ``envs``: ``out[e, side, k]`` = the last point of the straight run of
-    road-edge segments that starts at point k (side 0 left, 1 right): points k .. out[e,
-    side, k] lie on one line, so the lidar casts them as one segment."""
+def edge_runs(envs, road):
+    """For the envs ``envs``: ``road.edge_run[e, side, k]`` = the last point of the straight
+    run of road-edge segments that starts at point k (side 0 left, 1 right): points k ..
+    edge_run[e, side, k] lie on one line, so the lidar casts them as one segment."""
+    out = road.edge_run
     for e in envs:
-        n = n_seg[e]
+        n = road.n_segments[e]
         for side in range(2):
-            pts = edge_l[e] if side == 0 else edge_r[e]
+            pts = road.edge_left[e] if side == 0 else road.edge_right[e]
             k = 0
             while k < n:
                 m = k + 1
@@ -352,46 +355,23 @@ def is_body(status):
 
 
 @_jit
-def observe_agent(
-    e,
-    a,
-    cl,
-    cs,
-    hw,
-    edge_l,
-    edge_r,
-    edge_run,
-    n_seg,
-    obs_c,
-    n_obs,
-    obs_s,
-    obs_side,
-    length,
-    kin,
-    status,
-    direction,
-    seg,
-    route_r,
-    last_u,
-    t_now,
-    horizon,
-    prm,
-    ray_dirs,
-    route_points,
-    nearest,
-    car_c,
-    out,
-):
-    """Write the observation of agent a of env e into ``out`` (D,)."""
+def observe_agent(e, a,
+                  centerline, centerline_s, half_width, edge_left, edge_right, edge_run,
+                  n_segments, obstacle_corners, n_obstacles, obstacle_s, obstacle_side, length,
+                  pose, status, direction, segment, progress, last_action,
+                  t_now, horizon, prm, ray_dirs, route_points, nearest, car_c, out):  # fmt: skip
+    """Write the observation of agent a of env e into ``out`` (D,); ``car_c`` (A, 4, 2) holds
+    the corners of env e's cars that are bodies. Called for every car, it takes the arrays
+    it reads, not the state's named tuples (see :func:`_advance`)."""
     n_rays = ray_dirs.shape[0]
     rng_m = prm[P_RANGE]
     vmax = prm[P_VMAX]
-    x = kin[e, a, 0]
-    y = kin[e, a, 1]
-    yaw = kin[e, a, 2]
+    x = pose[e, a, 0]
+    y = pose[e, a, 1]
+    yaw = pose[e, a, 2]
     fx = math.cos(yaw)
     fy = math.sin(yaw)
-    n_agents = kin.shape[1]
+    n_agents = pose.shape[1]
     # --- lidar: obstacles, other cars, road edges ---
     dist = np.empty(n_rays)
     wdir = np.empty((n_rays, 2))
@@ -399,42 +379,44 @@ def observe_agent(
         dist[k] = rng_m
         wdir[k, 0] = fx * ray_dirs[k, 0] - fy * ray_dirs[k, 1]
         wdir[k, 1] = fy * ray_dirs[k, 0] + fx * ray_dirs[k, 1]
-    for o in range(n_obs[e]):
-        _cast_box(x, y, fx, fy, obs_c[e, o], wdir, rng_m, dist)
+    for o in range(n_obstacles[e]):
+        _cast_box(x, y, fx, fy, obstacle_corners[e, o], wdir, rng_m, dist)
     for b in range(n_agents):
         if b != a and is_body(status[e, b]):
             _cast_box(x, y, fx, fy, car_c[b], wdir, rng_m, dist)
-    spacing = length[e] / n_seg[e]
+    spacing = length[e] / n_segments[e]
     # an edge point within range lies within ~1.1 range of the car along the centreline
-    window = int((1.1 * rng_m + 2.0 * hw[e, seg[e, a]]) / spacing) + 3
+    window = int((1.1 * rng_m + 2.0 * half_width[e, segment[e, a]]) / spacing) + 3
     seg_max = EDGE_SEG_MAX * spacing
-    j = seg[e, a]
-    _cast_polyline(x, y, fx, fy, edge_l[e], edge_run[e, 0], n_seg[e], j, window, seg_max,
+    j = segment[e, a]
+    _cast_polyline(x, y, fx, fy, edge_left[e], edge_run[e, 0], n_segments[e], j, window, seg_max,
                    wdir, rng_m, dist)  # fmt: skip
-    _cast_polyline(x, y, fx, fy, edge_r[e], edge_run[e, 1], n_seg[e], j, window, seg_max,
+    _cast_polyline(x, y, fx, fy, edge_right[e], edge_run[e, 1], n_segments[e], j, window, seg_max,
                    wdir, rng_m, dist)  # fmt: skip
     for k in range(n_rays):
         out[k] = min(dist[k], rng_m) / rng_m
     i = n_rays
     # --- ego state ---
-    j = seg[e, a]
-    s_c, d_c, tt = frenet(x, y, cl[e], cs[e], j)
-    half = _half_width_at(hw[e], j, tt)
+    j = segment[e, a]
+    s_c, d_c, tt = frenet(x, y, centerline[e], centerline_s[e], j)
+    half = _half_width_at(half_width[e], j, tt)
     sgn = float(direction[e, a])
-    road_yaw = math.atan2(cl[e, j + 1, 1] - cl[e, j, 1], cl[e, j + 1, 0] - cl[e, j, 0])
+    road_yaw = math.atan2(
+        centerline[e, j + 1, 1] - centerline[e, j, 1], centerline[e, j + 1, 0] - centerline[e, j, 0]
+    )
     if sgn < 0:
         road_yaw += math.pi
     herr = _wrap(yaw - road_yaw)
     d_own = d_c * sgn
-    out[i + 0] = kin[e, a, 3] / vmax
+    out[i + 0] = pose[e, a, 3] / vmax
     out[i + 1] = math.sin(herr)
     out[i + 2] = math.cos(herr)
     out[i + 3] = d_own / half
     out[i + 4] = (half - d_own) / (2.0 * half)
     out[i + 5] = (half + d_own) / (2.0 * half)
-    out[i + 6] = route_r[e, a] / length[e]
-    out[i + 7] = last_u[e, a, 0]
-    out[i + 8] = last_u[e, a, 1]
+    out[i + 6] = progress[e, a] / length[e]
+    out[i + 7] = last_action[e, a, 0]
+    out[i + 8] = last_action[e, a, 1]
     out[i + 9] = 1.0 - t_now / horizon
     i += EGO_FEATURES
     # --- route points ahead, in the ego frame ---
@@ -445,30 +427,30 @@ def observe_agent(
         target = s_c + sgn * sp * (k + 1)
         if target < 0.0:
             target = 0.0
-        elif target > cs[e, n_seg[e]]:
-            target = cs[e, n_seg[e]]
-        while jj < n_seg[e] - 1 and cs[e, jj + 1] < target:
+        elif target > centerline_s[e, n_segments[e]]:
+            target = centerline_s[e, n_segments[e]]
+        while jj < n_segments[e] - 1 and centerline_s[e, jj + 1] < target:
             jj += 1
-        while jj > 0 and cs[e, jj] > target:
+        while jj > 0 and centerline_s[e, jj] > target:
             jj -= 1
-        w = (target - cs[e, jj]) / (cs[e, jj + 1] - cs[e, jj])
-        px = cl[e, jj, 0] + w * (cl[e, jj + 1, 0] - cl[e, jj, 0]) - x
-        py = cl[e, jj, 1] + w * (cl[e, jj + 1, 1] - cl[e, jj, 1]) - y
+        w = (target - centerline_s[e, jj]) / (centerline_s[e, jj + 1] - centerline_s[e, jj])
+        px = centerline[e, jj, 0] + w * (centerline[e, jj + 1, 0] - centerline[e, jj, 0]) - x
+        py = centerline[e, jj, 1] + w * (centerline[e, jj + 1, 1] - centerline[e, jj, 1]) - y
         out[i + 2 * k] = (fx * px + fy * py) / scale
         out[i + 2 * k + 1] = (-fy * px + fx * py) / scale
     i += 2 * route_points
     # --- nearest other cars: relative position, heading and velocity in the ego frame ---
     used = np.zeros(n_agents, dtype=np.bool_)
-    vx_a = kin[e, a, 3] * fx
-    vy_a = kin[e, a, 3] * fy
+    vx_a = pose[e, a, 3] * fx
+    vy_a = pose[e, a, 3] * fy
     for m in range(nearest):
         best = -1
         bd = prm[P_CAR_RANGE] * prm[P_CAR_RANGE]
         for b in range(n_agents):
             if b == a or used[b] or not is_body(status[e, b]):
                 continue
-            dx = kin[e, b, 0] - x
-            dy = kin[e, b, 1] - y
+            dx = pose[e, b, 0] - x
+            dy = pose[e, b, 1] - y
             d2 = dx * dx + dy * dy
             if d2 <= bd:
                 bd = d2
@@ -479,11 +461,11 @@ def observe_agent(
                 out[base + k] = 0.0
             continue
         used[best] = True
-        dx = kin[e, best, 0] - x
-        dy = kin[e, best, 1] - y
-        dpsi = kin[e, best, 2] - yaw
-        vbx = kin[e, best, 3] * math.cos(kin[e, best, 2]) - vx_a
-        vby = kin[e, best, 3] * math.sin(kin[e, best, 2]) - vy_a
+        dx = pose[e, best, 0] - x
+        dy = pose[e, best, 1] - y
+        dpsi = pose[e, best, 2] - yaw
+        vbx = pose[e, best, 3] * math.cos(pose[e, best, 2]) - vx_a
+        vby = pose[e, best, 3] * math.sin(pose[e, best, 2]) - vy_a
         out[base + 0] = 1.0
         out[base + 1] = (fx * dx + fy * dy) / prm[P_CAR_RANGE]
         out[base + 2] = (-fy * dx + fx * dy) / prm[P_CAR_RANGE]
@@ -495,13 +477,14 @@ def observe_agent(
     # --- the next obstacle zones along the route, from the map ---
     n_zones = int(prm[P_ZONES])
     if n_zones > 0:
-        _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction, route_r,
-                       prm, n_zones, out[i : i + ZONE_FEATURES * n_zones])  # fmt: skip
+        zones = out[i : i + ZONE_FEATURES * n_zones]
+        _zone_features(e, a, pose, status, progress, direction, obstacle_s, obstacle_side,
+                       n_obstacles, length, prm, n_zones, zones)  # fmt: skip
 
 
 @_jit
-def _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction, route_r, prm,
-                   n_zones, out):  # fmt: skip
+def _zone_features(e, a, pose, status, progress, direction, obstacle_s, obstacle_side,
+                   n_obstacles, length, prm, n_zones, out):  # fmt: skip
     """Per zone (the next obstacles whose far end the car has not passed, nearest first):
     distance along the route to its near and far end, +1 if it blocks the car's own lane
     (-1 if the free side is the car's), and the nearest oncoming car's distance along the
@@ -509,20 +492,20 @@ def _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction,
     [-ZONE_FAR, ZONE_FAR]; ZONE_FAR and 0 for a missing zone or car)."""
     rng_m = prm[P_RANGE]
     half_l = 0.5 * prm[P_CAR_L]
-    r = route_r[e, a]
+    r = progress[e, a]
     sgn = direction[e, a]
     L = length[e]
     # the nearest oncoming car within sensing range, by road distance ahead of this one
     onc = ZONE_FAR * rng_m
     have = False
-    for b in range(kin.shape[1]):
+    for b in range(pose.shape[1]):
         if b == a or direction[e, b] == sgn or not is_body(status[e, b]):
             continue
-        dx = kin[e, b, 0] - kin[e, a, 0]
-        dy = kin[e, b, 1] - kin[e, a, 1]
+        dx = pose[e, b, 0] - pose[e, a, 0]
+        dy = pose[e, b, 1] - pose[e, a, 1]
         if dx * dx + dy * dy > prm[P_CAR_RANGE] * prm[P_CAR_RANGE]:
             continue
-        rb = route_r[e, b]
+        rb = progress[e, b]
         if (L - rb) - r > -half_l and (not have or rb > onc):
             onc = rb  # the oncoming car furthest along its route (nearest to us)
             have = True
@@ -530,11 +513,11 @@ def _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction,
     for z in range(n_zones):
         best = -1
         best_start = 1e300
-        for o in range(n_obs[e]):
+        for o in range(n_obstacles[e]):
             if sgn > 0:
-                z0, z1 = obs_s[e, o, 0], obs_s[e, o, 1]
+                z0, z1 = obstacle_s[e, o, 0], obstacle_s[e, o, 1]
             else:
-                z0, z1 = L - obs_s[e, o, 1], L - obs_s[e, o, 0]
+                z0, z1 = L - obstacle_s[e, o, 1], L - obstacle_s[e, o, 0]
             if z1 + half_l < r or z0 <= last:
                 continue
             if z0 < best_start:
@@ -549,12 +532,12 @@ def _zone_features(e, a, obs_s, obs_side, n_obs, length, kin, status, direction,
             continue
         last = best_start
         if sgn > 0:
-            z0, z1 = obs_s[e, best, 0], obs_s[e, best, 1]
+            z0, z1 = obstacle_s[e, best, 0], obstacle_s[e, best, 1]
         else:
-            z0, z1 = L - obs_s[e, best, 1], L - obs_s[e, best, 0]
+            z0, z1 = L - obstacle_s[e, best, 1], L - obstacle_s[e, best, 0]
         out[k + 0] = _clip_far((z0 - r) / rng_m)
         out[k + 1] = _clip_far((z1 - r) / rng_m)
-        out[k + 2] = 1.0 if obs_side[e, best] * sgn < 0 else -1.0
+        out[k + 2] = 1.0 if obstacle_side[e, best] * sgn < 0 else -1.0
         if have:
             out[k + 3] = _clip_far(((L - z1) - onc) / rng_m)
         else:
@@ -567,193 +550,11 @@ def _clip_far(v):
 
 
 @_jit
-def _fill_car_corners(e, kin, status, car_l, car_w, car_c):
-    for b in range(kin.shape[1]):
+def _fill_car_corners(e, pose, status, car_l, car_w, car_c):
+    """``car_c[b]`` = the footprint corners of every car b of env e that is a body."""
+    for b in range(pose.shape[1]):
         if is_body(status[e, b]):
-            car_corners(kin[e, b, 0], kin[e, b, 1], kin[e, b, 2], car_l, car_w, car_c[b])
-
-
-@_jit
-def _observe_env(
-    e,
-    cl,
-    cs,
-    hw,
-    edge_l,
-    edge_r,
-    edge_run,
-    n_seg,
-    obs_c,
-    n_obs,
-    obs_s,
-    obs_side,
-    length,
-    kin,
-    status,
-    outcome_step,
-    direction,
-    seg,
-    route_r,
-    last_u,
-    t,
-    prm,
-    ray_dirs,
-    route_points,
-    nearest,
-    obs,
-):
-    n_agents = kin.shape[1]
-    car_c = np.empty((n_agents, 4, 2))
-    _fill_car_corners(e, kin, status, prm[P_CAR_L], prm[P_CAR_W], car_c)
-    for a in range(n_agents):
-        # cars in play, and those whose episode ended at this very step (their last
-        # observation, for bootstrapping); zeros for the rest
-        if status[e, a] == IN_PLAY or (status[e, a] != PENDING and outcome_step[e, a] == t[e]):
-            observe_agent(
-                e,
-                a,
-                cl,
-                cs,
-                hw,
-                edge_l,
-                edge_r,
-                edge_run,
-                n_seg,
-                obs_c,
-                n_obs,
-                obs_s,
-                obs_side,
-                length,
-                kin,
-                status,
-                direction,
-                seg,
-                route_r,
-                last_u,
-                float(t[e]),
-                prm[P_HORIZON],
-                prm,
-                ray_dirs,
-                route_points,
-                nearest,
-                car_c,
-                obs[e, a],
-            )
-        else:
-            for k in range(obs.shape[2]):
-                obs[e, a, k] = 0.0
-
-
-@nb.njit(cache=True, parallel=True, nogil=True)
-def reset_kernel(
-    mask,
-    cl,
-    cs,
-    hw,
-    edge_l,
-    edge_r,
-    edge_run,
-    n_seg,
-    obs_c,
-    n_obs,
-    obs_s,
-    obs_side,
-    length,
-    goal_r,
-    spawn,
-    start_step,
-    present,
-    direction,
-    kin,
-    applied,
-    last_u,
-    seg,
-    route_r,
-    status,
-    outcome_step,
-    anchor,
-    anchor_step,
-    collided,
-    offroad,
-    t,
-    prm,
-    ray_dirs,
-    route_points,
-    nearest,
-    obs,
-):
-    """Put the envs with ``mask`` at the start of the episode their map arrays describe."""
-    n_env = kin.shape[0]
-    n_agents = kin.shape[1]
-    for e in nb.prange(n_env):
-        if not mask[e]:
-            continue
-        t[e] = 0
-        for a in range(n_agents):
-            for k in range(4):
-                kin[e, a, k] = spawn[e, a, k]
-            applied[e, a, 0] = 0.0
-            applied[e, a, 1] = 0.0
-            last_u[e, a, 0] = 0.0
-            last_u[e, a, 1] = 0.0
-            collided[e, a] = False
-            offroad[e, a] = False
-            outcome_step[e, a] = -1
-            if not present[e, a]:
-                status[e, a] = ABSENT
-            elif start_step[e, a] > 0:
-                status[e, a] = PENDING
-            else:
-                status[e, a] = IN_PLAY
-            # global search once, then the local search keeps track
-            best = 0
-            bd = 1e300
-            for j in range(n_seg[e]):
-                d = _seg_dist2(
-                    kin[e, a, 0],
-                    kin[e, a, 1],
-                    cl[e, j, 0],
-                    cl[e, j, 1],
-                    cl[e, j + 1, 0],
-                    cl[e, j + 1, 1],
-                )
-                if d < bd:
-                    bd = d
-                    best = j
-            seg[e, a] = best
-            s_c, d_c, tt = frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], best)
-            route_r[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
-            anchor[e, a, 0] = kin[e, a, 0]
-            anchor[e, a, 1] = kin[e, a, 1]
-            anchor_step[e, a] = 0
-        _observe_env(
-            e,
-            cl,
-            cs,
-            hw,
-            edge_l,
-            edge_r,
-            edge_run,
-            n_seg,
-            obs_c,
-            n_obs,
-            obs_s,
-            obs_side,
-            length,
-            kin,
-            status,
-            outcome_step,
-            direction,
-            seg,
-            route_r,
-            last_u,
-            t,
-            prm,
-            ray_dirs,
-            route_points,
-            nearest,
-            obs,
-        )
+            car_corners(pose[e, b, 0], pose[e, b, 1], pose[e, b, 2], car_l, car_w, car_c[b])
 
 
 @_jit
@@ -773,61 +574,64 @@ def _terminal_reward(code, prm):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def step_kernel(
-    actions,
-    cl,
-    cs,
-    hw,
-    edge_l,
-    edge_r,
-    edge_run,
-    n_seg,
-    obs_c,
-    n_obs,
-    obs_s,
-    obs_side,
-    length,
-    goal_r,
-    start_step,
-    direction,
-    alpha,
-    kin,
-    applied,
-    last_u,
-    seg,
-    route_r,
-    status,
-    outcome_step,
-    anchor,
-    anchor_step,
-    collided,
-    offroad,
-    t,
-    prm,
-    ray_dirs,
-    route_points,
-    nearest,
-    obs,
-    rew,
-    rew_self,
-    rew_coop,
-    rew_dense,
-    rew_term,
-    env_done,
-    any_replay,
-    replay,
-    log_pose,
-    log_cmd,
-    log_outcome,
-    log_outcome_step,
-):
-    """Advance every env by one step of prm[P_DT] seconds (see module docstring).
-
-    ``any_replay`` (bool) tells whether any car is replayed; if not, the (E, A) ``replay``
-    flags and the log arrays (E, A, T1, 4) float64, (E, A, T1, 2) float32, (E, A) int8 and
-    (E, A) int32 are never read."""
-    n_env = kin.shape[0]
-    n_agents = kin.shape[1]
+def _advance(stepping, mask, actions, road, cars, logs, any_replay, cfg, out):
+    """Step every env (``stepping``) or reset the envs in ``mask``, then observe them: the
+    body of :func:`step_kernel` and :func:`reset_kernel`, one loop over the envs so that
+    the observation is written in one place."""
+    # the arrays are taken out of the named tuples here, before the prange loop, and never
+    # inside it: numba 0.68 drops the writes made through a tuple's field in a prange body
+    # (``cars.status[e, a] = x`` there is lost). Nor in a function called for every env or
+    # car: numba passes a named tuple as all its arrays' fields, one by one, and an array
+    # taken out of one is a new reference (an atomic count the threads share); together
+    # some 5 % of a step.
+    prm = cfg.params
+    ray_dirs = cfg.ray_dirs
+    route_points = cfg.route_points
+    nearest = cfg.nearest
+    centerline = road.centerline
+    centerline_s = road.centerline_s
+    half_width = road.half_width
+    edge_left = road.edge_left
+    edge_right = road.edge_right
+    edge_run = road.edge_run
+    n_segments = road.n_segments
+    obstacle_corners = road.obstacle_corners
+    n_obstacles = road.n_obstacles
+    obstacle_s = road.obstacle_s
+    obstacle_side = road.obstacle_side
+    length = road.length
+    goal_progress = road.goal_progress
+    spawn = road.spawn
+    start_step = road.start_step
+    present = road.present
+    direction = road.direction
+    pose = cars.pose
+    applied = cars.applied
+    last_action = cars.last_action
+    segment = cars.segment
+    progress = cars.progress
+    status = cars.status
+    outcome_step = cars.outcome_step
+    anchor = cars.anchor
+    anchor_step = cars.anchor_step
+    collided = cars.collided
+    offroad = cars.offroad
+    alpha = cars.alpha
+    episode_step = cars.episode_step
+    replay = logs.replay
+    log_pose = logs.pose
+    log_command = logs.command
+    log_outcome = logs.outcome
+    log_outcome_step = logs.outcome_step
+    obs = out.obs
+    reward = out.reward
+    reward_self = out.reward_self
+    reward_coop = out.reward_coop
+    reward_dense = out.reward_dense
+    reward_terminal = out.reward_terminal
+    env_done = out.env_done
+    n_env = pose.shape[0]
+    n_agents = pose.shape[1]
     dt = prm[P_DT]
     vmax = prm[P_VMAX]
     vmin = prm[P_VMIN]
@@ -835,226 +639,314 @@ def step_kernel(
     car_l = prm[P_CAR_L]
     car_w = prm[P_CAR_W]
     for e in nb.prange(n_env):
-        live = False
-        for a in range(n_agents):
-            if status[e, a] == IN_PLAY or status[e, a] == PENDING:
-                live = True
-        if not live:
-            env_done[e] = True
-            continue  # an ended episode stays as it ended until the env is reset
-        t[e] += 1
-        tn = t[e]
-        was = np.zeros(n_agents, dtype=np.bool_)
-        r_old = np.empty(n_agents)
-        rd = np.zeros(n_agents)
-        rp = np.zeros(n_agents)
-        for a in range(n_agents):
-            collided[e, a] = False
-            offroad[e, a] = False
-            if status[e, a] != IN_PLAY:
+        if not stepping:
+            if not mask[e]:
                 continue
-            was[a] = True
-            r_old[a] = route_r[e, a]
-            if any_replay and replay[e, a]:
-                # --- replayed: the pose after tn steps and the command that led there ---
-                ti = min(tn, log_pose.shape[2] - 1)
-                for k in range(4):
-                    kin[e, a, k] = log_pose[e, a, ti, k]
-                applied[e, a, 0] = log_cmd[e, a, ti - 1, 0]
-                applied[e, a, 1] = log_cmd[e, a, ti - 1, 1]
-                last_u[e, a, 0] = min(max(applied[e, a, 0] / prm[P_AMAX], -1.0), 1.0)
-                last_u[e, a, 1] = min(max(applied[e, a, 1] / prm[P_SMAX], -1.0), 1.0)
-            else:
-                # --- highway-env's kinematic bicycle model, speed kept in [vmin, vmax] ---
-                u0 = min(max(actions[e, a, 0], -1.0), 1.0)
-                u1 = min(max(actions[e, a, 1], -1.0), 1.0)
-                last_u[e, a, 0] = u0
-                last_u[e, a, 1] = u1
-                v = kin[e, a, 3]
-                acc = float(u0) * prm[P_AMAX]
-                acc = min(max(acc, (vmin - v) / dt), (vmax - v) / dt)
-                delta = float(u1) * prm[P_SMAX]
-                beta = math.atan(0.5 * math.tan(delta))
-                kin[e, a, 0] += v * math.cos(kin[e, a, 2] + beta) * dt
-                kin[e, a, 1] += v * math.sin(kin[e, a, 2] + beta) * dt
-                kin[e, a, 2] += v * math.sin(beta) / half_l * dt
-                kin[e, a, 3] = v + acc * dt
-                applied[e, a, 0] = acc
-                applied[e, a, 1] = delta
-            j = locate(kin[e, a, 0], kin[e, a, 1], cl[e], n_seg[e], seg[e, a])
-            seg[e, a] = j
-            s_c, d_c, tt = frenet(kin[e, a, 0], kin[e, a, 1], cl[e], cs[e], j)
-            route_r[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
-        # --- collisions: car-obstacle and car-car (oriented boxes) ---
-        car_c = np.empty((n_agents, 4, 2))
-        _fill_car_corners(e, kin, status, car_l, car_w, car_c)
-        diag = math.sqrt(car_l * car_l + car_w * car_w)
-        for a in range(n_agents):
-            if not was[a]:
-                continue
-            # a replayed car is never judged, but the cars in play are tested against it
-            rep_a = any_replay and replay[e, a]
-            for o in range(0 if rep_a else n_obs[e]):
-                ob = obs_c[e, o]
-                ocx = 0.25 * (ob[0, 0] + ob[1, 0] + ob[2, 0] + ob[3, 0])
-                ocy = 0.25 * (ob[0, 1] + ob[1, 1] + ob[2, 1] + ob[3, 1])
-                orad = math.sqrt((ob[0, 0] - ocx) ** 2 + (ob[0, 1] - ocy) ** 2)
-                if math.hypot(ocx - kin[e, a, 0], ocy - kin[e, a, 1]) > orad + 0.5 * diag:
-                    continue
-                if boxes_overlap(car_c[a], ob):
-                    collided[e, a] = True
-            for b in range(n_agents):
-                if b == a or not is_body(status[e, b]):
-                    continue
-                if b < a and was[b]:
-                    continue  # pair already tested from b's side
-                if math.hypot(kin[e, b, 0] - kin[e, a, 0], kin[e, b, 1] - kin[e, a, 1]) > diag:
-                    continue
-                if boxes_overlap(car_c[a], car_c[b]):
-                    if not rep_a:
-                        collided[e, a] = True
-                    if was[b] and not (any_replay and replay[e, b]):
-                        collided[e, b] = True
-        # --- off road: any footprint corner beyond the road edge ---
-        for a in range(n_agents):
-            if not was[a] or collided[e, a] or (any_replay and replay[e, a]):
-                continue
-            for k in range(4):
-                j = locate(car_c[a, k, 0], car_c[a, k, 1], cl[e], n_seg[e], seg[e, a])
-                s_k, d_k, t_k = frenet(car_c[a, k, 0], car_c[a, k, 1], cl[e], cs[e], j)
-                if abs(d_k) > _half_width_at(hw[e], j, t_k):
-                    offroad[e, a] = True
-                    break
-        # --- outcomes and dense rewards ---
-        for a in range(n_agents):
-            if not was[a]:
-                continue
-            rd[a] = prm[P_K1] * (route_r[e, a] - r_old[a]) + prm[P_K2] * kin[e, a, 3] / vmax
-            if any_replay and replay[e, a]:
-                # the recorded outcome on its recorded step (the pose is the log's, its
-                # speed already zero for a crash); the flags as the recorder saw them
-                if tn == log_outcome_step[e, a]:
-                    code = log_outcome[e, a]
-                    status[e, a] = code
-                    outcome_step[e, a] = tn
-                    collided[e, a] = code == COLLISION
-                    offroad[e, a] = code == OFFROAD
-                    rp[a] = _terminal_reward(code, prm)
-                continue
-            if collided[e, a]:
-                status[e, a] = COLLISION
-                rp[a] = prm[P_R_COLL]
-            elif offroad[e, a]:
-                status[e, a] = OFFROAD
-                rp[a] = prm[P_R_OFF]
-            elif route_r[e, a] >= goal_r[e]:
-                status[e, a] = GOAL
-                rp[a] = prm[P_R_GOAL]
-            if status[e, a] != IN_PLAY:
-                outcome_step[e, a] = tn
-                if status[e, a] != GOAL:
-                    kin[e, a, 3] = 0.0  # crashed cars stop where they are
-        # --- deadlock: every car in play moved less than a set distance for a set time ---
-        n_play = 0
-        n_pending = 0
-        all_still = True
-        for a in range(n_agents):
-            if status[e, a] == PENDING:
-                n_pending += 1
-            if status[e, a] != IN_PLAY:
-                continue
-            n_play += 1
-            dx = kin[e, a, 0] - anchor[e, a, 0]
-            dy = kin[e, a, 1] - anchor[e, a, 1]
-            if dx * dx + dy * dy > prm[P_DEAD_DIST] * prm[P_DEAD_DIST]:
-                anchor[e, a, 0] = kin[e, a, 0]
-                anchor[e, a, 1] = kin[e, a, 1]
-                anchor_step[e, a] = tn
-            if tn - anchor_step[e, a] < prm[P_DEAD_STEPS]:
-                all_still = False
-        if prm[P_DEAD_STEPS] > 0 and n_play > 0 and n_pending == 0 and all_still:
+            episode_step[e] = 0
             for a in range(n_agents):
-                if status[e, a] == IN_PLAY and not (any_replay and replay[e, a]):
-                    status[e, a] = DEADLOCK
-                    outcome_step[e, a] = tn
-                    rp[a] += prm[P_R_DEAD]
-        # --- timeout ---
-        if tn >= prm[P_HORIZON]:
+                for k in range(4):
+                    pose[e, a, k] = spawn[e, a, k]
+                applied[e, a, 0] = 0.0
+                applied[e, a, 1] = 0.0
+                last_action[e, a, 0] = 0.0
+                last_action[e, a, 1] = 0.0
+                collided[e, a] = False
+                offroad[e, a] = False
+                outcome_step[e, a] = -1
+                if not present[e, a]:
+                    status[e, a] = ABSENT
+                elif start_step[e, a] > 0:
+                    status[e, a] = PENDING
+                else:
+                    status[e, a] = IN_PLAY
+                # global search once, then the local search keeps track
+                best = 0
+                bd = 1e300
+                for j in range(n_segments[e]):
+                    d = _seg_dist2(
+                        pose[e, a, 0],
+                        pose[e, a, 1],
+                        centerline[e, j, 0],
+                        centerline[e, j, 1],
+                        centerline[e, j + 1, 0],
+                        centerline[e, j + 1, 1],
+                    )
+                    if d < bd:
+                        bd = d
+                        best = j
+                segment[e, a] = best
+                s_c, d_c, tt = frenet(
+                    pose[e, a, 0], pose[e, a, 1], centerline[e], centerline_s[e], best
+                )
+                progress[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+                anchor[e, a, 0] = pose[e, a, 0]
+                anchor[e, a, 1] = pose[e, a, 1]
+                anchor_step[e, a] = 0
+        else:
+            live = False
             for a in range(n_agents):
                 if status[e, a] == IN_PLAY or status[e, a] == PENDING:
-                    if status[e, a] == IN_PLAY:
-                        rp[a] += prm[P_R_TIMEOUT]
-                    status[e, a] = TIMEOUT
-                    outcome_step[e, a] = tn
-        # --- personality mixing: r = alpha r_d + beta sum_j r_d,j (within radius) + r_p ---
-        rad2 = prm[P_RADIUS] * prm[P_RADIUS]
-        for a in range(n_agents):
-            if not was[a]:
-                rew[e, a] = 0.0
-                rew_self[e, a] = 0.0
-                rew_coop[e, a] = 0.0
-                rew_dense[e, a] = 0.0
-                rew_term[e, a] = 0.0
-                continue
-            near = False
-            rc = 0.0
-            for b in range(n_agents):
-                if b == a or not was[b]:
+                    live = True
+            if not live:
+                env_done[e] = True
+                continue  # an ended episode stays as it ended until the env is reset
+            episode_step[e] += 1
+            tn = episode_step[e]
+            was = np.zeros(n_agents, dtype=np.bool_)
+            r_old = np.empty(n_agents)
+            rd = np.zeros(n_agents)
+            rp = np.zeros(n_agents)
+            for a in range(n_agents):
+                collided[e, a] = False
+                offroad[e, a] = False
+                if status[e, a] != IN_PLAY:
                     continue
-                dx = kin[e, b, 0] - kin[e, a, 0]
-                dy = kin[e, b, 1] - kin[e, a, 1]
-                if dx * dx + dy * dy <= rad2:
-                    near = True
-                    rc += rd[b]
-            al = alpha[e, a]
-            if near:
-                r_self = al * rd[a] + rp[a]
-                r_coop = (1.0 - al) * rc
+                was[a] = True
+                r_old[a] = progress[e, a]
+                if any_replay and replay[e, a]:
+                    # --- replayed: the pose after tn steps and the command that led there ---
+                    ti = min(tn, log_pose.shape[2] - 1)
+                    for k in range(4):
+                        pose[e, a, k] = log_pose[e, a, ti, k]
+                    applied[e, a, 0] = log_command[e, a, ti - 1, 0]
+                    applied[e, a, 1] = log_command[e, a, ti - 1, 1]
+                    last_action[e, a, 0] = min(max(applied[e, a, 0] / prm[P_AMAX], -1.0), 1.0)
+                    last_action[e, a, 1] = min(max(applied[e, a, 1] / prm[P_SMAX], -1.0), 1.0)
+                else:
+                    # --- highway-env's kinematic bicycle model, speed kept in [vmin, vmax] ---
+                    u0 = min(max(actions[e, a, 0], -1.0), 1.0)
+                    u1 = min(max(actions[e, a, 1], -1.0), 1.0)
+                    last_action[e, a, 0] = u0
+                    last_action[e, a, 1] = u1
+                    v = pose[e, a, 3]
+                    acc = float(u0) * prm[P_AMAX]
+                    acc = min(max(acc, (vmin - v) / dt), (vmax - v) / dt)
+                    delta = float(u1) * prm[P_SMAX]
+                    beta = math.atan(0.5 * math.tan(delta))
+                    pose[e, a, 0] += v * math.cos(pose[e, a, 2] + beta) * dt
+                    pose[e, a, 1] += v * math.sin(pose[e, a, 2] + beta) * dt
+                    pose[e, a, 2] += v * math.sin(beta) / half_l * dt
+                    pose[e, a, 3] = v + acc * dt
+                    applied[e, a, 0] = acc
+                    applied[e, a, 1] = delta
+                j = locate(
+                    pose[e, a, 0], pose[e, a, 1], centerline[e], n_segments[e], segment[e, a]
+                )
+                segment[e, a] = j
+                s_c, d_c, tt = frenet(
+                    pose[e, a, 0], pose[e, a, 1], centerline[e], centerline_s[e], j
+                )
+                progress[e, a] = s_c if direction[e, a] > 0 else length[e] - s_c
+            # --- collisions: car-obstacle and car-car (oriented boxes) ---
+            car_c = np.empty((n_agents, 4, 2))
+            _fill_car_corners(e, pose, status, car_l, car_w, car_c)
+            diag = math.sqrt(car_l * car_l + car_w * car_w)
+            for a in range(n_agents):
+                if not was[a]:
+                    continue
+                # a replayed car is never judged, but the cars in play are tested against it
+                rep_a = any_replay and replay[e, a]
+                for o in range(0 if rep_a else n_obstacles[e]):
+                    ob = obstacle_corners[e, o]
+                    ocx = 0.25 * (ob[0, 0] + ob[1, 0] + ob[2, 0] + ob[3, 0])
+                    ocy = 0.25 * (ob[0, 1] + ob[1, 1] + ob[2, 1] + ob[3, 1])
+                    orad = math.sqrt((ob[0, 0] - ocx) ** 2 + (ob[0, 1] - ocy) ** 2)
+                    if math.hypot(ocx - pose[e, a, 0], ocy - pose[e, a, 1]) > orad + 0.5 * diag:
+                        continue
+                    if boxes_overlap(car_c[a], ob):
+                        collided[e, a] = True
+                for b in range(n_agents):
+                    if b == a or not is_body(status[e, b]):
+                        continue
+                    if b < a and was[b]:
+                        continue  # pair already tested from b's side
+                    if (
+                        math.hypot(pose[e, b, 0] - pose[e, a, 0], pose[e, b, 1] - pose[e, a, 1])
+                        > diag
+                    ):
+                        continue
+                    if boxes_overlap(car_c[a], car_c[b]):
+                        if not rep_a:
+                            collided[e, a] = True
+                        if was[b] and not (any_replay and replay[e, b]):
+                            collided[e, b] = True
+            # --- off road: any footprint corner beyond the road edge ---
+            for a in range(n_agents):
+                if not was[a] or collided[e, a] or (any_replay and replay[e, a]):
+                    continue
+                for k in range(4):
+                    j = locate(
+                        car_c[a, k, 0], car_c[a, k, 1], centerline[e], n_segments[e], segment[e, a]
+                    )
+                    s_k, d_k, t_k = frenet(
+                        car_c[a, k, 0], car_c[a, k, 1], centerline[e], centerline_s[e], j
+                    )
+                    if abs(d_k) > _half_width_at(half_width[e], j, t_k):
+                        offroad[e, a] = True
+                        break
+            # --- outcomes and dense rewards ---
+            for a in range(n_agents):
+                if not was[a]:
+                    continue
+                rd[a] = prm[P_K1] * (progress[e, a] - r_old[a]) + prm[P_K2] * pose[e, a, 3] / vmax
+                if any_replay and replay[e, a]:
+                    # the recorded outcome on its recorded step (the pose is the log's, its
+                    # speed already zero for a crash); the flags as the recorder saw them
+                    if tn == log_outcome_step[e, a]:
+                        code = log_outcome[e, a]
+                        status[e, a] = code
+                        outcome_step[e, a] = tn
+                        collided[e, a] = code == COLLISION
+                        offroad[e, a] = code == OFFROAD
+                        rp[a] = _terminal_reward(code, prm)
+                    continue
+                if collided[e, a]:
+                    status[e, a] = COLLISION
+                    rp[a] = prm[P_R_COLL]
+                elif offroad[e, a]:
+                    status[e, a] = OFFROAD
+                    rp[a] = prm[P_R_OFF]
+                elif progress[e, a] >= goal_progress[e]:
+                    status[e, a] = GOAL
+                    rp[a] = prm[P_R_GOAL]
+                if status[e, a] != IN_PLAY:
+                    outcome_step[e, a] = tn
+                    if status[e, a] != GOAL:
+                        pose[e, a, 3] = 0.0  # crashed cars stop where they are
+            # --- deadlock: every car in play moved less than a set distance for a set time ---
+            n_play = 0
+            n_pending = 0
+            all_still = True
+            for a in range(n_agents):
+                if status[e, a] == PENDING:
+                    n_pending += 1
+                if status[e, a] != IN_PLAY:
+                    continue
+                n_play += 1
+                dx = pose[e, a, 0] - anchor[e, a, 0]
+                dy = pose[e, a, 1] - anchor[e, a, 1]
+                if dx * dx + dy * dy > prm[P_DEAD_DIST] * prm[P_DEAD_DIST]:
+                    anchor[e, a, 0] = pose[e, a, 0]
+                    anchor[e, a, 1] = pose[e, a, 1]
+                    anchor_step[e, a] = tn
+                if tn - anchor_step[e, a] < prm[P_DEAD_STEPS]:
+                    all_still = False
+            if prm[P_DEAD_STEPS] > 0 and n_play > 0 and n_pending == 0 and all_still:
+                for a in range(n_agents):
+                    if status[e, a] == IN_PLAY and not (any_replay and replay[e, a]):
+                        status[e, a] = DEADLOCK
+                        outcome_step[e, a] = tn
+                        rp[a] += prm[P_R_DEAD]
+            # --- timeout ---
+            if tn >= prm[P_HORIZON]:
+                for a in range(n_agents):
+                    if status[e, a] == IN_PLAY or status[e, a] == PENDING:
+                        if status[e, a] == IN_PLAY:
+                            rp[a] += prm[P_R_TIMEOUT]
+                        status[e, a] = TIMEOUT
+                        outcome_step[e, a] = tn
+            # --- personality mixing: r = alpha r_d + beta sum_j r_d,j (within radius) + r_p ---
+            rad2 = prm[P_RADIUS] * prm[P_RADIUS]
+            for a in range(n_agents):
+                if not was[a]:
+                    reward[e, a] = 0.0
+                    reward_self[e, a] = 0.0
+                    reward_coop[e, a] = 0.0
+                    reward_dense[e, a] = 0.0
+                    reward_terminal[e, a] = 0.0
+                    continue
+                near = False
+                rc = 0.0
+                for b in range(n_agents):
+                    if b == a or not was[b]:
+                        continue
+                    dx = pose[e, b, 0] - pose[e, a, 0]
+                    dy = pose[e, b, 1] - pose[e, a, 1]
+                    if dx * dx + dy * dy <= rad2:
+                        near = True
+                        rc += rd[b]
+                al = alpha[e, a]
+                if near:
+                    r_self = al * rd[a] + rp[a]
+                    r_coop = (1.0 - al) * rc
+                else:
+                    r_self = rd[a] + rp[a]
+                    r_coop = 0.0
+                reward_self[e, a] = r_self
+                reward_coop[e, a] = r_coop
+                reward[e, a] = r_self + r_coop
+                reward_dense[e, a] = rd[a]
+                reward_terminal[e, a] = rp[a]
+            # --- cars whose start delay is over enter the road ---
+            for a in range(n_agents):
+                if status[e, a] == PENDING and tn >= start_step[e, a]:
+                    status[e, a] = IN_PLAY
+                    anchor[e, a, 0] = pose[e, a, 0]
+                    anchor[e, a, 1] = pose[e, a, 1]
+                    anchor_step[e, a] = tn
+            done = True
+            for a in range(n_agents):
+                if status[e, a] == IN_PLAY or status[e, a] == PENDING:
+                    done = False
+            env_done[e] = done
+        # --- observations: the cars in play, and those whose episode ended at this very
+        # step (their last observation, for bootstrapping); zeros for the rest ---
+        car_c = np.empty((n_agents, 4, 2))
+        _fill_car_corners(e, pose, status, car_l, car_w, car_c)
+        horizon = prm[P_HORIZON]
+        for a in range(n_agents):
+            if status[e, a] == IN_PLAY or (
+                status[e, a] != PENDING and outcome_step[e, a] == episode_step[e]
+            ):
+                observe_agent(
+                    e,
+                    a,
+                    centerline,
+                    centerline_s,
+                    half_width,
+                    edge_left,
+                    edge_right,
+                    edge_run,
+                    n_segments,
+                    obstacle_corners,
+                    n_obstacles,
+                    obstacle_s,
+                    obstacle_side,
+                    length,
+                    pose,
+                    status,
+                    direction,
+                    segment,
+                    progress,
+                    last_action,
+                    float(episode_step[e]),
+                    horizon,
+                    prm,
+                    ray_dirs,
+                    route_points,
+                    nearest,
+                    car_c,
+                    obs[e, a],
+                )
             else:
-                r_self = rd[a] + rp[a]
-                r_coop = 0.0
-            rew_self[e, a] = r_self
-            rew_coop[e, a] = r_coop
-            rew[e, a] = r_self + r_coop
-            rew_dense[e, a] = rd[a]
-            rew_term[e, a] = rp[a]
-        # --- cars whose start delay is over enter the road ---
-        for a in range(n_agents):
-            if status[e, a] == PENDING and tn >= start_step[e, a]:
-                status[e, a] = IN_PLAY
-                anchor[e, a, 0] = kin[e, a, 0]
-                anchor[e, a, 1] = kin[e, a, 1]
-                anchor_step[e, a] = tn
-        done = True
-        for a in range(n_agents):
-            if status[e, a] == IN_PLAY or status[e, a] == PENDING:
-                done = False
-        env_done[e] = done
-        _observe_env(
-            e,
-            cl,
-            cs,
-            hw,
-            edge_l,
-            edge_r,
-            edge_run,
-            n_seg,
-            obs_c,
-            n_obs,
-            obs_s,
-            obs_side,
-            length,
-            kin,
-            status,
-            outcome_step,
-            direction,
-            seg,
-            route_r,
-            last_u,
-            t,
-            prm,
-            ray_dirs,
-            route_points,
-            nearest,
-            obs,
-        )
+                for k in range(obs.shape[2]):
+                    obs[e, a, k] = 0.0
+
+
+@nb.njit(cache=True, nogil=True)
+def reset_kernel(mask, road, cars, logs, cfg, out):
+    """Put the envs with ``mask`` at the start of the episode their map arrays describe,
+    and observe them. (``logs`` is not read; cars.last_action stands in for the actions.)"""
+    _advance(False, mask, cars.last_action, road, cars, logs, False, cfg, out)
+
+
+@nb.njit(cache=True, nogil=True)
+def step_kernel(actions, road, cars, logs, any_replay, cfg, out):
+    """Advance every env by one step of ``cfg.params[P_DT]`` seconds (see module docstring):
+    move the cars in play (or replay them), judge collisions, departures from the road,
+    arrivals, deadlock and timeout, write the rewards into ``out``, let the pending cars
+    whose start step came enter, and observe. ``actions`` (E, A, 2) float32.
+
+    ``any_replay`` (bool) tells whether any car is replayed; if not, ``logs`` is never read.
+    """
+    _advance(True, out.env_done, actions, road, cars, logs, any_replay, cfg, out)

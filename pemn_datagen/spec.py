@@ -1,3 +1,0 @@
-"""Moved to ``pemn_datagen.config``."""
-
-from .config.spec import *  # noqa: F403
