@@ -23,9 +23,7 @@ from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
 from .record import EpisodeBatch
 
 #: outcome string of the agents table -> engine status code
-OUTCOME_CODES = {
-    K.OUTCOME_NAMES[c]: c for c in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
-}
+OUTCOME_CODES = {K.OUTCOME_NAMES[c]: c for c in K.ENDED}
 _STEP_COLUMNS = ("x", "y", "yaw", "speed", "accel_cmd", "steer_cmd", "valid", "collided", "offroad")
 
 

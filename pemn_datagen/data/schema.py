@@ -21,8 +21,6 @@ SCHEMA_VERSION = 1
 VERSION_KEY = b"pemn_datagen.schema_version"
 TABLE_KEY = b"pemn_datagen.table"
 
-OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
-
 
 def _list(item: pa.DataType) -> pa.ListType:
     """``list<item>``, its item field named as Parquet's compliant nested types name it (so

@@ -39,7 +39,7 @@ ZSTD_LEVEL = 3
 
 # engine status code -> outcome string (None: still in play, absent, pending)
 _OUTCOME_OF_CODE = np.full(len(K.OUTCOME_NAMES), None, dtype=object)
-for _c in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
+for _c in K.ENDED:
     _OUTCOME_OF_CODE[_c] = K.OUTCOME_NAMES[_c]
 
 # map parameter (RoadMap.params key) -> episodes column

@@ -21,7 +21,7 @@ from ..sim.replay import ReplayError
 MODES = ("replay", "reactive")
 BASELINES = ("ippo", "mappo", "mfpo")
 PAPER_LEVELS = (1, 3, 6)
-_ENDED = (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
+_ENDED = K.ENDED
 
 
 class EgoError(Exception):

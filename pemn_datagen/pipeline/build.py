@@ -36,6 +36,7 @@ import numpy as np
 from ..config import Spec
 from ..data.manifest import MANIFEST, DatasetError, file_entry
 from ..io import is_temp, sha256_file
+from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
 from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
 
@@ -170,10 +171,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     _write_record(shard.record(rootp), entries, complete=True)
     t4 = time.perf_counter()
     present = batch.present
-    outcomes = {
-        K.OUTCOME_NAMES[c]: int(((batch.outcome == c) & present).sum())
-        for c in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
-    }
+    outcomes = {K.OUTCOME_NAMES[c]: int(((batch.outcome == c) & present).sum()) for c in K.ENDED}
     return ShardResult(
         shard=shard,
         entries=entries,
@@ -556,7 +554,7 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
     ]
     if summary.shards_rebuilt:
         rows.append(("shards rebuilt (damaged)", f"{len(summary.shards_rebuilt)}"))
-    for k in ("goal", "collision", "offroad", "deadlock", "timeout"):
+    for k in OUTCOMES:
         rows.append((f"outcome {k}", f"{summary.outcomes.get(k, 0) / agents:.3f}"))
     for k, v in sorted(summary.bytes.items()):
         rows.append((f"bytes {k}", f"{v / 2**20:,.1f} MiB"))

@@ -102,8 +102,7 @@ class IterStats:
         }
 
 
-_OUTCOMES = {K.GOAL: "goal", K.COLLISION: "collision", K.OFFROAD: "offroad",
-             K.DEADLOCK: "deadlock", K.TIMEOUT: "timeout"}  # fmt: skip
+_OUTCOMES = {c: K.OUTCOME_NAMES[c] for c in K.ENDED}
 
 
 def gae(

@@ -16,6 +16,10 @@ from __future__ import annotations
 IN_PLAY, GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT, ABSENT, PENDING = range(8)
 OUTCOME_NAMES = ("none", "goal", "collision", "offroad", "deadlock", "timeout", "absent", "none")
 """The outcome name of each status code (an agent still in play or pending: "none")."""
+ENDED = (GOAL, COLLISION, OFFROAD, DEADLOCK, TIMEOUT)
+"""The codes of a car whose episode ended, in the order every table and count lists them."""
+OUTCOMES = tuple(OUTCOME_NAMES[c] for c in ENDED)
+"""Their names: goal, collision, offroad, deadlock, timeout (the tables' ``outcome``)."""
 
 # the observation of a car, in this order: lidar rays, ego features, route points (x, y),
 # nearest cars, obstacle zones

@@ -27,15 +27,17 @@ from ..scenario.sampler import corners_into as car_corners
 
 # the codes, layout and parameter indices, re-exported here for the modules that read them
 # as kernels.GOAL, kernels.P_CAR_L, ...
-from .codes import (
+from .codes import (  # noqa: F401
     ABSENT,
     CAR_FEATURES,
     COLLISION,
     DEADLOCK,
     EGO_FEATURES,
+    ENDED,
     GOAL,
     IN_PLAY,
     OFFROAD,
+    OUTCOMES,
     PENDING,
     TIMEOUT,
     ZONE_FAR,

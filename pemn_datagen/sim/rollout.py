@@ -69,8 +69,7 @@ class Rollout(NamedTuple):
         """The per-agent outcome counts (absent cars excluded)."""
         status, present = self.status, self.present
         counts = {
-            K.OUTCOME_NAMES[code]: int(((status == code) & present).sum())
-            for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
+            K.OUTCOME_NAMES[code]: int(((status == code) & present).sum()) for code in K.ENDED
         }
         return Outcomes(counts, int(present.sum()), len(status), int(self.all_goal().sum()),
                         float(self.steps.mean()))  # fmt: skip

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from ...sim.codes import OUTCOMES  # noqa: E402
 from ...stats import wilson  # noqa: E402
 
-OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 PEMN = "pemn"
 TAIL_STEPS = 25
 CAR_SIZE = (5.0, 2.0)  # default length, width [m] when the agents table has no size columns
