@@ -17,6 +17,8 @@ from os import PathLike
 
 import pyarrow as pa
 
+from ..sim.codes import OUTCOMES as OUTCOMES  # the tables' outcome values, by code order
+
 SCHEMA_VERSION = 1
 VERSION_KEY = b"pemn_datagen.schema_version"
 TABLE_KEY = b"pemn_datagen.table"
