@@ -17,7 +17,7 @@ from pathlib import Path
 
 from pemn_datagen.config import load_spec
 from pemn_datagen.rl.evaluate import grid_rollouts
-from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim import codes
 from pemn_datagen.sim.rule import prior_config
 from pemn_datagen.stats import by_alpha
 
@@ -40,8 +40,8 @@ def main() -> None:
     c, succ, status, present, steps = grid_rollouts(spec, args.level, "rule", eps, rule_config=cfg)
     n = len(c)
     succ = succ.mean()
-    dead = ((status == K.DEADLOCK) & present).any(1).mean()
-    timeout = ((status == K.TIMEOUT) & present).any(1).mean()
+    dead = ((status == codes.DEADLOCK) & present).any(1).mean()
+    timeout = ((status == codes.TIMEOUT) & present).any(1).mean()
     print(f"level {args.level}, rule driver {over or '(the spec)'}, {eps} validation episodes "
           f"a pair ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
     print("collision by alpha: " + " / ".join(f"{v:.3f}" for v in by_alpha(c)))

@@ -18,12 +18,12 @@ import numpy as np
 
 from ..config import Spec
 from ..scenario import RoadMap, sample_map
-from ..sim import kernels as K
+from ..sim import codes
 from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
 from .record import EpisodeBatch
 
 #: outcome string of the agents table -> engine status code
-OUTCOME_CODES = {K.OUTCOME_NAMES[c]: c for c in K.ENDED}
+OUTCOME_CODES = {codes.OUTCOME_NAMES[c]: c for c in codes.ENDED}
 _STEP_COLUMNS = ("x", "y", "yaw", "speed", "accel_cmd", "steer_cmd", "valid", "collided", "offroad")
 
 
@@ -49,7 +49,7 @@ def logs_from_batch(batch: EpisodeBatch) -> list[ReplayLog]:
                 collided=st["collided"][e, :T].copy(),
                 offroad=st["offroad"][e, :T].copy(),
                 present=present,
-                outcome=np.where(present, batch.outcome[e], K.ABSENT).astype(np.int8),
+                outcome=np.where(present, batch.outcome[e], codes.ABSENT).astype(np.int8),
                 outcome_step=np.where(present, batch.outcome_step[e], -1).astype(np.int32),
                 policy=list(batch.policy),
             )
@@ -200,7 +200,7 @@ def _episode_log(spec: Spec, ep: dict, agents, steps, maps) -> ReplayLog:
     names = agents["outcome"].to_list()
     outcome = np.array(
         [
-            OUTCOME_CODES.get(n, K.IN_PLAY) if p else K.ABSENT
+            OUTCOME_CODES.get(n, codes.IN_PLAY) if p else codes.ABSENT
             for n, p in zip(names, present, strict=True)
         ],
         np.int8,

@@ -61,7 +61,7 @@ from numba import types as nt
 
 from .. import __version__
 from ..io import atomic_output
-from ..sim import kernels as K
+from ..sim import codes
 from .record import EpisodeBatch
 
 __all__ = ["GAP_NS", "TOPIC_CARS", "TOPIC_EPISODE", "TOPIC_MAP", "read_mcap_summary",
@@ -596,7 +596,7 @@ def _write_chunk(out: _Out, data: bytes | memoryview, t_lo: int, t_hi: int, comp
 
 def _outcome_name(code: int, present: bool) -> str:
     """Engine status code at the end -> "goal", "collision", ... ("absent": no car)."""
-    return K.OUTCOME_NAMES[int(code)] if present else "absent"
+    return codes.OUTCOME_NAMES[int(code)] if present else "absent"
 
 
 def _episode_info(b: EpisodeBatch, e: int, start: int, end: int) -> dict[str, str]:

@@ -16,7 +16,7 @@ from ..config import Spec
 from ..io import atomic_output, atomic_write_text
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
-from ..sim import kernels as K
+from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import held_out_maps
 from ..stats import wilson
@@ -92,12 +92,12 @@ def run_cell(
     driver = MixedDriver([ego_policy, traffic.policy], who)
     while True:
         st = eng.status[envs, ego_car]
-        if not ((st == K.IN_PLAY) | (st == K.PENDING)).any():
+        if not ((st == codes.IN_PLAY) | (st == codes.PENDING)).any():
             break
-        driver.who = np.where(eng.status == K.IN_PLAY, who, -1)  # only moving cars act
+        driver.who = np.where(eng.status == codes.IN_PLAY, who, -1)  # only moving cars act
         eng.step(driver(eng))
     st = eng.status[envs, ego_car]
-    counts = {K.OUTCOME_NAMES[c]: int((st == c).sum()) for c in _ENDED}
+    counts = {codes.OUTCOME_NAMES[c]: int((st == c).sum()) for c in _ENDED}
     on_road = eng.outcome_step[envs, ego_car] - eng.start_step[envs, ego_car]
     seconds = float(np.clip(on_road, 0, None).sum()) * spec.engine.dt_s
     return CellResult(E, counts, seconds)

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..config import Spec
-from ..sim import kernels as K
+from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import Outcomes, Rollout, held_out_maps, rollout
 from ..sim.rule import RuleDriver, prior_config
@@ -39,7 +39,7 @@ def policy_fn(drivers: Sequence[Driver], rule_config=None):
         if rule_cars:
             out[:, rule_cars] = rule(eng)[:, rule_cars]
         for pol, cars in groups.values():
-            live = eng.status[:, cars] == K.IN_PLAY  # (E, n)
+            live = eng.status[:, cars] == codes.IN_PLAY  # (E, n)
             if not live.any():
                 continue
             sub = np.zeros((eng.num_envs, len(cars), 2), np.float32)
@@ -133,7 +133,7 @@ def grid_rollouts(
     pairs = [(a, b) for a in grid for b in grid]
     got = pair_rollouts(spec, level, policy, pairs, episodes, seed, split, rule_config)
     status, present, steps = got
-    coll = ((status == K.COLLISION) & present).sum(1) / present.sum(1)
+    coll = ((status == codes.COLLISION) & present).sum(1) / present.sum(1)
     coll = coll.reshape(n, n, episodes).mean(2)
     succ = got.all_goal().reshape(n, n, episodes).mean(2)
     return GridRollouts(coll, succ, status, present, steps)
@@ -194,8 +194,8 @@ def population_grid(root, spec: Spec, level: int, episodes: int = 100, seed: int
             alphas = np.array([[al] * n_end + [ar] * n_end])
             status, present, _ = rollout(spec, level, maps, policy_fn([pol] * 2 * n_end),
                                                 alphas=alphas)  # fmt: skip
-            succ[i, j] = ratio_rate((status == K.GOAL) & present, present)[0]
-            coll[i, j], se[i, j] = ratio_rate((status == K.COLLISION) & present, present)
+            succ[i, j] = ratio_rate((status == codes.GOAL) & present, present)[0]
+            coll[i, j], se[i, j] = ratio_rate((status == codes.COLLISION) & present, present)
     return GridTables(list(grid), succ, coll, se, sources)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..config import Spec
-from ..sim import kernels as K
+from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver, prior_config
 from .nets import STREAMS, Actor, Critic, RunningNorm, valid_rows
@@ -102,7 +102,7 @@ class IterStats:
         }
 
 
-_OUTCOMES = {c: K.OUTCOME_NAMES[c] for c in K.ENDED}
+_OUTCOMES = {c: codes.OUTCOME_NAMES[c] for c in codes.ENDED}
 
 
 def gae(
@@ -230,7 +230,7 @@ class Trainer:
         t_env = t_inf = 0.0
         sums = np.zeros(2)
         for t in range(T):
-            valid = self.eng.status == K.IN_PLAY
+            valid = self.eng.status == codes.IN_PLAY
             self._valid_now = valid
             buf["obs"][t] = self.obs
             buf["valid"][t] = valid
@@ -260,7 +260,7 @@ class Trainer:
                     k = int((ended & (out.outcome == code)).sum())
                     if k:
                         st.outcomes[name] = st.outcomes.get(name, 0) + k
-                trunc = ended & (out.outcome == K.TIMEOUT)
+                trunc = ended & (out.outcome == codes.TIMEOUT)
                 for e in np.flatnonzero(trunc.any(1)):
                     src = out.final_obs[e] if out.env_done[e] else out.obs[e]
                     buf["boot_obs"].append((t, int(e), src.copy(), valid[e].copy(),
@@ -270,7 +270,7 @@ class Trainer:
                 self._set_alphas(out.env_done)
             self.obs = out.obs.copy()
         buf["obs"][T] = self.obs
-        buf["valid"][T] = self.eng.status == K.IN_PLAY
+        buf["valid"][T] = self.eng.status == codes.IN_PLAY
         buf["alpha"][T] = self.eng.alpha
         st.reward_self, st.reward_coop = (sums / max(st.agent_steps, 1)).tolist()
         st.time_env, st.time_infer = t_env, t_inf
@@ -447,7 +447,7 @@ def behaviour_clone(
     for rnd in range(rounds):
         n = 0
         while n < samples // rounds:
-            valid = eng.status == K.IN_PLAY
+            valid = eng.status == codes.IN_PLAY
             label = drv(eng).copy()
             xs.append(obs[valid].copy())
             ys.append(label[valid].copy())

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import EngineSpec
 from ..scenario import RoadMap, box_corners
-from . import kernels as K
+from . import codes
 
 
 def box_segments(corners: np.ndarray) -> np.ndarray:
@@ -56,7 +56,7 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def is_body(status: int) -> bool:
-    return status in (K.IN_PLAY, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT)
+    return status in (codes.IN_PLAY, codes.COLLISION, codes.OFFROAD, codes.DEADLOCK, codes.TIMEOUT)
 
 
 def observe(
@@ -72,7 +72,7 @@ def observe(
     """The engine's observation (A, D) for every agent, computed from scratch: for the cars
     in play, and (given ``outcome_step``) those whose episode ended at step t; zeros else."""
     n_agents = len(kin)
-    d_obs = K.obs_size(engine.lidar_rays, engine.route_points, engine.nearest_cars,
+    d_obs = codes.obs_size(engine.lidar_rays, engine.route_points, engine.nearest_cars,
                        engine.route_zones)  # fmt: skip
     out = np.zeros((n_agents, d_obs), dtype=np.float64)
     car_c = box_corners(
@@ -94,8 +94,10 @@ def observe(
     rng, vmax = engine.lidar_range_m, engine.v_max_mps
     n_rays = engine.lidar_rays
     for a in range(n_agents):
-        just_ended = outcome_step is not None and status[a] != K.PENDING and outcome_step[a] == t
-        if status[a] != K.IN_PLAY and not just_ended:
+        just_ended = (
+            outcome_step is not None and status[a] != codes.PENDING and outcome_step[a] == t
+        )
+        if status[a] != codes.IN_PLAY and not just_ended:
             continue
         x, y, yaw, v = kin[a]
         others = [car_c[b] for b in range(n_agents) if b != a and is_body(status[b])]
@@ -112,7 +114,7 @@ def observe(
         herr = (yaw - road_yaw + math.pi) % (2 * math.pi) - math.pi
         d_own = float(d_c) * sgn
         r = float(s_c) if sgn > 0 else road.length - float(s_c)
-        out[a, i : i + K.EGO_FEATURES] = [
+        out[a, i : i + codes.EGO_FEATURES] = [
             v / vmax,
             math.sin(herr),
             math.cos(herr),
@@ -124,7 +126,7 @@ def observe(
             last_u[a, 1],
             1.0 - t / horizon,
         ]
-        i += K.EGO_FEATURES
+        i += codes.EGO_FEATURES
         fx, fy = math.cos(yaw), math.sin(yaw)
         scale = engine.route_points * engine.route_spacing_m
         for k in range(engine.route_points):
@@ -147,8 +149,8 @@ def observe(
             vbx = kin[b, 3] * math.cos(kin[b, 2]) - v * fx
             vby = kin[b, 3] * math.sin(kin[b, 2]) - v * fy
             dpsi = kin[b, 2] - yaw
-            base = i + K.CAR_FEATURES * m
-            out[a, base : base + K.CAR_FEATURES] = [
+            base = i + codes.CAR_FEATURES * m
+            out[a, base : base + codes.CAR_FEATURES] = [
                 1.0,
                 (fx * dx + fy * dy) / engine.car_sensing_range_m,
                 (-fy * dx + fx * dy) / engine.car_sensing_range_m,
@@ -157,7 +159,7 @@ def observe(
                 (fx * vbx + fy * vby) / vmax,
                 (-fy * vbx + fx * vby) / vmax,
             ]
-        i += K.CAR_FEATURES * engine.nearest_cars
+        i += codes.CAR_FEATURES * engine.nearest_cars
         if engine.route_zones:
             out[a, i:] = zone_features(road, kin, status, a, engine)
     return out.astype(np.float32)
@@ -168,7 +170,7 @@ def zone_features(
 ) -> np.ndarray:
     """The next ``engine.route_zones`` obstacle zones of agent a (see kernels._zone_features),
     computed from the map by brute force."""
-    far, rng, half_l = K.ZONE_FAR, engine.lidar_range_m, 0.5 * engine.car_length_m
+    far, rng, half_l = codes.ZONE_FAR, engine.lidar_range_m, 0.5 * engine.car_length_m
     L = road.length
 
     def route(b: int) -> float:

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import Spec
 from ..scenario import RoadMap, sample_map
-from . import kernels as K
+from . import codes
 from .engine import NarrowRoadEngine, map_seed
 
 Policy = Callable[[NarrowRoadEngine], np.ndarray]
@@ -63,13 +63,14 @@ class Rollout(NamedTuple):
 
     def all_goal(self) -> np.ndarray:
         """(E,) whether every present car of each episode reached its goal (episode success)."""
-        return np.all((self.status == K.GOAL) | ~self.present, axis=1)
+        return np.all((self.status == codes.GOAL) | ~self.present, axis=1)
 
     def outcomes(self) -> Outcomes:
         """The per-agent outcome counts (absent cars excluded)."""
         status, present = self.status, self.present
         counts = {
-            K.OUTCOME_NAMES[code]: int(((status == code) & present).sum()) for code in K.ENDED
+            codes.OUTCOME_NAMES[code]: int(((status == code) & present).sum())
+            for code in codes.ENDED
         }
         return Outcomes(counts, int(present.sum()), len(status), int(self.all_goal().sum()),
                         float(self.steps.mean()))  # fmt: skip

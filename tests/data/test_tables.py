@@ -15,7 +15,7 @@ from pemn_datagen.data import tables as T
 from pemn_datagen.data.record import EpisodeBatch, record
 from pemn_datagen.data.schema import SCHEMA_VERSION, TABLES, DatasetError
 from pemn_datagen.data.tables import batch_tables, read_table, write_parquet
-from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim import codes
 from pemn_datagen.sim.rollout import held_out_maps, solo
 from pemn_datagen.sim.rule import RuleDriver
 
@@ -207,7 +207,7 @@ def test_maps_table(batch, tabs):
 
 
 def test_collision_episode(crash):
-    assert (crash.outcome == K.COLLISION).all()
+    assert (crash.outcome == codes.COLLISION).all()
     tb = batch_tables(crash)
     for e, r in enumerate(tb["episodes"].to_pylist()):
         step = int(crash.outcome_step[e].min())

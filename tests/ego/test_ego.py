@@ -21,7 +21,7 @@ from pemn_datagen.config import Spec
 from pemn_datagen.pipeline.build import build
 from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.ppo import Policy
-from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim import codes
 
 BUDGET = 300  # ego agent-steps: a few PPO iterations of the smoke spec
 
@@ -130,11 +130,11 @@ def test_reactive_background_is_the_traffic_policy(dataset, smoke):
     for _ in range(20):  # until the delayed starters are in play too
         env.step(acts)
     got = env.background_actions(acts)
-    assert (~env.ego & (eng.status == K.IN_PLAY)).any()
+    assert (~env.ego & (eng.status == codes.IN_PLAY)).any()
     for e in range(eng.num_envs):
         t = traffic[env.kind[e]]
         assert (eng.alpha[e, ~env.ego[e]] == t.alpha).all()
-        bg = ~env.ego[e] & (eng.status[e] == K.IN_PLAY)
+        bg = ~env.ego[e] & (eng.status[e] == codes.IN_PLAY)
         want = t.policy.act(eng.obs[e, bg], eng.alpha[e, bg])
         np.testing.assert_allclose(got[e, bg], want, rtol=0, atol=1e-6)
 
@@ -262,4 +262,4 @@ def test_ego_outcomes_are_the_ego_cars(dataset, smoke):
     maps = held_out_maps(smoke, 3, 6, seed=1)
     res = G.run_cell(smoke, 3, maps, traffic.policy, traffic)
     assert res.episodes == 6 and sum(res.counts.values()) == 6
-    assert set(res.counts) == {K.OUTCOME_NAMES[c] for c in G._ENDED}
+    assert set(res.counts) == {codes.OUTCOME_NAMES[c] for c in G._ENDED}

@@ -15,7 +15,7 @@ def test_over_accel_weight_makes_the_clone_err_toward_braking(smoke):
     accelerating harder than the rule driver toward braking harder, on states the rule
     driver visits (the same start, samples and passes for both fits)."""
     from pemn_datagen.rl.ppo import Policy, behaviour_clone
-    from pemn_datagen.sim import kernels as K
+    from pemn_datagen.sim import codes
     from pemn_datagen.sim.engine import NarrowRoadEngine
     from pemn_datagen.sim.rule import RuleDriver
 
@@ -23,7 +23,7 @@ def test_over_accel_weight_makes_the_clone_err_toward_braking(smoke):
     obs, rule = eng.reset(), RuleDriver()
     xs, ys = [], []
     for _ in range(150):
-        valid = eng.status == K.IN_PLAY
+        valid = eng.status == codes.IN_PLAY
         label = rule(eng)
         xs.append(obs[valid].copy())
         ys.append(label[valid, 0].copy())

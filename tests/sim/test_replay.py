@@ -12,7 +12,7 @@ import pytest
 from pemn_datagen.data import logs as L
 from pemn_datagen.data.record import EpisodeBatch, record
 from pemn_datagen.data.tables import batch_tables, write_parquet
-from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim import codes
 from pemn_datagen.sim import replay as R
 from pemn_datagen.sim.engine import NarrowRoadEngine
 from pemn_datagen.sim.rollout import held_out_maps
@@ -94,7 +94,10 @@ def test_full_replay_reproduces_the_log(name, smoke, request):
 
 
 def test_events_cover_every_ending(events, rule1):
-    assert events.outcome.tolist() == [[K.COLLISION, K.COLLISION], [K.OFFROAD, K.DEADLOCK]]
+    assert events.outcome.tolist() == [
+        [codes.COLLISION, codes.COLLISION],
+        [codes.OFFROAD, codes.DEADLOCK],
+    ]
     assert events.labels["collision_with"][0].tolist() == ["car", "car"]
     # a car heading along -x is recorded with yaw float32(-pi), outside [-pi, pi) in float64
     right = rule1.steps["yaw"][:, 0, 1]
@@ -133,7 +136,7 @@ def test_rule_ego_against_a_yielding_partner_reaches_its_goal(smoke, rule1, rule
             ego = 1 - partner
             rep = L.record_replay(smoke, [log], RuleDriver(), agents=[partner], threads=1)
             assert rep.policy[partner] == "replay" and rep.policy[ego] == "rule"
-            assert rep.outcome[0, ego] == K.GOAL == orig.outcome[e, ego]
+            assert rep.outcome[0, ego] == codes.GOAL == orig.outcome[e, ego]
             # the partner is the log; the ego, the same driver against it, drives as it did
             T = int(orig.num_steps[e])
             for c in ("x", "y", "yaw", "speed", "valid"):
@@ -164,11 +167,11 @@ def test_ego_collision_with_a_replayed_car_counts_for_the_ego(smoke):
     maps = [_clear_road(m) for m in held_out_maps(smoke, 1, 2, split="train")]
     orig = record(smoke, 1, "train", maps, RuleDriver(), np.nan, ["rule"] * 2, [""] * 2,
                   _ids("L1-train-clear", 2), threads=1)  # fmt: skip
-    assert (orig.outcome == K.GOAL).all()  # no collision in the log
+    assert (orig.outcome == codes.GOAL).all()  # no collision in the log
     logs = L.logs_from_batch(orig)
     rep = L.record_replay(smoke, logs, _pursue(1, 0), agents=[1], policy_name="pursuit",
                           threads=1)  # fmt: skip
-    assert (rep.outcome[:, 0] == K.COLLISION).all()
+    assert (rep.outcome[:, 0] == codes.COLLISION).all()
     assert rep.labels["collision_with"][:, 0].tolist() == ["car", "car"]
     for e in range(2):
         t = int(rep.outcome_step[e, 0])
@@ -250,18 +253,18 @@ def test_set_replay_checks_and_reset_clears(smoke, rule1):
     eng.reset(maps=[log.map])
     kin = log.kin(0)
     with pytest.raises(ValueError, match="end status"):
-        eng.set_replay(0, 0, kin, K.IN_PLAY, 5)
+        eng.set_replay(0, 0, kin, codes.IN_PLAY, 5)
     with pytest.raises(ValueError, match="outside the log"):
-        eng.set_replay(0, 0, kin, K.GOAL, log.num_steps)
+        eng.set_replay(0, 0, kin, codes.GOAL, log.num_steps)
     with pytest.raises(ValueError, match=r"\(T, 4\)"):
-        eng.set_replay(0, 0, kin[:, :3], K.GOAL, 5)
+        eng.set_replay(0, 0, kin[:, :3], codes.GOAL, 5)
     R.apply(eng, 0, log)
     assert eng.replay.all()
     with pytest.raises(R.ReplayError, match="not present"):
         R.apply(eng, 0, dataclasses.replace(log, present=np.array([True, False])), [1])
     eng.step(np.zeros((1, 2, 2)))
     with pytest.raises(ValueError, match="start of an episode"):
-        eng.set_replay(0, 0, kin, K.GOAL, int(log.outcome_step[0]))
+        eng.set_replay(0, 0, kin, codes.GOAL, int(log.outcome_step[0]))
     done = False
     while not done:
         done = bool(eng.step(np.zeros((1, 2, 2))).env_done[0])

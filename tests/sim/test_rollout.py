@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pemn_datagen.sim import kernels as K
+from pemn_datagen.sim import codes
 from pemn_datagen.sim.rollout import held_out_maps, rollout, solo
 from pemn_datagen.sim.rule import RuleDriver
 
@@ -33,10 +33,10 @@ def test_outcomes_count_what_the_rollout_returns(smoke):
     out = got.outcomes()
     assert np.array_equal(got.status, status)  # deterministic
     assert out.episodes == 12 and out.agents == int(present.sum())
-    for code in (K.GOAL, K.COLLISION, K.OFFROAD, K.DEADLOCK, K.TIMEOUT):
-        assert out.counts[K.OUTCOME_NAMES[code]] == int(((status == code) & present).sum())
+    for code in (codes.GOAL, codes.COLLISION, codes.OFFROAD, codes.DEADLOCK, codes.TIMEOUT):
+        assert out.counts[codes.OUTCOME_NAMES[code]] == int(((status == code) & present).sum())
     assert sum(out.counts.values()) == out.agents  # every present car ended one way
     assert out.all_goal == int(got.all_goal().sum())
-    assert np.array_equal(got.all_goal(), np.all((status == K.GOAL) | ~present, axis=1))
+    assert np.array_equal(got.all_goal(), np.all((status == codes.GOAL) | ~present, axis=1))
     assert out.mean_steps == float(steps.mean()) and (steps > 0).all()
     assert 0.0 <= out.episode_success <= 1.0
