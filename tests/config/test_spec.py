@@ -9,7 +9,7 @@ from pemn_datagen.config import EngineSpec, Spec, SpecError, load_spec, parse_sp
 from pemn_datagen.config import spec as spec_module
 from pemn_datagen.sim.rule import prior_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_shipped_specs_validate():
