@@ -27,7 +27,7 @@ Where it follows the engine rather than highway-env's defaults, on purpose:
   boxes actually overlap now (touching counts), as in the engine. highway-env's predictive
   ``will_intersect`` / ``impact`` (which flags a crash one step ahead and shifts the car) is not
   reproduced unless ``config["predictive_collisions"]`` is True (stock highway-env behaviour).
-- Status bookkeeping mirrors ``kernels.step_kernel``: codes of ``kernels`` (IN_PLAY ... PENDING);
+- Status bookkeeping mirrors ``kernels.step_kernel``, codes of ``sim.codes`` (IN_PLAY ...);
   collision (``crashed``) before off road (any footprint corner farther from the centreline
   polyline than the half width there, by exact projection) before goal (route coordinate of the
   car's centre >= goal_r); a crashed or off-road car stops at once (speed 0) and stays on the road
