@@ -13,7 +13,31 @@ import typer
 
 from .config import Spec, SpecError, load_spec
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Diverse, labeled multi-agent narrow-road driving data (PeMN): validate a spec, build "
+    "and verify a dataset, report on it, train and evaluate an ego against it.",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"pemn-datagen {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+) -> None:
+    """Diverse, labeled multi-agent narrow-road interaction data (PeMN)."""
 
 
 def _fail(message: str, code: int = 2) -> None:

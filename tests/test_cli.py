@@ -81,3 +81,17 @@ def test_the_openmp_start_up_thread_count_defaults_to_the_scripts_one():
                            env=env, cwd=ROOT, timeout=60)  # fmt: skip
         assert r.returncode == 0, r.stderr
         assert r.stdout.strip() == want
+
+
+def test_version_and_short_help():
+    from typer.testing import CliRunner
+
+    from pemn_datagen import __version__
+    from pemn_datagen.cli import app
+
+    r = CliRunner().invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.stdout.strip() == f"pemn-datagen {__version__}"
+    r = CliRunner().invoke(app, ["-h"])
+    assert r.exit_code == 0 and "build" in r.stdout and "validate" in r.stdout
+    r = CliRunner().invoke(app, ["build", "-h"])
+    assert r.exit_code == 0 and "--overwrite" in r.stdout
