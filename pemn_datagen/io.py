@@ -15,6 +15,7 @@ import json
 import os
 import re
 import secrets
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,8 +105,6 @@ def content_key(payload: object, length: int = 12) -> str:
 def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a fresh temp directory beside ``path``; when the block succeeds it replaces
     ``path`` (an old one is removed first), when it raises it is removed."""
-    import shutil
-
     path = Path(path)
     tmp = temp_path(path)
     tmp.mkdir(parents=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Spec
+from ..config import Spec, spec_dict_hash
 from ..scenario import RoadMap, sample_map
 from ..sim import codes
 from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
@@ -62,7 +62,6 @@ def dataset_spec(root: str | PathLike[str]) -> Spec:
     the manifest's spec hash (an edited spec is refused)."""
     from pydantic import ValidationError
 
-    from ..config import spec_dict_hash
     from .manifest import DatasetError, read_manifest
 
     path = Path(root) / "manifest.json"

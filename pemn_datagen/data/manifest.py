@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from ..config import spec_dict_hash
 from ..io import atomic_write_text, is_temp, sha256_file
 from .schema import SCHEMA_VERSION, DatasetError, check_parquet
 
@@ -21,6 +22,7 @@ __all__ = [
     "DATA_DIRS",
     "MANIFEST",
     "DatasetError",
+    "entry_mismatch",
     "file_entry",
     "read_manifest",
     "safe_relpath",
@@ -205,22 +207,33 @@ def read_manifest(root: str | os.PathLike[str]) -> dict:
     return doc
 
 
+def entry_mismatch(root: Path, e: dict, record: str = "manifest") -> str | None:
+    """Why the file of entry ``e`` (a :func:`file_entry`, listed in the ``record``: the
+    manifest or a shard record) no longer holds the bytes it was listed with: missing, a
+    link, truncated or grown, altered; None when its size and sha256 still match."""
+    rel = e["path"]
+    p = root / rel
+    if p.is_symlink() or not p.is_file():
+        what = "a symbolic link" if p.is_symlink() else "missing"
+        return f"{rel}: {what} (listed in {MANIFEST if record == 'manifest' else record})"
+    size = p.stat().st_size
+    if size != e.get("bytes"):
+        how = "truncated" if size < (e.get("bytes") or 0) else "grown"
+        return f"{rel}: {how}: {size} bytes, {record} says {e.get('bytes')}"
+    if sha256_file(p) != e.get("sha256"):
+        return f"{rel}: altered: sha256 differs from the {record}"
+    return None
+
+
 def _check_entry(root: Path, e: dict) -> list[str]:
     rel = e.get("path")
     if not isinstance(rel, str):
         return [f"{MANIFEST}: file entry without a path: {e!r}"]
     if safe_relpath(rel) is None:
         return [f"{MANIFEST}: file entry {rel!r} is not a path inside the dataset"]
+    if (why := entry_mismatch(root, e)) is not None:
+        return [why]
     p = root / rel
-    if p.is_symlink() or not p.is_file():
-        what = "a symbolic link" if p.is_symlink() else "missing"
-        return [f"{rel}: {what} (listed in {MANIFEST})"]
-    size = p.stat().st_size
-    if size != e.get("bytes"):
-        how = "truncated" if size < (e.get("bytes") or 0) else "grown"
-        return [f"{rel}: {how}: {size} bytes, manifest says {e.get('bytes')}"]
-    if sha256_file(p) != e.get("sha256"):
-        return [f"{rel}: altered: sha256 differs from the manifest"]
     if p.suffix == ".parquet" and rel.split("/", 1)[0] in DATA_DIRS:
         try:
             check_parquet(p)
@@ -236,18 +249,12 @@ def _check_entry(root: Path, e: dict) -> list[str]:
     return []
 
 
-def _spec_hash(spec_dict: object) -> str:
-    from ..config import spec_dict_hash
-
-    return spec_dict_hash(spec_dict)
-
-
 def _check_summary(root: Path, doc: dict, entries: list[dict]) -> list[str]:
     """The manifest's own fields against what they summarise: the stored spec against the
     stored spec hash, the totals against the file entries, the counts against the tables."""
     problems = []
     try:
-        ok = _spec_hash(doc.get("spec")) == doc.get("spec_hash")
+        ok = spec_dict_hash(doc.get("spec")) == doc.get("spec_hash")
     except (TypeError, ValueError):
         ok = False
     if not ok:

@@ -51,7 +51,6 @@ from .table import (
     write_table,
 )
 from .traffic import (
-    _ENDED,
     BASELINES,
     MODES,
     PAPER_LEVELS,
@@ -79,7 +78,7 @@ from .train import (
 __all__ = [
     "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "METRICS", "MODES", "PAPER_LEVELS",
     "CellResult", "EgoCritic", "EgoEnv", "EgoError", "EgoPolicy", "EgoTrainer",
-    "MixedDriver", "Traffic", "_ENDED", "default_budget", "ego_dir", "ego_key", "ego_table",
+    "MixedDriver", "Traffic", "default_budget", "ego_dir", "ego_key", "ego_table",
     "load_ego", "load_traffic", "markdown", "population_spec", "run_cell", "table_markdown",
     "traffic_name", "train_ego", "train_logs", "write_table",
 ]  # fmt: skip

@@ -21,7 +21,6 @@ from ..sim.engine import NarrowRoadEngine
 from ..sim.rollout import held_out_maps
 from ..stats import wilson
 from .traffic import (
-    _ENDED,
     BASELINES,
     PAPER_LEVELS,
     EgoError,
@@ -97,7 +96,7 @@ def run_cell(
         driver.who = np.where(eng.status == codes.IN_PLAY, who, -1)  # only moving cars act
         eng.step(driver(eng))
     st = eng.status[envs, ego_car]
-    counts = {codes.OUTCOME_NAMES[c]: int((st == c).sum()) for c in _ENDED}
+    counts = {codes.OUTCOME_NAMES[c]: int((st == c).sum()) for c in codes.ENDED}
     on_road = eng.outcome_step[envs, ego_car] - eng.start_step[envs, ego_car]
     seconds = float(np.clip(on_road, 0, None).sum()) * spec.engine.dt_s
     return CellResult(E, counts, seconds)

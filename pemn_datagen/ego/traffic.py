@@ -14,14 +14,12 @@ from ..config import Spec
 from ..data.logs import dataset_spec
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
-from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.replay import ReplayError
 
 MODES = ("replay", "reactive")
 BASELINES = ("ippo", "mappo", "mfpo")
 PAPER_LEVELS = (1, 3, 6)
-_ENDED = codes.ENDED
 
 
 class EgoError(Exception):

@@ -34,11 +34,20 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Spec
-from ..data.manifest import MANIFEST, DatasetError, file_entry
-from ..io import is_temp, sha256_file
+from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
+from ..io import atomic_write_text, is_temp
 from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
-from .outdir import BUILD_FILE, RECORDS, BuildError, claim, locked, owner, write_marker
+from .outdir import (
+    BUILD_FILE,
+    RECORDS,
+    BuildError,
+    claim,
+    locked,
+    owner,
+    temp_files,
+    write_marker,
+)
 
 __all__ = ["BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards"]
 
@@ -183,8 +192,6 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
 
 
 def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
-    from ..io import atomic_write_text
-
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"complete": complete, "files": entries}
     atomic_write_text(path, json.dumps(doc, sort_keys=True, indent=1) + "\n")
@@ -211,15 +218,11 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
         return None, ""
     entries = []
     for rel in want:
-        e, p = recorded.get(rel), root / rel
+        e = recorded.get(rel)
         if e is None:
             return None, f"{rel}: not in the shard's record"
-        if not p.is_file():
-            return None, f"{rel}: missing"
-        if p.stat().st_size != e.get("bytes"):
-            return None, f"{rel}: {p.stat().st_size} bytes, {e.get('bytes')} when written"
-        if sha256_file(p) != e.get("sha256"):
-            return None, f"{rel}: sha256 differs from when it was written"
+        if (why := entry_mismatch(root, e, "shard record")) is not None:
+            return None, why
         entries.append(e)
     if doc is None:
         _write_record(rec, entries, complete=True)
@@ -337,12 +340,8 @@ class BuildSummary:
 def _remove_temp_files(root: Path) -> None:
     """Files and population job directories an interrupted build left half-written (names
     of the exact form ``io.temp_path`` makes, and nothing else)."""
-    for name in (*TABLES, "mcap", "report", RECORDS):
-        d = root / name
-        if d.is_dir():
-            for p in d.rglob("*"):
-                if is_temp(p) and p.is_file():
-                    p.unlink()
+    for p in temp_files(root):
+        p.unlink()
     for d in (root / "population").glob("level=*/*"):
         if is_temp(d) and d.is_dir():
             shutil.rmtree(d, ignore_errors=True)
@@ -424,12 +423,12 @@ def _build(
     # 2. rollouts
     t0 = time.perf_counter()
     shards = plan_shards(spec, levels)
-    entries: dict[str, list[dict]] = {}
+    entries: dict[Shard, list[dict]] = {}
     todo = []
     for s in shards:
         found, why = check_shard(root, s, known)
         if found is not None:
-            entries[s.stem + f"@{s.level}"] = found
+            entries[s] = found
             continue
         if why:
             log.warning("%s: damaged (%s); rebuilding the shard", s.stem, why)
@@ -440,7 +439,7 @@ def _build(
     part_seconds: dict[str, float] = {}
 
     def on_done(r: ShardResult) -> None:
-        entries[r.shard.stem + f"@{r.shard.level}"] = r.entries
+        entries[r.shard] = r.entries
         summary.shards_run += 1
         summary.episodes += r.episodes
         summary.agent_steps += r.agent_steps
@@ -463,7 +462,7 @@ def _build(
 
     # 3. manifest, last of the data
     t0 = time.perf_counter()
-    shard_entries = [e for s in shards for e in entries[s.stem + f"@{s.level}"]]
+    shard_entries = [e for s in shards for e in entries[s]]
     files = shard_entries + population_entries
     files += [file_entry(root, s.record(root)) for s in shards]
     counts = _counts(root, shards)
@@ -520,20 +519,19 @@ def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]
         if is_temp(d):
             continue
         for p in sorted(q for q in d.rglob("*") if q.is_file()):
-            try:
-                e = file_entry(root, p)
-            except DatasetError as err:
-                raise BuildError(f"{err}; remove its job directory {d} to retrain it") from None
-            old = known.get(e["path"])
-            if old is not None and (old.get("sha256"), old.get("bytes")) != (
-                e["sha256"],
-                e["bytes"],
-            ):
+            old = known.get(p.relative_to(root).as_posix())
+            if old is None:  # not in the previous manifest: hashed now
+                try:
+                    out.append(file_entry(root, p))
+                except DatasetError as err:
+                    raise BuildError(f"{err}; remove its job directory {d} to retrain it") from None
+                continue
+            if (why := entry_mismatch(root, old)) is not None:
                 raise BuildError(
-                    f"{p}: differs from the dataset's manifest (damaged or replaced); remove "
-                    f"its job directory {d} to retrain it. Nothing was deleted"
+                    f"{root}/{why} (damaged or replaced); remove its job directory {d} to "
+                    "retrain it. Nothing was deleted"
                 )
-            out.append(e)
+            out.append(old)  # its bytes are the ones the manifest vouched for
     return out
 
 

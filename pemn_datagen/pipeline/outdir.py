@@ -18,13 +18,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..data.manifest import MANIFEST, ROOT_FILES, safe_relpath
+from ..data.manifest import DATA_DIRS, MANIFEST, ROOT_FILES, safe_relpath
 from ..io import atomic_write_text, is_temp
 
 BUILD_FILE, LOCK_FILE = ROOT_FILES
 TOOL = "pemn-datagen"
 RECORDS = "shards"  # shards/level=<L>/<stem>.json: a shard's record (see build.py)
-DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
 POPULATION = "population"
 REPORT = "report"
 _RECORD_NAME = re.compile(r"^part-[A-Za-z0-9_.-]+\.json$")
@@ -189,11 +188,18 @@ def own_files(root: Path) -> list[Path]:
         if rel is None or rel.split("/")[0] not in (*DATA_DIRS, RECORDS):
             continue  # never a path outside the data folders, whatever a file says
         files.append(root / rel)
-    files += report_files(root / REPORT)
+    files += report_files(root / REPORT) + temp_files(root)
+    return sorted(set(files))
+
+
+def temp_files(root: Path) -> list[Path]:
+    """The files that interrupted atomic writes left in the dataset's folders (the exact
+    names ``io.temp_path`` makes); the population's temp job directories are apart."""
+    out = []
     for d in (*DATA_DIRS, RECORDS, REPORT):
         if (root / d).is_dir():
-            files += [p for p in (root / d).rglob("*") if is_temp(p) and p.is_file()]
-    return sorted(set(files))
+            out += [p for p in (root / d).rglob("*") if is_temp(p) and p.is_file()]
+    return out
 
 
 def remove_dataset(root: Path) -> None:

@@ -262,4 +262,4 @@ def test_ego_outcomes_are_the_ego_cars(dataset, smoke):
     maps = held_out_maps(smoke, 3, 6, seed=1)
     res = G.run_cell(smoke, 3, maps, traffic.policy, traffic)
     assert res.episodes == 6 and sum(res.counts.values()) == 6
-    assert set(res.counts) == {codes.OUTCOME_NAMES[c] for c in G._ENDED}
+    assert set(res.counts) == {codes.OUTCOME_NAMES[c] for c in codes.ENDED}
