@@ -4,20 +4,40 @@ every command is a thin call into the library."""
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from .config import Spec, SpecError, load_spec
+from .config import OVERRIDE_HELP, Spec, SpecError, load_spec
+from .pipeline.verdict import RuleThresholds, verdict
+
+if TYPE_CHECKING:
+    from .pipeline.checks import RuleCheck
+
+HELP = """Generate diverse, labeled driving data: cars of different personalities (PeMN)
+meeting on narrow roads with obstacles, written as Parquet and MCAP shards.
+
+Typical flow (a spec is a YAML file; datasets/NAME is its dataset, NAME the spec's name):
+
+  pemn-datagen validate specs/level1-6.yaml          check the spec, every problem at once
+  pemn-datagen build specs/level1-6.yaml             train the population, write the dataset
+  pemn-datagen verify datasets/level1-6              files, sizes and checksums
+  pemn-datagen report datasets/level1-6              figures and report/index.html
+  pemn-datagen show datasets/level1-6 EPISODE_ID     one episode, replayed in the browser
+  pemn-datagen ego train datasets/level1-6 -l 1      an ego policy against the traffic
+  pemn-datagen ego eval datasets/level1-6            the ego's success, safety, efficiency
+
+Try it small first: pemn-datagen build specs/smoke.yaml (about a minute).
+Run pemn-datagen COMMAND -h for a command's options and an example."""
 
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="Diverse, labeled multi-agent narrow-road driving data (PeMN): validate a spec, build "
-    "and verify a dataset, report on it, train and evaluate an ego against it.",
+    help=HELP,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
@@ -37,7 +57,7 @@ def _main(
         typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
     ] = False,
 ) -> None:
-    """Diverse, labeled multi-agent narrow-road interaction data (PeMN)."""
+    pass  # the options that come before any command; the help is HELP
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -46,6 +66,7 @@ def _fail(message: str, code: int = 2) -> None:
 
 
 def _spec(path: Path, overrides: list[str] | None = None) -> Spec:
+    """The spec of a spec file or of a packaged spec's bare name (``level1-6``, ``smoke``)."""
     try:
         return load_spec(path, overrides)
     except SpecError as err:
@@ -68,13 +89,28 @@ SpecArg = Annotated[Path, typer.Argument(help="A spec file, e.g. specs/level1-6.
 LevelOpt = Annotated[list[int] | None, typer.Option("--level", "-l", help="Level(s); default all")]
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option("--set", help="Override a spec value: dotted.path=value (repeatable)"),
+    typer.Option("--set", help=f"Override a spec value, repeatable: {OVERRIDE_HELP}."),
 ]
+OutOpt = Annotated[
+    Path | None,
+    typer.Option(help="Dataset directory (default datasets/NAME, NAME the spec's name)"),
+]
+
+
+def _dataset_root(spec: Spec, out: Path | None) -> Path:
+    """The dataset directory of a command that takes a spec: ``--out``, or else
+    ``datasets/<spec name>`` (where ``build`` writes it)."""
+    return out if out is not None else Path("datasets") / spec.name
 
 
 @app.command()
 def validate(spec: SpecArg, set_: SetOpt = None) -> None:
-    """Check a spec and print every problem with its dotted path (exit 2 if any)."""
+    """Check a spec and print every problem with its dotted path (exit 2 if any).
+
+    Example:
+
+    [bold]pemn-datagen validate specs/level1-6.yaml --set levels.0.horizon_steps=300[/bold]
+    """
     s = _spec(spec, set_)
     typer.echo(
         f"{spec}: ok ({len(s.levels)} levels, {len(s.personality.alphas) ** 2} personality "
@@ -88,7 +124,12 @@ def maps(
     out: Annotated[Path, typer.Option(help="PNG to write")] = Path("datasets/maps.png"),
     seed: Annotated[int, typer.Option(help="Map seed (the same seed for every level)")] = 0,
 ) -> None:
-    """Draw one sampled map of every level to a PNG."""
+    """Draw one sampled map of every level to a PNG.
+
+    Example:
+
+    [bold]pemn-datagen maps specs/level1-6.yaml --seed 3 --out maps.png[/bold]
+    """
     from .pipeline.plot import map_title, save_level_maps
     from .scenario import sample_map
 
@@ -99,7 +140,10 @@ def maps(
     typer.echo(f"wrote {path}")
 
 
-def _outcome_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int | None) -> None:
+def _outcome_table(
+    spec: Spec, levels: list[int], n: int, seed: int, threads: int | None
+) -> list[RuleCheck]:
+    """Print the rule driver's outcome rates per level; returns the checks."""
     from .pipeline.checks import rule_check
 
     typer.echo(
@@ -107,8 +151,10 @@ def _outcome_table(spec: Spec, levels: list[int], n: int, seed: int, threads: in
         "level | lone: goal  coll  off   | pair: both-goal  goal  coll  off   dead  tout | "
         "mean steps | s"
     )
+    checks = []
     for lv in levels:
         r = rule_check(spec, lv, n, seed, threads)
+        checks.append(r)
         lone, pair = r.lone, r.pair
         typer.echo(
             f"{lv:5d} |       {lone.rate('goal'):.3f} {lone.rate('collision'):.3f} "
@@ -117,6 +163,7 @@ def _outcome_table(spec: Spec, levels: list[int], n: int, seed: int, threads: in
             f"{pair.rate('deadlock'):.3f} {pair.rate('timeout'):.3f} | {pair.mean_steps:10.0f} | "
             f"{r.seconds:.1f}"
         )
+    return checks
 
 
 def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int | None) -> None:
@@ -133,34 +180,87 @@ def _prior_table(spec: Spec, levels: list[int], n: int, seed: int, threads: int 
         typer.echo("      | " + " ".join(f"{r.episode_success:9.3f}" for r in res) + "   both-goal")
 
 
+MapsOpt = Annotated[int, typer.Option("--maps", min=1, help="Held-out maps per level")]
+MapSeedOpt = Annotated[int, typer.Option(min=0, help="Seed of the held-out (test split) maps")]
+_LIMITS = RuleThresholds()
+
+
 @app.command("rule-check")
 def rule_check(
     spec: SpecArg,
     level: LevelOpt = None,
-    maps_per_level: Annotated[int, typer.Option("--maps", min=1)] = 500,
-    seed: Annotated[int, typer.Option(min=0)] = 0,
-    threads: Annotated[int | None, typer.Option(min=1)] = None,
+    maps_per_level: MapsOpt = 500,
+    seed: MapSeedOpt = 0,
+    threads: Annotated[
+        int | None, typer.Option(min=1, help="Engine threads (default: the spec's engine.threads)")
+    ] = None,
+    min_lone_goal: Annotated[
+        float,
+        typer.Option(min=0.0, max=1.0, help="PASS needs at least this share of lone cars at goal"),
+    ] = _LIMITS.min_lone_goal,
+    min_both_goal: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="PASS needs at least this share of two-car episodes in which both cars reach "
+            "their goal (a timeout or a deadlock counts against it)",
+        ),
+    ] = _LIMITS.min_both_goal,
+    max_collision: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="PASS allows at most this share of the cars of two-car episodes to collide",
+        ),
+    ] = _LIMITS.max_collision,
     prior: Annotated[
-        bool, typer.Option("--prior", help="Also drive pairs with the personality prior")
+        bool,
+        typer.Option("--prior", help="Also drive pairs with the personality prior (no verdict)"),
     ] = False,
     set_: SetOpt = None,
 ) -> None:
-    """Prove each level solvable: a lone rule driver, then two, on held-out maps."""
+    """Prove each level solvable: a lone rule driver, then two, on held-out maps.
+
+    Prints the outcome rates of each level, then a PASS or FAIL line per level against the
+    thresholds below; exits 1 when any level fails.
+
+    Example:
+
+    [bold]pemn-datagen rule-check specs/level1-6.yaml --level 6 --maps 200[/bold]
+    """
     s = _spec(spec, set_)
     levels = _levels(s, level)
-    _outcome_table(s, levels, maps_per_level, seed, threads)
+    checks = _outcome_table(s, levels, maps_per_level, seed, threads)
     if prior:
         _prior_table(s, levels, maps_per_level, seed, threads)
+    limits = RuleThresholds(min_lone_goal, min_both_goal, max_collision)
+    typer.echo("")
+    failed = []
+    for check in checks:
+        ok, line = verdict(check, limits)
+        typer.echo(line)
+        if not ok:
+            failed.append(str(check.level))
+    if failed:
+        _fail(f"rule-check: level(s) {', '.join(failed)} FAIL", 1)
+    typer.echo(f"rule-check: all {len(checks)} level(s) PASS")
 
 
 @app.command()
 def demo(
     spec: SpecArg,
     level: LevelOpt = None,
-    maps_per_level: Annotated[int, typer.Option("--maps", min=1)] = 100,
-    seed: Annotated[int, typer.Option(min=0)] = 0,
+    maps_per_level: MapsOpt = 100,
+    seed: MapSeedOpt = 0,
 ) -> None:
-    """Validate the spec, then a short rollout demo: outcome rates of rule-driven traffic."""
+    """Validate the spec, then a short rollout demo: outcome rates of rule-driven traffic.
+
+    Example:
+
+    [bold]pemn-datagen demo specs/smoke.yaml --maps 20[/bold]
+    """
     s = _spec(spec)
     typer.echo(f"{spec}: ok (spec hash {s.spec_hash()})")
     _outcome_table(s, _levels(s, level), maps_per_level, seed, None)
@@ -187,11 +287,18 @@ def train(
     algo: Annotated[
         list[str] | None, typer.Option(help="pemn, ippo, mappo, mfpo (default: the spec's)")
     ] = None,
-    out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+    out: OutOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Train the population (reusing finished jobs): per level a personality-conditioned
-    PeMN base, a fine-tune per personality pair, and the baselines."""
+    """Train the population only, reusing finished jobs (build does this first).
+
+    Per level: a personality-conditioned PeMN base, a fine-tune per personality pair, and
+    the baselines, written under the dataset's population/ folder.
+
+    Example:
+
+    [bold]pemn-datagen train specs/smoke.yaml --level 1 --pair 0,1 --algo pemn[/bold]
+    """
     from rich.progress import (
         BarColumn,
         Progress,
@@ -206,6 +313,7 @@ def train(
     from .rl.population import train_population
 
     s = _spec(spec, set_)
+    out = _dataset_root(s, out)
     levels = _levels(s, level)
     for a in algo or []:
         if a not in ("pemn", "ippo", "mappo", "mfpo"):
@@ -255,20 +363,28 @@ def grid(
     episodes: Annotated[
         int, typer.Option(min=2, help="Held-out episodes per pair (standard errors need 2)")
     ] = 100,
-    out: Annotated[Path, typer.Option(help="Dataset directory")] = Path("datasets/level1-6"),
+    out: OutOpt = None,
     json_: Annotated[
         Path | None, typer.Option("--json", help="Also write the tables here (JSON)")
     ] = None,
     set_: SetOpt = None,
 ) -> None:
-    """Evaluate the population over the personality grid: 6x6 success and collision tables,
-    the collision rate by alpha with standard errors, and its trend in alpha."""
+    """Evaluate the trained population over the personality grid, on held-out maps.
+
+    Per level: the success and collision tables over the (alpha left, alpha right) pairs, the
+    collision rate by alpha with standard errors, and its trend in alpha.
+
+    Example:
+
+    [bold]pemn-datagen grid specs/smoke.yaml --episodes 20 --json grid.json[/bold]
+    """
     import json
 
     from .io import atomic_write_text
     from .pipeline.checks import grid_report
 
     s = _spec(spec, set_)
+    out = _dataset_root(s, out)
     if json_ is not None and json_.is_dir():
         _fail(f"--json: {json_} is a directory; give a file path")
     report = {}
@@ -307,9 +423,7 @@ def grid(
 @app.command()
 def build(
     spec: SpecArg,
-    out: Annotated[
-        Path | None, typer.Option(help="Dataset directory (default datasets/<spec name>)")
-    ] = None,
+    out: OutOpt = None,
     executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
     workers: Annotated[int | None, typer.Option(min=1, help="Worker processes / Ray CPUs")] = None,
     address: Annotated[str | None, typer.Option(help="Ray cluster address")] = None,
@@ -320,8 +434,15 @@ def build(
     level: LevelOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """The main job: train the population, roll it out over randomized maps into Parquet and
-    MCAP shards, write the manifest, render the report. Resumes an interrupted build."""
+    """The main job: train the population and write its dataset; resumes where it stopped.
+
+    Trains the population, rolls it out over randomized maps into Parquet and MCAP shards,
+    writes the manifest and renders the report. A rerun reuses every finished part.
+
+    Example:
+
+    [bold]pemn-datagen build specs/smoke.yaml --workers 2[/bold]
+    """
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -337,7 +458,7 @@ def build(
 
     s = _spec(spec, set_)
     levels = _levels(s, level) if level else None
-    root = out or Path("datasets") / s.name
+    root = _dataset_root(s, out)
     cols = (TextColumn("{task.description:<12}"), BarColumn(), MofNCompleteColumn(),
             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
             TextColumn("{task.fields[note]}"))  # fmt: skip
@@ -367,7 +488,14 @@ def build(
 
 @app.command()
 def verify(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
-    """Re-check a dataset against its manifest: every file present, of its size and sha256."""
+    """Re-check a dataset against its manifest: every file present, of its size and sha256.
+
+    Exits 1 and lists each problem when one is found.
+
+    Example:
+
+    [bold]pemn-datagen verify datasets/smoke[/bold]
+    """
     from .data.manifest import verify as verify_dataset
 
     notes: list[str] = []
@@ -383,7 +511,12 @@ def verify(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
 
 @app.command()
 def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
-    """Render the dataset's HTML report (report/index.html) from its tables."""
+    """Render the dataset's HTML report (report/index.html) from its tables.
+
+    Example:
+
+    [bold]pemn-datagen report datasets/smoke[/bold]
+    """
     from .pipeline.report import render_report
 
     if not (root / "agents").is_dir():
@@ -391,11 +524,207 @@ def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
     typer.echo(f"wrote {render_report(root)}")
 
 
+@app.command()
+def show(
+    root: Annotated[Path, typer.Argument(help="A dataset directory")],
+    episode_id: Annotated[str | None, typer.Argument(help="The episode to show")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="HTML file to write (default: ./EPISODE_ID.html, in the current directory)"
+        ),  # fmt: skip
+    ] = None,
+    list_: Annotated[
+        bool, typer.Option("--list", help="List the dataset's episode ids and outcomes")
+    ] = False,
+) -> None:
+    """Write a page that replays one episode in any browser, nothing to install: the road,
+    obstacles, both cars (policy and alpha), trails, a time slider, play/pause, the outcome
+    and who yielded. The file is self-contained (no network); open it, or send it. The
+    report's own pages, one per level and outcome, are in DIR/report/episodes/.
+
+    Example:
+
+    [bold]pemn-datagen show datasets/smoke L1-test-pemn-0.0-1.0-000001[/bold]
+    """
+    from .pipeline.report.viewer import ViewerError, episode_index, write_episode_page
+
+    try:
+        if list_:
+            for r in episode_index(root).iter_rows(named=True):
+                typer.echo(f"{r['episode_id']}  level {r['level']}  {r['split']}  "
+                           f"left {r['outcome_left']}  right {r['outcome_right']}")  # fmt: skip
+            return
+        if episode_id is None:
+            _fail(f"give an EPISODE_ID (list them with: pemn-datagen show {root} --list)")
+        typer.echo(f"wrote {write_episode_page(root, episode_id, out)}")
+    except ViewerError as err:
+        _fail(str(err))
+
+
+@app.command()
+def card(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
+    """(Re)write the dataset card README.md (purpose, generation, alpha, counts, schema,
+    outcomes, limitations, license, how to load, citation) from the manifest and tables.
+
+    Example:
+
+    [bold]pemn-datagen card datasets/smoke[/bold]
+    """
+    from .data.manifest import DatasetError
+    from .pipeline.card import write_card
+
+    try:
+        typer.echo(f"wrote {write_card(root)}")
+    except DatasetError as err:
+        _fail(f"error: {err}", 1)
+
+
+@app.command()
+def diversity(
+    root: Annotated[Path, typer.Argument(help="A dataset directory")],
+    json_out: Annotated[
+        Path | None,
+        typer.Option("--json", help="Also write every number (histograms, confusion) to F"),
+    ] = None,
+    level: LevelOpt = None,
+) -> None:
+    """Measure how far apart the personalities drive: can a car's alpha be told from its
+    driving (a classifier fitted on train cars, scored on test cars), and how far apart the
+    per-alpha distributions of speed, acceleration, yaw rate, distances and time-to-collision
+    are (Jensen-Shannon divergence). The report shows the same, with figures.
+
+    Example:
+
+    [bold]pemn-datagen diversity datasets/quick --json diversity.json[/bold]
+    """
+    import json
+
+    from .data.diversity import diversity as measure
+    from .io import atomic_write_text
+    from .pipeline.report.diversity import summary_rows
+
+    report = measure(root, level)
+    rows = summary_rows(report)
+    if not rows:
+        _fail(f"{root}: no cars with a personality (policies pemn, rule) to measure")
+    typer.echo(
+        f"{'level':>5} {'policy':<6} {'cars tr/te':>11} {'alpha acc [95% CI]':>22} "
+        f"{'chance':>6} {'MAE':>5} {'JSD ext':>7} {'JSD nbr':>7} {'floor':>6} {'coll lo>hi':>11}"
+    )
+    for r in rows:
+        typer.echo(
+            f"{r['level']:>5} {r['policy']:<6} {r['cars_train']:>5}/{r['cars_test']:<5} "
+            f"{r['accuracy']:>7.3f} [{r['accuracy_lo']:.3f}, {r['accuracy_hi']:.3f}] "
+            f"{r['chance']:>6.3f} {r['mae_alpha']:>5.3f} {r['jsd_extremes']:>7.3f} "
+            f"{r['jsd_neighbours']:>7.3f} {r['jsd_noise_floor']:>6.3f} "
+            f"{r['collision_low']:>5.3f}>{r['collision_high']:.3f}"
+        )
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(report, indent=1, sort_keys=True) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
+@app.command()
+def export(
+    root: Annotated[Path, typer.Argument(help="A dataset directory")],
+    format_: Annotated[str, typer.Option("--format", "-f", help="av2 or scenarionet")],
+    out: Annotated[Path, typer.Option(help="The export's directory (new, or a resumed export)")],
+    where: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Keep episodes where KEY=VALUE, VALUE in YAML (repeatable): level, "
+            "split, alpha, alpha_left, alpha_right, outcome, policy, episode_id"
+        ),
+    ] = None,
+    history: Annotated[int | None, typer.Option(help="av2: observed steps [default 50]")] = None,
+    future: Annotated[int | None, typer.Option(help="av2: steps to predict [default 60]")] = None,
+    stride: Annotated[
+        int | None, typer.Option(help="av2: steps between windows [default history+future]")
+    ] = None,
+) -> None:
+    """Export episodes as Argoverse 2 motion forecasting or ScenarioNet scenarios.
+
+    Streams the dataset shard by shard and resumes where it stopped (a rerun skips finished
+    scenarios). Personality, policy and outcome go in the sidecar OUT/tracks.parquet;
+    docs/export.md gives the mapping.
+
+    Example:
+
+    [bold]pemn-datagen export datasets/smoke --format av2 --out exports/av2 --where level=1[/bold]
+    """
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from rich.table import Table
+
+    from .data.manifest import DatasetError
+    from .export import ExportError, Window, export_dataset, parse_where
+
+    cols = (TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TimeRemainingColumn(), TextColumn("{task.fields[note]}"))  # fmt: skip
+    console = Console(stderr=True)
+    try:
+        sizes = {"history": history, "future": future, "stride": stride}
+        given = {k: v for k, v in sizes.items() if v is not None}
+        window = Window(**given) if given else None
+        keep = parse_where(where)
+        bar = Progress(*cols, console=console)
+        task = bar.add_task("export", total=None, note="")
+
+        def progress(done: int, total: int, note: str) -> None:
+            bar.start()  # on the first shard: a refused export shows no bar
+            bar.update(task, completed=done, total=total, note=note)
+
+        try:
+            s = export_dataset(root, format_, out, keep, window=window, progress=progress)
+        finally:
+            if bar.live.is_started:
+                bar.stop()
+    except (ExportError, DatasetError) as err:
+        _fail(f"error: {err}")
+        raise  # unreachable
+    if not s.episodes:
+        typer.echo(f"note: no episode of {root} matches --where", err=True)
+    table = Table(title=f"{s.out} ({s.format})")
+    table.add_column("")
+    table.add_column("", justify="right")
+    rate = s.written / s.seconds if s.seconds > 0 else 0.0
+    per = s.bytes_total / s.scenarios if s.scenarios else 0
+    rows = [
+        ("episodes kept", f"{s.episodes:,}"),
+        ("scenarios", f"{s.scenarios:,}"),
+        ("written", f"{s.written:,}"),
+        ("skipped (done before)", f"{s.skipped:,}"),
+        ("seconds", f"{s.seconds:.1f}"),
+        ("written per second", f"{rate:,.0f}"),
+        ("bytes written", f"{s.bytes_written:,}"),
+        ("bytes in the export", f"{s.bytes_total:,}"),
+        ("bytes per scenario", f"{per:,.0f}"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    Console().print(table)
+
+
 # ---------------------------------------------------------------------------- ego
 ego_app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="An ego policy against background traffic of diverse personalities (Table 1).",
+    help="""An ego policy against background traffic of diverse personalities (Table 1).
+
+Train an ego car on a built dataset, then evaluate it (and the baselines) on held-out maps.
+
+Example:
+
+[bold]pemn-datagen ego train datasets/level1-6 --level 1[/bold]
+[bold]pemn-datagen ego eval datasets/level1-6 --level 1[/bold]""",
 )
 app.add_typer(ego_app, name="ego")
 
@@ -441,15 +770,22 @@ def ego_train(
         int | None,
         typer.Option(min=1, help="Ego agent-steps (default: 4M, or a baseline's budget if larger)"),
     ] = None,
-    seed: Annotated[int, typer.Option(min=0)] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Training seed (part of the job's key)")] = 0,
     max_logs: Annotated[
         int, typer.Option(min=1, help="Recorded episodes to replay at most (replay mode)")
     ] = 2048,
     overwrite: Annotated[bool, typer.Option(help="Retrain a finished ego job")] = False,
     set_: SetOpt = None,
 ) -> None:
-    """Train an ego policy (no personality input) with PPO against the dataset's background
-    traffic; writes DATASET/ego/level=L/ours-MODE-KEY/."""
+    """Train an ego policy with PPO against the dataset's background traffic.
+
+    The ego sees no personality input. Writes DATASET/ego/level=L/ours-MODE-KEY/; a finished
+    job is kept unless --overwrite.
+
+    Example:
+
+    [bold]pemn-datagen ego train datasets/level1-6 --level 3 --mode reactive[/bold]
+    """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .ego import EgoError, default_budget, ego_dir, train_ego
@@ -505,8 +841,15 @@ def ego_eval(
     threads: Annotated[int, typer.Option(min=1, help="Engine threads")] = 1,
     set_: SetOpt = None,
 ) -> None:
-    """The paper's Table 1: success (95 % Wilson interval), safety and efficiency of each
-    method driving the ego car against each background traffic, on held-out maps."""
+    """The paper's Table 1: each method driving the ego car against each traffic.
+
+    Success (with its 95 % Wilson interval), safety and efficiency per cell, on held-out maps;
+    written as CSV and Markdown, and into the report when written to DATASET/ego/table.csv.
+
+    Example:
+
+    [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --episodes 100[/bold]
+    """
     from .ego import PAPER_LEVELS, EgoError, ego_table, table_markdown, write_table
 
     s = _ego_spec(dataset, set_)
@@ -548,6 +891,17 @@ def _named_errors() -> tuple[type[Exception], ...]:
 
 
 def main() -> None:
+    # Set for the command's process (and the workers it starts) before any command imports
+    # numba or torch (importing this module imports neither); a user's own values are kept.
+    # numba's OpenMP workers spin while waiting by default; on a 2-core machine shared with
+    # torch or another process that steals a whole core (small batches ran 3x slower).
+    # Passive waiting must be chosen before the OpenMP runtime starts.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # torch's own thread count is set where work starts (training.threads, build workers), but
+    # the OpenMP runtime's start-up count still changes its float results: the level-6 ego
+    # trained to two different checkpoints with OMP_NUM_THREADS=1 (as scripts/*.sh export) and
+    # unset (Table 1 success 0.85 and 0.88). Default it, so a plain command gives the scripts'.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         app()

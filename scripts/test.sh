@@ -5,8 +5,10 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 bash scripts/install_chromium.sh  # the report test screenshots the page in headless Chromium
 . .venv/bin/activate
-# two cores: one numba thread pool sized to them, torch single-threaded per process
+# two cores: one numba thread pool sized to them, torch single-threaded per process, and
+# OpenMP workers that wait passively (the tests import the package, which sets neither)
 export NUMBA_NUM_THREADS="${NUMBA_NUM_THREADS:-2}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+export OMP_WAIT_POLICY=PASSIVE
 ruff check pemn_datagen tests benchmarks
 ruff format --check pemn_datagen tests benchmarks
 python -m pytest -q

@@ -16,7 +16,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("scenario",),
     ("sim",),
     ("rl", "data"),
-    ("envs", "ego"),
+    ("envs", "ego", "export"),
     ("pipeline",),
     ("cli",),
 ]

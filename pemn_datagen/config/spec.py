@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import math
 import re
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -104,6 +105,7 @@ __all__ = [
     "NUM_ENVS_MAX",
     "OBSTACLES_MAX",
     "ONCOMING_MIN_MPS",
+    "OVERRIDE_HELP",
     "ObstacleSpec",
     "PAIR_BUDGET_MAX",
     "POINTS_MAX",
@@ -114,6 +116,7 @@ __all__ = [
     "RoadSpec",
     "RulePriorSpec",
     "SEED_LIMIT",
+    "SPECS_DIR",
     "SelectSpec",
     "SpawnSpec",
     "Spec",
@@ -122,8 +125,11 @@ __all__ = [
     "apply_overrides",
     "default_spec",
     "load_spec",
+    "override_path",
     "parse_spec",
+    "resolve_spec_path",
     "spec_dict_hash",
+    "spec_names",
 ]
 
 
@@ -465,7 +471,7 @@ class TrainingSpec(_Strict):
     """Population training."""
 
     algorithms: list[Algorithm] = ["pemn", "ippo", "mappo", "mfpo"]
-    """The policies to train and roll out: at least one, each once."""
+    """The policies to train and roll out, each once; none ([]) with ``generation.rule``."""
     budget_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] = 4_000_000
     """Agent-steps for each level's personality-conditioned base policy and each baseline
     (after the behaviour-cloning warm start; at most BUDGET_MAX = 400M)."""
@@ -551,8 +557,6 @@ class TrainingSpec(_Strict):
     @field_validator("algorithms")
     @classmethod
     def _algorithms_once(cls, v: list[str]) -> list[str]:
-        if not v:
-            raise ValueError("list at least one algorithm: pemn, ippo, mappo or mfpo")
         twice = sorted({a for a in v if v.count(a) > 1})
         if twice:
             # a baseline's shards and jobs are named by the algorithm alone: they would collide
@@ -615,6 +619,11 @@ class GenerationSpec(_Strict):
     lidar: bool = False
     """Also write each car's lidar ranges per step (the steps table's ``lidar`` column: about
     72 floats a row, several times the size of the rest)."""
+    rule: bool = False
+    """Also record the rule driver over the personality grid: every (alpha left, alpha right)
+    pair as shards of policy ``rule``, each car's alpha shaping its driving through
+    ``training.bc_prior`` (the driver the PeMN clones imitate). Needs no training: with
+    ``training.algorithms: []`` a dataset of rule drivers alone builds in minutes."""
 
     @model_validator(mode="after")
     def _writes_something(self) -> GenerationSpec:
@@ -709,6 +718,11 @@ class Spec(_Strict):
                         f"@training.{field}: level {lv} is not one of the spec's "
                         f"levels {sorted(seen)}"
                     )
+        if not self.training.algorithms and not self.generation.rule:
+            problems.append(
+                "@training.algorithms: nothing to roll out: list at least one of pemn, ippo, "
+                "mappo, mfpo, or set generation.rule: true"
+            )
         problems += self._seed_problems() + self._memory_problems()
         if problems:
             raise ValueError("\n".join(problems))
@@ -841,48 +855,137 @@ def parse_spec(data: object, source: str = "<spec>") -> Spec:
         raise SpecError(source, _problems(err)) from None
 
 
+OVERRIDE_HELP = (
+    "PATH=VALUE, the value read as YAML; PATH names a field by its dotted path and a list "
+    "item by its index, written either way: levels.0.horizon_steps=300 or "
+    "levels[0].horizon_steps=300"
+)
+"""How ``--set`` overrides are written (the command line's help shows it)."""
+
+_PATH_PART = re.compile(r"([A-Za-z_]\w*|\d+)((?:\[\d+\])*)")
+
+
+def override_path(path: str) -> list[str | int] | None:
+    """The keys of an override's path, a list index as an int: ``levels.0.x`` and
+    ``levels[0].x`` both give ``["levels", 0, "x"]``. None when ``path`` is not such a path
+    (an empty part, a stray character, or an index first)."""
+    parts: list[str | int] = []
+    for tok in path.split("."):
+        m = _PATH_PART.fullmatch(tok)
+        if not m:
+            return None
+        parts.append(int(m.group(1)) if m.group(1).isdigit() else m.group(1))
+        parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+    return parts if isinstance(parts[0], str) else None
+
+
+def _set_at(data: dict, parts: list[str | int], value: object) -> str | None:
+    """Set ``value`` at ``parts`` in ``data``, adding the mappings that the file leaves out;
+    what is wrong when the spec has no such place, else None."""
+    node: object = data
+    for depth, key in enumerate(parts):
+        where = _dotted(tuple(parts[:depth]))
+        last = depth == len(parts) - 1
+        if isinstance(node, list):
+            if not isinstance(key, int):
+                return f"{where} is a list: name an item by its index ({where}.0), not {key!r}"
+            if key >= len(node):
+                have = f"{len(node)} item(s) (0 to {len(node) - 1})" if node else "no items"
+                return f"{where} has {have}, no item {key}"
+        elif isinstance(node, dict):
+            if isinstance(key, int) and key not in node and str(key) in node:
+                key = str(key)
+            if key not in node and not last:
+                if isinstance(parts[depth + 1], int) and depth + 2 < len(parts):
+                    here = _dotted(tuple(parts[: depth + 1]))
+                    return (
+                        f"{here} is not in the spec file, so it has no item to change; "
+                        f"set the whole list ({here}=[...])"
+                    )
+                node[key] = {}
+        else:
+            return f"{where} is a value ({node!r}), not a section or a list"
+        if last:
+            node[key] = value  # type: ignore[index]
+        else:
+            node = node[key]  # type: ignore[index]
+    return None
+
+
 def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
-    """Apply ``dotted.path=value`` overrides (values parsed as YAML; ``levels[2].x`` indexes
-    a list) to a spec mapping, returning a new mapping."""
+    """Apply ``PATH=VALUE`` overrides (:data:`OVERRIDE_HELP`; values parsed as YAML) to a spec
+    mapping, returning a new mapping. Each problem is reported under the path as written."""
     data = copy.deepcopy(data)
     problems = []
     for item in overrides:
         path, sep, raw = item.partition("=")
-        parts: list[str | int] = []
-        for tok in path.split(".") if sep else []:
-            m = re.fullmatch(r"([A-Za-z_]\w*)((?:\[\d+\])*)", tok)
-            if not m:
-                parts = []
-                break
-            parts.append(m.group(1))
-            parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
-        if not parts:
-            problems.append(("--set", f"expected dotted.path=value, got {item!r}"))
+        path = path.strip()
+        parts = override_path(path) if sep else None
+        if parts is None:
+            example = "levels.0.horizon_steps=300 or levels[0].horizon_steps=300"
+            if sep and path:
+                problems.append((path, f"not a spec path: write it like {example}"))
+            else:
+                problems.append(("--set", f"expected PATH=VALUE like {example}, got {item!r}"))
             continue
         try:
             value = yaml.safe_load(raw)
         except yaml.YAMLError as err:
             problems.append((path, f"not a valid YAML value: {getattr(err, 'problem', err)}"))
             continue
-        node = data
-        try:
-            for key in parts[:-1]:
-                node = node.setdefault(key, {}) if isinstance(key, str) else node[key]
-            node[parts[-1]] = value
-        except (IndexError, KeyError, TypeError, AttributeError):
-            problems.append((path, "no such place in the spec to set"))
+        wrong = _set_at(data, parts, value)
+        if wrong:
+            problems.append((path, wrong))
     if problems:
         raise SpecError(source, problems)
     return data
 
 
-def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
-    """Load and validate a spec file, with optional ``dotted.path=value`` overrides."""
+SPECS_DIR = Path(str(resources.files("pemn_datagen") / "specs"))
+"""The specs shipped with the package, one ``<name>.yaml`` each (a checkout's ``specs/`` links
+to this folder)."""
+
+DEFAULT_SPEC_PATH = SPECS_DIR / "level1-6.yaml"
+"""The six-level spec, ``level1-6`` by name: the default of the environments."""
+
+
+def spec_names() -> list[str]:
+    """The names of the packaged specs, sorted. Each one is accepted wherever a spec file is
+    (``load_spec("smoke")``, ``pemn-datagen build level1-6``)."""
+    return sorted(p.stem for p in SPECS_DIR.glob("*.yaml"))
+
+
+def resolve_spec_path(path: str | Path) -> Path:
+    """The spec file that ``path`` names: ``path`` itself when something is there or when it is
+    written as a path (with a folder, ``./`` or a ``.yaml``/``.yml`` suffix); otherwise, a bare
+    name, the packaged spec of that name (``level1-6`` is ``SPECS_DIR / "level1-6.yaml"``).
+
+    Raises :class:`SpecError`, listing the packaged names, when neither is there.
+    """
     p = Path(path)
+    if p.exists() or str(path) != p.name or p.suffix in (".yaml", ".yml"):
+        return p
+    packaged = SPECS_DIR / f"{p.name}.yaml"
+    if packaged.is_file():
+        return packaged
+    raise SpecError(
+        str(p), [("(file)", f"no such spec file, nor a packaged spec of that name {_known()}")]
+    )
+
+
+def _known() -> str:
+    return f"(packaged specs, by name: {', '.join(spec_names()) or 'none'})"
+
+
+def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
+    """Load and validate a spec file, with optional ``dotted.path=value`` overrides. ``path``
+    may also be the bare name of a packaged spec (:func:`spec_names`), see
+    :func:`resolve_spec_path`."""
+    p = resolve_spec_path(path)
     if p.is_dir():
         raise SpecError(str(p), [("(file)", "is a directory, not a spec file")])
     if not p.is_file():
-        raise SpecError(str(p), [("(file)", "no such spec file")])
+        raise SpecError(str(p), [("(file)", f"no such spec file {_known()}")])
     try:
         text = p.read_bytes().decode("utf-8")
     except UnicodeDecodeError as err:
@@ -898,23 +1001,52 @@ def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
         raise SpecError(
             str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]
         ) from None
+    if isinstance(data, dict) and "extends" in data:
+        data = _extended(data, p, [p.resolve()])
     if overrides and isinstance(data, dict):
         data = apply_overrides(data, overrides, str(p))
     return parse_spec(data, str(p))
 
 
-DEFAULT_SPEC_PATH = Path(__file__).resolve().parents[2] / "specs" / "level1-6.yaml"
+def _merged(base: object, over: object) -> object:
+    """``over`` on top of ``base``: mappings merge key by key, anything else replaces."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _merged(base[k], v) if k in base else v
+        return out
+    return copy.deepcopy(over)
+
+
+def _extended(data: dict, path: Path, chain: list[Path]) -> dict:
+    """A spec that ``extends`` another (a packaged name, or a path relative to its own file)
+    is that spec with its own keys merged on top (mappings key by key; a list, such as
+    ``levels``, replaced whole)."""
+    parent = data["extends"]
+    if not isinstance(parent, str) or not parent:
+        raise SpecError(str(path), [("extends", "name a spec: a packaged name or a file path")])
+    near = path.parent / parent
+    try:
+        base_path = near if near.is_file() else resolve_spec_path(parent)
+    except SpecError:
+        raise SpecError(str(path), [("extends", f"no such spec {parent!r} {_known()}")]) from None
+    if base_path.resolve() in chain:
+        loop = " -> ".join(str(c) for c in [*chain, base_path.resolve()])
+        raise SpecError(str(path), [("extends", f"specs extend each other in a loop: {loop}")])
+    if not base_path.is_file():
+        raise SpecError(str(path), [("extends", f"no such spec {parent!r} {_known()}")])
+    try:
+        base = yaml.safe_load(base_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise SpecError(str(path), [("extends", f"{base_path}: unreadable ({err})")]) from None
+    if not isinstance(base, dict):
+        raise SpecError(str(path), [("extends", f"{base_path}: not a mapping of spec fields")])
+    if "extends" in base:
+        base = _extended(base, base_path, [*chain, base_path.resolve()])
+    own = {k: v for k, v in data.items() if k != "extends"}
+    return _merged(base, own)
 
 
 def default_spec() -> Spec:
-    """The six-level spec ``specs/level1-6.yaml`` of this source tree.
-
-    It lives beside the package, not inside it: found in a checkout or an editable install,
-    not in a wheel, where callers pass ``spec=`` (a path or a :class:`Spec`) instead.
-    """
-    if not DEFAULT_SPEC_PATH.is_file():
-        raise FileNotFoundError(
-            f"spec: the default spec {DEFAULT_SPEC_PATH} is not there (installed without the "
-            "source tree?); pass spec= a spec file path or a Spec from load_spec()"
-        )
+    """The six-level spec ``level1-6`` (:data:`DEFAULT_SPEC_PATH`), shipped with the package."""
     return load_spec(DEFAULT_SPEC_PATH)

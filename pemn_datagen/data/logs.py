@@ -21,6 +21,7 @@ from ..scenario import RoadMap, sample_map
 from ..sim import codes
 from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
 from .record import EpisodeBatch
+from .schema import LEVEL_DIR_GLOB, level_dir
 
 #: outcome string of the agents table -> engine status code
 OUTCOME_CODES = {codes.OUTCOME_NAMES[c]: c for c in codes.ENDED}
@@ -92,7 +93,7 @@ def load_episodes(
     """Episodes of the dataset at ``root`` as logs, in the order of ``episode_ids``.
 
     Reads only their rows (polars filter pushdown: row groups whose episode_id statistics
-    exclude them are skipped; only the episodes' level partitions are opened). The map is
+    exclude them are skipped; only the episodes' level folders are opened). The map is
     re-drawn from the episode's map seed and level with ``spec`` (default: the dataset's own,
     from its manifest) and checked against the recorded ``maps`` table, feature by feature,
     in float32; a map that does not match raises :class:`ReplayError`.
@@ -107,9 +108,9 @@ def load_episodes(
     want = pl.col("episode_id").is_in(ids)
 
     def scan(table: str, levels: Sequence[int] | None = None) -> pl.LazyFrame:
-        # finished files only (a temp file of a running build is "<name>.parquet.tmp-..."),
-        # of the given level partitions (every table but episodes has no level column)
-        parts = ["level=*"] if levels is None else [f"level={lv}" for lv in levels]
+        # finished files only (a temp file of a running build is "<name>.parquet.pemn-tmp-..."),
+        # of the given levels' folders only
+        parts = [LEVEL_DIR_GLOB] if levels is None else [level_dir(lv) for lv in levels]
         files = [str(root / table / p / "*.parquet") for p in parts]
         return pl.scan_parquet(files, hive_partitioning=False).filter(want)
 

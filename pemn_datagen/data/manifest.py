@@ -38,6 +38,8 @@ DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
 ROOT_FILES = ("build.json", "build.lock")
 # written after the manifest by other commands, and not vouched for by it
 DERIVED_DIRS = ("report", "ego")
+CARD = "README.md"  # the dataset card (pipeline.card), made from the manifest
+DERIVED_FILES = (CARD,)
 
 
 def package_version() -> str:
@@ -297,8 +299,9 @@ def verify(root: str | os.PathLike[str], notes: list[str] | None = None) -> list
 
     Everything under the root is checked but the bookkeeping files beside the manifest
     (``build.json``, ``build.lock``) and the outputs written after it (``report/``,
-    ``ego/``). Population jobs that no listed file belongs to (jobs of another spec, kept
-    because they stay reusable) are not problems: they are appended to ``notes`` if given.
+    ``ego/``, the dataset card ``README.md``). Population jobs that no listed file belongs
+    to (jobs of another spec, kept because they stay reusable) are not problems: they are
+    appended to ``notes`` if given.
     """
     root = Path(root)
     try:
@@ -336,7 +339,9 @@ def verify(root: str | os.PathLike[str], notes: list[str] | None = None) -> list
             dirnames[:] = [x for x in dirnames if x not in DERIVED_DIRS]
         for name in sorted(filenames) + sorted(x for x in dirnames if is_temp(Path(x))):
             rel = name if rel_dir == "." else f"{rel_dir}/{name}"
-            if rel in listed or (rel_dir == "." and name in (MANIFEST, *ROOT_FILES)):
+            if rel in listed or (
+                rel_dir == "." and name in (MANIFEST, *ROOT_FILES, *DERIVED_FILES)
+            ):
                 continue
             if is_temp(Path(name)):
                 problems.append(f"{rel}: leftover temp file (interrupted write)")

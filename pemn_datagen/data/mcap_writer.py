@@ -1,26 +1,47 @@
 """Write an :class:`EpisodeBatch` as MCAP that opens in Foxglove's 3D panel with no setup.
 
 Messages are protobuf with Foxglove's well-known schemas (the FileDescriptorSets of the
-official ``foxglove-schemas-protobuf`` classes):
+official ``foxglove-schemas-protobuf`` classes), and one small schema of ours for the
+numbers a plot wants:
 
 ``/map``       ``foxglove.SceneUpdate``: the road (edge and centre line strips, entity
                ``road``) and one cube per obstacle (``obstacle_<i>``), published once per
                episode at its start with lifetime 0 (persistent), deleted at its end.
-``/cars``      ``foxglove.SceneUpdate`` every step while a car is on the road: one cube per
-               valid car (``car_<a>``, frame ``map``, coloured by role, red from the step
-               it crashed or left the road); a car that leaves is deleted by id on the
-               next step, and everything is deleted at the episode's end.
+``/cars``      ``foxglove.SceneUpdate`` every step while a car is on the road: one entity per
+               valid car (``car_<a>``, frame ``map``) holding a cube (coloured by role, red
+               from the step it crashed or left the road) and a text label above it, its
+               policy and alpha (``pemn α=0.2``; the policy alone when it has no alpha),
+               with entity metadata ``role``, ``policy`` and ``alpha`` (left out when
+               none); a car that leaves is deleted by id on the next step, and everything
+               is deleted at the episode's end.
 ``/tf/car_<a>`` ``foxglove.FrameTransform`` ``map`` -> ``car_<a>`` (the car's centre, on
                the ground) every step it is valid, so a view can follow a car.
+``/state/car_<a>`` ``pemn_datagen.CarState`` every step car a is valid: ``timestamp``,
+               ``speed`` [m/s] and the applied commands ``accel_cmd`` [m/s^2] and
+               ``steer_cmd`` [rad], as in the ``steps`` table (:data:`CAR_STATE_FIELDS`);
+               its FileDescriptorSet is in the file, so Foxglove's Plot panel reads it.
 ``/episode``   ``foxglove.Log`` at each episode's start: id, level, split, outcomes.
 
-Episodes are laid end to end: episode k starts ``GAP_NS`` after episode k - 1 ended; step t
-of an episode is logged at ``start_ns + t * dt_ns`` (log time = publish time = the message
-timestamps) and its end (the deletions) at ``start_ns + num_steps * dt_ns``. Each episode
-is one chunk, followed by an MCAP Metadata record ``episode`` (episode_id, level, split,
-map_seed, outcome_<a>, start_ns, end_ns, ...) so an episode can be found by id.
+Time: every shard starts at :data:`EPOCH_NS`, 2026-01-01T00:00:00Z (a fixed instant, not the
+time of the build: the same spec gives the same bytes). Episodes are laid end to end from
+there: episode k starts ``GAP_NS`` after episode k - 1 ended (its offset into the shard is
+the sum of the earlier episodes' lengths and gaps); step t of an episode is logged at
+``start_ns + t * dt_ns`` (log time = publish time = the message timestamps) and its end
+(the deletions) at ``start_ns + num_steps * dt_ns``. Each shard thus reads as a recording
+that began at midnight on 1 January 2026; every shard starts at the same instant, so open
+one shard at a time. Each episode is one chunk, followed by an MCAP Metadata record
+``episode`` (episode_id, level, split, map_seed, outcome_<a>, start_ns, end_ns, ...) so an
+episode can be found by id (:func:`read_mcap_summary`).
 
-Speed: the ``mcap`` Writer costs ~10 us a message in Python, far too slow for ~1.6
+Foxglove: open a shard (a dataset's ``mcap/level-<L>/part-*.mcap``) in the Foxglove app
+(desktop or web: Open local file), then import the layout shipped with the package (Layouts
+menu, Import from file): :func:`layout_path` gives its path, ``pemn_datagen/data/
+foxglove_layout.json``. It holds a 3D panel on ``/map`` and ``/cars``, seen from above and
+following ``car_0`` (the first left car; pick another frame, or ``map``, in the panel's
+settings), a Plot of ``/state/car_0.speed`` and ``/state/car_1.speed``, and a Log panel on
+``/episode``. With more than two cars an episode, add ``/state/car_<a>.speed`` to the plot.
+
+Speed: the ``mcap`` Writer costs ~10 us a message in Python, far too slow for ~2.6
 messages an agent-step. Here a numba kernel encodes the map, step and end messages straight
 into MCAP Message records (canonical protobuf: the bytes ``SerializeToString`` gives for
 the same message), and the container (zstd chunks, message indexes, metadata, summary with
@@ -64,10 +85,12 @@ from ..io import atomic_output
 from ..sim import codes
 from .record import EpisodeBatch
 
-__all__ = ["GAP_NS", "TOPIC_CARS", "TOPIC_EPISODE", "TOPIC_MAP", "read_mcap_summary",
-           "tf_topic", "write_mcap"]  # fmt: skip
+__all__ = ["CAR_STATE_FIELDS", "EPOCH_NS", "GAP_NS", "TOPIC_CARS", "TOPIC_EPISODE", "TOPIC_MAP",
+           "car_label", "car_state_descriptor", "layout_path", "read_mcap_summary",
+           "state_topic", "tf_topic", "write_mcap"]  # fmt: skip
 
 MAGIC = b"\x89MCAP0\r\n"
+EPOCH_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: every shard's start [ns]
 GAP_NS = 1_000_000_000  # idle time between two episodes
 GROUP_BYTES = 4 << 20  # episodes are encoded this many (bound) bytes at a time
 TOPIC_EPISODE = "/episode"
@@ -78,6 +101,14 @@ CAR_HEIGHT_M = 1.5
 OBSTACLE_HEIGHT_M = 1.0
 EDGE_WIDTH_M = 0.2
 CENTRE_WIDTH_M = 0.1
+LABEL_Z_M = CAR_HEIGHT_M + 1.0  # height of a car's label
+LABEL_FONT_PX = 14.0  # label size on screen (scale invariant)
+LABEL_RGBA = (1.0, 1.0, 1.0, 1.0)
+CAR_STATE = "pemn_datagen.CarState"
+#: the fields of a ``/state/car_<a>`` message after its timestamp (field 1), by field number
+#: from 2: the ``steps`` columns of the same names
+CAR_STATE_FIELDS = ("speed", "accel_cmd", "steer_cmd")
+LAYOUT_FILE = "foxglove_layout.json"
 # palette rows (r, g, b, a): crashed car, obstacle, road edge, centre line, then by role
 RGBA_CRASH, RGBA_OBSTACLE, RGBA_EDGE, RGBA_CENTRE = range(4)
 PALETTE = np.array(
@@ -95,6 +126,45 @@ _MSG_INDEX_HEAD = struct.Struct("<BQHI")
 def tf_topic(agent: int) -> str:
     """Topic of agent ``agent``'s frame transforms."""
     return f"/tf/car_{agent}"
+
+
+def state_topic(agent: int) -> str:
+    """Topic of agent ``agent``'s :data:`CAR_STATE` messages (speed, accelerations, steering)."""
+    return f"/state/car_{agent}"
+
+
+def layout_path() -> Path:
+    """The Foxglove layout shipped with the package (see the module docstring)."""
+    return Path(__file__).with_name(LAYOUT_FILE)
+
+
+def car_label(policy: str, alpha: float) -> str:
+    """The label shown above a car: its policy and alpha (``pemn α=0.2``), or the policy
+    alone for one without a personality (alpha NaN)."""
+    if alpha != alpha:
+        return policy
+    return f"{policy} α={float(alpha):.2f}".rstrip("0").rstrip(".")
+
+
+def car_state_descriptor() -> bytes:
+    """The FileDescriptorSet of :data:`CAR_STATE` (with its ``google.protobuf.Timestamp``
+    dependency), serialized deterministically: the schema data of the ``/state`` topics."""
+    from google.protobuf import descriptor_pb2, timestamp_pb2
+
+    F = descriptor_pb2.FieldDescriptorProto
+    ts = descriptor_pb2.FileDescriptorProto()
+    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
+    package, name = CAR_STATE.split(".")
+    fd = descriptor_pb2.FileDescriptorProto(
+        name=f"{package}/{name}.proto", package=package, syntax="proto3",
+        dependency=[ts.name],
+    )  # fmt: skip
+    msg = fd.message_type.add(name=name)
+    msg.field.add(name="timestamp", number=1, label=F.LABEL_OPTIONAL, type=F.TYPE_MESSAGE,
+                  type_name=".google.protobuf.Timestamp")  # fmt: skip
+    for i, field in enumerate(CAR_STATE_FIELDS):
+        msg.field.add(name=field, number=i + 2, label=F.LABEL_OPTIONAL, type=F.TYPE_DOUBLE)
+    return descriptor_pb2.FileDescriptorSet(file=[ts, fd]).SerializeToString(deterministic=True)
 
 
 # ------------------------------------------------------------------ protobuf wire kernels
@@ -202,6 +272,15 @@ def _copy(buf, o, src, n):
     for i in range(n):
         buf[o + i] = src[i]
     return o + n
+
+
+@nb.njit(I8(U8, I8, U8, IA, I8), cache=True)
+def _copy_part(buf, o, parts, part_off, k):
+    """Copy part k of a packed byte array (``parts[part_off[k]:part_off[k + 1]]``)."""
+    for i in range(part_off[k], part_off[k + 1]):
+        buf[o] = parts[i]
+        o += 1
+    return o
 
 
 @nb.njit(I8(IA, I8), cache=True)
@@ -347,17 +426,22 @@ def _put_delete_all(buf, o, channel, t):
 
 @nb.njit(cache=True)
 def _encode_batch(
-    x, y, yaw, valid, crashed, num_steps, start_ns, dt_ns, car_l, car_w, car_h,
-    palette, role_rgba, strs, str_off, k_car, k_obs, lines, line_off, obs, obs_off, obs_h,
-    ch_map, ch_cars, ch_tf, ep_head, e0, e1, m0, buf, m_time, m_chan, m_off, ep_bytes, ep_msgs,
+    x, y, yaw, valid, crashed, state, num_steps, start_ns, dt_ns, car_l, car_w, car_h,
+    palette, role_rgba, strs, str_off, k_car, k_obs, labels, label_off, lines, line_off, obs,
+    obs_off, obs_h, ch_map, ch_cars, ch_tf, ch_state, ep_head, car_room, e0, e1, m0, buf,
+    m_time, m_chan, m_off, ep_bytes, ep_msgs,
 ):  # fmt: skip
     """Encode episodes e0..e1-1's map, per-step and end messages as MCAP Message records
     into ``buf``: one block an episode, ending at ``ep_bytes[e]``, that starts with
     ``ep_head[e]`` bytes left free for the caller. Message i's log time, channel and offset
     in ``buf`` go to ``m_*[i]``, from i = m0 (episode e's end at ``ep_msgs[e]``). Strings are
     ``strs[str_off[k]:str_off[k + 1]]``: 0 is the map frame, 1 the road entity id,
-    ``k_car + a`` car a's id and frame, ``k_obs + i`` obstacle i's id. Returns the bytes
-    written, or -1 if ``buf`` would overflow."""
+    ``k_car + a`` car a's id and frame, ``k_obs + i`` obstacle i's id. Car a's label parts
+    in episode e (encoded protobuf fields) are ``labels[label_off[k]:label_off[k + 1]]``:
+    k = 2 (e A + a) its entity metadata, k + 1 its TextPrimitive after the pose. ``state``
+    (E, T1, A, len(CAR_STATE_FIELDS)) holds the /state fields; ``car_room`` bounds the bytes
+    one valid car adds to a step. Returns the bytes written, or -1 if ``buf`` would
+    overflow."""
     f8 = np.zeros(1, np.float64)
     u8 = f8.view(np.uint8)
     A = x.shape[2]
@@ -374,6 +458,8 @@ def _encode_batch(
     px, py, qz, qw = np.zeros(A), np.zeros(A), np.zeros(A), np.zeros(A)
     quat_n, pose_n = np.zeros(A, np.int64), np.zeros(A, np.int64)
     cube_n, ent_n = np.zeros(A, np.int64), np.zeros(A, np.int64)
+    text_n, tpose_n = np.zeros(A, np.int64), np.zeros(A, np.int64)
+    S = state.shape[3]
     for e in range(e0, e1):
         t0 = start_ns[e]
         o += ep_head[e]
@@ -426,8 +512,9 @@ def _encode_batch(
                     tail[a, k], _put_vec3(tail[a, k], 0, 2, sx, sy, car_h, f8, u8), 3, c, f8, u8
                 )
         T = num_steps[e]
+        k_lab = 2 * e * A  # car a's metadata: part k_lab + 2 a, its text tail: k_lab + 2 a + 1
         for t in range(T):
-            if o + A * 512 + 256 > cap:
+            if o + A * car_room + 256 > cap:
                 return -1
             ts = t0 + t * dt_ns
             tsb_n = _put_ts(tsb, 0, 1, ts)  # the timestamp field, shared by every message
@@ -441,7 +528,11 @@ def _encode_batch(
                     quat_n[a] = _quat_size(qz[a], qw[a])
                     pose_n[a] = _fsize(_vec3_size(px[a], py[a], pz)) + _fsize(quat_n[a])
                     cube_n[a] = _fsize(pose_n[a]) + tail_n[a, 1 if crashed[e, t, a] else 0]
-                    ent_n[a] = tsb_n + idb_n[a] + _fsize(cube_n[a])
+                    tpose_n[a] = _fsize(_vec3_size(px[a], py[a], LABEL_Z_M)) + _fsize(quat_n[a])
+                    k = k_lab + 2 * a
+                    text_n[a] = _fsize(tpose_n[a]) + label_off[k + 2] - label_off[k + 1]
+                    ent_n[a] = (tsb_n + idb_n[a] + label_off[k + 1] - label_off[k]
+                                + _fsize(cube_n[a]) + _fsize(text_n[a]))  # fmt: skip
                     n += _fsize(ent_n[a])
                 elif t > 0 and valid[e, t - 1, a]:
                     any_msg = True
@@ -463,12 +554,18 @@ def _encode_batch(
                     o = _put_len(buf, o, 2, ent_n[a])
                     o = _copy(buf, o, tsb, tsb_n)
                     o = _copy(buf, o, idb[a], idb_n[a])
+                    o = _copy_part(buf, o, labels, label_off, k_lab + 2 * a)  # metadata
                     o = _put_len(buf, o, 8, cube_n[a])
                     o = _put_len(buf, o, 1, pose_n[a])
                     o = _put_vec3(buf, o, 1, px[a], py[a], pz, f8, u8)
                     o = _put_quat(buf, o, 2, qz[a], qw[a], f8, u8)
                     k = 1 if crashed[e, t, a] else 0
                     o = _copy(buf, o, tail[a, k], tail_n[a, k])
+                    o = _put_len(buf, o, 13, text_n[a])  # the label, above the car
+                    o = _put_len(buf, o, 1, tpose_n[a])
+                    o = _put_vec3(buf, o, 1, px[a], py[a], LABEL_Z_M, f8, u8)
+                    o = _put_quat(buf, o, 2, qz[a], qw[a], f8, u8)
+                    o = _copy_part(buf, o, labels, label_off, k_lab + 2 * a + 1)
             # /tf/car_<a>: FrameTransform map -> car_<a>, on the ground
             for a in range(A):
                 if not valid[e, t, a]:
@@ -481,6 +578,19 @@ def _encode_batch(
                 o = _copy(buf, o, idb[a], idb_n[a])
                 o = _put_vec3(buf, o, 4, px[a], py[a], 0.0, f8, u8)
                 o = _put_quat(buf, o, 5, qz[a], qw[a], f8, u8)
+            # /state/car_<a>: CarState, the timestamp then the fields in number order
+            for a in range(A):
+                if not valid[e, t, a]:
+                    continue
+                n = tsb_n
+                for i in range(S):
+                    n += _dsize(np.float64(state[e, t, a, i]))
+                m_time[m], m_chan[m], m_off[m] = ts, ch_state[a], o
+                m += 1
+                o = _put_msg_header(buf, o, ch_state[a], ts, n)
+                o = _copy(buf, o, tsb, tsb_n)
+                for i in range(S):
+                    o = _put_double(buf, o, i + 2, np.float64(state[e, t, a, i]), f8, u8)
         # ---- the end: delete everything on both scene topics
         if o + 256 > cap:
             return -1
@@ -621,13 +731,40 @@ def _episode_info(b: EpisodeBatch, e: int, start: int, end: int) -> dict[str, st
     return info
 
 
-def _strings(parts: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """UTF-8 strings packed for the kernel: bytes and offsets (string k is
+def _packed(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """Byte strings packed for the kernel: bytes and offsets (part k is
     ``bytes[off[k]:off[k + 1]]``)."""
-    enc = [p.encode() for p in parts]
-    off = np.zeros(len(enc) + 1, np.int64)
-    off[1:] = np.cumsum([len(p) for p in enc])
-    return np.frombuffer(b"".join(enc) or b"\0", np.uint8).copy(), off
+    off = np.zeros(len(parts) + 1, np.int64)
+    off[1:] = np.cumsum([len(p) for p in parts])
+    return np.frombuffer(b"".join(parts) or b"\0", np.uint8).copy(), off
+
+
+def _strings(parts: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """UTF-8 strings packed for the kernel (see :func:`_packed`)."""
+    return _packed([p.encode() for p in parts])
+
+
+def _label_parts(b: EpisodeBatch) -> list[bytes]:
+    """Per episode and car (e A + a), two encoded parts of its ``/cars`` entity: the
+    metadata fields (role, policy, alpha) and the label's TextPrimitive after its pose."""
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+
+    colour = Color(r=LABEL_RGBA[0], g=LABEL_RGBA[1], b=LABEL_RGBA[2], a=LABEL_RGBA[3])
+    parts = []
+    for e in range(b.num_episodes):
+        for a in range(b.num_agents):
+            alpha = float(b.alpha[e, a])
+            meta = [("role", str(b.role[a])), ("policy", b.policy[a])]
+            if alpha == alpha:
+                meta.append(("alpha", f"{alpha:.6g}"))
+            ent = SceneEntity(metadata=[KeyValuePair(key=k, value=v) for k, v in meta])
+            text = TextPrimitive(billboard=True, font_size=LABEL_FONT_PX, scale_invariant=True,
+                                 color=colour, text=car_label(b.policy[a], alpha))  # fmt: skip
+            parts += [ent.SerializeToString(), text.SerializeToString()]
+    return parts
 
 
 def write_mcap(
@@ -635,14 +772,15 @@ def write_mcap(
     path: str | os.PathLike[str],
     compression: str = "zstd",
     level: int | None = None,
-    start_ns: int = 0,
+    start_ns: int = EPOCH_NS,
     durable: bool = True,
 ) -> dict:
     """Write ``batch`` to ``path`` as MCAP (see the module docstring), atomically and
     deterministically. ``compression``: "zstd" (default, level 3), "lz4" or "" (none);
-    ``start_ns``: log time of the first episode's start. Returns counts: messages,
-    episodes, agent_steps (``batch.agent_steps()``), car_frames (valid rows: one
-    FrameTransform and one cube each), chunks, bytes."""
+    ``start_ns``: log time of the first episode's start (default :data:`EPOCH_NS`,
+    2026-01-01T00:00:00Z). Returns counts: messages, episodes, agent_steps
+    (``batch.agent_steps()``), car_frames (valid rows: one FrameTransform, one cube and one
+    CarState each), chunks, bytes."""
     b = batch
     E, _, A = b.steps["x"].shape
     compress = _compressor(compression, level)
@@ -672,16 +810,22 @@ def write_mcap(
     strs, str_off = _strings(names)
     role_rgba = np.array([ROLE_RGBA.get(str(r), (0.8, 0.8, 0.8, 1.0)) for r in b.role],
                          np.float64).reshape(A, 4)  # fmt: skip
+    label_parts = _label_parts(b)
+    labels, label_off = _packed(label_parts)
+    state = np.ascontiguousarray(np.stack([b.steps[c] for c in CAR_STATE_FIELDS], axis=-1))
 
     # schemas and channels
-    schema_classes = [Log, SceneUpdate, FrameTransform]
+    schema_data = [
+        (c.DESCRIPTOR.full_name, build_file_descriptor_set(c).SerializeToString(deterministic=True))
+        for c in (Log, SceneUpdate, FrameTransform)
+    ] + [(CAR_STATE, car_state_descriptor())]
     schemas = [
-        Schema(id=i + 1, name=c.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
-               data=build_file_descriptor_set(c).SerializeToString(deterministic=True))
-        for i, c in enumerate(schema_classes)
-    ]  # fmt: skip
+        Schema(id=i + 1, name=name, encoding=SchemaEncoding.Protobuf, data=data)
+        for i, (name, data) in enumerate(schema_data)
+    ]
     topics = [(TOPIC_EPISODE, 1), (TOPIC_MAP, 2), (TOPIC_CARS, 2)]
     topics += [(tf_topic(a), 3) for a in range(A)]
+    topics += [(state_topic(a), 4) for a in range(A)]
     channels = [
         Channel(id=i + 1, topic=t, message_encoding=MessageEncoding.Protobuf, schema_id=s,
                 metadata={})
@@ -689,6 +833,7 @@ def write_mcap(
     ]  # fmt: skip
     ch_log, ch_map, ch_cars = 1, 2, 3
     ch_tf = np.arange(4, 4 + A, dtype=np.int64)
+    ch_state = np.arange(4 + A, 4 + 2 * A, dtype=np.int64)
 
     # one /episode Log record an episode, placed at the start of its block
     infos = [
@@ -705,23 +850,27 @@ def write_mcap(
     n_pts = np.diff(np.asarray(line_off)[::3])
     valid_e = valid.sum(axis=(1, 2))
     n_valid = int(valid_e.sum())
-    bound = 320 * valid_e + (64 + 48 * A) * n_steps + 40 * n_pts
+    # bytes a valid car adds to a step at most: cube entity, frame transform and state
+    # (~400 together), its label parts
+    car_room = 512 + max((len(p) for p in label_parts), default=0) * 2
+    bound = car_room * valid_e + (64 + 48 * A) * n_steps + 40 * n_pts
     bound += 320 * np.diff(obs_off) + ep_head + 512
     groups = _groups(bound, GROUP_BYTES)
-    cap = max((int(bound[g0:g1].sum()) for g0, g1 in groups), default=0) + 512 * A + 4096
+    cap = max((int(bound[g0:g1].sum()) for g0, g1 in groups), default=0) + car_room * A + 4096
     buf = np.empty(cap, np.uint8)
     view = memoryview(buf)
-    n_msg = n_valid + int(n_steps.sum()) + 3 * E
+    n_msg = 2 * n_valid + int(n_steps.sum()) + 3 * E
     m_time = np.empty(n_msg, np.int64)
     m_chan = np.empty(n_msg, np.int64)
     m_off = np.empty(n_msg, np.int64)
     ep_bytes = np.zeros(E, np.int64)
     ep_msgs = np.zeros(E, np.int64)
     args = (
-        b.steps["x"], b.steps["y"], b.steps["yaw"], valid, crashed, b.num_steps, starts,
-        dt_ns, b.length, b.width, CAR_HEIGHT_M, PALETTE, role_rgba, strs, str_off, 2, 2 + A,
-        lines_a, np.asarray(line_off, np.int64), obs_a, np.asarray(obs_off, np.int64),
-        OBSTACLE_HEIGHT_M, ch_map, ch_cars, ch_tf, ep_head,
+        b.steps["x"], b.steps["y"], b.steps["yaw"], valid, crashed, state, b.num_steps,
+        starts, dt_ns, b.length, b.width, CAR_HEIGHT_M, PALETTE, role_rgba, strs, str_off, 2,
+        2 + A, labels, label_off, lines_a, np.asarray(line_off, np.int64), obs_a,
+        np.asarray(obs_off, np.int64), OBSTACLE_HEIGHT_M, ch_map, ch_cars, ch_tf, ch_state,
+        ep_head, car_room,
     )  # fmt: skip
 
     def blocks() -> Iterator[tuple[int, memoryview, int, int, int]]:

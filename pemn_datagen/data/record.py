@@ -237,26 +237,35 @@ def _box(b: EpisodeBatch, e: int, t: int, a: int) -> np.ndarray:
     return out
 
 
-def _discs(b: EpisodeBatch, a: int):
-    """Three discs covering agent a's box (radius width/2, centres along its heading)."""
-    yaw = b.steps["yaw"][:, :, a]
-    r = 0.5 * b.width[:, None, a]
-    off = 0.5 * b.length[:, None, a] - r
+def _car(b: EpisodeBatch, a: int) -> tuple[np.ndarray, ...]:
+    """Car a's (x, y, yaw, vx, vy) of every step, (E, T1) each, and its (length, width),
+    (E, 1) each: the arguments of :func:`time_to_collision`."""
+    st = b.steps
+    return (st["x"][:, :, a], st["y"][:, :, a], st["yaw"][:, :, a], st["vx"][:, :, a],
+            st["vy"][:, :, a], b.length[:, None, a], b.width[:, None, a])  # fmt: skip
+
+
+def _discs(x, y, yaw, length, width):
+    """Three discs covering a car's box (radius width/2, centres along its heading)."""
+    r = 0.5 * width
+    off = 0.5 * length - r
     cx, cy = np.cos(yaw), np.sin(yaw)
-    x, y = b.steps["x"][:, :, a], b.steps["y"][:, :, a]
     return [(x + k * off * cx, y + k * off * cy) for k in (-1.0, 0.0, 1.0)], r
 
 
-def _ttc(b: EpisodeBatch, i: int, j: int) -> np.ndarray:
-    """Time to collision under constant velocities, (E, T1): the first time any disc of
-    car i touches any disc of car j (inf if never; 0 if they already touch)."""
-    di, ri = _discs(b, i)
-    dj, rj = _discs(b, j)
-    vx = b.steps["vx"][:, :, j] - b.steps["vx"][:, :, i]
-    vy = b.steps["vy"][:, :, j] - b.steps["vy"][:, :, i]
+def time_to_collision(car_i: tuple, car_j: tuple) -> np.ndarray:
+    """Time to collision under constant velocities [s]: the first time any disc of car i
+    touches any disc of car j (inf if never; 0 if they already touch). Each car is
+    (x, y, yaw, vx, vy, length, width), arrays that broadcast together."""
+    xi, yi, yaw_i, vxi, vyi, li, wi = car_i
+    xj, yj, yaw_j, vxj, vyj, lj, wj = car_j
+    di, ri = _discs(xi, yi, yaw_i, li, wi)
+    dj, rj = _discs(xj, yj, yaw_j, lj, wj)
+    vx = vxj - vxi
+    vy = vyj - vyi
     vv = vx * vx + vy * vy
     rr = (ri + rj) ** 2
-    best = np.full(vx.shape, np.inf, np.float32)
+    best = np.full(np.broadcast(vx, rr).shape, np.inf, np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
         for xi, yi in di:
             for xj, yj in dj:
@@ -302,7 +311,7 @@ def episode_labels(b: EpisodeBatch) -> dict[str, np.ndarray]:
             m = dd.min(axis=1)
             ok = np.isfinite(m)
             min_dist[ok] = np.fmin(min_dist[ok], m[ok])
-            ttc = np.where(both, _ttc(b, i, j), np.inf)
+            ttc = np.where(both, time_to_collision(_car(b, i), _car(b, j)), np.inf)
             m = ttc.min(axis=1)
             ok = np.isfinite(m)
             min_ttc[ok] = np.fmin(min_ttc[ok], m[ok])

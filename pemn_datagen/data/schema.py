@@ -7,21 +7,47 @@ schema carries ``pemn_datagen.schema_version`` and ``pemn_datagen.table``. Bump
 
 Strings keep the plain Arrow ``string`` type of the public contract; the low-cardinality
 ones (and the episode ids that repeat on every row) are dictionary-encoded in the Parquet
-pages (:data:`DICTIONARY_COLUMNS`). ``level`` is the hive partition (``level=<L>/`` in the
-path) of every table; only ``episodes`` also stores it, as the contract asks.
+pages (:data:`DICTIONARY_COLUMNS`).
+
+The partition keys live in the files: every table stores ``level`` (int32) and ``split``
+(string) on every row, ``steps`` and ``agents`` the ``policy`` of the row's car, and
+``episodes`` the policy of each role (``policy_left``, ``policy_right``). The files of a
+level sit in a folder ``level-<L>`` (:func:`level_dir`), deliberately not a hive
+``level=<L>`` folder: readers that parse ``key=value`` folders (pandas, pyarrow with
+``partitioning="hive"``, DuckDB with ``hive_partitioning``) would add a second ``level``
+from the path, of their own type, that clashes with the stored one (pandas refuses to
+merge an int32 column with its dictionary-typed path key). Every reader, whether it parses
+folders or not (Hugging Face ``datasets`` reads each file on its own), sees the same
+columns of the same types.
 """
 
 from __future__ import annotations
 
+import re
 from os import PathLike
 
 import pyarrow as pa
 
 from ..sim.codes import OUTCOMES as OUTCOMES  # the tables' outcome values, by code order
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: partition keys in every table, level-<L> folders
 VERSION_KEY = b"pemn_datagen.schema_version"
 TABLE_KEY = b"pemn_datagen.table"
+LEVEL_DIR_GLOB = "level-*"
+"""Glob of the level folders of a table (or of ``mcap``); :func:`dir_level` tells which
+names are level folders."""
+_LEVEL_DIR = re.compile(r"^level-(?P<level>\d+)$")
+
+
+def level_dir(level: int) -> str:
+    """The folder of a level's files in each table (and in ``mcap``): ``level-<L>``."""
+    return f"level-{int(level)}"
+
+
+def dir_level(name: str) -> int | None:
+    """The level of a folder named :func:`level_dir` (None for any other name)."""
+    m = _LEVEL_DIR.match(name)
+    return None if m is None else int(m["level"])
 
 
 def _list(item: pa.DataType) -> pa.ListType:
@@ -64,14 +90,27 @@ def _schema(table: str, description: str, fields: list[pa.Field]) -> pa.Schema:
 
 S, I32, I64, I8, F32, B = pa.string(), pa.int32(), pa.int64(), pa.int8(), pa.float32(), pa.bool_()
 _EP = "episode id, unique across the dataset"
+_POLICY = 'policy kind: "pemn", "ippo", "mappo", "mfpo", "rule", ...'
+
+
+def _level() -> pa.Field:
+    return _f("level", I32, "", "difficulty level (the spec's levels[].level; folder level-<L>)")
+
+
+def _split() -> pa.Field:
+    return _f("split", S, "", 'map stream: "train", "val" or "test" (disjoint map seeds)')
+
 
 STEPS = _schema(
     "steps",
     "one row per (episode, step, agent) for step < num_steps, every present agent",
     [
         _f("episode_id", S, "", _EP),
+        _level(),
+        _split(),
         _f("step", I32, "step", "step index from 0 (0 is the state after reset)"),
         _f("agent_id", I32, "", "agent slot, unique within the episode"),
+        _f("policy", S, "", f"{_POLICY} (of this row's car)"),
         _f("t", F32, "s", "time since episode start (step x dt)"),
         _f("x", F32, "m", "vehicle centre x, map frame"),
         _f("y", F32, "m", "vehicle centre y, map frame"),
@@ -98,17 +137,25 @@ AGENTS = _schema(
     "one row per (episode, agent slot), absent agents included (present = false)",
     [
         _f("episode_id", S, "", _EP),
+        _level(),
+        _split(),
         _f("agent_id", I32, "", "agent slot, unique within the episode"),
         _f("role", S, "", '"left" or "right": the end the agent entered from'),
-        _f("alpha", F32, "", "personality weight on the own reward", True),
-        _f("beta", F32, "", "1 - alpha, weight on the others' reward", True),
-        _f("policy", S, "", 'policy kind: "pemn", "ippo", "mappo", "mfpo", "rule", ...'),
+        _f(
+            "alpha",
+            F32,
+            "",
+            "personality: weight on the own dense reward (1 selfish, 0 "
+            "cooperative); null for a policy without one",
+            True,
+        ),
+        _f("beta", F32, "", "1 - alpha: weight on the nearby others' dense reward", True),
+        _f("policy", S, "", _POLICY),
         _f("checkpoint", S, "", "checkpoint id of the policy (null for none)", True),
         _f("outcome", S, "", "goal / collision / offroad / deadlock / timeout", True),
         _f("outcome_step", I32, "step", "step of the outcome", True),
         _f("present", B, "", "the agent took part (false: left out of a solo episode)"),
         _f("collision_with", S, "", '"car" or "obstacle" for a crashed agent', True),
-        _f("split", S, "", "train / val / test"),
         _f("start_step", I32, "step", "the agent stands still until this step"),
         _f("length", F32, "m", "vehicle length"),
         _f("width", F32, "m", "vehicle width"),
@@ -120,8 +167,8 @@ EPISODES = _schema(
     "one row per episode: provenance, map parameters and outcome/interaction labels",
     [
         _f("episode_id", S, "", _EP),
-        _f("level", I32, "", "curriculum level"),
-        _f("split", S, "", "train / val / test"),
+        _level(),
+        _split(),
         _f("map_seed", I64, "", "seed the map was drawn from"),
         _f("num_agents", I32, "1", "agents present (ids may skip absent slots)"),
         _f("num_steps", I32, "1", "recorded steps (rows per agent in steps)"),
@@ -169,6 +216,8 @@ MAPS = _schema(
     "one row per map feature of each episode: road edges, centreline, obstacle boxes",
     [
         _f("episode_id", S, "", _EP),
+        _level(),
+        _split(),
         _f("map_seed", I64, "", "seed the map was drawn from"),
         _f("kind", S, "", '"road_edge", "centerline" or "obstacle"'),
         _f("feature_id", I32, "", "index within kind (road_edge 0: d > 0, 1: d < 0)"),
@@ -185,7 +234,6 @@ TABLES: dict[str, pa.Schema] = {
     "maps": MAPS,
 }
 
-#: string columns (and small-range ints) whose Parquet pages are dictionary-encoded
 LIDAR = _f(
     "lidar",
     pa.list_(F32),
@@ -208,8 +256,18 @@ def expected_schema(name: str, found: pa.Schema) -> pa.Schema:
     return sch
 
 
+PARTITION_COLUMNS: dict[str, tuple[str, ...]] = {
+    "steps": ("level", "split", "policy"),
+    "agents": ("level", "split", "policy"),
+    "episodes": ("level", "split", "policy_left", "policy_right"),
+    "maps": ("level", "split"),
+}
+"""The columns of each table that hold the partition keys (level, split, the cars' policy),
+constant within a file or nearly so."""
+
+#: string columns (and small-range ints) whose Parquet pages are dictionary-encoded
 DICTIONARY_COLUMNS: dict[str, list[str]] = {
-    name: [f.name for f in sch if f.type == S or f.name in ("step", "agent_id")]
+    name: [f.name for f in sch if f.type == S or f.name in ("level", "step", "agent_id")]
     for name, sch in TABLES.items()
 }
 

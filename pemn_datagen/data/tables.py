@@ -72,10 +72,14 @@ def steps_table(b: EpisodeBatch) -> pa.Table:
     ids = pa.array(b.episode_id, pa.string())
     step = t.astype(np.int32)
     t_s = (np.arange(T1, dtype=np.float64) * b.dt).astype(np.float32)
+    n = len(e)
     cols: dict[str, pa.Array] = {
         "episode_id": pc.take(ids, pa.array(e.astype(np.int32))),
+        "level": pa.array(np.full(n, b.level, np.int32)),
+        "split": pa.array([b.split] * n, pa.string()),
         "step": pa.array(step),
         "agent_id": pa.array(a.astype(np.int32)),
+        "policy": pa.array(np.asarray(b.policy, object)[a], pa.string()),
         "t": pa.array(t_s[t]),
         "length": pa.array(b.length[e, a].astype(np.float32, copy=False)),
         "width": pa.array(b.width[e, a].astype(np.float32, copy=False)),
@@ -113,6 +117,8 @@ def agents_table(b: EpisodeBatch) -> pa.Table:
     start = np.stack([np.asarray(m.start_step, np.int32) for m in b.maps])
     cols = {
         "episode_id": pc.take(pa.array(b.episode_id, pa.string()), pa.array(e.astype(np.int32))),
+        "level": pa.array(np.full(E * A, b.level, np.int32)),
+        "split": pa.array([b.split] * (E * A), pa.string()),
         "agent_id": pa.array(a.astype(np.int32)),
         "role": pa.array(np.asarray(b.role, object)[a], pa.string()),
         "alpha": _nullable(alpha, no_alpha, pa.float32()),
@@ -123,7 +129,6 @@ def agents_table(b: EpisodeBatch) -> pa.Table:
         "outcome_step": _nullable(ostep, (ostep < 0) | ~has_outcome, pa.int32()),
         "present": pa.array(present),
         "collision_with": pa.array(cw, pa.string()),
-        "split": pa.array([b.split] * (E * A), pa.string()),
         "start_step": pa.array(start.reshape(-1)),
         "length": pa.array(b.length.reshape(-1).astype(np.float32)),
         "width": pa.array(b.width.reshape(-1).astype(np.float32)),
@@ -255,6 +260,8 @@ def maps_table(b: EpisodeBatch) -> pa.Table:
 
     cols = {
         "episode_id": pa.array(ids, pa.string()),
+        "level": pa.array(np.full(len(ids), b.level, np.int32)),
+        "split": pa.array([b.split] * len(ids), pa.string()),
         "map_seed": pa.array(seeds, pa.int64()),
         "kind": pa.array(kinds, pa.string()),
         "feature_id": pa.array(fids, pa.int32()),

@@ -16,6 +16,7 @@ import torch
 
 from ..config import Spec
 from ..data.logs import load_episodes
+from ..data.schema import level_dir
 from ..io import content_key, is_temp
 from ..rl.nets import Critic, other_cars, valid_rows
 from ..rl.ppo import IterStats, Policy, Trainer
@@ -208,12 +209,10 @@ def train_logs(
     ``max_episodes``, an equal share from every personality pair (drawn with ``seed``)."""
     import polars as pl
 
-    files = sorted((Path(root) / "episodes" / f"level={level}").glob("*.parquet"))
+    folder = Path(root) / "episodes" / level_dir(level)
+    files = sorted(folder.glob("*.parquet"))
     if not files:
-        raise EgoError(
-            f"{Path(root) / 'episodes' / f'level={level}'}: no episodes tables; "
-            "run `pemn-datagen build` for this dataset"
-        )
+        raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
     pemn = (pl.col("policy_left") == "pemn") | (pl.col("policy_right") == "pemn")
     eps = (
         pl.scan_parquet([str(f) for f in files], hive_partitioning=False)

@@ -7,7 +7,8 @@ Stages: (1) population: every job of ``rl.jobs.plan`` (finished jobs are reused)
 temp name and renamed, then the shard's record ``shards/level=<L>/<stem>.json`` (each
 file's size, sha256 and rows); a rerun reuses a shard only when its files still match its
 record, and rebuilds it otherwise; (3) ``manifest.json`` with every file's sha256 (the
-shards' from their records), written last and replaced atomically; (4) ``report/``.
+shards' from their records), written last and replaced atomically; (4) the dataset card
+``README.md`` (``card``), from the manifest; (5) ``report/``.
 
 The output directory is checked and locked first (``outdir``): a build writes only into an
 absent or empty directory or one of its own, one build at a time.
@@ -35,6 +36,7 @@ import numpy as np
 
 from ..config import Spec
 from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
+from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
 from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
@@ -60,7 +62,7 @@ SHARD_EPISODES = 256  # episodes per shard at most: one recorded batch
 class Shard:
     level: int
     split: str
-    algo: str  # pemn, ippo, mappo, mfpo
+    algo: str  # the policy kind: pemn, ippo, mappo, mfpo, rule
     alphas: tuple[float, float] | None  # the pair's personalities (None for baselines)
     first: int  # global episode index (within level and split) of its first episode
     count: int
@@ -77,8 +79,9 @@ class Shard:
         return f"part-{self.split}-{self.tag}-{self.chunk:03d}"
 
     def files(self, root: Path) -> dict[str, Path]:
-        out = {t: root / t / f"level={self.level}" / f"{self.stem}.parquet" for t in TABLES}
-        out["mcap"] = root / "mcap" / f"level={self.level}" / f"{self.stem}.mcap"
+        lv = level_dir(self.level)  # level-<L>: not a hive folder (see data.schema)
+        out = {t: root / t / lv / f"{self.stem}.parquet" for t in TABLES}
+        out["mcap"] = root / "mcap" / lv / f"{self.stem}.mcap"
         return out
 
     def record(self, root: Path) -> Path:
@@ -104,6 +107,8 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
     if "pemn" in algos:
         pairs += [("pemn", (a, b)) for a in grid for b in grid]
     pairs += [(a, None) for a in algos if a != "pemn"]
+    if gen.rule:
+        pairs += [("rule", (a, b)) for a in grid for b in grid]
     shards = []
     for lv in levels or [x.level for x in spec.levels]:
         for split, n in gen.episodes_per_pair.items():
@@ -143,6 +148,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     from ..rl.evaluate import policy_fn, population_policy
     from ..scenario import sample_map
     from ..sim import kernels as K
+    from ..sim.rule import prior_config
 
     _limit_threads(threads)
     spec = Spec.model_validate(spec_dict)
@@ -153,9 +159,14 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         sample_map(lv, spec.engine, map_seed(shard.split, spec.generation.seed, i))
         for i in range(shard.first, shard.first + shard.count)
     ]
-    pol, ckpt = population_policy(rootp, spec, shard.level, shard.algo, shard.alphas)
     n_end = lv.spawn.agents_per_end
     n_agents = 2 * n_end
+    if shard.algo == "rule":  # the rule driver, its personality from the spec's prior
+        actor = policy_fn(["rule"] * n_agents, prior_config(spec.training.bc_prior, shard.level))
+        ckpt = ""
+    else:
+        pol, ckpt = population_policy(rootp, spec, shard.level, shard.algo, shard.alphas)
+        actor = policy_fn([pol] * n_agents)
     if shard.alphas is None:
         alphas = np.full(n_agents, np.nan, np.float32)
     else:
@@ -165,7 +176,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     _write_record(shard.record(rootp), [{"path": r} for r in rels], complete=False)
     t1 = time.perf_counter()
     batch = record(
-        spec, shard.level, shard.split, maps, policy_fn([pol] * n_agents), alphas[None],
+        spec, shard.level, shard.split, maps, actor, alphas[None],
         [shard.algo] * n_agents, [ckpt] * n_agents, shard.episode_ids(), threads=threads,
         lidar=spec.generation.lidar,
     )  # fmt: skip
@@ -493,7 +504,14 @@ def _build(
         timings,
         extra,
     )
-    # 4. the report, after the manifest: a report that fails loses no data
+    # 4. the dataset card (README.md), from the manifest and the tables it lists
+    from .card import write_card
+
+    try:
+        write_card(root)
+    except DatasetError as err:
+        raise BuildError(f"{err}; the dataset itself is complete (manifest)") from None
+    # 5. the report, after the manifest: a report that fails loses no data
     if report:
         from .report import render_report
 

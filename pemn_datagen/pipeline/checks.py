@@ -1,6 +1,6 @@
 """Evidence that a spec's levels are drivable and that its population drives by personality:
-the rule driver alone and in pairs (``rule-check``), with the personality prior, and the
-population over the personality grid (``grid``)."""
+the rule driver alone and in pairs (``rule-check``; its pass/fail verdict is in ``verdict``),
+with the personality prior, and the population over the personality grid (``grid``)."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ class RuleCheck:
 def rule_check(
     spec: Spec, level: int, n: int, seed: int = 0, threads: int | None = None
 ) -> RuleCheck:
+    """The rule driver on ``n`` held-out maps of ``level``: alone, then two cars."""
     t0 = time.perf_counter()
     driver = RuleDriver()
     maps = held_out_maps(spec, level, n, seed=seed)

@@ -5,7 +5,7 @@ written before anything else) or its manifest says so. ``build`` and ``train`` w
 into an absent or empty directory or into one of those; anything else is refused with the
 path named. Replacing a dataset of another spec (``--overwrite``) removes only the files
 that the previous dataset lists as its own: its manifest's entries, its shard records'
-files, the report's own files and its temp files; a user's file anywhere survives.
+files, the report's own files, its card and its temp files; a user's file anywhere survives.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..data.manifest import DATA_DIRS, MANIFEST, ROOT_FILES, safe_relpath
-from ..io import atomic_write_text, is_temp
+from ..data.manifest import CARD, DATA_DIRS, MANIFEST, ROOT_FILES, safe_relpath
+from ..io import TEMP_MARK, atomic_write_text, is_temp
 
 BUILD_FILE, LOCK_FILE = ROOT_FILES
 TOOL = "pemn-datagen"
@@ -167,7 +167,9 @@ def own_files(root: Path) -> list[Path]:
     """Every file that the dataset in ``root`` lists as its own, but the population's
     (jobs are keyed by what produced them and stay reusable): the manifest's entries, the
     files of every shard record (written before a shard's files), the records, the
-    report's files and the temp files of interrupted writes."""
+    report's files, the dataset card (a ``README.md`` this package wrote) and the temp
+    files of interrupted writes."""
+    from .card import card_files
     from .report import report_files
 
     rels: set[str] = set()
@@ -188,17 +190,20 @@ def own_files(root: Path) -> list[Path]:
         if rel is None or rel.split("/")[0] not in (*DATA_DIRS, RECORDS):
             continue  # never a path outside the data folders, whatever a file says
         files.append(root / rel)
-    files += report_files(root / REPORT) + temp_files(root)
+    files += report_files(root / REPORT) + card_files(root) + temp_files(root)
     return sorted(set(files))
 
 
 def temp_files(root: Path) -> list[Path]:
-    """The files that interrupted atomic writes left in the dataset's folders (the exact
-    names ``io.temp_path`` makes); the population's temp job directories are apart."""
+    """The files that interrupted atomic writes left in the dataset's folders and beside the
+    files it writes at its root (the exact names ``io.temp_path`` makes); the population's
+    temp job directories are apart."""
     out = []
     for d in (*DATA_DIRS, RECORDS, REPORT):
         if (root / d).is_dir():
             out += [p for p in (root / d).rglob("*") if is_temp(p) and p.is_file()]
+    for name in (MANIFEST, BUILD_FILE, CARD):
+        out += [p for p in root.glob(f"{name}{TEMP_MARK}*") if is_temp(p) and p.is_file()]
     return out
 
 

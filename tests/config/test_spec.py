@@ -276,7 +276,7 @@ def _with(**sections) -> dict:
         ),
         # 4. a spec that trains or writes nothing
         ({"levels": []}, "levels", "at least one level"),
-        (_with(training={"algorithms": []}), "training.algorithms", "at least one algorithm"),
+        (_with(training={"algorithms": []}), "training.algorithms", "nothing to roll out"),
         (
             _with(generation={"episodes_per_pair": {"train": 0, "val": 0, "test": 0}}),
             "generation.episodes_per_pair",

@@ -356,7 +356,7 @@ def test_filters_prune_files_before_reading(root: Path, monkeypatch):
         monkeypatch.setattr(module, "_read", spy)
     ds = TrajectoryWindows(root, history=2, future=2, where={"level": 1, "split": "test"})
     _batch(ds, range(len(ds)))
-    assert opened and all("level=1" in p.parts and "-test-" in p.name for p in opened)
+    assert opened and all("level-1" in p.parts and "-test-" in p.name for p in opened)
 
 
 def test_bad_filters_are_refused(root: Path):
@@ -460,7 +460,7 @@ def test_missing_directory_file_and_manifest(tmp_path: Path, clone: Path):
     with pytest.raises(DatasetError, match="no such dataset directory") as err:
         TrajectoryWindows(tmp_path / "nope")
     assert err.value.path == str(tmp_path / "nope")
-    gone = clone / "maps" / "level=1" / "part-test-ippo-000.parquet"
+    gone = clone / "maps" / "level-1" / "part-test-ippo-000.parquet"
     gone.unlink()
     with pytest.raises(DatasetError, match="missing") as err:
         TrajectoryWindows(clone)
@@ -471,7 +471,7 @@ def test_missing_directory_file_and_manifest(tmp_path: Path, clone: Path):
 
 
 def test_a_shard_that_fails_its_checksum_is_named(clone: Path):
-    bad = clone / "steps" / "level=3" / "part-train-pemn-1.0-0.0-000.parquet"
+    bad = clone / "steps" / "level-3" / "part-train-pemn-1.0-0.0-000.parquet"
     data = bytearray(bad.read_bytes())
     data[len(data) // 2] ^= 0xFF  # same size, other bytes
     bad.write_bytes(bytes(data))
@@ -483,7 +483,7 @@ def test_a_shard_that_fails_its_checksum_is_named(clone: Path):
 
 
 def test_an_unknown_schema_version_is_named(clone: Path):
-    path = clone / "agents" / "level=1" / "part-val-ippo-000.parquet"
+    path = clone / "agents" / "level-1" / "part-val-ippo-000.parquet"
     table = pq.read_table(path)
     meta = dict(table.schema.metadata) | {VERSION_KEY: b"999"}
     pq.write_table(table.replace_schema_metadata(meta), path)

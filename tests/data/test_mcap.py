@@ -1,9 +1,12 @@
-"""MCAP writer: every message decodes against its declared schema, times, positions,
-deletions, metadata, container indexes and CRCs, determinism and atomic writes."""
+"""MCAP writer: every message decodes against its declared schema, times (from the fixed
+2026 epoch), positions, labels, car states, deletions, metadata, container indexes and CRCs,
+determinism, atomic writes, and the shipped Foxglove layout."""
 
 from __future__ import annotations
 
+import datetime
 import hashlib
+import json
 import math
 import struct
 import zlib
@@ -26,6 +29,7 @@ from pemn_datagen.sim.rollout import held_out_maps
 from pemn_datagen.sim.rule import RuleDriver
 
 WELL_KNOWN = {"foxglove.SceneUpdate", "foxglove.FrameTransform", "foxglove.Log"}
+SCHEMAS = WELL_KNOWN | {W.CAR_STATE}
 
 
 def _full_throttle(eng) -> np.ndarray:
@@ -81,7 +85,7 @@ def _ns(ts) -> int:
 
 def _episodes(b: EpisodeBatch) -> tuple[np.ndarray, np.ndarray, int]:
     dt_ns = int(round(b.dt * 1e9))
-    starts, t = [], 0
+    starts, t = [], W.EPOCH_NS
     for n in b.num_steps:
         starts.append(t)
         t += int(n) * dt_ns + W.GAP_NS
@@ -104,15 +108,20 @@ def test_schemas_topics_and_decoding(written, decoded, name):
     b, path, counts = written[name]
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    assert {s.name for s in summary.schemas.values()} <= WELL_KNOWN
+    assert {s.name for s in summary.schemas.values()} == SCHEMAS
     for s in summary.schemas.values():
         assert s.encoding == "protobuf"
-    official = {c.DESCRIPTOR.full_name: c for c in (SceneUpdate, FrameTransform, Log)}
+    official = {
+        c.DESCRIPTOR.full_name: build_file_descriptor_set(c).SerializeToString()
+        for c in (SceneUpdate, FrameTransform, Log)
+    }
+    official[W.CAR_STATE] = W.car_state_descriptor()
     for s in summary.schemas.values():
-        assert s.data == build_file_descriptor_set(official[s.name]).SerializeToString()
+        assert s.data == official[s.name]
     want = {W.TOPIC_MAP: "foxglove.SceneUpdate", W.TOPIC_CARS: "foxglove.SceneUpdate",
             W.TOPIC_EPISODE: "foxglove.Log"}  # fmt: skip
     want.update({W.tf_topic(a): "foxglove.FrameTransform" for a in range(b.num_agents)})
+    want.update({W.state_topic(a): W.CAR_STATE for a in range(b.num_agents)})
     got = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
     assert got == want
     assert all(ch.message_encoding == "protobuf" for ch in summary.channels.values())
@@ -141,12 +150,12 @@ def test_log_times(written, decoded, name):
     starts, ends, dt_ns = _episodes(b)
     times = [m.log_time for _, _, m, _ in decoded[name]]
     assert times == sorted(times)
-    assert starts[0] == 0 and np.all(starts[1:] - ends[:-1] == W.GAP_NS)
+    assert starts[0] == W.EPOCH_NS and np.all(starts[1:] - ends[:-1] == W.GAP_NS)
     for topic, _, msg, dec in decoded[name]:
         assert msg.publish_time == msg.log_time
         e, step = _locate(b, msg.log_time)
         assert step <= b.num_steps[e]
-        if topic.startswith("/tf/") or topic == W.TOPIC_EPISODE:
+        if topic.startswith(("/tf/", "/state/")) or topic == W.TOPIC_EPISODE:
             assert _ns(dec.timestamp) == msg.log_time
         else:
             for x in (*dec.entities, *dec.deletions):
@@ -246,7 +255,7 @@ def test_episode_metadata_and_summary(written, decoded, name):
     info = W.read_mcap_summary(path)
     assert info["episode_ids"] == b.episode_id
     assert info["messages"] == counts["messages"] and info["chunks"] == b.num_episodes
-    assert (info["start_ns"], info["end_ns"]) == (0, int(ends[-1]))
+    assert (info["start_ns"], info["end_ns"]) == (W.EPOCH_NS, int(ends[-1]))
     per_topic: dict[str, int] = {}
     for topic, *_ in decoded[name]:
         per_topic[topic] = per_topic.get(topic, 0) + 1
@@ -353,3 +362,82 @@ def test_atomic_write(batches, tmp_path, monkeypatch):
         W.write_mcap(b, q)
     assert not q.exists()
     assert [r.name for r in tmp_path.iterdir()] == ["part.mcap"]
+
+
+def test_car_label():
+    assert W.car_label("pemn", np.float32(0.2)) == "pemn α=0.2"
+    assert W.car_label("pemn", 1.0) == "pemn α=1"
+    assert W.car_label("pemn", 0.0) == "pemn α=0"
+    assert W.car_label("rule", math.nan) == "rule"
+
+
+def test_start_time_labels_and_states(batches, tmp_path):
+    """Shards start at 2026-01-01T00:00:00Z; each car entity carries its policy and alpha as
+    a text label and as metadata; /state/car_<a> carries the steps' speed and commands."""
+    import dataclasses
+
+    b = batches["crash"]
+    alpha = np.tile(np.array([0.2, np.nan], np.float32), (b.num_episodes, 1))
+    b = dataclasses.replace(b, alpha=alpha, policy=["pemn", "ippo"])
+    path = tmp_path / "labels.mcap"
+    W.write_mcap(b, path)
+    info = W.read_mcap_summary(path)
+    utc = datetime.timezone.utc
+    start = datetime.datetime.fromtimestamp(info["start_ns"] // 1_000_000_000, tz=utc)
+    assert start == datetime.datetime(2026, 1, 1, tzinfo=utc)
+    assert info["start_ns"] % 1_000_000_000 == 0
+    assert int(info["episodes"][0]["start_ns"]) == W.EPOCH_NS
+    s = b.steps
+    labels, states = np.zeros_like(s["valid"]), np.zeros_like(s["valid"])
+    for topic, _, msg, dec in _decoded(path):
+        e, t = _locate(b, msg.log_time)
+        if topic == W.TOPIC_CARS and t < b.num_steps[e]:
+            for ent in dec.entities:
+                a = int(ent.id.rsplit("_", 1)[1])
+                (text,) = ent.texts
+                assert text.text == ("pemn α=0.2" if a == 0 else "ippo")
+                assert text.billboard and text.scale_invariant and text.font_size > 0
+                p = text.pose.position
+                assert (p.x, p.y) == (float(s["x"][e, t, a]), float(s["y"][e, t, a]))
+                assert p.z > W.CAR_HEIGHT_M  # above the roof
+                meta = {kv.key: kv.value for kv in ent.metadata}
+                want = {"role": b.role[a], "policy": b.policy[a]}
+                if a == 0:
+                    want["alpha"] = "0.2"
+                assert meta == want
+                labels[e, t, a] = True
+        elif topic.startswith("/state/"):
+            a = int(topic.rsplit("_", 1)[1])
+            assert s["valid"][e, t, a] and not states[e, t, a]
+            assert _ns(dec.timestamp) == msg.log_time
+            for f in W.CAR_STATE_FIELDS:
+                assert getattr(dec, f) == float(s[f][e, t, a]), f
+            states[e, t, a] = True
+    assert np.array_equal(labels, s["valid"]) and np.array_equal(states, s["valid"])
+    assert (s["speed"][s["valid"]] != 0).any()
+
+
+def test_layout_reads_the_written_topics(written):
+    """The shipped Foxglove layout: a 3D panel on the scene topics, a plot of the cars'
+    speeds and a log panel, every topic and field one that the writer writes."""
+    layout = json.loads(W.layout_path().read_text(encoding="utf-8"))
+    _, path, _ = written["rule"]
+    topics = set(W.read_mcap_summary(path)["topic_counts"])
+    panels = layout["configById"]
+    kinds = {pid.split("!")[0]: cfg for pid, cfg in panels.items()}
+    assert set(kinds) == {"3D", "Plot", "RosOut"}
+    scene = kinds["3D"]
+    assert {t for t, c in scene["topics"].items() if c["visible"]} == {W.TOPIC_MAP, W.TOPIC_CARS}
+    assert scene["followTf"] in {"map"} | {f"car_{a}" for a in range(2)}
+    paths = [p["value"] for p in kinds["Plot"]["paths"]]
+    assert paths == [f"{W.state_topic(a)}.speed" for a in range(2)]
+    assert all(p.rsplit(".", 1)[0] in topics for p in paths)
+    assert "speed" in W.CAR_STATE_FIELDS
+    assert kinds["RosOut"]["topicToRender"] == W.TOPIC_EPISODE in topics
+
+    def leaves(node):
+        if isinstance(node, str):
+            return [node]
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)

@@ -13,7 +13,7 @@ import pytest
 
 from pemn_datagen.data import tables as T
 from pemn_datagen.data.record import EpisodeBatch, record
-from pemn_datagen.data.schema import SCHEMA_VERSION, TABLES, DatasetError
+from pemn_datagen.data.schema import PARTITION_COLUMNS, SCHEMA_VERSION, TABLES, DatasetError
 from pemn_datagen.data.tables import batch_tables, read_table, write_parquet
 from pemn_datagen.sim import codes
 from pemn_datagen.sim.rollout import held_out_maps, solo
@@ -23,13 +23,15 @@ S, I32, I64, F32, B = pa.string(), pa.int32(), pa.int64(), pa.float32(), pa.bool
 # the public column contract of DESIGN.md ("Datasets"), written out independently
 CONTRACT = {
     "steps": {
-        "episode_id": S, "step": I32, "agent_id": I32, "t": F32,
+        "episode_id": S, "level": I32, "split": S, "step": I32, "agent_id": I32, "policy": S,
+        "t": F32,
         "x": F32, "y": F32, "yaw": F32, "speed": F32, "vx": F32, "vy": F32, "accel": F32,
         "yaw_rate": F32, "length": F32, "width": F32, "accel_cmd": F32, "steer_cmd": F32,
         "s": F32, "d": F32, "collided": B, "offroad": B, "valid": B,
     },
     "agents": {
-        "episode_id": S, "agent_id": I32, "role": S, "alpha": F32, "beta": F32, "policy": S,
+        "episode_id": S, "level": I32, "agent_id": I32, "role": S, "alpha": F32, "beta": F32,
+        "policy": S,
         "outcome": S, "outcome_step": I32,
         "checkpoint": S, "present": B, "collision_with": S, "split": S,
     },
@@ -42,7 +44,7 @@ CONTRACT = {
         "yield_s": F32, "yield_x": F32, "yield_y": F32, "geometry": S,
     },
     "maps": {
-        "episode_id": S, "kind": S, "feature_id": I32,
+        "episode_id": S, "level": I32, "split": S, "kind": S, "feature_id": I32,
         "xs": pa.list_(F32), "ys": pa.list_(F32),
     },
 }  # fmt: skip
@@ -113,9 +115,22 @@ def test_contract_columns_and_types(tabs):
             assert col in schema.names, f"{name}.{col} missing"
             assert schema.field(col).type == typ, f"{name}.{col}: {schema.field(col).type}"
         assert tabs[name].schema.equals(schema, check_metadata=True)
-    assert "level" not in TABLES["steps"].names  # the hive partition
+    for name, keys in PARTITION_COLUMNS.items():  # in the files, one type in every table
+        assert {TABLES[name].field(k).type for k in keys} <= {I32, S}, name
+        assert TABLES[name].field("level").type == I32 and TABLES[name].field("split").type == S
     pair = TABLES["episodes"].field("collision_pairs").type
     assert pa.types.is_list(pair) and pair.value_type.names == ["a", "b", "step"]
+
+
+def test_partition_keys_on_every_row(tabs, batch):
+    """level, split and each car's policy are stored on every row, with the batch's values."""
+    for name, table in tabs.items():
+        assert set(table["level"].to_pylist()) == {batch.level}, name
+        assert set(table["split"].to_pylist()) == {batch.split}, name
+    for name in ("steps", "agents"):
+        t = tabs[name]
+        want = [batch.policy[a] for a in t["agent_id"].to_pylist()]
+        assert t["policy"].to_pylist() == want, name
 
 
 def test_units_and_version_metadata():
@@ -225,13 +240,14 @@ def test_collision_episode(crash):
 
 def test_round_trip(tabs, tmp_path):
     for name, table in tabs.items():
-        p = tmp_path / name / "level=1" / "part-0.parquet"
+        p = tmp_path / name / "level-1" / "part-0.parquet"
         p.parent.mkdir(parents=True)
         assert write_parquet(table, p) == p
         back = read_table(p, table=name)
         assert back.equals(table)
         assert back.schema.equals(TABLES[name], check_metadata=True)
-        assert ("level" in back.schema.names) == (name == "episodes")  # else the partition
+        assert back.schema.field("level").type == I32  # the partition keys, in every table
+        assert back.schema.field("split").type == S
         assert read_table(p, columns=["episode_id"]).num_rows == table.num_rows
     assert [q.name for q in tmp_path.rglob("*") if q.is_file()] == ["part-0.parquet"] * 4
 

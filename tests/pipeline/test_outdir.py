@@ -86,7 +86,7 @@ def test_overwrite_removes_only_what_the_dataset_wrote(copy: Path):
     mine = {
         "maps/europe/holiday.png": b"\x89PNG",
         "report/thesis.docx": b"chapter one",
-        "steps/level=1/notes.tmp-12-cafe": b"notes",
+        "steps/level-1/notes.tmp-12-cafe": b"notes",
         "steps/notes.txt": b"a note in the data folder",
         "population/level=1/README": b"about my jobs",
     }
@@ -111,7 +111,7 @@ def test_overwrite_removes_only_what_the_dataset_wrote(copy: Path):
     assert verify(copy) == [
         "maps/europe/holiday.png: not listed in manifest.json",
         "population/level=1/README: not listed in manifest.json",
-        "steps/level=1/notes.tmp-12-cafe: not listed in manifest.json",
+        "steps/level-1/notes.tmp-12-cafe: not listed in manifest.json",
         "steps/notes.txt: not listed in manifest.json",
     ]
 
@@ -237,7 +237,7 @@ def test_verify_sees_every_unlisted_file_and_every_edit(copy: Path, tmp_path: Pa
     job = next(p for p in (copy / "population" / "level=1").iterdir() if (p / "job.json").is_file())
     (job / "extra.pt").write_bytes(b"x")
     (copy / "README.txt").write_text("who put this here")
-    (copy / "steps" / "level=1" / "notes.txt").write_text("n")
+    (copy / "steps" / "level-1" / "notes.txt").write_text("n")
     other_job = copy / "population" / "level=1" / "ippo-0123456789abcdef"
     other_job.mkdir()
     (other_job / "job.json").write_text("{}")
@@ -246,13 +246,13 @@ def test_verify_sees_every_unlisted_file_and_every_edit(copy: Path, tmp_path: Pa
     assert problems == [
         "README.txt: not listed in manifest.json",
         f"{(job / 'extra.pt').relative_to(copy).as_posix()}: not listed in manifest.json",
-        "steps/level=1/notes.txt: not listed in manifest.json",
+        "steps/level-1/notes.txt: not listed in manifest.json",
     ]
     assert notes == [
         "population/level=1/ippo-0123456789abcdef: a population job not part of this dataset "
         "(1 files)"
     ]
-    for p in (job / "extra.pt", copy / "README.txt", copy / "steps" / "level=1" / "notes.txt"):
+    for p in (job / "extra.pt", copy / "README.txt", copy / "steps" / "level-1" / "notes.txt"):
         p.unlink()
     good = (copy / MANIFEST).read_text()
 

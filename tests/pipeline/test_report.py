@@ -115,6 +115,7 @@ def _episode(
     ag = [
         {
             "episode_id": eid,
+            "level": level,
             "agent_id": a,
             "role": role,
             "alpha": alphas[a],
@@ -135,6 +136,7 @@ def _episode(
             st.append(
                 {
                     "episode_id": eid,
+                    "level": level,
                     "step": t,
                     "agent_id": a,
                     "x": px,
@@ -154,13 +156,14 @@ def _episode(
     for k, (cx, cy) in enumerate(((60.0, -HALF_W + 0.8), (95.0, HALF_W - 0.8))):
         bx, by = _box(cx + rng.normal(0, 2), cy, 2.5, 0.8)
         mp.append({"episode_id": eid, "kind": "obstacle", "feature_id": k, "xs": bx, "ys": by})
+    mp = [{"level": level} | m for m in mp]  # every table stores its level
     return ep, ag, st, mp
 
 
 AGENT_SCHEMA = {
-    "episode_id": pl.String, "agent_id": pl.Int32, "role": pl.String, "alpha": pl.Float32,
-    "beta": pl.Float32, "policy": pl.String, "outcome": pl.String, "outcome_step": pl.Int32,
-    "split": pl.String,
+    "episode_id": pl.String, "level": pl.Int32, "agent_id": pl.Int32, "role": pl.String,
+    "alpha": pl.Float32, "beta": pl.Float32, "policy": pl.String, "outcome": pl.String,
+    "outcome_step": pl.Int32, "split": pl.String,
 }  # fmt: skip
 EPISODE_SCHEMA = {
     "episode_id": pl.String, "level": pl.Int32, "split": pl.String, "num_agents": pl.Int32,
@@ -170,12 +173,12 @@ EPISODE_SCHEMA = {
     "time_to_pass_s": pl.Float32,
 }  # fmt: skip
 STEP_SCHEMA = {
-    "episode_id": pl.String, "step": pl.Int32, "agent_id": pl.Int32, "x": pl.Float32,
-    "y": pl.Float32, "yaw": pl.Float32, "speed": pl.Float32, "valid": pl.Boolean,
-    "accel": pl.Float32,
+    "episode_id": pl.String, "level": pl.Int32, "step": pl.Int32, "agent_id": pl.Int32,
+    "x": pl.Float32, "y": pl.Float32, "yaw": pl.Float32, "speed": pl.Float32,
+    "valid": pl.Boolean, "accel": pl.Float32,
 }  # fmt: skip
 MAP_SCHEMA = {
-    "episode_id": pl.String, "kind": pl.String, "feature_id": pl.Int32,
+    "episode_id": pl.String, "level": pl.Int32, "kind": pl.String, "feature_id": pl.Int32,
     "xs": pl.List(pl.Float32), "ys": pl.List(pl.Float32),
 }  # fmt: skip
 
@@ -200,10 +203,10 @@ def build_dataset(root: Path, levels: dict[int, list[tuple]], seed: int = 7) -> 
             ("episodes", eps, EPISODE_SCHEMA),
             ("maps", mps, MAP_SCHEMA),
         ):
-            d = root / table / f"level={level}"
+            d = root / table / f"level-{level}"
             d.mkdir(parents=True)
             pl.DataFrame(rows, schema=schema).write_parquet(d / "part-00000.parquet")
-        d = root / "steps" / f"level={level}"
+        d = root / "steps" / f"level-{level}"
         d.mkdir(parents=True)
         steps = pl.DataFrame(sts, schema=STEP_SCHEMA)
         half = steps.height // 2

@@ -207,7 +207,7 @@ def test_ego_observes_replayed_cars(smoke, rule1):
 def _write_dataset(root, batches, spec=None):
     for b in batches:
         for name, table in batch_tables(b).items():
-            p = root / name / f"level={b.level}" / "part-train-rule-000.parquet"
+            p = root / name / f"level-{b.level}" / "part-train-rule-000.parquet"
             p.parent.mkdir(parents=True, exist_ok=True)
             write_parquet(table, p, durable=False)
     if spec is not None:

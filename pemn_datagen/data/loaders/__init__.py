@@ -1,6 +1,6 @@
 """PyTorch datasets over a built dataset's Parquet shards.
 
-Three views of the same shards (``<root>/{steps,agents,episodes,maps}/level=<L>/<stem>.parquet``,
+Three views of the same shards (``<root>/{steps,agents,episodes,maps}/level-<L>/<stem>.parquet``,
 one *shard* = the four files of one stem):
 
 - :class:`TrajectoryWindows` (map-style): one item per (episode, agent, current step) window
@@ -13,8 +13,8 @@ one *shard* = the four files of one stem):
   exactly once; a seeded shuffle of the shard order that :meth:`StepStream.set_epoch` varies.
 
 Filters (``where=``, see :class:`Filter`) are pushed down to Parquet (pyarrow dataset
-expressions, which skip row groups by their statistics): path pruning on the ``level=<L>``
-partition and the ``part-<split>-...`` file name, then predicates on the small ``episodes``
+expressions, which skip row groups by their statistics): path pruning on the ``level-<L>``
+folder and the ``part-<split>-...`` file name, then predicates on the small ``episodes``
 and ``agents`` tables, then ``episode_id`` predicates on the ``steps`` and ``maps`` reads.
 (pyarrow rather than polars: polars' thread pool is not fork-safe, and DataLoader workers
 are forked on Linux.) No view reads all shards into memory: a dataset holds

@@ -19,7 +19,7 @@ import pyarrow.dataset as pads
 
 from ...io import sha256_file
 from ..manifest import MANIFEST
-from ..schema import OUTCOMES, SCHEMA_VERSION, STEPS, DatasetError, check_parquet
+from ..schema import OUTCOMES, SCHEMA_VERSION, STEPS, DatasetError, check_parquet, dir_level
 
 #: the float32 columns of the ``steps`` table that a view can return as channels
 STEP_FEATURES: tuple[str, ...] = tuple(
@@ -38,7 +38,6 @@ TABLES = ("steps", "agents", "episodes", "maps")
 MAP_KINDS = ("road_edge", "centerline")
 
 _STEM = re.compile(r"^part-(?P<split>[A-Za-z0-9_]+)-(?P<tag>.+)-(?P<chunk>\d+)$")
-_LEVEL_DIR = re.compile(r"^level=(?P<level>-?\d+)$")
 
 # ============================================================================ filters
 Range = tuple[float | None, float | None]
@@ -99,7 +98,7 @@ def _isin(name: str, values: Sequence) -> Expr:
 class Filter:
     """Which episodes a view keeps; every field that is not None must hold.
 
-    - ``level``: levels (the ``level=<L>`` partition).
+    - ``level``: levels (the ``level-<L>`` folders).
     - ``split``: ``"train"``, ``"val"``, ``"test"`` (disjoint map seed streams).
     - ``alpha_left`` / ``alpha_right``: closed range (low, high; None for open) of the first
       left / right agent's personality (episodes ``alpha_left`` / ``alpha_right``); an
@@ -298,12 +297,12 @@ def _shards_of(root: Path, doc: dict) -> tuple[list[ShardInfo], dict[Path, dict]
         parts = rel.split("/")
         if len(parts) != 3 or parts[0] not in TABLES or not parts[2].endswith(".parquet"):
             continue
-        m = _LEVEL_DIR.match(parts[1])
-        if m is None:
+        level = dir_level(parts[1])
+        if level is None:
             continue
         path = root / rel
         entries[path] = e
-        groups.setdefault((int(m["level"]), parts[2][: -len(".parquet")]), {})[parts[0]] = path
+        groups.setdefault((level, parts[2][: -len(".parquet")]), {})[parts[0]] = path
     shards = []
     for (level, stem), paths in sorted(groups.items()):
         missing = [t for t in TABLES if t not in paths]

@@ -4,8 +4,8 @@ Per level: success and collision rate over the personality-pair grid, collision 
 alpha with 95% Wilson intervals, example trajectories of an aggressive and a conservative
 pair, and outcome rates by policy kind and split; plus overall tables across levels.
 
-Everything is read lazily from the hive-partitioned Parquet tables with only the needed
-columns; the steps and maps tables are read for the few example episodes only.
+Everything is read lazily from the Parquet tables (every file stores its level) with only
+the needed columns; the steps and maps tables are read for the few example episodes only.
 """
 
 from .render import render_report, report_files, report_main

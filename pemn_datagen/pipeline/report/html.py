@@ -49,6 +49,30 @@ def fmt_rate(r: float | None) -> str:
     return "–" if r is None or r != r else f"{100 * r:.1f}%"
 
 
+def fmt_seconds(s: float) -> str:
+    """A duration, to 0.1 s."""
+    return f"{s:,.1f} s"
+
+
+def fmt_number(x: float) -> str:
+    """Any other measured number: three decimals (three significant digits below 0.001)."""
+    return f"{x:.3f}" if x == 0 or abs(x) >= 1e-3 else f"{x:.3g}"
+
+
+def fmt_value(key: str, v: Any) -> str:
+    """A manifest value as the report shows it: durations (``timings.*``, ``*_s``) to 0.1 s,
+    byte counts in MiB to 0.1, whole numbers as they are, other numbers by :func:`fmt_number`;
+    text as it is."""
+    if v is None or isinstance(v, (bool, str)):
+        return str(v)
+    leaf = key.rsplit(".", 1)[-1]
+    if key.startswith("timings.") or leaf.endswith(("_s", "seconds")):
+        return fmt_seconds(v)
+    if leaf.endswith("bytes"):
+        return f"{v / 2**20:,.1f} MiB"
+    return str(v) if isinstance(v, int) else fmt_number(v)
+
+
 def _table(
     headers: list[str], rows: list[list[tuple[str, bool]]], table_id: str, caption: str
 ) -> str:
@@ -109,5 +133,5 @@ def _manifest_html(root: Path) -> str:
             ]
     first = ("spec_hash", "version", "spec_name", "name", "created")
     items.sort(key=lambda kv: (0, first.index(kv[0])) if kv[0] in first else (1, 0))
-    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in items[:40])
+    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(fmt_value(k, v))}</dd>" for k, v in items[:40])
     return f'<h3>Manifest</h3><dl class="meta">{dl}</dl>' if dl else ""

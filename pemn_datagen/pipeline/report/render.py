@@ -11,6 +11,7 @@ import polars as pl
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
 
+from .diversity import DIVERSITY_JSON, diversity_section  # noqa: E402
 from .figures import (  # noqa: E402
     _fmt_alpha,
     _save,
@@ -40,6 +41,7 @@ from .tables import (  # noqa: E402
     pair_agents,
     pair_grid,
 )
+from .viewer import PAGES_DIR, is_page, viewer_section  # noqa: E402
 
 # ----------------------------------------------------------------------------- main
 
@@ -60,10 +62,11 @@ def _level_section(
     lp = pa.filter(pl.col("level") == level)
     parts = [f'<section id="level-{level}"><h2>Level {level}</h2>']
     n_pair_eps = lp["episode_id"].n_unique()
+    who = "rule-driver" if lp.height and lp["policy"][0] == "rule" else "PeMN"
     parts.append(
         f'<p class="lead">{le.height} episodes, '
         f"{la.filter(pl.col('outcome').is_not_null()).height} agents with an outcome, "
-        f"{n_pair_eps} PeMN-personality episodes ({lp.height} agents).</p>"
+        f"{n_pair_eps} {who}-personality episodes ({lp.height} agents).</p>"
     )
 
     def fig(name: str, figure: Figure) -> str:
@@ -87,7 +90,7 @@ def _level_section(
                     name,
                     f"Level {level} heatmap of the agent {word} rate over the personality pairs, "
                     f"rows alpha of the left car, columns alpha of the right car",
-                    f"Agent-level {word} rate (outcome “{outcome}”) of the PeMN-personality "
+                    f"Agent-level {word} rate (outcome “{outcome}”) of the {who}-personality "
                     "episodes per (α left, α right) pair; n = agents in the cell.",
                     out,
                 )
@@ -170,6 +173,9 @@ def _level_section(
                     out,
                 )
             )
+    watch, pages = viewer_section(root, out, la)  # a replay page per outcome
+    parts.append(watch)
+    written.update(pages)
     parts.append("<h3>Outcome rates by policy and split</h3>")
     parts.append(
         _outcome_html(
@@ -180,6 +186,17 @@ def _level_section(
     )
     parts.append("</section>")
     return "\n".join(parts)
+
+
+def _diversity(root: Path) -> dict:
+    """The dataset's diversity measurement (none without a manifest: it lists the files)."""
+    from ...data.diversity import diversity
+    from ...data.manifest import DatasetError
+
+    try:
+        return diversity(root)
+    except DatasetError:
+        return {}
 
 
 def render_report(root: Path) -> Path:
@@ -193,6 +210,8 @@ def render_report(root: Path) -> Path:
     agents = _project(agents_lf, cols).collect()
     episodes = _project(_scan(root, "episodes"), EPISODE_COLUMNS).collect()
     pa = pair_agents(agents, episodes)
+    if pa.is_empty():  # a dataset of rule drivers only: their personality grid instead
+        pa = pair_agents(agents, episodes, "rule")
     levels = sorted(
         set(agents["level"].drop_nulls().to_list()) | set(episodes["level"].drop_nulls().to_list())
     )
@@ -242,7 +261,9 @@ def render_report(root: Path) -> Path:
         _level_section(root, out, lv, agents, episodes, pa, size_cols, written) for lv in levels
     ]
     ego = _ego_section(root, out, written)
+    spread = diversity_section(out, _diversity(root), written)
     nav = " ".join(f'<a href="#level-{lv}">Level {lv}</a>' for lv in levels)
+    nav += ' <a href="#diversity">Diversity</a>'
     if ego:
         nav += ' <a href="#ego">Table 1</a>'
     body = [
@@ -256,6 +277,7 @@ def render_report(root: Path) -> Path:
         by_policy,
         "</section>",
         *sections,
+        spread,
         ego,
     ]
     page = (
@@ -265,7 +287,8 @@ def render_report(root: Path) -> Path:
         "<body>\n" + "\n".join(p for p in body if p) + "\n</body></html>\n"
     )
     for stale in report_files(out):
-        if stale.name not in written and stale.name != "index.html":
+        rel = stale.relative_to(out).as_posix()
+        if rel not in written and rel != "index.html":
             stale.unlink()
     index = out / "index.html"
     _write_text(index, page)
@@ -274,14 +297,20 @@ def render_report(root: Path) -> Path:
 
 def report_files(out: Path) -> list[Path]:
     """The files of a report directory that the report writes (its page and figures, by
-    their names); anything else there is not the report's."""
+    their names, and its episode viewer pages, ``episodes/<episode id>.html``); anything
+    else there is not the report's."""
     if not out.is_dir():
         return []
-    return sorted(
+    files = [
         p
         for p in out.iterdir()
-        if p.is_file() and (_FIGURE_NAME.match(p.name) or p.name in (EGO_FIGURE, "index.html"))
-    )
+        if p.is_file()
+        and (_FIGURE_NAME.match(p.name) or p.name in (EGO_FIGURE, DIVERSITY_JSON, "index.html"))
+    ]
+    pages = out / PAGES_DIR
+    if pages.is_dir():
+        files += [p for p in pages.iterdir() if p.is_file() and is_page(f"{PAGES_DIR}/{p.name}")]
+    return sorted(files)
 
 
 def report_main(root: str | Path) -> int:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from ...data.schema import LEVEL_DIR_GLOB
 from ...sim.codes import OUTCOMES  # noqa: E402
 from ...stats import wilson  # noqa: E402
 
@@ -75,14 +76,14 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 
 
 def _scan(root: Path, table: str) -> pl.LazyFrame | None:
-    """Lazy scan of one hive-partitioned table, or None when it has no Parquet files: the
-    dataset's own files only (``<table>/level=<L>/part-*.parquet``; a file of another name
-    put there is not read)."""
+    """Lazy scan of one table, or None when it has no Parquet files: the dataset's own
+    files only (``<table>/level-<L>/part-*.parquet``; a file of another name put there is
+    not read). Every file stores its ``level``."""
     d = root / table
-    files = sorted(p for p in d.glob("level=*/part-*.parquet") if p.is_file())
+    files = sorted(p for p in d.glob(f"{LEVEL_DIR_GLOB}/part-*.parquet") if p.is_file())
     if not files:
         return None
-    return pl.scan_parquet([str(p) for p in files], hive_partitioning=True)
+    return pl.scan_parquet([str(p) for p in files], hive_partitioning=False)
 
 
 def _project(lf: pl.LazyFrame | None, columns: dict[str, Any]) -> pl.LazyFrame:
@@ -115,12 +116,13 @@ def _alpha_key(col: str) -> pl.Expr:
     return pl.col(col).cast(pl.Float64).round(ALPHA_DECIMALS)
 
 
-def pair_agents(agents: pl.DataFrame, episodes: pl.DataFrame) -> pl.DataFrame:
-    """Agents (with an outcome) of the PeMN-personality episodes: both cars driven by PeMN
-    with a personality. Adds ``a_left``, ``a_right`` (rounded), ``a_own`` and ``a_mean``."""
+def pair_agents(agents: pl.DataFrame, episodes: pl.DataFrame, policy: str = PEMN) -> pl.DataFrame:
+    """Agents (with an outcome) of the personality episodes of ``policy`` (PeMN, or the rule
+    driver): both cars driven by it with a personality. Adds ``a_left``, ``a_right``
+    (rounded), ``a_own`` and ``a_mean``."""
     pairs = episodes.filter(
-        (pl.col("policy_left") == PEMN)
-        & (pl.col("policy_right") == PEMN)
+        (pl.col("policy_left") == policy)
+        & (pl.col("policy_right") == policy)
         & pl.col("alpha_left").is_not_null()
         & pl.col("alpha_right").is_not_null()
     ).select(

@@ -103,3 +103,4 @@ training:
 generation:
   episodes_per_pair: {train: 200, val: 20, test: 20}
   seed: 0
+  rule: true             # also the rule driver over the personality grid (policy "rule")

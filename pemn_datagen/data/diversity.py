@@ -1,0 +1,487 @@
+"""How diverse a dataset's personalities are, measured from its tables alone.
+
+For every level and every policy whose cars carry an alpha (``pemn``, ``rule``):
+
+- **Recoverability:** can a car's alpha be told from its driving in one episode? A
+  multinomial logistic regression on per-car driving features (:data:`CAR_FEATURES`:
+  speed, acceleration, jerk, yaw rate, lateral offset, clearance to the road edge, distance
+  and time-to-collision to the other car, whether and where it gave way, when the cars
+  passed) is fitted on the train split's cars and scored on the test split's: accuracy over
+  the grid's alphas against chance (one over their number) with its Wilson interval, the
+  mean absolute error of the predicted alpha, and the confusion matrix.
+- **Style distributions per alpha** (in the manner of the Waymo Sim Agents metrics): test
+  split histograms of per-step speed, acceleration, yaw rate, distance to the nearest
+  object, time-to-collision and clearance to the road edge (:data:`STEP_FEATURES`), and the
+  Jensen-Shannon divergence (base 2: 0 = the same distribution, 1 = disjoint) between the
+  extreme alphas and between neighbouring ones, beside a noise floor (the divergence between
+  two halves of one alpha's episodes: what sampling alone gives).
+- **Outcome rates per alpha:** collision and off-road rates of the test split's cars with
+  their Wilson intervals.
+
+>>> report = diversity(root)          # {"levels": {"1": {"pemn": {...}}}, ...}
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from ..stats import wilson
+from .manifest import read_manifest
+from .record import time_to_collision
+
+__all__ = ["CAR_FEATURES", "STEP_FEATURES", "car_features", "diversity", "recoverability"]
+
+#: per-step quantities whose distributions are compared across alphas: (name, unit,
+#: histogram range); values outside the range count in the end bins
+STEP_FEATURES: dict[str, tuple[str, tuple[float, float]]] = {
+    "speed": ("m/s", (0.0, 12.0)),
+    "accel": ("m/s^2", (-5.0, 5.0)),
+    "yaw_rate": ("rad/s", (-0.6, 0.6)),
+    "nearest_object_m": ("m", (0.0, 30.0)),
+    "ttc_s": ("s", (0.0, 10.0)),
+    "edge_clearance_m": ("m", (-0.5, 3.0)),
+}
+BINS = 24
+#: time-to-collision when the cars are not on a collision course, and the cap of the
+#: features that use it [s]
+TTC_CAP_S = 10.0
+#: the per-car features the classifier sees (one row per car and episode)
+CAR_FEATURES: tuple[str, ...] = (
+    "speed_mean", "speed_std", "speed_p10", "speed_p50", "speed_p90",
+    "accel_mean", "accel_std", "accel_p05", "accel_p95",
+    "jerk_abs_mean", "jerk_abs_p90", "yaw_rate_abs_mean", "yaw_rate_abs_p90",
+    "d_abs_mean", "d_abs_max", "edge_clearance_min", "edge_clearance_mean",
+    "other_distance_min", "other_distance_p10", "ttc_min", "ttc_below_3s",
+    "gave_way", "other_gave_way", "give_way_at", "passed", "time_to_pass_s",
+    "time_to_finish_s",
+)  # fmt: skip
+LABELLED_POLICIES = ("pemn", "rule")
+STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx", "vy", "accel",
+                "yaw_rate", "length", "width", "s", "d", "valid")  # fmt: skip
+
+
+# ============================================================================ reading
+def _files(root: Path, table: str) -> list[Path]:
+    doc = read_manifest(root)
+    paths = [str(e.get("path", "")) for e in doc["files"] if isinstance(e, dict)]
+    return [root / p for p in paths if p.startswith(table + "/")]
+
+
+def _scan(root: Path, table: str, columns: Sequence[str]) -> pl.LazyFrame:
+    files = _files(root, table)
+    if not files:
+        raise ValueError(f"{root}: the manifest lists no {table} files")
+    return pl.scan_parquet(files, hive_partitioning=False).select(columns)
+
+
+def _cars(root: Path, splits: Sequence[str]) -> pl.DataFrame:
+    """The present cars with an alpha, with their episode's level and interaction labels."""
+    agents = _scan(root, "agents", ["episode_id", "agent_id", "role", "alpha", "policy",
+                                    "outcome", "outcome_step", "present"])  # fmt: skip
+    episodes = _scan(root, "episodes", ["episode_id", "level", "split", "dt", "num_steps",
+                                        "road_length_m", "yielder", "yield_s",
+                                        "time_to_pass_s"])  # fmt: skip
+    return (
+        agents.filter(
+            pl.col("present")
+            & pl.col("alpha").is_not_null()
+            & pl.col("policy").is_in(list(LABELLED_POLICIES))
+        )  # fmt: skip
+        .join(episodes.filter(pl.col("split").is_in(list(splits))), on="episode_id")
+        .with_columns(pl.col("alpha").round(4), pl.col("level").cast(pl.Int32))
+        .collect()
+    )
+
+
+def _map_features(path: Path) -> tuple[dict, dict]:
+    """From one maps file: each episode's (centreline arc length, road half width along it),
+    (P,) each, and its obstacles' corners, (O, 4, 2)."""
+    maps = pl.read_parquet(path, columns=["episode_id", "kind", "side", "xs", "ys"],
+                           hive_partitioning=False)  # fmt: skip
+    lines: dict[str, dict] = {}
+    boxes: dict[str, list] = {}
+    for eid, kind, side, xs, ys in maps.iter_rows():
+        pts = np.column_stack([xs, ys]).astype(np.float64)
+        if kind == "obstacle":
+            boxes.setdefault(eid, []).append(pts[:4])
+        else:
+            lines.setdefault(eid, {})[(kind, side)] = pts
+    edges = {}
+    for eid, f in lines.items():
+        cl, left = f.get(("centerline", None)), f.get(("road_edge", 1))
+        if cl is None or left is None or len(cl) != len(left):
+            continue
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(cl, axis=0).T))])
+        edges[eid] = (s, np.hypot(*(left - cl).T))
+    return edges, {k: np.asarray(v) for k, v in boxes.items()}
+
+
+def _box_corners(x, y, yaw, length, width) -> np.ndarray:
+    """(N, 4, 2) corners of boxes centred at (x, y) with heading yaw."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = 0.5 * length, 0.5 * width
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float64)
+    dx = local[None, :, 0] * hl[:, None]
+    dy = local[None, :, 1] * hw[:, None]
+    return np.stack([x[:, None] + dx * c[:, None] - dy * s[:, None],
+                     y[:, None] + dx * s[:, None] + dy * c[:, None]], axis=-1)  # fmt: skip
+
+
+def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance from points (N,) to convex quadrilaterals (N, 4, 2) (0 inside)."""
+    a = poly
+    b = np.roll(poly, -1, axis=1)
+    ab = b - a
+    ap = np.stack([px, py], -1)[:, None, :] - a
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    d = np.hypot(*(ap - t[..., None] * ab).transpose(2, 0, 1)).min(1)
+    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
+    inside = (cross >= 0).all(1) | (cross <= 0).all(1)
+    return np.where(inside, 0.0, d)
+
+
+def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.DataFrame:
+    """The valid steps of one steps file (``maps``: its shard's maps file), for ``cars`` (its
+    labelled cars), with each car's
+    per-step quantities: the other car's distance and time-to-collision, the clearance to
+    the road edge and (when ``obstacles``) the distance to the nearest object (the other
+    car's box or an obstacle's, from this car's centre)."""
+    ids = cars["episode_id"].unique()
+    st = (
+        pl.read_parquet(path, columns=list(STEP_COLUMNS), hive_partitioning=False)
+        .filter(pl.col("episode_id").is_in(ids.implode()) & pl.col("valid"))
+        .drop("valid")
+        .sort("episode_id", "agent_id", "step")
+    )
+    other = st.select(
+        "episode_id", "step", pl.col("agent_id").alias("other_id"),
+        *[pl.col(c).alias(f"o_{c}") for c in ("x", "y", "yaw", "vx", "vy", "length", "width")],
+    )  # fmt: skip
+    pairs = st.join(other, on=["episode_id", "step"], how="left").filter(
+        pl.col("other_id").is_null() | (pl.col("other_id") != pl.col("agent_id"))
+    )
+    f64 = {c: pairs[c].fill_null(np.nan).to_numpy().astype(np.float64) for c in pairs.columns
+           if c not in ("episode_id", "step", "agent_id", "other_id")}  # fmt: skip
+    me = tuple(f64[c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
+    you = tuple(f64["o_" + c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
+    has = np.isfinite(f64["o_x"])
+    ttc = np.where(has, time_to_collision(me, you), np.inf)
+    dist = np.where(has, np.hypot(f64["o_x"] - f64["x"], f64["o_y"] - f64["y"]), np.inf)
+    pairs = pairs.with_columns(
+        pl.Series("ttc", ttc), pl.Series("other_distance", dist)
+    ).group_by(["episode_id", "agent_id", "step"], maintain_order=True).agg(
+        pl.all().exclude("ttc", "other_distance", "other_id").first(),
+        pl.col("ttc").min(), pl.col("other_distance").min(),
+    )  # fmt: skip
+    # clearance to the road edge: half width at the car's centreline station minus |d| and
+    # its own half width (heading ignored)
+    roles = cars.select("episode_id", "agent_id", "role", "road_length_m")
+    pairs = pairs.join(roles, on=["episode_id", "agent_id"], how="left").sort(
+        "episode_id", "agent_id", "step"
+    )
+    edges, obs = _map_features(maps)
+    eid = pairs["episode_id"].to_numpy()
+    s_own = pairs["s"].to_numpy().astype(np.float64)
+    s_c = np.where(pairs["role"].to_numpy() == "left", s_own,
+                   pairs["road_length_m"].to_numpy() - s_own)  # fmt: skip
+    hw = np.full(len(pairs), np.nan)
+    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
+    bounds = np.r_[starts, len(eid)]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        e = edges.get(eid[a])
+        if e is not None:
+            hw[a:b] = np.interp(s_c[a:b], e[0], e[1])
+    clear = hw - np.abs(pairs["d"].to_numpy()) - 0.5 * pairs["width"].to_numpy()
+    pairs = pairs.with_columns(pl.Series("edge_clearance_m", clear))
+    if obstacles:
+        near = pairs["other_distance"].to_numpy().astype(np.float64).copy()
+        px, py = pairs["x"].to_numpy().astype(np.float64), pairs["y"].to_numpy().astype(float)
+        has = np.isfinite(pairs["o_x"].fill_null(np.nan).to_numpy())
+        if has.any():
+            o = {c: pairs["o_" + c].to_numpy()[has].astype(np.float64)
+                 for c in ("x", "y", "yaw", "length", "width")}  # fmt: skip
+            box = _box_corners(o["x"], o["y"], o["yaw"], o["length"], o["width"])
+            near[has] = _point_polygon_distance(px[has], py[has], box)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            corners = obs.get(eid[a])
+            for poly in corners if corners is not None else ():
+                quad = np.broadcast_to(poly, (b - a, 4, 2))
+                near[a:b] = np.minimum(near[a:b], _point_polygon_distance(px[a:b], py[a:b], quad))
+        pairs = pairs.with_columns(pl.Series("nearest_object_m", near))
+    return pairs.with_columns(pl.col("ttc").clip(upper_bound=TTC_CAP_S).alias("ttc_s"))
+
+
+# ============================================================================ features
+def _aggregate(st: pl.DataFrame, cars: pl.DataFrame) -> pl.DataFrame:
+    """``cars`` with their :data:`CAR_FEATURES`, from their valid steps ``st``."""
+    dt = float(cars["dt"][0])
+    st = st.with_columns(
+        (pl.col("accel").diff().over("episode_id", "agent_id") / dt).abs().alias("jerk_abs"),
+        pl.col("yaw_rate").abs().alias("yaw_rate_abs"),
+        pl.col("d").abs().alias("d_abs"),
+    )
+    agg = st.group_by("episode_id", "agent_id").agg(
+        pl.col("speed").mean().alias("speed_mean"),
+        pl.col("speed").std().fill_null(0).alias("speed_std"),
+        *[pl.col("speed").quantile(q).alias(f"speed_p{round(q * 100):02d}")
+          for q in (0.1, 0.5, 0.9)],
+        pl.col("accel").mean().alias("accel_mean"),
+        pl.col("accel").std().fill_null(0).alias("accel_std"),
+        pl.col("accel").quantile(0.05).alias("accel_p05"),
+        pl.col("accel").quantile(0.95).alias("accel_p95"),
+        pl.col("jerk_abs").mean().fill_null(0).alias("jerk_abs_mean"),
+        pl.col("jerk_abs").quantile(0.9).fill_null(0).alias("jerk_abs_p90"),
+        pl.col("yaw_rate_abs").mean().alias("yaw_rate_abs_mean"),
+        pl.col("yaw_rate_abs").quantile(0.9).alias("yaw_rate_abs_p90"),
+        pl.col("d_abs").mean().alias("d_abs_mean"),
+        pl.col("d_abs").max().alias("d_abs_max"),
+        pl.col("edge_clearance_m").min().alias("edge_clearance_min"),
+        pl.col("edge_clearance_m").mean().alias("edge_clearance_mean"),
+        pl.col("other_distance").min().alias("other_distance_min"),
+        pl.col("other_distance").quantile(0.1).alias("other_distance_p10"),
+        pl.col("ttc_s").min().alias("ttc_min"),
+        (pl.col("ttc_s") < 3.0).mean().alias("ttc_below_3s"),
+    )  # fmt: skip
+    cars = cars.join(agg, on=["episode_id", "agent_id"], how="inner")
+    horizon = pl.col("num_steps") * pl.col("dt")
+    cars = cars.with_columns(
+        (pl.col("yielder") == pl.col("agent_id")).cast(pl.Float64).alias("gave_way"),
+        ((pl.col("yielder") >= 0) & (pl.col("yielder") != pl.col("agent_id")))
+        .cast(pl.Float64).alias("other_gave_way"),
+        # where it stopped to give way, as a fraction of the road from its own end
+        pl.when(pl.col("yielder") == pl.col("agent_id"))
+        .then(pl.when(pl.col("role") == "left").then(pl.col("yield_s"))
+              .otherwise(pl.col("road_length_m") - pl.col("yield_s")) / pl.col("road_length_m"))
+        .otherwise(0.0).alias("give_way_at"),
+        pl.col("time_to_pass_s").is_not_null().cast(pl.Float64).alias("passed"),
+        pl.col("time_to_pass_s").fill_null(horizon).alias("time_to_pass_s"),
+        pl.when(pl.col("outcome") == "goal").then(pl.col("outcome_step") * pl.col("dt"))
+        .otherwise(horizon).alias("time_to_finish_s"),
+    )  # fmt: skip
+    finite = [pl.when(pl.col(c).is_finite()).then(pl.col(c)).otherwise(None).alias(c)
+              for c in CAR_FEATURES]  # fmt: skip
+    return (
+        cars.with_columns(pl.col(list(CAR_FEATURES)).cast(pl.Float64))
+        .with_columns(finite)
+        .with_columns(pl.col("other_distance_min", "other_distance_p10").fill_null(100.0))
+        .with_columns(pl.col(list(CAR_FEATURES)).fill_null(0.0))
+    )
+
+
+class _Styles:
+    """Per-step histograms of :data:`STEP_FEATURES`, accumulated file by file, for each
+    (level, policy, alpha) and each half of its episodes (by the parity of the episode's
+    number: the noise floor compares the halves)."""
+
+    def __init__(self):
+        self.counts: dict[tuple, np.ndarray] = {}
+        self.sums: dict[tuple, list[float]] = {}
+
+    def add(self, st: pl.DataFrame, cars: pl.DataFrame) -> None:
+        lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha")
+        st = st.join(lab, on=["episode_id", "agent_id"]).with_columns(
+            (pl.col("episode_id").str.extract(r"(\d+)$").cast(pl.Int64) % 2).alias("half")
+        )
+        for (level, policy, alpha, half), g in st.group_by(
+            ["level", "policy", "alpha", "half"], maintain_order=True
+        ):
+            for name, (_, (lo, hi)) in STEP_FEATURES.items():
+                if name not in g.columns:
+                    continue
+                v = g[name].to_numpy().astype(np.float64)
+                v = v[np.isfinite(v)]
+                key = (level, policy, alpha, name)
+                h = np.histogram(np.clip(v, lo, hi), bins=BINS, range=(lo, hi))[0]
+                self.counts[key + (half,)] = self.counts.get(key + (half,), 0) + h
+                tot = self.sums.setdefault(key, [0.0, 0])
+                tot[0] += float(v.sum())
+                tot[1] += len(v)
+
+    def report(self, level: int, policy: str, classes: list[float]) -> dict:
+        out: dict = {}
+        for name, (unit, (lo, hi)) in STEP_FEATURES.items():
+            halves = {a: [self.counts.get((level, policy, a, name, k), np.zeros(BINS, np.int64))
+                          for k in (0, 1)] for a in classes}  # fmt: skip
+            hists = {a: h[0] + h[1] for a, h in halves.items()}
+            if not any(h.sum() for h in hists.values()):
+                continue
+            sums = {a: self.sums.get((level, policy, a, name), [0.0, 0]) for a in classes}
+            out[name] = {
+                "unit": unit,
+                "edges": np.linspace(lo, hi, BINS + 1).tolist(),
+                "histograms": {f"{a:g}": hists[a].tolist() for a in classes},
+                "mean": {f"{a:g}": s[0] / s[1] if s[1] else math.nan for a, s in sums.items()},
+                "jsd_extremes": js_divergence(hists[classes[0]], hists[classes[-1]])
+                if len(classes) > 1
+                else math.nan,
+                "jsd_neighbours": [
+                    js_divergence(hists[a], hists[b])
+                    for a, b in zip(classes, classes[1:], strict=False)
+                ],
+                "jsd_noise_floor": float(np.nanmean([js_divergence(*halves[a]) for a in classes])),
+            }
+        return out
+
+
+def _first_episode(path: Path) -> str | None:
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    if f.metadata.num_rows == 0:
+        return None
+    return f.read_row_group(0, columns=["episode_id"]).column(0)[0].as_py()
+
+
+def car_features(
+    root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
+    styles_of: Sequence[str] = ("test",),
+) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
+    """One row per labelled car and episode of ``splits`` with its :data:`CAR_FEATURES`,
+    level, split, policy and alpha; and the per-step histograms of the cars of
+    ``styles_of``. Reads one steps file at a time (memory: one shard)."""
+    root = Path(root)
+    cars = _cars(root, splits)
+    styles = _Styles()
+    if cars.is_empty():
+        return cars, styles
+    first = set(cars["episode_id"].to_list())
+    parts = []
+    for path in _files(root, "steps"):
+        eid = _first_episode(path)
+        if eid is None or eid not in first:
+            continue  # a shard without labelled cars (a baseline's, or another split's)
+        split = cars.filter(pl.col("episode_id") == eid)["split"][0]
+        ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)
+        mine = cars.filter(pl.col("episode_id").is_in(ids["episode_id"].unique().implode()))
+        maps = root / "maps" / path.relative_to(root / "steps")  # the shard's maps file
+        st = _steps(path, maps, mine, obstacles=split in styles_of)
+        parts.append(_aggregate(st, mine))
+        if split in styles_of:
+            styles.add(st, mine)
+    out = pl.concat(parts) if parts else cars.clear()
+    return out.sort("level", "policy", "episode_id", "agent_id"), styles
+
+
+# ============================================================================ classifier
+def _fit_softmax(x: np.ndarray, y: np.ndarray, k: int, l2: float = 1e-3) -> np.ndarray:
+    """Multinomial logistic regression weights (F + 1, k) by L-BFGS in float64 (a convex
+    problem: the same data give the same fit, to the optimiser's tolerance)."""
+    import torch
+
+    xt = torch.as_tensor(np.column_stack([x, np.ones(len(x))]), dtype=torch.float64)
+    yt = torch.as_tensor(y, dtype=torch.long)
+    w = torch.zeros(xt.shape[1], k, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w], max_iter=500, tolerance_grad=1e-9, line_search_fn="strong_wolfe")
+
+    def loss():
+        opt.zero_grad()
+        val = torch.nn.functional.cross_entropy(xt @ w, yt) + l2 * (w[:-1] ** 2).sum()
+        val.backward()
+        return val
+
+    opt.step(loss)
+    return w.detach().numpy()
+
+
+def recoverability(train: pl.DataFrame, test: pl.DataFrame) -> dict:
+    """Predict each test car's alpha from its :data:`CAR_FEATURES` with a classifier fitted
+    on the train cars: accuracy (Wilson 95 % interval) against chance, mean absolute error
+    in alpha (and its standard error), the share within one grid step, the confusion matrix
+    (rows: true alpha, columns: predicted)."""
+    classes = sorted(set(train["alpha"].to_list()))
+    if len(classes) < 2 or test.is_empty():
+        return {"classes": classes, "cars_train": len(train), "cars_test": len(test)}
+    xtr = train.select(CAR_FEATURES).to_numpy()
+    xte = test.select(CAR_FEATURES).to_numpy()
+    mu, sd = xtr.mean(0), xtr.std(0)
+    sd[sd < 1e-9] = 1.0
+    index = {a: i for i, a in enumerate(classes)}
+    ytr = np.array([index[a] for a in train["alpha"]])
+    w = _fit_softmax((xtr - mu) / sd, ytr, len(classes))
+    logits = np.column_stack([(xte - mu) / sd, np.ones(len(xte))]) @ w
+    pred = logits.argmax(1)
+    alphas = np.asarray(classes)
+    true_alpha = test["alpha"].to_numpy()
+    known = np.isin(true_alpha, alphas)
+    yte = np.array([index.get(a, -1) for a in true_alpha])
+    hits = int((pred[known] == yte[known]).sum())
+    n = int(known.sum())
+    err = np.abs(alphas[pred] - true_alpha)
+    confusion = np.zeros((len(classes), len(classes)), np.int64)
+    np.add.at(confusion, (yte[known], pred[known]), 1)
+    lo, hi = wilson(hits, n)
+    return {
+        "classes": classes,
+        "cars_train": len(train),
+        "cars_test": n,
+        "accuracy": hits / n if n else math.nan,
+        "accuracy_lo": lo,
+        "accuracy_hi": hi,
+        "chance": 1.0 / len(classes),
+        "within_one_step": float((np.abs(pred[known] - yte[known]) <= 1).mean()) if n else math.nan,
+        "mae_alpha": float(err.mean()),
+        "mae_alpha_se": float(err.std(ddof=1) / math.sqrt(len(err))) if len(err) > 1 else math.nan,
+        "confusion": confusion.tolist(),
+    }
+
+
+# ============================================================================ styles
+def js_divergence(p: np.ndarray, q: np.ndarray) -> float:
+    """Jensen-Shannon divergence of two histograms, base 2 (0 ... 1); NaN if either is empty."""
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    if p.sum() <= 0 or q.sum() <= 0:
+        return math.nan
+    p, q = p / p.sum(), q / q.sum()
+    m = 0.5 * (p + q)
+
+    def kl(a):
+        nz = a > 0
+        return float((a[nz] * np.log2(a[nz] / m[nz])).sum())
+
+    return max(0.0, 0.5 * kl(p) + 0.5 * kl(q))
+
+
+def rates(cars: pl.DataFrame, classes: list[float]) -> dict:
+    """Collision, off-road and goal rates of ``cars`` per alpha, with Wilson intervals."""
+    out = {}
+    for a in classes:
+        sub = cars.filter(pl.col("alpha") == a)
+        n = len(sub)
+        row: dict = {"cars": n}
+        for outcome in ("collision", "offroad", "goal"):
+            k = int((sub["outcome"] == outcome).sum())
+            lo, hi = wilson(k, n)
+            row[outcome] = k / n if n else math.nan
+            row[f"{outcome}_lo"], row[f"{outcome}_hi"] = lo, hi
+        out[f"{a:g}"] = row
+    return out
+
+
+# ============================================================================ the report
+def diversity(root: str | PathLike[str], levels: Sequence[int] | None = None) -> dict:
+    """The diversity report of a dataset (see the module docstring), as plain data:
+    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``."""
+    cars, styles = car_features(root)
+    out: dict = {"car_features": list(CAR_FEATURES), "levels": {}}
+    if cars.is_empty():
+        return out
+    for (level, policy), group in cars.sort("level", "policy").group_by(
+        ["level", "policy"], maintain_order=True
+    ):
+        if levels and level not in levels:
+            continue
+        train = group.filter(pl.col("split") == "train")
+        test = group.filter(pl.col("split") == "test")
+        classes = sorted(set(group["alpha"].to_list()))
+        out["levels"].setdefault(str(level), {})[policy] = {
+            "recoverability": recoverability(train, test),
+            "styles": styles.report(level, policy, classes),
+            "rates": rates(test, classes),
+        }
+    return out

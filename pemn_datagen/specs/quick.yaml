@@ -1,0 +1,14 @@
+# Real data in minutes: the six levels of level1-6, driven by the rule driver with
+# personality over the whole alpha grid (policy "rule"), nothing trained. Each car's alpha
+# sets its give-way margin, how long it holds its right of way and its cruise speed
+# (training.bc_prior). `pemn-datagen build quick` writes datasets/quick with its report,
+# dataset card and diversity figures.
+extends: level1-6
+name: quick
+
+training:
+  algorithms: []         # no learned population
+
+generation:
+  rule: true
+  episodes_per_pair: {train: 10, val: 2, test: 5}

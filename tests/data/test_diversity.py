@@ -1,0 +1,126 @@
+"""The diversity measurement: its statistics on known inputs, and on a dataset of rule
+drivers, whose alpha sets their cruise speed and give-way margin (so it must be told from
+their driving far better than chance)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from pemn_datagen.config import load_spec
+from pemn_datagen.data.diversity import (
+    CAR_FEATURES,
+    STEP_FEATURES,
+    car_features,
+    diversity,
+    js_divergence,
+    recoverability,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def rule_built(tmp_path_factory) -> Path:
+    """The smoke levels with rule drivers only (no training): a few seconds."""
+    from pemn_datagen.pipeline.build import build
+
+    spec = load_spec(
+        ROOT / "specs" / "smoke.yaml",
+        ["training.algorithms=[]", "generation.rule=true",
+         "generation.episodes_per_pair={train: 12, val: 0, test: 6}"],
+    )  # fmt: skip
+    root = tmp_path_factory.mktemp("rule") / "ds"
+    build(spec, root, workers=1)
+    return root
+
+
+def test_js_divergence_bounds():
+    p = np.array([1, 2, 3, 0])
+    assert js_divergence(p, p) == pytest.approx(0.0, abs=1e-12)
+    assert js_divergence(np.array([1, 0]), np.array([0, 1])) == pytest.approx(1.0)
+    q = np.array([0, 1, 1, 5])
+    assert js_divergence(p, q) == pytest.approx(js_divergence(q, p))
+    assert 0 < js_divergence(p, q) < 1
+    assert np.isnan(js_divergence(np.zeros(3), p))
+
+
+def _frame(x: np.ndarray, alpha: np.ndarray) -> pl.DataFrame:
+    cols = {c: x[:, i % x.shape[1]] for i, c in enumerate(CAR_FEATURES)}
+    return pl.DataFrame({**cols, "alpha": alpha})
+
+
+def test_recoverability_separable_and_random():
+    rng = np.random.default_rng(0)
+    alphas = np.repeat([0.0, 0.5, 1.0], 200)
+    signal = alphas[:, None] * 10 + rng.normal(0, 0.5, (600, 3))
+    split = rng.permutation(600)
+    tr, te = split[:400], split[400:]
+    r = recoverability(_frame(signal[tr], alphas[tr]), _frame(signal[te], alphas[te]))
+    assert r["accuracy"] > 0.98 and r["mae_alpha"] < 0.02
+    assert r["chance"] == pytest.approx(1 / 3)
+    assert np.asarray(r["confusion"]).sum() == 200
+    noise = rng.normal(0, 1, (600, 3))
+    r = recoverability(_frame(noise[tr], alphas[tr]), _frame(noise[te], alphas[te]))
+    assert r["accuracy_lo"] < 1 / 3 + 0.05 and r["accuracy"] < 0.5
+
+
+def test_car_features_one_row_per_labelled_car(rule_built):
+    cars, _ = car_features(rule_built)
+    agents = pl.read_parquet(rule_built / "agents", hive_partitioning=False)
+    labelled = agents.filter(pl.col("present") & pl.col("alpha").is_not_null())
+    test_train = labelled.join(
+        pl.read_parquet(rule_built / "episodes", hive_partitioning=False)
+        .filter(pl.col("split").is_in(["train", "test"]))
+        .select("episode_id"),
+        on="episode_id",
+    )
+    assert len(cars) == len(test_train) == 2 * 2 * 4 * 18  # 2 levels, 4 pairs, 18 episodes
+    assert set(cars["policy"]) == {"rule"}
+    feats = cars.select(CAR_FEATURES).to_numpy()
+    assert np.isfinite(feats).all()
+    # the cars drive; a car that gives way is one of the two of its episode
+    assert cars["speed_mean"].median() > 2.0
+    per_episode = cars.group_by("episode_id").agg(pl.col("gave_way").sum())
+    assert per_episode["gave_way"].max() <= 1
+
+
+def test_rule_drivers_are_told_apart(rule_built):
+    rep = diversity(rule_built)
+    assert set(rep["levels"]) == {"1", "3"}
+    for level in ("1", "3"):
+        d = rep["levels"][level]["rule"]
+        rc = d["recoverability"]
+        assert rc["classes"] == [0.0, 1.0]
+        assert rc["cars_test"] == 4 * 6 * 2
+        # the rule's cruise speed is 25 % apart between alpha 0 and 1
+        assert rc["accuracy_lo"] > 0.75, rc
+        speed = d["styles"]["speed"]
+        assert speed["mean"]["1"] > speed["mean"]["0"]
+        assert speed["jsd_extremes"] > 2 * speed["jsd_noise_floor"]
+        assert set(d["styles"]) == set(STEP_FEATURES)
+        hist = np.asarray(speed["histograms"]["0"])
+        assert hist.sum() > 0 and len(speed["edges"]) == len(hist) + 1
+        assert d["rates"]["0"]["cars"] == d["rates"]["1"]["cars"] == 4 * 6  # half the cars
+
+
+def test_report_and_cli(rule_built, tmp_path):
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+
+    report = json.loads((rule_built / "report" / "diversity.json").read_text())
+    assert report["levels"]["1"]["rule"]["recoverability"]["accuracy"] > 0.75
+    html = (rule_built / "report" / "index.html").read_text()
+    assert 'id="diversity"' in html and "level1_rule_styles.png" in html
+    assert (rule_built / "report" / "level3_rule_confusion.png").is_file()
+    out = tmp_path / "d.json"
+    res = CliRunner().invoke(app, ["diversity", str(rule_built), "--json", str(out), "-l", "3"])
+    assert res.exit_code == 0, res.output
+    assert "rule" in res.output and json.loads(out.read_text())["levels"].keys() == {"3"}
+    res = CliRunner().invoke(app, ["diversity", str(tmp_path)])
+    assert res.exit_code != 0
