@@ -11,4 +11,4 @@ training:
 
 generation:
   rule: true
-  episodes_per_pair: {train: 10, val: 2, test: 5}
+  episodes_per_pair: {train: 25, val: 5, test: 10}
