@@ -31,7 +31,9 @@ Typical flow (a spec is a YAML file; datasets/NAME is its dataset, NAME the spec
   pemn-datagen ego train datasets/level1-6 -l 1      an ego policy against the traffic
   pemn-datagen ego eval datasets/level1-6            the ego's success, safety, efficiency
 
-Try it small first: pemn-datagen build specs/smoke.yaml (about a minute).
+Real data in minutes: pemn-datagen build quick (rule drivers of every personality, all six
+levels, about 3 minutes, nothing trained). A spec is a file or a packaged name: level1-6
+(the default), quick, smoke (a one-minute pipeline check).
 Run pemn-datagen COMMAND -h for a command's options and an example."""
 
 app = typer.Typer(
@@ -538,9 +540,10 @@ def show(
         bool, typer.Option("--list", help="List the dataset's episode ids and outcomes")
     ] = False,
 ) -> None:
-    """Write a page that replays one episode in any browser, nothing to install: the road,
-    obstacles, both cars (policy and alpha), trails, a time slider, play/pause, the outcome
-    and who yielded. The file is self-contained (no network); open it, or send it. The
+    """Replay one episode in the browser: a self-contained HTML page.
+
+    The page shows the road, obstacles, both cars (policy and alpha), trails, a time slider,
+    play/pause, the outcome and who yielded. It needs no network; open it, or send it. The
     report's own pages, one per level and outcome, are in DIR/report/episodes/.
 
     Example:
@@ -564,8 +567,10 @@ def show(
 
 @app.command()
 def card(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> None:
-    """(Re)write the dataset card README.md (purpose, generation, alpha, counts, schema,
-    outcomes, limitations, license, how to load, citation) from the manifest and tables.
+    """(Re)write the dataset card, DIR/README.md.
+
+    The card (purpose, generation, alpha, counts, schema, outcomes, limitations, license, how
+    to load, citation) is made from the manifest and the tables; build writes it too.
 
     Example:
 
@@ -589,10 +594,13 @@ def diversity(
     ] = None,
     level: LevelOpt = None,
 ) -> None:
-    """Measure how far apart the personalities drive: can a car's alpha be told from its
-    driving (a classifier fitted on train cars, scored on test cars), and how far apart the
-    per-alpha distributions of speed, acceleration, yaw rate, distances and time-to-collision
-    are (Jensen-Shannon divergence). The report shows the same, with figures.
+    """Measure the personalities' diversity: is alpha recoverable from driving?
+
+    A classifier fitted on the train split's cars predicts each test car's alpha from its
+    driving in one episode (accuracy against chance, mean absolute error); the per-alpha
+    distributions of speed, acceleration, yaw rate, distances, time-to-collision and edge
+    clearance are compared by Jensen-Shannon divergence, beside a noise floor. The report
+    shows the same, with figures.
 
     Example:
 
