@@ -956,18 +956,21 @@ def spec_names() -> list[str]:
 
 
 def resolve_spec_path(path: str | Path) -> Path:
-    """The spec file that ``path`` names: ``path`` itself when something is there or when it is
-    written as a path (with a folder, ``./`` or a ``.yaml``/``.yml`` suffix); otherwise, a bare
-    name, the packaged spec of that name (``level1-6`` is ``SPECS_DIR / "level1-6.yaml"``).
+    """The spec file that ``path`` names: ``path`` itself when it is a file or written as a
+    path (with a folder, ``./`` or a ``.yaml``/``.yml`` suffix); otherwise, a bare name, the
+    packaged spec of that name (``level1-6`` is ``SPECS_DIR / "level1-6.yaml"``), even where
+    a directory of that name is in the way.
 
     Raises :class:`SpecError`, listing the packaged names, when neither is there.
     """
     p = Path(path)
-    if p.exists() or str(path) != p.name or p.suffix in (".yaml", ".yml"):
+    if p.is_file() or str(path) != p.name or p.suffix in (".yaml", ".yml"):
         return p
     packaged = SPECS_DIR / f"{p.name}.yaml"
-    if packaged.is_file():
+    if packaged.is_file():  # also past a directory of that name (a dataset called quick)
         return packaged
+    if p.exists():
+        return p
     raise SpecError(
         str(p), [("(file)", f"no such spec file, nor a packaged spec of that name {_known()}")]
     )

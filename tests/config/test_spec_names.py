@@ -89,3 +89,12 @@ def test_the_cli_takes_a_name(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "Traceback" not in r.output
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and all(name in lines[0] for name in spec_names())
+
+
+def test_a_directory_of_that_name_does_not_hide_the_packaged_spec(tmp_path, monkeypatch):
+    """A dataset directory called like its spec (``quick/``) in the working directory."""
+    from pemn_datagen.config import load_spec
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "quick").mkdir()
+    assert load_spec("quick").name == "quick"
