@@ -90,15 +90,7 @@ def _car_track(scene: Scene, k: int, car: Car) -> dict:
             "object_id": tid,
             "track_length": T,
             "dataset": DATASET,
-            "agent_id": car.agent_id,
-            "role": car.role,
-            "alpha": car.alpha,
-            "beta": car.beta,
-            "policy": car.policy,
-            "checkpoint": car.checkpoint,
-            "outcome": car.outcome,
-            "outcome_step": car.outcome_step,
-            "yielded": None if scene.yielder is None else car.agent_id == scene.yielder,
+            **scene.labels(car),
         },
     }
 

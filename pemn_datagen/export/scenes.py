@@ -19,6 +19,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
 from ..data.loaders import Selection
+from ..data.loaders.shards import feature_points
 from ..data.schema import DatasetError
 
 #: per-step channels a scene carries, float32, map frame
@@ -91,6 +92,21 @@ class Scene:
     def num_steps(self) -> int:
         return len(self.t)
 
+    def labels(self, car: Car) -> dict:
+        """What the exports carry of a car beyond its track: personality, policy, outcome and
+        whether it gave way (None when nobody did)."""
+        return {
+            "agent_id": car.agent_id,
+            "role": car.role,
+            "alpha": car.alpha,
+            "beta": car.beta,
+            "policy": car.policy,
+            "checkpoint": car.checkpoint,
+            "outcome": car.outcome,
+            "outcome_step": car.outcome_step,
+            "yielded": None if self.yielder is None else car.agent_id == self.yielder,
+        }
+
     def car_index(self, agent_id: int) -> int:
         return next(i for i, c in enumerate(self.cars) if c.agent_id == agent_id)
 
@@ -134,12 +150,7 @@ def _roads(sel: Selection, s: int, ids: list[str], pred: pc.Expression | None) -
     e = _index(df["episode_id"], ids, path)
     kind = _np(df, "kind")
     fid = _np(df, "feature_id").astype(np.int64)
-    xs, ys = df["xs"].combine_chunks(), df["ys"].combine_chunks()
-    n = pc.list_value_length(xs).to_numpy(zero_copy_only=False).astype(np.int64)
-    if not np.array_equal(n, pc.list_value_length(ys).to_numpy(zero_copy_only=False)):
-        raise DatasetError(path, "xs and ys of a map feature differ in length")
-    flat = np.stack([pc.list_flatten(xs).to_numpy(), pc.list_flatten(ys).to_numpy()], -1)
-    flat = flat.astype(np.float32, copy=False)
+    flat, n = feature_points(df, path)
     start = np.concatenate([[0], np.cumsum(n)])
     lines: list[dict[tuple[str, int], np.ndarray]] = [{} for _ in ids]
     boxes: list[list[tuple[int, np.ndarray]]] = [[] for _ in ids]

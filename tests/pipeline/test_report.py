@@ -23,16 +23,6 @@ from pemn_datagen.pipeline.report import render_report, report_main
 
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
 ROAD_LEN, HALF_W, DT, STEPS = 150.0, 3.6, 0.2, 100
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 # (policy_left, alpha_left, policy_right, alpha_right, episodes, split) per level
 LEVELS: dict[int, list[tuple[str, float | None, str, float | None, int, str]]] = {
@@ -327,25 +317,12 @@ def test_level_without_pairs(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert report_main(tmp_path / "nothing-here") == 2
 
 
-def _chromium() -> str:
-    exe = shutil.which("chromium") or (
-        "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
-    )
-    if exe is None:
-        pytest.fail(
-            "Chromium not found (needed for the report screenshot test): run "
-            "scripts/install_chromium.sh"
-        )
-    return exe
-
-
 def test_page_renders_in_chromium(
-    dataset: tuple[Path, dict[int, list], Path], tmp_path: Path
+    dataset: tuple[Path, dict[int, list], Path], tmp_path: Path, chromium: list[str]
 ) -> None:
     root, _, index = dataset
-    exe = _chromium()
     n_img = len(_parse(index).imgs)
-    flags = [exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
+    flags = chromium
 
     shot = root / "report-screenshot.png"
     subprocess.run(

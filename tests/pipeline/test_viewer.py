@@ -28,25 +28,6 @@ from pemn_datagen.pipeline.report.viewer import choose_viewer_episodes
 
 ROOT = Path(__file__).resolve().parents[2]
 OUTCOMES = ("goal", "collision", "offroad", "deadlock", "timeout")
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def _chromium() -> str:
-    exe = shutil.which("chromium") or (
-        "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
-    )
-    if exe is None:
-        pytest.fail("Chromium not found (the viewer test needs it): scripts/install_chromium.sh")
-    return exe
 
 
 def _table(root: Path, name: str, *columns: str) -> pl.DataFrame:
@@ -160,12 +141,11 @@ def _moments(data: dict) -> tuple[int, int, int]:
     pytest.fail("no car moves in the episode")
 
 
-def test_page_plays_in_chromium(built: Path, tmp_path: Path) -> None:
-    exe = _chromium()
+def test_page_plays_in_chromium(built: Path, tmp_path: Path, chromium: list[str]) -> None:
     page = sorted((built / "report" / "episodes").iterdir())[0]
     data = _data(page)
     t0, t1, car = _moments(data)
-    flags = [exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
+    flags = chromium
 
     seen = []
     for t in (t0, t1):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -93,6 +94,19 @@ def _slots(group: np.ndarray) -> np.ndarray:
     return out
 
 
+def feature_points(df: pa.Table, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a maps table's features, all rows end to end, (sum n, 2) float32, and
+    each row's count n (rows,) int64; ``path`` names the file in the error of a row whose xs
+    and ys differ in length."""
+    xs, ys = df["xs"].combine_chunks(), df["ys"].combine_chunks()
+    n = pc.list_value_length(xs).to_numpy(zero_copy_only=False).astype(np.int64)
+    if not np.array_equal(n, pc.list_value_length(ys).to_numpy(zero_copy_only=False)):
+        raise DatasetError(path, "xs and ys of a map feature differ in length")
+    flat = np.stack([pc.list_flatten(xs).to_numpy(), pc.list_flatten(ys).to_numpy()], -1)
+    flat = flat.astype(np.float32, copy=False)
+    return flat, n
+
+
 def _load_maps(sel: Selection, s: int, ids: np.ndarray, pred: Expr | None,
                kinds: Sequence[str], points: int) -> _Maps:  # fmt: skip
     """Road polylines cut into pieces of ``points`` points that share their end points
@@ -103,12 +117,7 @@ def _load_maps(sel: Selection, s: int, ids: np.ndarray, pred: Expr | None,
     df = _read(path, ["episode_id", "kind", "xs", "ys"], want if pred is None else pred & want)
     E = len(ids)
     e = _codes(df["episode_id"], ids, path=path)
-    xs, ys = df["xs"].combine_chunks(), df["ys"].combine_chunks()
-    n = pc.list_value_length(xs).to_numpy(zero_copy_only=False).astype(np.int64)
-    if not np.array_equal(n, pc.list_value_length(ys).to_numpy(zero_copy_only=False)):
-        raise DatasetError(path, "xs and ys of a map feature differ in length")
-    flat = np.stack([pc.list_flatten(xs).to_numpy(), pc.list_flatten(ys).to_numpy()], -1)
-    flat = flat.astype(np.float32, copy=False)
+    flat, n = feature_points(df, path)
     start = np.cumsum(n) - n
     is_box = _np(df, "kind") == "obstacle"
     if np.any(n[is_box] != 4):

@@ -29,7 +29,7 @@ import polars as pl
 from ...io import atomic_write_text
 from ...sim.codes import OUTCOMES
 from .figures import _fmt_alpha
-from .tables import CAR_SIZE, MAP_COLUMNS, _project, _scan
+from .tables import CAR_SIZE, MAP_COLUMNS, STEP_COLUMNS, _project, _scan
 
 __all__ = [
     "PAGES_DIR",
@@ -80,14 +80,7 @@ VIEW_AGENT_COLUMNS: dict[str, Any] = {
     "width": pl.Float64,
 }
 VIEW_STEP_COLUMNS: dict[str, Any] = {
-    "episode_id": pl.String,
-    "step": pl.Int32,
-    "agent_id": pl.Int32,
-    "x": pl.Float64,
-    "y": pl.Float64,
-    "yaw": pl.Float64,
-    "speed": pl.Float64,
-    "valid": pl.Boolean,
+    **STEP_COLUMNS,  # the report's: pose, speed, valid
     "collided": pl.Boolean,
     "offroad": pl.Boolean,
 }
