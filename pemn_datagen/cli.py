@@ -97,6 +97,19 @@ OutOpt = Annotated[
     Path | None,
     typer.Option(help="Dataset directory (default datasets/NAME, NAME the spec's name)"),
 ]
+ExecutorOpt = Annotated[
+    str, typer.Option(help="local (this machine) or ray (a Ray cluster, see --address)")
+]
+AddressOpt = Annotated[
+    str | None,
+    typer.Option(help="Ray cluster address HOST:PORT (default: a Ray instance on this machine)"),
+]
+# two side by side: on a 2-core machine faster than one at a time with training.threads 2,
+# the same checkpoints either way (docs/design.md, "Training")
+JobsOpt = Annotated[
+    int,
+    typer.Option(min=1, help="Population jobs side by side on this machine (local executor)"),
+]
 
 
 def _dataset_root(spec: Spec, out: Path | None) -> Path:
@@ -291,11 +304,16 @@ def train(
     ] = None,
     out: OutOpt = None,
     set_: SetOpt = None,
+    executor: ExecutorOpt = "local",
+    jobs: JobsOpt = 2,
+    address: AddressOpt = None,
 ) -> None:
     """Train the population only, reusing finished jobs (build does this first).
 
     Per level: a personality-conditioned PeMN base, a fine-tune per personality pair, and
-    the baselines, written under the dataset's population/ folder.
+    the baselines, written under the dataset's population/ folder. A job starts as soon as
+    what it starts from exists: --jobs N side by side on this machine, or as Ray tasks with
+    --executor ray [--address HOST:PORT] (every node must see the output directory).
 
     Example:
 
@@ -303,16 +321,17 @@ def train(
     """
     from rich.progress import (
         BarColumn,
+        MofNCompleteColumn,
         Progress,
         TextColumn,
         TimeElapsedColumn,
-        TimeRemainingColumn,
     )
 
     from .pipeline.outdir import BuildError, claim, locked, owner, write_marker
     from .rl.checkpoints import CheckpointError
     from .rl.jobs import plan
     from .rl.population import train_population
+    from .rl.workers import RayMissing
 
     s = _spec(spec, set_)
     out = _dataset_root(s, out)
@@ -321,28 +340,27 @@ def train(
         if a not in ("pemn", "ippo", "mappo", "mfpo"):
             _fail(f"--algo: unknown algorithm {a!r}; use pemn, ippo, mappo or mfpo")
     pairs = [_pair(p) for p in pair] if pair else None
-    jobs = plan(s, levels, pairs, algo)
-    total = sum(j.budget for j in jobs)
-    cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}"),
-            TimeElapsedColumn(), TimeRemainingColumn())  # fmt: skip
+    if executor not in ("local", "ray"):
+        _fail(f"--executor: unknown executor {executor!r}; use local or ray")
+    planned = plan(s, levels, pairs, algo)
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), TextColumn("eta {task.fields[eta]}"))  # fmt: skip
     with Progress(*cols) as progress:
-        task = progress.add_task(f"{len(jobs)} jobs", total=total)
-        base = {"done": 0.0}
+        task = progress.add_task(f"{len(planned)} jobs", total=None, eta="?")
+        state = {"job": ""}
 
-        def on_job(job, status):
-            if status != "training":
-                base["done"] += job.budget
-                progress.update(task, completed=base["done"])
-                progress.console.print(f"level {job.level} {job.name}: {status}")
-            else:
-                progress.update(task, description=f"level {job.level} {job.name}")
-                base["start"] = base["done"]
-                base["job"] = f"level {job.level} {job.name}"
+        def on_progress(p):
+            progress.update(task, completed=p.done, total=p.total,
+                            eta="?" if p.eta_s is None else f"{p.eta_s:,.0f} s",
+                            description=f"{p.running} running, {p.waiting} waiting")  # fmt: skip
+            if p.node.job is not None and p.status != "started":
+                progress.console.print(f"level {p.node.level} {p.node.job.name}: {p.status}")
+            elif p.node.job is not None:
+                state["job"] = f"level {p.node.level} {p.node.job.name}"
 
-        def on_iter(st):
-            progress.update(task, completed=min(base["start"] + st.agent_steps, total))
+        def on_iter(st):  # one job at a time in this process: its iterations
             progress.update(task, description=(
-                f"{base['job']}: {st.agent_steps:,} steps succ {st.rate('goal'):.2f} "
+                f"{state['job']}: {st.agent_steps:,} steps succ {st.rate('goal'):.2f} "
                 f"coll {st.rate('collision'):.2f} {st.sps:,.0f} sps"))  # fmt: skip
 
         t0 = time.perf_counter()
@@ -352,10 +370,13 @@ def train(
             with locked(out):
                 if claim(out, None, False) is None:
                     write_marker(out, None)
-                train_population(s, out, jobs, on_job, on_iter)
-        except (BuildError, CheckpointError) as err:
+                train_population(
+                    s, out, planned, None, on_iter, executor=executor, workers=jobs,
+                    address=address, on_progress=on_progress,
+                )  # fmt: skip
+        except (BuildError, CheckpointError, RayMissing) as err:
             _fail(f"error: {err}", 1)
-    typer.echo(f"population: {len(jobs)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
+    typer.echo(f"population: {len(planned)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
 
 
 @app.command()
@@ -426,9 +447,12 @@ def grid(
 def build(
     spec: SpecArg,
     out: OutOpt = None,
-    executor: Annotated[str, typer.Option(help="local (process pool) or ray")] = "local",
-    workers: Annotated[int | None, typer.Option(min=1, help="Worker processes / Ray CPUs")] = None,
-    address: Annotated[str | None, typer.Option(help="Ray cluster address")] = None,
+    executor: ExecutorOpt = "local",
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="Rollout worker processes / local Ray CPUs")
+    ] = None,
+    address: AddressOpt = None,
+    jobs: JobsOpt = 2,
     overwrite: Annotated[
         bool,
         typer.Option(help="Replace a dataset of another spec (removes only its own files)"),
@@ -477,7 +501,8 @@ def build(
                 console.print(f"{stage} {done}/{total} {text}")
 
         try:
-            summary = build(s, root, executor, workers, overwrite, address, levels, progress)
+            summary = build(s, root, executor, workers, overwrite, address, levels, progress,
+                            jobs=jobs)  # fmt: skip
         except BuildError as err:
             _fail(f"error: {err}", 1)
     table = Table(title=f"{root} (spec {s.spec_hash()})")

@@ -184,7 +184,7 @@ def test_every_dataset_command_of_a_spec_defaults_out_to_datasets_spec_name(tmp_
 
     seen = {}
 
-    def fake_train(spec, root, jobs, on_job, on_iter):
+    def fake_train(spec, root, jobs, on_job, on_iter, **kwargs):
         seen["train"] = root
 
     def fake_grid(root, spec, level, episodes, seed=0):

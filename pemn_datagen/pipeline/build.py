@@ -28,7 +28,6 @@ import shutil
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from ..config import Spec
 from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
+from ..rl.workers import RayMissing, environ, limit_threads, ray_env, ray_session, worker_env
 from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
 from .outdir import (
@@ -132,14 +132,6 @@ class ShardResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def _limit_threads(n: int) -> None:
-    import numba
-    import torch
-
-    torch.set_num_threads(n)
-    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
-
-
 def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> ShardResult:
     """Roll one shard out and write its five files (each atomically). Pure in (spec, shard)."""
     from ..data.mcap_writer import write_mcap
@@ -150,7 +142,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     from ..sim import kernels as K
     from ..sim.rule import prior_config
 
-    _limit_threads(threads)
+    limit_threads(threads)
     spec = Spec.model_validate(spec_dict)
     rootp = Path(root)
     t0 = time.perf_counter()
@@ -242,33 +234,7 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
 
 # ---------------------------------------------------------------------------- executors
 def _worker_init(threads: int) -> None:
-    _limit_threads(threads)  # the environment is worker_env's, set when the worker started
-
-
-def worker_env(threads: int) -> dict[str, str]:
-    """The environment a shard worker process must start with. numba launches its OpenMP
-    team of NUMBA_NUM_THREADS threads (default: every core) on its first parallel kernel,
-    whatever ``set_num_threads`` says later, and the idle team spins after every engine
-    step, starving torch's policy inference in the same process: one level-3 shard, 200
-    episodes, inference 2.3 s with the default team of 2, 0.37 s with NUMBA_NUM_THREADS=1."""
-    n = str(threads)
-    return {"NUMBA_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}
-
-
-@contextmanager
-def _environ(env: dict[str, str]):
-    """``os.environ`` updated with ``env`` inside the block (child processes started in it
-    inherit it), restored after."""
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    limit_threads(threads)  # the environment is worker_env's, set when the worker started
 
 
 def run_local(
@@ -286,7 +252,7 @@ def run_local(
 
     ctx = mp.get_context("spawn")
     with (
-        _environ(worker_env(1)),
+        environ(worker_env(1)),
         ProcessPoolExecutor(
             workers, mp_context=ctx, initializer=_worker_init, initargs=(1,)
         ) as pool,
@@ -306,27 +272,17 @@ def run_ray(
     else a local Ray instance with ``workers`` CPUs is started. Every node must see
     ``root`` (a shared file system) for the checkpoints it reads and the files it writes."""
     try:
-        import ray
-    except ImportError as err:
-        raise BuildError("--executor ray: Ray is not installed (pip install 'ray')") from err
-    started = False
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        started = True
-    try:
-        task = ray.remote(num_cpus=1, runtime_env={"env_vars": worker_env(1)})(_ray_shard)
-        spec_dict = spec.model_dump(mode="json")
-        pending = [task.remote(spec_dict, str(root), s) for s in shards]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                on_done(ray.get(ref))
-    finally:
-        if started:
-            ray.shutdown()
+        with ray_session(workers, address) as ray:
+            opts = {"num_cpus": 1, "runtime_env": {"env_vars": ray_env(1)}}
+            task = ray.remote(**opts)(_ray_shard)
+            spec_dict = spec.model_dump(mode="json")
+            pending = [task.remote(spec_dict, str(root), s) for s in shards]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    on_done(ray.get(ref))
+    except RayMissing as err:
+        raise BuildError(str(err)) from None
 
 
 def _ray_shard(spec_dict: dict, root: str, shard: Shard) -> ShardResult:
@@ -380,9 +336,13 @@ def build(
     levels: list[int] | None = None,
     progress: Callable[[str, int, int, str], None] | None = None,
     report: bool = True,
+    jobs: int = 1,
 ) -> BuildSummary:
     """Build the dataset of ``spec`` into ``root`` (resuming an interrupted build).
-    ``progress(stage, done, total, text)`` is called as work finishes."""
+    ``progress(stage, done, total, text)`` is called as work finishes. ``executor`` runs
+    the population's jobs and the rollout shards: ``local`` (``jobs`` population jobs side
+    by side, ``workers`` shard processes) or ``ray`` (the cluster at ``address``, else a
+    local Ray instance of ``workers`` CPUs)."""
     if executor not in ("local", "ray"):
         raise BuildError(f"--executor: unknown executor {executor!r}; use local or ray")
     workers = workers or os.cpu_count() or 1
@@ -391,18 +351,26 @@ def build(
     root.mkdir(parents=True, exist_ok=True)
     with locked(root):
         claim(root, spec.spec_hash(), overwrite)
-        return _build(spec, root, executor, workers, address, levels, progress, report)
+        if executor != "ray":
+            return _build(spec, root, executor, workers, address, levels, progress, report, jobs)
+        try:
+            with ray_session(workers, address):  # one connection for both stages
+                return _build(spec, root, executor, workers, address, levels, progress, report,
+                              jobs)  # fmt: skip
+        except RayMissing as err:
+            raise BuildError(str(err)) from None
 
 
 def _build(
     spec: Spec, root: Path, executor: str, workers: int, address: str | None,
     levels: list[int] | None, progress: Callable[[str, int, int, str], None] | None,
-    report: bool,
+    report: bool, jobs: int = 1,
 ) -> BuildSummary:  # fmt: skip
     from ..data.manifest import write_manifest
     from ..rl.checkpoints import CheckpointError
     from ..rl.jobs import plan
     from ..rl.population import train_population
+    from ..rl.schedule import Progress
 
     previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
     known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}
@@ -413,19 +381,23 @@ def _build(
 
     # 1. population
     t0 = time.perf_counter()
-    jobs = plan(spec, levels)
-    n_done = [0]
+    plan_jobs = plan(spec, levels)
 
-    def on_job(job, status):
-        if status != "training":
-            n_done[0] += 1
-        say("population", n_done[0], len(jobs), f"level {job.level} {job.name}: {status}")
+    def on_progress(p: Progress) -> None:
+        say("population", p.done, p.total, p.line())
 
-    _limit_threads(spec.training.threads)
+    limit_threads(spec.training.threads)
     try:
-        job_dirs = list(train_population(spec, root, jobs, on_job).values())
+        # on Ray the population's workers are tasks of training.threads CPUs; locally
+        # ``jobs`` processes side by side
+        pop_workers = workers if executor == "ray" else jobs
+        job_dirs = list(train_population(spec, root, plan_jobs, executor=executor,
+                                         workers=pop_workers, address=address,
+                                         on_progress=on_progress).values())  # fmt: skip
     except CheckpointError as err:
         raise BuildError(f"{err}; nothing of the dataset was deleted") from None
+    except RayMissing as err:
+        raise BuildError(str(err)) from None
     # a job file that the previous manifest lists with other bytes is refused here, before
     # any rollout loads it
     population_entries = _population_entries(root, job_dirs, known)

@@ -57,38 +57,51 @@ def warm_start(
     tr = spec.training
     k = tr.clone_candidates(level) if policy.conditioned else 1
     if k == 1:
-        return _fit_clone(spec, level, policy, root), None
-    from .evaluate import clone_score
-
-    episodes = tr.bc_candidate_episodes
+        return fit_clone(spec, level, policy, root), None
     cands, best = [], None
     for i in range(k):
-        seed = tr.seed * k + i
-        cspec = spec.model_copy(update={"training": tr.model_copy(update={"seed": seed})})
-        cand = copy.deepcopy(policy)
-        mse = _fit_clone(cspec, level, cand, root)
-        d = clone_dir(cspec, level, cand, root)
-        # on this seed's validation maps, the same for every candidate
-        score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
-        if score_file.is_file():
-            score = json.loads(score_file.read_text())
-        else:
-            score = clone_score(spec, level, cand, episodes, tr.seed)
-            atomic_write_text(score_file, json.dumps(score))
-        cands.append({"clone": d.name, "seed": seed, **score})
-        log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,
-                 score["success"], score["collision"])  # fmt: skip
+        cand, mse, name, seed, score = fit_candidate(spec, level, policy, root, i)
+        cands.append({"clone": name, "seed": seed, **score})
         rank = (score["success"], -score["collision"])
         if best is None or rank > best[0]:
-            best = (rank, cand, mse, d.name)
+            best = (rank, cand, mse, name)
     policy.load_state_dict(best[1].state_dict())
-    record = {"split": "val", "seed": tr.seed, "episodes_per_pair": episodes,
+    record = {"split": "val", "seed": tr.seed, "episodes_per_pair": tr.bc_candidate_episodes,
               "score": "mean success (ties: collision)", "candidates": cands,
               "chosen": best[3]}  # fmt: skip
     return best[2], record
 
 
-def _fit_clone(spec: Spec, level: int, policy: Policy, root: Path) -> list[float]:
+def fit_candidate(
+    spec: Spec, level: int, policy: Policy, root: Path, i: int
+) -> tuple[Policy, list[float], str, int, dict]:
+    """Candidate ``i`` of the level's conditioned clone (seed training.seed x k + i), fitted
+    and scored on this seed's validation maps unless cached: a copy of ``policy`` holding it,
+    its mean squared error by DAgger round, its directory's name, its seed and its score.
+    The population fits each candidate as a node of its own (``rl.graph``)."""
+    from .evaluate import clone_score
+
+    tr = spec.training
+    k = tr.clone_candidates(level)
+    episodes = tr.bc_candidate_episodes
+    seed = tr.seed * k + i
+    cspec = spec.model_copy(update={"training": tr.model_copy(update={"seed": seed})})
+    cand = copy.deepcopy(policy)
+    mse = fit_clone(cspec, level, cand, root)
+    d = clone_dir(cspec, level, cand, root)
+    # on this seed's validation maps, the same for every candidate
+    score_file = d / f"val-seed{tr.seed}-episodes{episodes}.json"
+    if score_file.is_file():
+        score = json.loads(score_file.read_text())
+    else:
+        score = clone_score(spec, level, cand, episodes, tr.seed)
+        atomic_write_text(score_file, json.dumps(score))
+    log.info("clone candidate %s (seed %d): success %.3f, collision %.3f", d.name, seed,
+             score["success"], score["collision"])  # fmt: skip
+    return cand, mse, d.name, seed, score
+
+
+def fit_clone(spec: Spec, level: int, policy: Policy, root: Path) -> list[float]:
     """Load the level's cached clone of ``spec`` into the policy, fitting and caching it
     first if there is none; returns its mean squared error by DAgger round."""
     tr = spec.training

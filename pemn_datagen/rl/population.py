@@ -1,6 +1,7 @@
-"""Training the population: every job of ``rl.jobs.plan`` in order (a pair fine-tune after
-its base), warm-started from the rule driver's clone or from its parent, each written
-atomically to its job directory; finished jobs are skipped."""
+"""Training the population: one job (``run_job``), warm-started from the rule driver's clone or
+from its parent and written atomically to its job directory; one node of the population
+graph (``run_node``: a job or a clone fit); and the whole graph (``train_population``) on
+an executor of ``rl.schedule``, finished jobs skipped."""
 
 from __future__ import annotations
 
@@ -12,9 +13,12 @@ from pathlib import Path
 
 from ..config import Spec
 from .checkpoints import load_policy, write_job
-from .clone import warm_start
-from .jobs import Job, job_dir, job_key
+from .clone import fit_candidate, fit_clone, warm_start
+from .graph import Node, population_graph
+from .jobs import Job, job_dir
 from .ppo import IterStats, Trainer
+from .schedule import InProcess, LocalPool, Progress, RayTasks, run_graph
+from .workers import ray_session
 
 log = logging.getLogger(__name__)
 
@@ -153,32 +157,70 @@ def _keep_best(
     return rows, cands, best[2]
 
 
+def run_node(spec: Spec | dict, root: str | Path, node: Node, on_iter=None) -> dict:
+    """Run one node (a job already finished is skipped) and return what the scheduler
+    needs: ``{"name", "status", "dir", "seconds"}``. Pure in (spec, node): where it runs
+    changes no byte of what it writes."""
+    if isinstance(spec, dict):
+        spec = Spec.model_validate(spec)
+    root = Path(root)
+    t0 = time.perf_counter()
+    tr = spec.training
+    if node.is_clone:
+        # the policy the first job starting from this clone is built with (the clone itself
+        # starts from a fresh actor of the clone's seed: see rl.clone.fit_clone)
+        policy = Trainer(spec, node.level, node.algo, seed=tr.seed).policy
+        if node.candidate is None:
+            fit_clone(spec, node.level, policy, root)
+        else:
+            fit_candidate(spec, node.level, policy, root, node.candidate)
+        return {"name": node.name, "status": "fitted", "dir": None,
+                "seconds": time.perf_counter() - t0}  # fmt: skip
+    d = node.dir(root)
+    if (d / "job.json").is_file():
+        return {"name": node.name, "status": "skipped (done)", "dir": str(d), "seconds": 0.0}
+    parent_dir = root / node.parent if node.parent else None
+    d = run_job(spec, node.job, root, parent_dir, node.key, on_iter)
+    return {"name": node.name, "status": "trained", "dir": str(d),
+            "seconds": time.perf_counter() - t0}  # fmt: skip
+
+
 def train_population(
     spec: Spec, root: Path, jobs: list[Job],
     on_job: Callable[[Job, str], None] | None = None,
     on_iter: Callable[[IterStats], None] | None = None,
+    executor: str = "local", workers: int = 1, address: str | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
 ) -> dict[str, Path]:  # fmt: skip
-    """Run the jobs in order, skipping finished ones; returns name -> directory."""
-    done: dict[tuple[int, str], str] = {}
-    dirs: dict[str, Path] = {}
-    for job in jobs:
-        parent_key = parent_dir = None
-        if job.parent:
-            if (job.level, job.parent) not in done:
-                raise RuntimeError(f"{job.name}: plan its base {job.parent} before it")
-            parent_key = done[(job.level, job.parent)]
-            parent_dir = dirs[f"level{job.level}/{job.parent}"]
-        key = job_key(spec, job, parent_key)
-        d = job_dir(root, job, key)
-        if (d / "job.json").is_file():
-            status = "skipped (done)"
+    """Run the jobs and the clone fits they need as a dependency graph (``rl.graph``),
+    skipping finished jobs; returns ``"level<L>/<name>"`` -> directory for every job.
+
+    ``executor``: ``local`` runs ``workers`` nodes side by side in processes of their own
+    (in this process when 1, where ``on_iter`` sees every PPO iteration); ``ray`` runs each
+    as a Ray task of ``training.threads`` CPUs on the cluster at ``address`` (else on a
+    local Ray instance of ``workers`` x threads CPUs); every node must see ``root``.
+    ``on_job(job, status)``: "training" when a job starts, then "trained" or "skipped
+    (done)"; ``on_progress``: every change, with the counts and an ETA."""
+    root = Path(root).absolute()  # the workers join it to their paths
+    threads = spec.training.threads
+    nodes = population_graph(spec, jobs)
+
+    def report(p: Progress) -> None:
+        if on_job and p.node.job is not None:
+            on_job(p.node.job, "training" if p.status == "started" else p.status)
+        if on_progress:
+            on_progress(p)
+
+    if executor == "ray":
+        with ray_session(workers * threads, address) as ray:
+            results = run_graph(nodes, root, RayTasks(ray, spec, root, run_node, threads), report)
+    elif executor == "local":
+        if workers <= 1:
+            runner = InProcess(spec, root, run_node, on_iter)
         else:
-            if on_job:
-                on_job(job, "training")
-            d = run_job(spec, job, root, parent_dir, key, on_iter)
-            status = "trained"
-        if on_job:
-            on_job(job, status)
-        done[(job.level, job.name)] = key
-        dirs[f"level{job.level}/{job.name}"] = d
-    return dirs
+            runner = LocalPool(spec, root, run_node, workers, threads)
+        results = run_graph(nodes, root, runner, report)
+    else:
+        raise ValueError(f"executor: unknown executor {executor!r}; use local or ray")
+    return {f"level{n.level}/{n.job.name}": Path(results[n.name]["dir"])
+            for n in nodes if n.job is not None}  # fmt: skip

@@ -96,7 +96,7 @@ def test_bc_candidates_keep_the_best_clone_on_validation_maps(smoke, tmp_path):
 def test_a_clone_depends_on_its_seed_only_not_on_the_policy_it_is_loaded_into(smoke, tmp_path):
     """A clone is cached by its seed, so its fit must start from the actor a Trainer of that
     seed starts with, also when it is fitted for another seed's base (a candidate)."""
-    from pemn_datagen.rl.clone import _fit_clone
+    from pemn_datagen.rl.clone import fit_clone
     from pemn_datagen.rl.ppo import behaviour_clone
 
     tr = smoke.training.model_copy(update={"seed": 3})
@@ -105,7 +105,7 @@ def test_a_clone_depends_on_its_seed_only_not_on_the_policy_it_is_loaded_into(sm
     behaviour_clone(sp, 1, own, tr.bc_samples, tr.bc_epochs, seed=3, num_envs=8,
                     rounds=tr.bc_rounds)  # fmt: skip
     other = Trainer(sp, 1, "pemn", alphas=None, seed=0, num_envs=8).policy  # another start
-    _fit_clone(sp, 1, other, tmp_path)
+    fit_clone(sp, 1, other, tmp_path)
     want, got = own.state_dict(), other.state_dict()
     fitted = [k for k in want if k.startswith(("norm.", "actor.mean."))]
     assert fitted and all(torch.equal(want[k], got[k]) for k in fitted)

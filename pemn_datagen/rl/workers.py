@@ -1,0 +1,78 @@
+"""The thread settings of a worker (a process of the local pool or a Ray task), and the Ray
+connection that the population and the rollouts share."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+def limit_threads(n: int) -> None:
+    """torch's and numba's thread counts in this process (numba's at most the team it
+    started with, ``NUMBA_NUM_THREADS``)."""
+    import numba
+    import torch
+
+    torch.set_num_threads(n)
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+
+
+def worker_env(threads: int) -> dict[str, str]:
+    """The environment a worker process must start with. numba launches its OpenMP
+    team of NUMBA_NUM_THREADS threads (default: every core) on its first parallel kernel,
+    whatever ``set_num_threads`` says later, and the idle team spins after every engine
+    step, starving torch's policy inference in the same process: one level-3 shard, 200
+    episodes, inference 2.3 s with the default team of 2, 0.37 s with NUMBA_NUM_THREADS=1."""
+    n = str(threads)
+    return {"NUMBA_NUM_THREADS": n, "OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n}
+
+
+def ray_env(threads: int) -> dict[str, str]:
+    """A Ray task's environment: ``worker_env``'s, and this process's OpenMP wait policy
+    (passive unless set: see ``pemn_datagen.cli.main``), which a node started with ``ray
+    start`` in another shell would not have."""
+    return worker_env(threads) | {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+
+
+@contextmanager
+def environ(env: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` updated with ``env`` inside the block (child processes started in it
+    inherit it), restored after."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class RayMissing(RuntimeError):
+    """``--executor ray`` without Ray installed."""
+
+
+@contextmanager
+def ray_session(cpus: int | None, address: str | None) -> Iterator[object]:
+    """The ``ray`` module, connected: to the cluster at ``address`` (``HOST:PORT``), else to a
+    local Ray instance with ``cpus`` CPUs; one already connected is used as it is and left
+    connected, one started here is shut down after the block."""
+    try:
+        import ray
+    except ImportError:
+        raise RayMissing("--executor ray: Ray is not installed (pip install 'ray')") from None
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
