@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from ..scenario import box_corners
 from ..stats import wilson
-from .manifest import read_manifest
+from .manifest import read_manifest, table_files
 from .record import time_to_collision
 
 __all__ = ["CAR_FEATURES", "STEP_FEATURES", "car_features", "diversity", "recoverability"]
@@ -67,26 +68,25 @@ STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx"
 
 
 # ============================================================================ reading
-def _files(root: Path, table: str) -> list[Path]:
-    doc = read_manifest(root)
-    paths = [str(e.get("path", "")) for e in doc["files"] if isinstance(e, dict)]
-    return [root / p for p in paths if p.startswith(table + "/")]
-
-
-def _scan(root: Path, table: str, columns: Sequence[str]) -> pl.LazyFrame:
-    files = _files(root, table)
+def _scan(root: Path, entries: list, table: str, columns: Sequence[str]) -> pl.LazyFrame:
+    files = table_files(root, entries, table)
     if not files:
         raise ValueError(f"{root}: the manifest lists no {table} files")
     return pl.scan_parquet(files, hive_partitioning=False).select(columns)
 
 
-def _cars(root: Path, splits: Sequence[str]) -> pl.DataFrame:
-    """The present cars with an alpha, with their episode's level and interaction labels."""
-    agents = _scan(root, "agents", ["episode_id", "agent_id", "role", "alpha", "policy",
-                                    "outcome", "outcome_step", "present"])  # fmt: skip
-    episodes = _scan(root, "episodes", ["episode_id", "level", "split", "dt", "num_steps",
-                                        "road_length_m", "yielder", "yield_s",
-                                        "time_to_pass_s"])  # fmt: skip
+def _cars(root: Path, entries: list, splits: Sequence[str]) -> pl.DataFrame:
+    """The present cars with an alpha, with their episode's level and interaction labels
+    (``entries``: the manifest's files)."""
+    agents = _scan(
+        root, entries, "agents",
+        ["episode_id", "agent_id", "role", "alpha", "policy", "outcome", "outcome_step", "present"],
+    )  # fmt: skip
+    episodes = _scan(
+        root, entries, "episodes",
+        ["episode_id", "level", "split", "dt", "num_steps", "road_length_m", "yielder",
+         "yield_s", "time_to_pass_s"],
+    )  # fmt: skip
     return (
         agents.filter(
             pl.col("present")
@@ -120,17 +120,6 @@ def _map_features(path: Path) -> tuple[dict, dict]:
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(cl, axis=0).T))])
         edges[eid] = (s, np.hypot(*(left - cl).T))
     return edges, {k: np.asarray(v) for k, v in boxes.items()}
-
-
-def _box_corners(x, y, yaw, length, width) -> np.ndarray:
-    """(N, 4, 2) corners of boxes centred at (x, y) with heading yaw."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = 0.5 * length, 0.5 * width
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float64)
-    dx = local[None, :, 0] * hl[:, None]
-    dy = local[None, :, 1] * hw[:, None]
-    return np.stack([x[:, None] + dx * c[:, None] - dy * s[:, None],
-                     y[:, None] + dx * s[:, None] + dy * c[:, None]], axis=-1)  # fmt: skip
 
 
 def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -206,7 +195,7 @@ def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.Da
         if has.any():
             o = {c: pairs["o_" + c].to_numpy()[has].astype(np.float64)
                  for c in ("x", "y", "yaw", "length", "width")}  # fmt: skip
-            box = _box_corners(o["x"], o["y"], o["yaw"], o["length"], o["width"])
+            box = box_corners(np.column_stack([o[c] for c in ("x", "y", "yaw", "length", "width")]))
             near[has] = _point_polygon_distance(px[has], py[has], box)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             corners = obs.get(eid[a])
@@ -329,15 +318,6 @@ class _Styles:
         return out
 
 
-def _first_episode(path: Path) -> str | None:
-    import pyarrow.parquet as pq
-
-    f = pq.ParquetFile(path)
-    if f.metadata.num_rows == 0:
-        return None
-    return f.read_row_group(0, columns=["episode_id"]).column(0)[0].as_py()
-
-
 def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
@@ -346,19 +326,19 @@ def car_features(
     level, split, policy and alpha; and the per-step histograms of the cars of
     ``styles_of``. Reads one steps file at a time (memory: one shard)."""
     root = Path(root)
-    cars = _cars(root, splits)
+    entries = read_manifest(root)["files"]
+    cars = _cars(root, entries, splits)
     styles = _Styles()
     if cars.is_empty():
         return cars, styles
-    first = set(cars["episode_id"].to_list())
+    split_of = dict(zip(cars["episode_id"], cars["split"], strict=True))
     parts = []
-    for path in _files(root, "steps"):
-        eid = _first_episode(path)
-        if eid is None or eid not in first:
+    for path in table_files(root, entries, "steps"):
+        ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)["episode_id"]
+        split = split_of.get(ids[0]) if len(ids) else None
+        if split is None:
             continue  # a shard without labelled cars (a baseline's, or another split's)
-        split = cars.filter(pl.col("episode_id") == eid)["split"][0]
-        ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)
-        mine = cars.filter(pl.col("episode_id").is_in(ids["episode_id"].unique().implode()))
+        mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
         maps = root / "maps" / path.relative_to(root / "steps")  # the shard's maps file
         st = _steps(path, maps, mine, obstacles=split in styles_of)
         parts.append(_aggregate(st, mine))

@@ -108,6 +108,13 @@ def file_entry(root: Path, path: Path) -> dict:
     }
 
 
+def table_files(root: Path, entries: list, table: str) -> list[Path]:
+    """The Parquet files of ``table`` (``steps``, ``agents``, ...) among a manifest's file
+    ``entries`` (its ``files``) of the dataset at ``root``, sorted."""
+    rels = (str(e.get("path", "")) for e in entries if isinstance(e, dict))
+    return sorted(root / r for r in rels if r.startswith(f"{table}/") and r.endswith(".parquet"))
+
+
 def table_counts(agents: list[Path], steps: list[Path]) -> dict:
     """Episode, agent-step and outcome totals read from agents and steps tables: the
     manifest's ``counts``, recomputed the same way by :func:`verify`."""
@@ -266,10 +273,10 @@ def _check_summary(root: Path, doc: dict, entries: list[dict]) -> list[str]:
     counts = doc.get("counts")
     if not isinstance(counts, dict):
         return problems + [f"{MANIFEST}: edited: 'counts' is not an object"]
-    tables = {t: [root / e["path"] for e in entries if e["path"].startswith(f"{t}/")]
-              for t in ("agents", "steps")}  # fmt: skip
     try:
-        real = table_counts(tables["agents"], tables["steps"])
+        real = table_counts(
+            table_files(root, entries, "agents"), table_files(root, entries, "steps")
+        )
     except Exception as exc:  # the tables' own problems are reported per file
         return problems + [f"{MANIFEST}: counts not checked: the tables are unreadable ({exc})"]
     for k in ("episodes", "agent_steps", "outcomes"):

@@ -28,7 +28,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..data.manifest import CARD, MANIFEST, DatasetError, read_manifest
+from ..data.manifest import CARD, MANIFEST, DatasetError, read_manifest, table_files
 from ..data.schema import (
     LEVEL_DIR_GLOB,
     OPTIONAL_COLUMNS,
@@ -151,18 +151,15 @@ def _order(value: str | None, order: tuple[str, ...]) -> tuple[int, str]:
     return (order.index(v) if v in order else len(order), v)
 
 
-def _listed(doc: Mapping[str, Any], root: Path, table: str) -> list[str]:
-    return sorted(str(root / e["path"]) for e in doc["files"]
-                  if isinstance(e, dict) and str(e.get("path", "")).startswith(f"{table}/")
-                  and str(e["path"]).endswith(".parquet"))  # fmt: skip
-
-
 def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
     """Per (level, split, policy), from the tables the manifest lists: episodes with a car of
     that policy, cars, agent-steps (valid step rows) and each outcome's count of cars."""
     import polars as pl
 
-    agents, steps = _listed(doc, root, "agents"), _listed(doc, root, "steps")
+    agents, steps = (
+        table_files(root, doc["files"], "agents"),
+        table_files(root, doc["files"], "steps"),
+    )
     if not agents:
         return []
     try:
@@ -171,7 +168,7 @@ def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
         raise DatasetError(root, f"cannot read the agents and steps tables ({exc})") from exc
 
 
-def _table_counts(agents: list[str], steps: list[str]) -> list[dict[str, Any]]:
+def _table_counts(agents: list[Path], steps: list[Path]) -> list[dict[str, Any]]:
     import polars as pl
 
     keys = ["level", "split", "policy"]

@@ -16,13 +16,13 @@ import numpy as np  # noqa: E402
 
 from ...data.diversity import STEP_FEATURES  # noqa: E402
 from .figures import _save, _write_text  # noqa: E402
-from .html import _e, _img, _table  # noqa: E402
+from .html import _e, _img, _table, fmt_number  # noqa: E402
 
 DIVERSITY_JSON = "diversity.json"
 
 
-def _num(x: float, digits: int = 3) -> str:
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+def _num(x: float | None) -> str:
+    return "–" if x is None or x != x else fmt_number(x)
 
 
 def summary_rows(report: dict) -> list[dict]:
