@@ -37,7 +37,15 @@ from ..config import Spec
 from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
-from ..rl.workers import RayMissing, environ, limit_threads, ray_env, ray_session, worker_env
+from ..rl.workers import (
+    RayMissing,
+    environ,
+    limit_threads,
+    ray_env,
+    ray_session,
+    start_worker,
+    worker_env,
+)
 from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
 from .outdir import (
@@ -234,7 +242,7 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
 
 # ---------------------------------------------------------------------------- executors
 def _worker_init(threads: int) -> None:
-    limit_threads(threads)  # the environment is worker_env's, set when the worker started
+    start_worker(threads)  # the environment is worker_env's, set when the worker started
 
 
 def run_local(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..config import Spec
 from .graph import Node
-from .workers import environ, limit_threads, ray_env, worker_env
+from .workers import environ, limit_threads, ray_env, start_worker, worker_env
 
 Runner = Callable[..., dict]  # (spec or its dict, root, node[, on_iter]) -> result
 
@@ -81,7 +81,7 @@ class LocalPool:
         self._env = environ(worker_env(threads))
         self._env.__enter__()
         self.pool = ProcessPoolExecutor(
-            jobs, mp_context=mp.get_context("spawn"), initializer=limit_threads,
+            jobs, mp_context=mp.get_context("spawn"), initializer=start_worker,
             initargs=(threads,),
         )  # fmt: skip
 

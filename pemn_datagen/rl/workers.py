@@ -18,6 +18,26 @@ def limit_threads(n: int) -> None:
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
 
 
+def start_worker(threads: int) -> None:
+    """A local pool worker's start: ``limit_threads``, and exit when the process that
+    started it is gone. A pool's workers outlive a parent killed with SIGTERM (or SIGKILL):
+    they would go on training and writing into the output directory after the command that
+    owns it has ended, and a rerun would race them."""
+    import threading
+    import time
+
+    limit_threads(threads)
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:  # re-parented: the pool's process has ended
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def worker_env(threads: int) -> dict[str, str]:
     """The environment a worker process must start with. numba launches its OpenMP
     team of NUMBA_NUM_THREADS threads (default: every core) on its first parallel kernel,
