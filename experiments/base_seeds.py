@@ -26,15 +26,27 @@ from pemn_datagen.config import load_spec
 from pemn_datagen.rl.clone import warm_start
 from pemn_datagen.rl.evaluate import grid_rollouts
 from pemn_datagen.rl.ppo import Trainer
-from pemn_datagen.stats import by_alpha
+from pemn_datagen.sim import codes
+from pemn_datagen.stats import alpha_trend, by_alpha
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float]:
-    """(collision by alpha, mean episode success) on validation maps (the seed's own)."""
-    coll, succ = grid_rollouts(spec, level, policy, episodes, spec.training.seed)[:2]
-    return by_alpha(coll), float(succ.mean())
+def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float, str]:
+    """(collision by alpha, mean episode success, the trend: slope +- SE and steps up) on
+    validation maps (the seed's own)."""
+    g = grid_rollouts(spec, level, policy, episodes, spec.training.seed)
+    n = len(spec.personality.alphas)
+    # each pair's agent collision rate per episode, for the cells' standard errors
+    hit = ((g.status == codes.COLLISION) & g.present).sum(1) / np.maximum(g.present.sum(1), 1)
+    se = hit.reshape(n, n, episodes).std(2) / np.sqrt(episodes)
+    slope, slope_se = alpha_trend(spec.personality.alphas, g.collision, se)
+    by = by_alpha(g.collision)
+    up = sum(b > a for a, b in zip(by, by[1:], strict=False))
+    trend = (
+        f"slope {slope:+.3f} +- {slope_se:.3f} ({slope / max(slope_se, 1e-9):.1f} SE), {up}/5 up"
+    )
+    return by, float(g.success.mean()), trend
 
 
 def fmt(by_alpha) -> str:
@@ -72,18 +84,19 @@ def main() -> None:
         trainer.set_anchor()
         t1 = time.perf_counter()
         if not args.no_clone_score:
-            by, succ = grid_scores(spec, lv, trainer.policy, args.episodes)
+            by, succ, trend = grid_scores(spec, lv, trainer.policy, args.episodes)
             print(f"seed {seed} clone ({t1 - t0:.0f} s): collision by alpha {fmt(by)}; "
-                  f"success {succ:.3f}", flush=True)  # fmt: skip
+                  f"success {succ:.3f}; {trend}", flush=True)  # fmt: skip
         t2 = time.perf_counter()
         rows = trainer.train(tr.budget_agent_steps)
         t3 = time.perf_counter()
-        by, succ = grid_scores(spec, lv, trainer.policy, args.episodes)
+        by, succ, trend = grid_scores(spec, lv, trainer.policy, args.episodes)
         last = rows[-1]
         tail = np.mean([r["collision"] for r in rows[-10:]])
         print(f"seed {seed} base ({t3 - t2:.0f} s, {trainer.agent_steps} steps; training "
               f"collision, last 10 iterations: {tail:.3f}): collision by alpha {fmt(by)}; "
-              f"success {succ:.3f}; log_std {last['log_std']:.2f}", flush=True)  # fmt: skip
+              f"success {succ:.3f}; {trend}; log_std {last['log_std']:.2f}",
+              flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -509,6 +509,9 @@ class TrainingSpec(_Strict):
     """Passes over the collected samples after each DAgger round (2 underfits the rule's
     give-way decision: a level-3 clone pair then reaches its goals in 8 % of episodes, with
     12 in 88 %; at most EPOCHS_MAX = 200)."""
+    bc_lr_schedule: Literal["constant", "cosine"] = "constant"
+    """The clone's step size over each DAgger round's passes: constant 1e-3, or cosine-decayed
+    1e-3 -> 1e-4 (about half the level-6 clone's error at the same cost)."""
     bc_over_accel_weight: (
         Annotated[float, Field(ge=1.0)] | dict[int, Annotated[float, Field(ge=1.0)]]
     ) = 1.0
@@ -541,6 +544,15 @@ class TrainingSpec(_Strict):
     mean action and its warm start's (the clone for a level's base and its baselines, the
     base for a pair's fine-tune), on the rollout's states (ours; 0: plain PPO, the paper);
     one weight for every level, or {level: weight} (a level not listed: 0)."""
+    bc_anchor_target: Literal["warm_start", "rule"] = "warm_start"
+    """What the anchor holds the actor's mean action near: ``warm_start`` (the actor the job
+    started from) or ``rule`` (the action the rule driver the clone imitates takes in the
+    rollout's own states: the conditioned prior for PeMN jobs, the personality-blind driver
+    for the baselines), a teacher kept through PPO as in kickstarting (Schmitt et al., 2018)."""
+    reward_alpha: Annotated[float, Field(ge=0.0, le=1.0)] | None = None
+    """An ablation: PPO computes every car's personality reward with this alpha instead of
+    its own (the actor and the rule prior still see the car's own); None: its own (the
+    paper). With 0.5, the cars' styles can come only from the prior."""
     ppo: PPOSpec = PPOSpec()
     select: SelectSpec | None = None
     """Checkpoint selection on validation maps for PeMN jobs; None: keep the last."""

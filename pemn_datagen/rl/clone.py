@@ -40,6 +40,8 @@ def clone_dir(spec: Spec, level: int, policy: Policy, root: Path) -> Path:
     weight = tr.over_accel_weight(level)
     if weight != 1.0:  # in the key only when set: clones from before the setting keep theirs
         payload["over_accel_weight"] = weight
+    if tr.bc_lr_schedule != "constant":  # in the key only when set, as the weight above
+        payload["lr_schedule"] = tr.bc_lr_schedule
     key = content_key(payload)
     return root / "population" / f"level={level}" / f"bc-{kind}-{key}"
 
@@ -119,7 +121,7 @@ def fit_clone(spec: Spec, level: int, policy: Policy, root: Path) -> list[float]
         mse = behaviour_clone(
             spec, level, start, samples, tr.bc_epochs, seed=tr.seed,
             num_envs=min(tr.num_envs, 256), rounds=tr.bc_rounds,
-            over_accel_weight=tr.over_accel_weight(level),
+            over_accel_weight=tr.over_accel_weight(level), lr_schedule=tr.bc_lr_schedule,
         )  # fmt: skip
         state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
         with atomic_dir(d) as tmp:

@@ -64,6 +64,7 @@ _ANCHOR = "bc_anchor"
 _CANDIDATES = "bc_candidates"
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
+_REWARD_ALPHA = "reward_alpha"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
 
 
@@ -99,6 +100,8 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
         k = spec.training.clone_candidates(job.level)
         if k != 1 and job.parent is None and spec.training.warm_start == "rule_bc":
             payload["training"][_CANDIDATES] = [k, spec.training.bc_candidate_episodes]
+        if spec.training.reward_alpha is not None:  # an ablation
+            payload["training"][_REWARD_ALPHA] = spec.training.reward_alpha
         if spec.training.select is not None:  # the base: its own settings only
             sel = spec.training.select.model_dump(mode="json")
             keep = _BASE_SELECT if job.alphas is None else sel
@@ -112,7 +115,7 @@ def _key_exclude(algo: str) -> dict:
         drop = dict.fromkeys(_CONDITIONED_CLONE, True)
     else:
         drop = {_PER_LEVEL: True, "bc_prior": {_ONCOMING}}
-    later = (_SELECT, _OVER_ACCEL, _ANCHOR, _CANDIDATES, "bc_candidate_episodes")
+    later = (_SELECT, _OVER_ACCEL, _ANCHOR, _CANDIDATES, "bc_candidate_episodes", _REWARD_ALPHA)
     return drop | dict.fromkeys(later, True)
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -175,6 +176,9 @@ class Trainer:
         self.update_norm = True  # run_job turns it off for a warm-started policy
         self.anchor_coef = tr.anchor_coef(level)
         self.anchor: torch.nn.Module | None = None  # see set_anchor
+        self.teacher: RuleDriver | None = None  # the rule driver, when it is the anchor
+        self.over_accel = tr.over_accel_weight(level)  # the teacher's loss, as the clone's
+        self.reward_alpha = tr.reward_alpha if self.conditioned else None  # an ablation
         self.agent_steps = 0
         self.iteration = 0
 
@@ -183,6 +187,11 @@ class Trainer:
         update adds ``training.bc_anchor`` x the mean squared distance between the actor's
         mean action and the anchor's on the rollout's states. No-op when the weight is 0."""
         if self.anchor_coef <= 0:
+            return
+        tr = self.spec.training
+        if tr.bc_anchor_target == "rule":  # the rule driver's action in each rollout state
+            prior = prior_config(tr.bc_prior, self.level) if self.conditioned else None
+            self.teacher = RuleDriver(prior)
             return
         self.anchor = copy.deepcopy(self.policy.actor.mean).requires_grad_(False)
 
@@ -226,6 +235,8 @@ class Trainer:
             "done": np.zeros((T, E, A), bool),
             "boot_obs": [],  # (t, env, obs (A, D), valid (A,), alpha (A,)) for timeouts
         }
+        if self.teacher is not None:  # the anchor's targets: the rule driver's actions
+            buf["teach"] = np.zeros((T, E, A, 2), np.float32)
         st = IterStats(agent_steps=0)
         t_env = t_inf = 0.0
         sums = np.zeros(2)
@@ -235,6 +246,8 @@ class Trainer:
             buf["obs"][t] = self.obs
             buf["valid"][t] = valid
             buf["alpha"][t] = self.eng.alpha
+            if self.teacher is not None:
+                buf["teach"][t] = self.teacher(self.eng)
             t0 = time.perf_counter()
             with torch.no_grad():
                 o = self.policy.norm(torch.from_numpy(self.obs))
@@ -244,7 +257,13 @@ class Trainer:
                 logp = dist.log_prob(act).sum(-1)
             act_np = act.numpy()
             t1 = time.perf_counter()
-            out = self.eng.step(np.clip(act_np, -1, 1))
+            if self.reward_alpha is None:
+                out = self.eng.step(np.clip(act_np, -1, 1))
+            else:  # the ablation: the reward's alpha fixed, the cars' own kept for the rest
+                own = self.eng.alpha.copy()
+                self.eng.alpha[...] = self.reward_alpha
+                out = self.eng.step(np.clip(act_np, -1, 1))
+                self.eng.alpha[...] = own
             t2 = time.perf_counter()
             t_inf += t1 - t0
             t_env += t2 - t1
@@ -331,7 +350,10 @@ class Trainer:
             act_in = pol.actor.inputs(cars(obs), cars(alpha))
             c_act, c_logp = cars(torch.from_numpy(buf["act"])), cars(torch.from_numpy(buf["logp"]))
             c_adv, c_ret = cars(adv.sum(-1)), cars(ret)
-            anchor = self.anchor(act_in) if self.anchor is not None else None
+            if self.teacher is not None:
+                anchor = cars(torch.from_numpy(buf["teach"]))
+            else:
+                anchor = self.anchor(act_in) if self.anchor is not None else None
         mb = max(1, cfg.minibatch // self.A)
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0,
                  "anchor": 0.0}  # fmt: skip
@@ -364,7 +386,13 @@ class Trainer:
                     if anchor is None:
                         anc = torch.tensor(0.0)
                     else:  # squared distance of the mean actions from the warm start's
-                        anc = ((dist.loc - anchor.index_select(0, rows)) ** 2).sum(-1).mean()
+                        target = anchor.index_select(0, rows)
+                        err2 = (dist.loc - target) ** 2
+                        if self.teacher is not None and self.over_accel != 1.0:
+                            # the clone's loss: accelerating past the rule weighs more
+                            over = dist.loc[:, 0] > target[:, 0]
+                            err2[:, 0] *= torch.where(over, self.over_accel, 1.0)
+                        anc = err2.sum(-1).mean()
                         loss = loss + self.anchor_coef * anc
                     with torch.no_grad():
                         kl = ((ratio - 1) - (logp - logp_mb)).mean()
@@ -426,6 +454,7 @@ class Trainer:
 def behaviour_clone(
     spec: Spec, level: int, policy: Policy, samples: int, epochs: int, seed: int = 0,
     num_envs: int = 256, rounds: int = 4, over_accel_weight: float = 1.0,
+    lr_schedule: str = "constant",
 ) -> list[float]:  # fmt: skip
     """Imitate the rule driver with DAgger: round 0 records the rule driver driving; each
     later round lets the current actor drive (the rule driver only labels the states it
@@ -433,42 +462,62 @@ def behaviour_clone(
     the observation normaliser; returns each round's final mean squared error. A
     personality-conditioned actor imitates the rule driver with ``training.bc_prior``.
     ``over_accel_weight`` weighs the squared acceleration error where the clone accelerates
-    harder than the rule driver (``training.bc_over_accel_weight``; 1: mean squared error)."""
+    harder than the rule driver (``training.bc_over_accel_weight``; 1: mean squared error);
+    ``lr_schedule`` "cosine" decays Adam's step size 1e-3 -> 1e-4 over each round's passes
+    (``training.bc_lr_schedule``).
+
+    The samples are held once, normalised in place (the statistics are fixed after round
+    0): one float32 observation a sample, whatever the number of rounds."""
     eng = NarrowRoadEngine(spec, level, num_envs, seed=seed, threads=spec.training.threads)
     drv = RuleDriver(prior_config(spec.training.bc_prior, level) if policy.conditioned else None)
     rng = np.random.default_rng(seed)
     grid = np.array(spec.personality.alphas)
     eng.alpha[...] = grid[rng.integers(len(grid), size=eng.alpha.shape)]
     obs = eng.reset()
-    xs, ys, als = [], [], []
+    # a round stops at the first step past its share: at most one step's cars over it
+    cap = samples + rounds * eng.num_envs * eng.num_agents
+    xs = torch.empty((cap, eng.obs_dim), dtype=torch.float32)
+    ys = torch.empty((cap, 2), dtype=torch.float32)
+    als = torch.empty(cap, dtype=torch.float32)
+    n = 0  # rows held
     opt = torch.optim.Adam(policy.actor.mean.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
     errors = []
+    scale = None  # the normaliser's (mean, std), fixed after round 0
     for rnd in range(rounds):
-        n = 0
-        while n < samples // rounds:
+        goal = n + samples // rounds
+        first = n
+        while n < goal:
             valid = eng.status == codes.IN_PLAY
-            label = drv(eng).copy()
-            xs.append(obs[valid].copy())
-            ys.append(label[valid].copy())
-            als.append(eng.alpha[valid].copy())
-            n += int(valid.sum())
-            act = label if rnd == 0 else policy.act(obs, eng.alpha)
+            label = drv(eng)
+            k = int(valid.sum())
+            xs[n : n + k] = torch.from_numpy(obs[valid])
+            ys[n : n + k] = torch.from_numpy(label[valid])
+            als[n : n + k] = torch.from_numpy(eng.alpha[valid])
+            n += k
+            act = label.copy() if rnd == 0 else policy.act(obs, eng.alpha)
             out = eng.step(act)
             if out.env_done.any():
                 k = int(out.env_done.sum())
                 eng.alpha[out.env_done] = grid[rng.integers(len(grid), size=(k, eng.num_agents))]
             obs = out.obs
-        x = torch.from_numpy(np.concatenate(xs))
-        y = torch.from_numpy(np.concatenate(ys))
-        al = torch.from_numpy(np.concatenate(als))
         if rnd == 0:
-            policy.norm.update(x)
-        with torch.no_grad():  # the statistics are fixed from here on: normalise once
-            x = policy.norm(x)
+            policy.norm.update(xs[:n])
+            norm = policy.norm
+            scale = (norm.mean.float(), torch.sqrt(norm.var.float() + 1e-8))
+        with torch.no_grad():  # RunningNorm.forward in place, on this round's new rows
+            xs[first:n].sub_(scale[0]).div_(scale[1]).clamp_(-10, 10)
+        x, y, al = xs[:n], ys[:n], als[:n]
+        steps = epochs * -(-n // 4096)
+        step = 0
         for _ in range(epochs):
-            perm = torch.randperm(len(x), generator=gen)
-            for i in range(0, len(x), 4096):
+            perm = torch.randperm(n, generator=gen)
+            for i in range(0, n, 4096):
+                if lr_schedule == "cosine":
+                    lr = 1e-4 + 0.5 * (1e-3 - 1e-4) * (1 + math.cos(math.pi * step / steps))
+                    for g in opt.param_groups:
+                        g["lr"] = lr
+                step += 1
                 idx = perm[i : i + 4096]  # index_select: the rows of x[idx], faster
                 pred = policy.actor(x.index_select(0, idx), al.index_select(0, idx))
                 label = y.index_select(0, idx)
@@ -480,5 +529,5 @@ def behaviour_clone(
                 loss.backward()
                 opt.step()
         errors.append(float(loss.detach()))
-        log.info("behaviour cloning round %d: %d samples, mse %.5f", rnd, len(x), errors[-1])
+        log.info("behaviour cloning round %d: %d samples, mse %.5f", rnd, n, errors[-1])
     return errors

@@ -95,3 +95,66 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     assert held_reported > 0.0
     # an actor that does not move is at distance 0 from its anchor, car by car
     assert drift(100.0, lr=1e-12)[1] < 1e-8
+
+
+def test_rule_anchor_pulls_the_actor_toward_the_rule_drivers_actions(smoke):
+    """``bc_anchor_target: rule``: each rollout records the action the clone's rule driver
+    (with the level's personality prior) takes in every state the policy visits, and the
+    updates pull the actor's mean action toward it; with weight 0 nothing is recorded."""
+    from pemn_datagen.sim.rule import RuleDriver, prior_config
+
+    def trainer_for(weight: float) -> Trainer:
+        ppo = smoke.training.ppo.model_copy(
+            update={"lr": 0.01, "lr_schedule": "constant", "value_warmup_iters": 0})  # fmt: skip
+        tr_spec = smoke.training.model_copy(
+            update={"bc_anchor": weight, "bc_anchor_target": "rule", "ppo": ppo})  # fmt: skip
+        sp = smoke.model_copy(update={"training": tr_spec})
+        return Trainer(sp, 1, "pemn", alphas=(0.2, 0.8), seed=0, num_envs=8)
+
+    trainer = trainer_for(100.0)
+    trainer.set_anchor()
+    assert trainer.anchor is None and trainer.teacher is not None
+    first = RuleDriver(prior_config(smoke.training.bc_prior, 1))(trainer.eng).copy()
+    buf = trainer.collect()
+    valid0 = buf["valid"][0]
+    np.testing.assert_array_equal(buf["teach"][0][valid0], first[valid0])
+    pol = trainer.policy
+    valid = buf["valid"][:-1]
+    obs = pol.norm(torch.from_numpy(buf["obs"][:-1][valid]))
+    alpha = torch.from_numpy(buf["alpha"][:-1][valid])
+    teach = torch.from_numpy(buf["teach"][valid])
+
+    def distance() -> float:
+        with torch.no_grad():
+            return float(((pol.actor(obs, alpha) - teach) ** 2).sum(-1).mean())
+
+    before = distance()
+    for _ in range(3):
+        reported = trainer.update(buf)["anchor"]
+    assert distance() < 0.5 * before
+    assert reported > 0.0
+    unanchored = trainer_for(0.0)
+    unanchored.set_anchor()
+    assert unanchored.teacher is None and "teach" not in unanchored.collect()
+
+
+def test_reward_alpha_fixes_the_rewards_alpha_and_keeps_the_cars_own(smoke):
+    """``training.reward_alpha`` (the ablation "prior only"): two selfish cars (alpha 1) get
+    no cooperative reward, and with the reward's alpha fixed at 0.5 they do once they are
+    near each other; the actor and the rollout still see each car's own alpha."""
+
+    def coop_rewards(reward_alpha: float | None) -> tuple[float, np.ndarray]:
+        tr_spec = smoke.training.model_copy(update={"reward_alpha": reward_alpha})
+        sp = smoke.model_copy(update={"training": tr_spec})
+        trainer = Trainer(sp, 1, "pemn", alphas=(1.0, 1.0), seed=0, num_envs=8)
+        total, alphas = 0.0, []
+        for _ in range(8):  # until the cars have met
+            buf = trainer.collect()
+            total += float(np.abs(buf["rew"][..., 1]).sum())
+            alphas.append(buf["alpha"][buf["valid"]])
+        return total, np.concatenate(alphas)
+
+    own, own_alpha = coop_rewards(None)
+    fixed, fixed_alpha = coop_rewards(0.5)
+    assert own == 0.0 and fixed > 0.0
+    assert (own_alpha == 1.0).all() and (fixed_alpha == 1.0).all()
