@@ -59,45 +59,34 @@ personality:
 
 training:
   algorithms: [pemn, ippo, mappo, mfpo]
-  warm_start: rule_bc            # ours: DAgger on the rule driver, then PPO (none: from scratch)
-  bc_samples: 2000000
-  # the PeMN clone's samples, per level: with 2M, level 6's collision trend came out reversed;
-  # 4M fixed it and made levels 3 and 5 safer at the cooperative end, but did worse on levels
-  # 2 and 4 (one seed each, README "Training"); level 1: 4M with two candidates (below)
-  bc_samples_conditioned: {1: 4000000, 3: 4000000, 5: 4000000, 6: 4000000}
-  # level 1: the clone's error toward accelerating costs 10x its error toward braking (a
-  # clone cannot fit the rule's brake-or-go step; with plain MSE the waiting cooperative car
-  # set off early: (0, 0) collision 0.16); chosen from 1 / 4 / 10 on validation maps
-  # (README "Training"); other levels not tried yet
-  bc_over_accel_weight: {1: 10.0}
-  # ours: fit this many PeMN clones (seeds k x seed + 0 ... k - 1) and keep the one with the
-  # best validation success. Level 1: of three 4M clones, two were safe and near monotone in
-  # alpha, one gave way poorly (alpha 0 collision 0.146; README "Training"); two, not three,
-  # to keep the population under 90 min; other levels: 1
-  bc_candidates: {1: 2}
-  bc_epochs: 12                  # 2 underfits the give-way decision (level 3: 8 % vs 88 %)
-  # ours: the conditioned clone imitates a rule driver whose alpha sets its give-way margin
-  # (2 s - 6 s x alpha), how long it holds its right of way (20 m x alpha) and its speed;
-  # strength 0 = the paper (personality from the reward alone: every pair then drives alike)
-  # level 1: a car that gives way expects an oncoming car with nothing left to wait for to
-  # come on at 8 m/s x (1 - alpha) or more, not at its current (swerving) speed: the rule's
-  # mixed pairs collided there ((1, 0) 0.025 -> 0 on validation maps); other levels: the
-  # current speed (the rule's trends there barely change, README "The rule-based driver")
+  # One recipe for every level (docs/results.md "One recipe"). The warm start: DAgger on the
+  # rule driver, 1M samples x 12 passes a round, the step size cosine-decayed in each round
+  warm_start: rule_bc
+  bc_samples: 1000000
+  bc_epochs: 12
+  bc_lr_schedule: cosine
+  # the clone's error toward accelerating costs 10x its error toward braking: a clone cannot
+  # fit the rule's brake-or-go step, and an error toward going is a collision where one
+  # toward braking is a delay
+  bc_over_accel_weight: 10.0
+  # the conditioned clone imitates a rule driver whose alpha sets its give-way margin
+  # (2 s - 6 s x alpha), how long it holds its right of way (20 m x alpha) and its speed, and
+  # times an oncoming car with nothing left to wait for at 8 m/s x (1 - alpha) or more;
+  # strength 0 = the paper (personality from the reward alone)
   bc_prior: {strength: 1.0, margin_span_s: 6.0, commit_span_m: 20.0, cruise_span: 0.25,
-             oncoming_min_mps: {1: 8.0}}
-  # ours: PPO's mean action is held near its warm start's (the clone's for a base and the
-  # baselines, the base's for a pair) by this weight x their squared distance. Level 1, plain
-  # PPO (0): the base's validation collision by alpha went 0.002 ... 0.013, 0.065 ... 0.048
-  # and 0.198 ... 0.210 with seeds 0 / 1 / 2 (the clones: at most 0.029); with 3, at most
-  # 0.036 on every seed (experiments/base_seeds.py, README "Training"); other levels: 0
-  # (level 3's clones are poor and PPO repairs them: seed 0's base 0.003 ... 0.192, with 3
-  # it stays near its clone, 0.171 ... 0.292)
-  bc_anchor: {1: 3.0}
+             oncoming_min_mps: 8.0}
+  # PPO keeps imitating that rule driver on its own states: each update adds 3 x the clone's
+  # loss between the actor's mean action and the rule's (kickstarting). Held to the clone
+  # instead (warm_start), a poor clone stays poor; with no anchor, PPO under the paper's
+  # reward drifts from a safe clone by an amount that changes with the seed
+  bc_anchor: 3.0
+  bc_anchor_target: rule
   budget_agent_steps: 4000000    # per level: the alpha-conditioned PeMN base
   pair_budget_agent_steps: 200000  # each personality pair: a fine-tune of the base
   baseline_budget_agent_steps: 1500000  # IPPO, MAPPO, MFPO: each from its own clone
   num_envs: 512
   seed: 0
+  threads: 1             # a job a core: --jobs 2 (the default) fills this machine's two
   ppo: {lr: 0.0003, gamma: 0.99, gae_lambda: 0.95, clip: 0.2, epochs: 2, hidden: [64, 64]}
 
 generation:

@@ -109,3 +109,27 @@ def test_a_clone_depends_on_its_seed_only_not_on_the_policy_it_is_loaded_into(sm
     want, got = own.state_dict(), other.state_dict()
     fitted = [k for k in want if k.startswith(("norm.", "actor.mean."))]
     assert fitted and all(torch.equal(want[k], got[k]) for k in fitted)
+
+
+def test_the_cosine_schedule_fits_another_clone_under_another_key(smoke, tmp_path):
+    """``training.bc_lr_schedule: cosine`` decays the clone's step size: the same samples
+    and passes fit other weights, cached under another key; ``constant`` keeps the key it
+    had before the setting existed."""
+    from pemn_datagen.rl.clone import clone_dir, fit_clone
+
+    def fitted(schedule: str):
+        # several passes a round: the first step of a round is at the full step size
+        tr = smoke.training.model_copy(update={"bc_lr_schedule": schedule, "bc_epochs": 3})
+        sp = smoke.model_copy(update={"training": tr})
+        pol = Trainer(sp, 1, "pemn", seed=0, num_envs=4).policy
+        fit_clone(sp, 1, pol, tmp_path)
+        return clone_dir(sp, 1, pol, tmp_path), pol.actor.mean.state_dict()
+
+    const_dir, const = fitted("constant")
+    cos_dir, cos = fitted("cosine")
+    assert const_dir != cos_dir and (cos_dir / "actor.pt").is_file()
+    assert any(not torch.equal(const[k], cos[k]) for k in const)
+    # a constant schedule is the key from before the setting: no "lr_schedule" entry
+    sp = smoke.model_copy(update={"training": smoke.training.model_copy(update={"bc_epochs": 3})})
+    pol = Trainer(sp, 1, "pemn", seed=0, num_envs=4).policy
+    assert clone_dir(sp, 1, pol, tmp_path) == const_dir
