@@ -26,8 +26,7 @@ def start_worker(threads: int) -> None:
     import threading
     import time
 
-    limit_threads(threads)
-    parent = os.getppid()
+    parent = os.getppid()  # first: the imports below take seconds
 
     def watch() -> None:
         while True:
@@ -36,6 +35,7 @@ def start_worker(threads: int) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+    limit_threads(threads)
 
 
 def worker_env(threads: int) -> dict[str, str]:
