@@ -386,13 +386,10 @@ class Trainer:
                     if anchor is None:
                         anc = torch.tensor(0.0)
                     else:  # squared distance of the mean actions from the warm start's
-                        target = anchor.index_select(0, rows)
-                        err2 = (dist.loc - target) ** 2
-                        if self.teacher is not None and self.over_accel != 1.0:
-                            # the clone's loss: accelerating past the rule weighs more
-                            over = dist.loc[:, 0] > target[:, 0]
-                            err2[:, 0] *= torch.where(over, self.over_accel, 1.0)
-                        anc = err2.sum(-1).mean()
+                        # toward the rule teacher: the clone's own loss
+                        w = self.over_accel if self.teacher is not None else 1.0
+                        anc = clone_error(dist.loc, anchor.index_select(0, rows), w)
+                        anc = anc.sum(-1).mean()
                         loss = loss + self.anchor_coef * anc
                     with torch.no_grad():
                         kl = ((ratio - 1) - (logp - logp_mb)).mean()
@@ -449,6 +446,15 @@ class Trainer:
             if on_iter:
                 on_iter(st)
         return rows
+
+
+def clone_error(pred: torch.Tensor, label: torch.Tensor, over_accel_weight: float) -> torch.Tensor:
+    """The clone's squared error per (accel, steer), the acceleration's weighed
+    ``over_accel_weight`` times where ``pred`` accelerates harder than ``label``."""
+    err2 = (pred - label) ** 2
+    if over_accel_weight != 1.0:
+        err2[:, 0] *= torch.where(pred[:, 0] > label[:, 0], over_accel_weight, 1.0)
+    return err2
 
 
 def behaviour_clone(
@@ -520,11 +526,7 @@ def behaviour_clone(
                 step += 1
                 idx = perm[i : i + 4096]  # index_select: the rows of x[idx], faster
                 pred = policy.actor(x.index_select(0, idx), al.index_select(0, idx))
-                label = y.index_select(0, idx)
-                err2 = (pred - label) ** 2
-                if over_accel_weight != 1.0:  # (accel, steer): weigh accelerating too hard
-                    err2[:, 0] *= torch.where(pred[:, 0] > label[:, 0], over_accel_weight, 1.0)
-                loss = err2.mean()
+                loss = clone_error(pred, y.index_select(0, idx), over_accel_weight).mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
