@@ -808,6 +808,13 @@ def ego_train(
         int, typer.Option(min=1, help="Recorded episodes to replay at most (replay mode)")
     ] = 2048,
     overwrite: Annotated[bool, typer.Option(help="Retrain a finished ego job")] = False,
+    traffic: Annotated[
+        str,
+        typer.Option(
+            help="What it trains against: grid (ours), a personality such as "
+            "0.4, rule, or a baseline"
+        ),
+    ] = "grid",
     set_: SetOpt = None,
 ) -> None:
     """Train an ego policy with PPO against the dataset's background traffic.
@@ -828,7 +835,7 @@ def ego_train(
     _mode(mode)
     total = budget or default_budget(s)
     try:
-        d = ego_dir(dataset, s, level, mode, budget, seed, max_logs)
+        d = ego_dir(dataset, s, level, mode, budget, seed, max_logs, traffic)
     except EgoError as err:
         _fail(f"error: {err}", 1)
     if (d / "job.json").is_file() and not overwrite:
@@ -847,7 +854,7 @@ def ego_train(
 
         try:
             d = train_ego(dataset, s, level, mode, budget, seed, None, max_logs, overwrite,
-                          on_iter)  # fmt: skip
+                          on_iter, traffic)  # fmt: skip
         except EgoError as err:
             _fail(f"error: {err}", 1)
     typer.echo(f"wrote {d} ({time.perf_counter() - t0:.0f} s)")
@@ -860,33 +867,55 @@ def ego_eval(
         list[int] | None,
         typer.Option("--level", "-l", help="Level(s); default the paper's 1, 3, 6 in the spec"),
     ] = None,
-    episodes: Annotated[int, typer.Option(min=1, help="Held-out episodes per cell")] = 200,
-    out: Annotated[
-        Path | None, typer.Option(help="CSV to write (and .md beside it); default DATASET/ego/")
+    mode: Annotated[
+        list[str] | None, typer.Option(help="Ego training mode(s): replay, reactive (default both)")
+    ] = None,
+    traffic: Annotated[
+        list[str] | None,
+        typer.Option(help="What egos train against (default: grid, 0.4, rule, each baseline)"),
+    ] = None,
+    train_seed: Annotated[
+        list[int] | None, typer.Option(min=0, help="Training seeds (default 0 1 2)")
+    ] = None,
+    budget: Annotated[
+        int | None,
+        typer.Option(min=1, help="Agent-steps of every row (default: the baselines' budget)"),
+    ] = None,
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Held-out episodes per cell and training seed")
+    ] = 100,
+    max_logs: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Recorded episodes a replay ego replays (default: equal, the "
+            "fewest any traffic has)",
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out maps")] = 0,
-    mode: Annotated[str, typer.Option(help="Which ego job is ours: replay or reactive")] = (
-        "replay"
-    ),
-    budget: Annotated[int | None, typer.Option(min=1, help="Ours: its training budget")] = None,
-    train_seed: Annotated[int, typer.Option(min=0, help="Ours: its training seed")] = 0,
-    max_logs: Annotated[int, typer.Option(min=1, help="Ours (replay): its --max-logs")] = 2048,
-    threads: Annotated[int, typer.Option(min=1, help="Engine threads")] = 1,
+    jobs: Annotated[int, typer.Option(min=1, help="Worker processes, one thread each")] = 2,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="CSV to write (and .md, .json beside it); default DATASET/ego/"),
+    ] = None,
     set_: SetOpt = None,
 ) -> None:
-    """The paper's Table 1: each method driving the ego car against each traffic.
+    """The paper's Table 1 at equal budgets, over training seeds, with the traffic ablation.
 
-    Success (with its 95 % Wilson interval), safety and efficiency per cell, on held-out maps;
-    written as CSV and Markdown, and into the report when written to DATASET/ego/table.csv.
+    Trains what is missing (the self-play baselines of every seed, and an ego per mode,
+    training traffic and seed; finished jobs are reused), then drives each against every
+    personality and baseline traffic on held-out maps: success (Wilson interval of the
+    pooled episodes, t interval over seeds), safety, efficiency. Written as CSV, Markdown
+    and JSON, and into the report when written to DATASET/ego/table.csv.
 
     Example:
 
-    [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --episodes 100[/bold]
+    [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --train-seed 0 --episodes 50[/bold]
     """
-    from .ego import PAPER_LEVELS, EgoError, ego_table, table_markdown, write_table
+    from .ego import MODES, PAPER_LEVELS, EgoError, ego_study, table_markdown, write_table
 
     s = _ego_spec(dataset, set_)
-    _mode(mode)
+    modes = [_mode(m) for m in mode] if mode else list(MODES)
     if level:
         levels = _levels(s, level)
     else:
@@ -894,20 +923,20 @@ def ego_eval(
         levels = [lv for lv in PAPER_LEVELS if lv in known] or known
     console_err = sys.stderr
 
-    def progress(done: int, total: int, text: str) -> None:
-        print(f"ego eval {done}/{total} {text}", file=console_err, flush=True)
+    def progress(text: str) -> None:
+        print(f"ego eval: {text}", file=console_err, flush=True)
 
-    t0 = time.perf_counter()
     try:
-        rows = ego_table(dataset, s, levels, episodes, seed, mode, budget, train_seed,
-                         max_logs, threads, progress)  # fmt: skip
+        rows, record = ego_study(dataset, s, levels, modes, traffic or None,
+                                 train_seed or [0, 1, 2], budget, episodes, max_logs, seed, jobs,
+                                 progress)  # fmt: skip
     except EgoError as err:
         _fail(f"error: {err}", 1)
     csv_path = out or dataset / "ego" / "table.csv"
-    csv_path, md_path = write_table(rows, csv_path)
-    typer.echo(table_markdown(rows))
-    typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} cells, "
-               f"{time.perf_counter() - t0:.0f} s)", err=True)  # fmt: skip
+    csv_path, md_path = write_table(rows, csv_path, record)
+    typer.echo(table_markdown(rows, record))
+    typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} rows, "
+               f"{record['seconds']['total']:.0f} s)", err=True)  # fmt: skip
     if csv_path.resolve() == (dataset / "ego" / "table.csv").resolve():
         from .pipeline.report import render_report
 

@@ -1,6 +1,7 @@
 """Rates and their uncertainty: the Wilson interval of a proportion, an agent-level rate's
 standard error with episodes as the unit, and summaries of an (n, n) personality-pair table
-(the mean by alpha, its standard errors, the trend in the pair's mean alpha)."""
+(the mean by alpha, its standard errors, the trend in the pair's mean alpha), and the t
+interval of a mean over a few runs (training seeds)."""
 
 from __future__ import annotations
 
@@ -61,3 +62,35 @@ def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float
     dx = x - x.mean()
     w = dx / (dx**2).sum()
     return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
+
+
+def t_quantile(p: float, df: int) -> float:
+    """Student's t quantile: the x with P(T <= x) = p for T with ``df`` degrees of freedom
+    (0.5 < p < 1), by bisection on the density integrated numerically."""
+    if not 0.5 < p < 1 or df < 1:
+        raise ValueError(f"t_quantile: need 0.5 < p < 1 and df >= 1, got p={p}, df={df}")
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+
+    def upper_tail(x: float) -> float:  # P(T > x), x >= 0: the density on [x, inf) via u = x / t
+        u = np.linspace(0.0, 1.0, 20001)[1:]  # t = x / u; dt = x / u^2 du
+        t = x / u
+        dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * x / (u * u)
+        return float(np.trapezoid(np.concatenate([[0.0], dens]), np.linspace(0.0, 1.0, 20001)))
+
+    lo, hi = 0.0, 1.0
+    while upper_tail(hi) > 1 - p:
+        hi *= 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if upper_tail(mid) > 1 - p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def t_interval(values, level: float = 0.95) -> tuple[float, float]:
+    """The ``level`` t interval of the mean of ``values`` (independent runs, e.g. one rate per
+    training seed), clipped to [0, 1] as the values are rates; (nan, nan) for fewer than 2."""
+    v = np.asarray(values, float)
+    if len(v) < 2:
+        return math.nan, math.nan
+    half = t_quantile(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))
+    return max(0.0, float(v.mean() - half)), min(1.0, float(v.mean() + half))

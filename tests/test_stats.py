@@ -8,7 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from pemn_datagen.stats import alpha_trend, by_alpha, by_alpha_se, ratio_rate, wilson
+from pemn_datagen.stats import (
+    alpha_trend,
+    by_alpha,
+    by_alpha_se,
+    ratio_rate,
+    t_interval,
+    t_quantile,
+    wilson,
+)
 
 
 def test_ratio_rate_with_equal_cars_per_episode_is_the_mean_and_its_standard_error():
@@ -83,3 +91,21 @@ def test_wilson_bounds_never_exclude_the_rate():
         for k in range(n + 1):
             lo, hi = wilson(k, n)
             assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+
+
+@pytest.mark.parametrize(
+    ("df", "want"),
+    [(1, 12.7062), (2, 4.3027), (3, 3.1824), (5, 2.5706), (10, 2.2281), (30, 2.0423)],
+)
+def test_t_quantile_matches_the_tables(df, want):
+    assert t_quantile(0.975, df) == pytest.approx(want, rel=1e-4)
+
+
+def test_t_interval_over_seeds():
+    lo, hi = t_interval([0.8, 0.9, 0.85])
+    half = 4.3027 * 0.05 / math.sqrt(3)  # t(2) x sd / sqrt(n)
+    assert (lo, hi) == pytest.approx((0.85 - half, 0.85 + half), abs=1e-4)
+    assert t_interval([0.98, 1.0, 1.0])[1] == 1.0  # a rate's interval stays in [0, 1]
+    assert all(math.isnan(x) for x in t_interval([0.9]))  # one seed: no spread to show
+    with pytest.raises(ValueError, match="t_quantile"):
+        t_quantile(0.4, 3)

@@ -20,31 +20,38 @@ clone if the spec says ``warm_start: rule_bc``), its reward is its own r_d + r_p
 critic is centralised (:class:`EgoCritic`: it also sees the other cars' observations).
 An episode ends for training when the ego's does.
 
-Evaluation (:func:`ego_table`), per level on fresh held-out test-split maps: each method
-(the baselines' self-play checkpoints, and ``ours``) drives the ego car against each
-traffic (every personality of the grid, reactive; each baseline driving the background
-car), the ego entering from the left in even episodes and from the right in odd ones; one
-batched engine per cell runs all its episodes at once, on the same maps for every cell.
-Metrics, of the ego car only: success (reached its goal) with a 95 % Wilson interval,
+Evaluation (:func:`ego_study`, module ``study``), per level on fresh held-out test-split
+maps: every method drives the ego car against each traffic (every personality of the grid,
+reactive; each baseline driving the background car), the ego entering from the left in
+even episodes and from the right in odd ones; one batched engine per cell runs all its
+episodes at once, on the same maps for every method. The methods: the baselines trained
+by self-play, ours, and the ablation (the same ego learner trained against one
+personality, the rule driver, or a baseline's traffic), all at the same budget and warm
+start, each over several training seeds. Metrics, of the ego car only: success (reached
+its goal) with a 95 % Wilson interval of the pooled episodes and a t interval over seeds,
 safety (1 - collision rate) and efficiency (N_success - N_failure) / T, with every
 non-goal outcome a failure and T the ego's summed driving time in minutes (from its entry
 to its outcome).
 
-Outputs: ``<root>/ego/level=<L>/ours-<mode>-<key>/`` (``policy.pt``, ``curve.parquet``,
-``job.json`` last, the directory renamed into place when finished), and the table rows
-(:func:`write_table`: CSV, one row per cell, and Markdown).
+Outputs: ``<root>/ego/level=<L>/<name>-<key>/`` (``ours-<mode>`` or
+``ego-<traffic>-<mode>``; ``policy.pt``, ``curve.parquet``, ``job.json`` last, the directory
+renamed into place when finished), and the table rows (:func:`write_table`: CSV, one row
+per cell, Markdown, and the study's record as JSON).
 
 Modules: ``traffic`` (the dataset's traffic and its checks), ``train`` (ego PPO),
-``table`` (Table 1 and its CSV / Markdown output).
+``table`` (a cell, and the CSV / Markdown output), ``study`` (every run trained and
+evaluated).
 """
 
 from __future__ import annotations
 
+from .study import SEEDS, SELF_PLAY, Run, ego_study, seed_spec, study_runs
 from .table import (
     CSV_COLUMNS,
     METRICS,
+    PAPER_TABLE1,
     CellResult,
-    ego_table,
+    ablation_markdown,
     markdown,
     run_cell,
     table_markdown,
@@ -52,14 +59,18 @@ from .table import (
 )
 from .traffic import (
     BASELINES,
+    GRID,
     MODES,
     PAPER_LEVELS,
+    RULE,
     EgoError,
     MixedDriver,
     Traffic,
     load_traffic,
     population_spec,
+    reactive_traffic,
     traffic_name,
+    train_traffic_names,
 )
 from .train import (
     DEFAULT_BUDGET,
@@ -70,15 +81,18 @@ from .train import (
     default_budget,
     ego_dir,
     ego_key,
+    ego_name,
     load_ego,
     train_ego,
     train_logs,
 )
 
 __all__ = [
-    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "METRICS", "MODES", "PAPER_LEVELS",
-    "CellResult", "EgoCritic", "EgoEnv", "EgoError", "EgoPolicy", "EgoTrainer",
-    "MixedDriver", "Traffic", "default_budget", "ego_dir", "ego_key", "ego_table",
-    "load_ego", "load_traffic", "markdown", "population_spec", "run_cell", "table_markdown",
-    "traffic_name", "train_ego", "train_logs", "write_table",
+    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "GRID", "METRICS", "MODES", "PAPER_LEVELS",
+    "PAPER_TABLE1", "RULE", "SEEDS", "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv",
+    "EgoError", "EgoPolicy", "EgoTrainer", "MixedDriver", "Run", "Traffic",
+    "ablation_markdown", "default_budget", "ego_dir", "ego_key", "ego_name", "ego_study",
+    "load_ego", "load_traffic", "markdown", "population_spec", "reactive_traffic", "run_cell",
+    "seed_spec", "study_runs", "table_markdown", "traffic_name", "train_ego", "train_logs",
+    "train_traffic_names", "write_table",
 ]  # fmt: skip

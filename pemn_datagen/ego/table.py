@@ -1,12 +1,13 @@
-"""The paper's Table 1: each method driving the ego against each traffic on held-out maps,
-with success (Wilson interval), safety and efficiency; CSV and Markdown output."""
+"""The paper's Table 1: one ego policy driving against one background traffic on held-out
+maps (a cell), with success (Wilson interval), safety and efficiency; the study's CSV and
+Markdown output (:mod:`.study` runs the cells)."""
 
 from __future__ import annotations
 
 import csv
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,27 +19,37 @@ from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
-from ..sim.rollout import held_out_maps
 from ..stats import wilson
-from .traffic import (
-    BASELINES,
-    PAPER_LEVELS,
-    EgoError,
-    MixedDriver,
-    Traffic,
-    _check_compatible,
-    _check_root,
-    _first_of_end,
-    load_traffic,
-    population_spec,
-)
-from .train import load_ego
+from .traffic import BASELINES, MODES, EgoError, MixedDriver, Traffic, _first_of_end
 
 CSV_COLUMNS = (
     "level", "traffic", "method", "episodes", "success", "success_lo", "success_hi", "safety",
-    "efficiency", "collision", "offroad", "deadlock", "timeout", "ego_minutes", "seed",
-    "method_checkpoint", "traffic_checkpoint",
+    "efficiency", "seeds", "budget_agent_steps", "train_traffic", "mode", "success_seed_lo",
+    "success_seed_hi", "success_seed_sd", "success_by_seed", "collision", "offroad",
+    "deadlock", "timeout", "ego_minutes", "seed", "train_seeds", "method_checkpoint",
+    "traffic_checkpoint",
 )  # fmt: skip
+"""A row per (level, method, mode, evaluation traffic), the training seeds pooled: see
+:mod:`.study` for each column's meaning."""
+
+# The paper's Table 1 (success of the ego driven by each method against each traffic):
+# level -> method -> the six personalities 0.0 ... 1.0, then IPPO, MAPPO, MFPO traffic (the
+# paper gives those for Ours only)
+PAPER_TABLE1: dict[int, dict[str, list[float | None]]] = {
+    1: {"ippo": [0.61, 0.43, 0.32, 0.36, 0.02, 0.98, None, None, None],
+        "mappo": [0.99, 0.95, 0.57, 0.52, 0.33, 0.89, None, None, None],
+        "mfpo": [0.01, 0.0, 0.48, 0.49, 0.92, 0.05, None, None, None],
+        "ours": [0.85, 0.95, 0.80, 0.93, 0.92, 0.68, 0.58, 0.83, 0.97]},
+    3: {"ippo": [0.01, 0.29, 0.36, 0.27, 0.29, 0.38, None, None, None],
+        "mappo": [0.51, 0.59, 0.59, 0.57, 0.70, 0.15, None, None, None],
+        "mfpo": [0.0, 0.04, 0.05, 0.05, 0.36, 0.21, None, None, None],
+        "ours": [0.26, 0.6, 0.85, 0.76, 0.65, 0.60, 0.70, 0.42, 0.78]},
+    6: {"ippo": [0.01, 0.32, 0.27, 0.02, 0.10, 0.03, None, None, None],
+        "mappo": [0.06, 0.13, 0.16, 0.14, 0.28, 0.03, None, None, None],
+        "mfpo": [0.39, 0.53, 0.52, 0.67, 0.57, 0.17, None, None, None],
+        "ours": [0.48, 0.69, 0.70, 0.48, 0.35, 0.46, 0.49, 0.43, 0.44]},
+}  # fmt: skip
+PAPER_TRAFFIC = ("0.0", "0.2", "0.4", "0.6", "0.8", "1.0", "ippo", "mappo", "mfpo")
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -102,60 +113,6 @@ def run_cell(
     return CellResult(E, counts, seconds)
 
 
-def ego_table(
-    root: str | os.PathLike[str],
-    spec: Spec | None = None,
-    levels: Sequence[int] = PAPER_LEVELS,
-    episodes: int = 200,
-    seed: int = 0,
-    mode: str = "replay",
-    budget: int | None = None,
-    train_seed: int = 0,
-    max_logs: int | None = 2048,
-    threads: int | None = 1,
-    progress: Callable[[int, int, str], None] | None = None,
-) -> list[dict]:
-    """The paper's Table 1 on the dataset at ``root``: one row per (level, traffic, method)
-    cell with the columns of :data:`CSV_COLUMNS` (see the module docstring).
-
-    ``episodes`` held-out maps per level (test split, drawn with ``seed``), the same for
-    every cell; ``ours`` is the ego job of ``mode``, ``budget`` and ``train_seed`` (see
-    :func:`train_ego`). Every checkpoint is looked up before any episode runs, so a missing
-    one fails at once (:class:`EgoError`, naming its path)."""
-    if episodes < 1:
-        raise EgoError(f"episodes: need at least 1, got {episodes}")
-    root = _check_root(Path(root))
-    pop = population_spec(root, spec)
-    spec = spec or pop
-    for lv in levels:
-        _check_compatible(spec, pop, lv)
-    algos = pop.training.algorithms
-    if "pemn" not in algos:
-        raise EgoError(f"{root}: the dataset has no PeMN population to draw traffic from")
-    baselines = [a for a in BASELINES if a in algos]
-    kinds: list[float | str] = [*pop.personality.alphas, *baselines]
-    plan = []
-    for lv in levels:
-        traffic = load_traffic(root, pop, lv, kinds)
-        methods = [(t.name, t.policy, t.checkpoint) for t in load_traffic(root, pop, lv, baselines)]
-        ours, d = load_ego(root, spec, lv, mode, budget, train_seed, max_logs)
-        methods.append(("ours", ours, d.name))
-        plan.append((lv, traffic, methods))
-    total = sum(len(t) * len(m) for _, t, m in plan)
-    rows: list[dict] = []
-    for lv, traffic, methods in plan:
-        maps = held_out_maps(spec, lv, episodes, seed=seed, split="test")
-        for name, pol, ckpt in methods:
-            for tr in traffic:
-                res = run_cell(spec, lv, maps, pol, tr, threads)
-                rows.append({"level": lv, "traffic": tr.name, "method": name, **res.row(),
-                             "seed": seed, "method_checkpoint": ckpt,
-                             "traffic_checkpoint": tr.checkpoint})  # fmt: skip
-                if progress:
-                    progress(len(rows), total, f"level {lv} {name} vs {tr.name}")
-    return rows
-
-
 # ---------------------------------------------------------------------------- output
 METRICS = {
     "success": "success rate of the ego (reached its goal)",
@@ -165,60 +122,151 @@ METRICS = {
 }
 
 
-def _is_personality(traffic: str) -> bool:
+def is_personality(traffic: str) -> bool:
+    """An evaluation traffic of the personality grid ("0.2"), not a baseline's."""
     return traffic not in BASELINES
 
 
+def label(method: str, mode: str) -> str:
+    """A table row's name: ``ours (replay)``, ``ego-0.4 (reactive)``, ``ippo (self-play)``."""
+    return f"{method} ({mode})"
+
+
+def seed_means(rows: Sequence[dict], metric: str = "success") -> list[float]:
+    """Per training seed, the mean of ``metric`` over the personality traffic of ``rows``
+    (one method and mode of one level); success per seed comes from ``success_by_seed``,
+    the other metrics only pooled (one value)."""
+    pers = [r for r in rows if is_personality(str(r["traffic"]))]
+    if not pers:
+        return []
+    if metric != "success":
+        return [float(np.mean([float(r[metric]) for r in pers]))]
+    by_seed = np.array([[float(x) for x in str(r["success_by_seed"]).split()] for r in pers])
+    return by_seed.mean(0).tolist()
+
+
+def _fmt(x: float | None) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
+
+
+def _mean_cell(vals: list[float]) -> str:
+    from ..stats import t_interval
+
+    if not vals:
+        return "–"
+    lo, hi = t_interval(vals)
+    mean = float(np.mean(vals))
+    return f"{mean:.2f}" if math.isnan(lo) else f"{mean:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _groups(sub: Sequence[dict]) -> dict[tuple[str, str], list[dict]]:
+    out: dict[tuple[str, str], list[dict]] = {}
+    for r in sub:
+        out.setdefault((str(r["method"]), str(r["mode"])), []).append(r)
+    return out
+
+
 def markdown(rows: Sequence[dict], metric: str = "success") -> str:
-    """One Markdown table per level: rows the ego's method, columns the background traffic
-    (the personalities, their mean, then the baselines)."""
+    """One Markdown table per level: rows the ego's method and mode, columns the evaluation
+    traffic (the personalities, their mean over seeds with the t interval over seeds, then
+    the baselines), and, for success, the paper's rows beside ours."""
     if metric not in METRICS:
         raise EgoError(f"metric: unknown metric {metric!r}; use one of {', '.join(METRICS)}")
     out = []
-    for lv in sorted({r["level"] for r in rows}):
-        sub = [r for r in rows if r["level"] == lv]
-        traffic = list(dict.fromkeys(r["traffic"] for r in sub))
-        pers = [t for t in traffic if _is_personality(t)]
-        base = [t for t in traffic if not _is_personality(t)]
+    for lv in sorted({int(r["level"]) for r in rows}):
+        sub = [r for r in rows if int(r["level"]) == lv]
+        traffic = list(dict.fromkeys(str(r["traffic"]) for r in sub))
+        pers = [t for t in traffic if is_personality(t)]
+        base = [t for t in traffic if not is_personality(t)]
         cols = [*pers, "mean", *base]
-        n = sorted({r["episodes"] for r in sub})
-        per_cell = "/".join(map(str, n))
-        out.append(f"Level {lv}: {METRICS[metric]}; {per_cell} held-out episodes per cell; "
-                   "columns: background traffic (mean: over the personalities)\n")  # fmt: skip
+        eps = sorted({int(r["episodes"]) for r in sub})
+        seeds = sorted({int(r["seeds"]) for r in sub})
+        out.append(f"Level {lv}: {METRICS[metric]}; {'/'.join(map(str, eps))} held-out "
+                   f"episodes per cell over {'/'.join(map(str, seeds))} training seeds; mean: "
+                   "over the personalities, with the 95 % t interval over seeds\n")  # fmt: skip
         out.append("| method | " + " | ".join(cols) + " |")
         out.append("|---|" + "---:|" * len(cols))
-        for m in dict.fromkeys(r["method"] for r in sub):
-            cell = {r["traffic"]: r[metric] for r in sub if r["method"] == m}
-            vals = [cell.get(t, math.nan) for t in pers]
-            mean = float(np.mean(vals)) if vals else math.nan
-            line = [*(f"{cell.get(t, math.nan):.2f}" for t in pers), f"{mean:.2f}",
-                    *(f"{cell.get(t, math.nan):.2f}" for t in base)]  # fmt: skip
-            out.append(f"| {m} | " + " | ".join(line) + " |")
+        for (m, mode), rs in _groups(sub).items():
+            cell = {str(r["traffic"]): float(r[metric]) for r in rs}
+            line = [*(_fmt(cell.get(t)) for t in pers), _mean_cell(seed_means(rs, metric)),
+                    *(_fmt(cell.get(t)) for t in base)]  # fmt: skip
+            out.append(f"| {label(m, mode)} | " + " | ".join(line) + " |")
+        if metric == "success" and lv in PAPER_TABLE1:
+            for m, vals in PAPER_TABLE1[lv].items():
+                paper = dict(zip(PAPER_TRAFFIC, vals, strict=True))
+                pv = [paper[t] for t in PAPER_TRAFFIC[:6]]
+                line = [*(_fmt(paper.get(t)) for t in pers), f"{np.mean(pv):.2f}",
+                        *(_fmt(paper.get(t)) for t in base)]  # fmt: skip
+                out.append(f"| paper: {m} | " + " | ".join(line) + " |")
         out.append("")
     return "\n".join(out)
 
 
-def table_markdown(rows: Sequence[dict]) -> str:
-    """The success, safety and efficiency tables of every level."""
+def ablation_markdown(rows: Sequence[dict]) -> str:
+    """Per level, every ego learner row (same learner, budget and warm start) by what it
+    trained against: success over the personalities (mean over seeds, t interval), over
+    the baselines' traffic, safety and efficiency over the personalities."""
+    out = []
+    for lv in sorted({int(r["level"]) for r in rows}):
+        sub = [r for r in rows if int(r["level"]) == lv and str(r["mode"]) in MODES]
+        if not sub:
+            continue
+        out.append(f"Level {lv}\n")
+        out.append("| trained against | mode | success (personalities) | success (baselines) "
+                   "| safety | efficiency | seeds |")  # fmt: skip
+        out.append("|---|---|---:|---:|---:|---:|---:|")
+        groups = list(_groups(sub).items())  # by mode, each in the study's order
+        for (_, mode), rs in sorted(groups, key=lambda kv: MODES.index(kv[0][1])):
+            base = [float(r["success"]) for r in rs if not is_personality(str(r["traffic"]))]
+            out.append(
+                f"| {rs[0]['train_traffic']} | {mode} | {_mean_cell(seed_means(rs))} | "
+                f"{_fmt(float(np.mean(base)) if base else None)} | "
+                f"{_fmt(seed_means(rs, 'safety')[0])} | {_fmt(seed_means(rs, 'efficiency')[0])} "
+                f"| {rs[0]['seeds']} |"
+            )
+        out.append("")
+    return "\n".join(out)
+
+
+def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
+    """Table 1 (success, safety, efficiency) and the ablation, with what every row had."""
+    budget = sorted({int(r["budget_agent_steps"]) for r in rows})
     head = (
-        "# Ego policy against background traffic of diverse personalities (Table 1 protocol)\n\n"
-        "Rows: the policy driving the ego car (ippo / mappo / mfpo: the baseline's self-play "
-        "checkpoint; ours: the ego trained against the PeMN traffic). Columns: the background "
-        "car (a personality alpha: the PeMN policy of the pair (alpha, alpha); a baseline: its "
-        "checkpoint). The ego enters from the left in even episodes, from the right in odd "
-        "ones. Failure: any outcome but the goal (collision, off road, deadlock, timeout); T: "
-        "the ego's summed time on the road, from its entry to its outcome, in minutes.\n"
+        "# Ego policies against background traffic of diverse personalities (Table 1 protocol)"
+        "\n\nRows: the policy driving the ego car. ippo / mappo / mfpo (self-play): the "
+        "baseline trained by self-play; ours: the ego learner trained against the whole "
+        "personality grid of the dataset (replay: its recorded episodes; reactive: its "
+        "policies); ego-X: the same learner trained against X only (a personality's pair, "
+        "the rule driver, a baseline's self-play traffic). Every row trained for "
+        f"{'/'.join(f'{b:,}' for b in budget)} agent-steps from the same warm start (the "
+        "level's plain rule-driver clone of the training seed). Columns: the background "
+        "car's traffic (a personality alpha: the PeMN policy of the pair (alpha, alpha); a "
+        "baseline: its checkpoint). The ego enters from the left in even episodes, from the "
+        "right in odd ones. Failure: any outcome but the goal; T: the ego's summed time on "
+        "the road in minutes. Paper rows: the paper's Table 1, on its simulator.\n"
     )
+    if record:
+        sec = record.get("seconds", {})
+        head += (f"\nSeeds {record.get('seeds')}, {record.get('episodes_per_seed')} episodes "
+                 f"per cell and seed, {record.get('max_logs')} recorded episodes per replay "
+                 f"ego; took {sec.get('total', math.nan):.0f} s.\n")  # fmt: skip
     parts = [head]
     for metric in METRICS:
         parts.append(f"## {metric}\n")
         parts.append(markdown(rows, metric))
+    parts.append("## Ablation: what the ego trained against\n")
+    parts.append(ablation_markdown(rows))
     return "\n".join(parts)
 
 
-def write_table(rows: Sequence[dict], path: str | os.PathLike[str]) -> tuple[Path, Path]:
-    """The rows as CSV at ``path`` (columns :data:`CSV_COLUMNS`) and Markdown beside it
-    (same name, ``.md``); each written to a temp name and renamed. Returns both paths."""
+def write_table(
+    rows: Sequence[dict], path: str | os.PathLike[str], record: dict | None = None
+) -> tuple[Path, Path]:
+    """The rows as CSV at ``path`` (columns :data:`CSV_COLUMNS`), Markdown beside it (same
+    name, ``.md``) and the study's record as JSON (``.json``); each written to a temp name
+    and renamed. Returns the CSV and Markdown paths."""
+    import json
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     md = path.with_suffix(".md")
@@ -226,5 +274,7 @@ def write_table(rows: Sequence[dict], path: str | os.PathLike[str]) -> tuple[Pat
         w = csv.DictWriter(f, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    atomic_write_text(md, table_markdown(rows))
+    atomic_write_text(md, table_markdown(rows, record))
+    if record is not None:
+        atomic_write_text(path.with_suffix(".json"), json.dumps(record, indent=1))
     return path, md

@@ -16,10 +16,13 @@ from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim.engine import NarrowRoadEngine
 from ..sim.replay import ReplayError
+from ..sim.rule import RuleDriver, prior_config
 
 MODES = ("replay", "reactive")
 BASELINES = ("ippo", "mappo", "mfpo")
 PAPER_LEVELS = (1, 3, 6)
+GRID = "grid"  # the traffic "ours" trains against: every personality pair of the population
+RULE = "rule"  # the rule driver with the personality prior, over the personality grid
 
 
 class EgoError(Exception):
@@ -75,12 +78,19 @@ def _check_compatible(spec: Spec, pop: Spec, level: int) -> None:
 # ---------------------------------------------------------------------------- traffic
 @dataclass(frozen=True)
 class Traffic:
-    """One kind of background traffic: a population policy and the personality it is given."""
+    """One kind of background traffic: a population policy (or the rule driver) and the
+    personality it is given."""
 
-    name: str  # "0.2" (a personality of the grid) or "ippo", "mappo", "mfpo"
-    policy: Policy
+    name: str  # "0.2" (a personality of the grid), "ippo", "mappo", "mfpo" or "rule 0.2"
+    policy: Policy | RuleDriver
     alpha: float  # the background cars' personality input and mixing (1.0: baselines)
-    checkpoint: str  # the population job directory the policy comes from
+    checkpoint: str  # the population job directory the policy comes from ("rule": none)
+
+    def actions(self, eng: NarrowRoadEngine, cars: np.ndarray) -> np.ndarray:
+        """The actions of the (E, A) mask ``cars`` of the engine, (n, 2)."""
+        if isinstance(self.policy, RuleDriver):
+            return self.policy(eng)[cars]
+        return self.policy.act(eng.obs[cars], eng.alpha[cars])
 
 
 def traffic_name(kind: float | str) -> str:
@@ -111,6 +121,39 @@ def load_traffic(
             raise EgoError(f"{err} (run `pemn-datagen build` for this dataset)") from err
         out.append(Traffic(traffic_name(kind), pol, alpha, ckpt))
     return out
+
+
+def train_traffic_names(spec: Spec) -> list[str]:
+    """The background traffic an ego can train against: ``grid`` (ours: every personality
+    pair), one personality of the grid ("0.4": the pair (0.4, 0.4)), ``rule`` (the rule
+    driver over the grid) and each baseline of the population (its self-play traffic)."""
+    algos = spec.training.algorithms
+    return [GRID, *(traffic_name(a) for a in spec.personality.alphas), RULE,
+            *(b for b in BASELINES if b in algos)]  # fmt: skip
+
+
+def check_train_traffic(spec: Spec, name: str) -> str:
+    """``name`` if an ego can train against it on this dataset (see train_traffic_names),
+    else :class:`EgoError` naming the choices."""
+    known = train_traffic_names(spec)
+    if name not in known:
+        raise EgoError(f"traffic: unknown training traffic {name!r}; use one of {', '.join(known)}")
+    return name
+
+
+def reactive_traffic(
+    root: str | os.PathLike[str], spec: Spec, level: int, name: str
+) -> list[Traffic]:
+    """The background policies of training traffic ``name`` (see train_traffic_names): one
+    is drawn per episode."""
+    check_train_traffic(spec, name)
+    if name == GRID:
+        return load_traffic(root, spec, level, list(spec.personality.alphas))
+    if name == RULE:
+        rule = RuleDriver(prior_config(spec.training.bc_prior, level))
+        return [Traffic(f"rule {traffic_name(a)}", rule, float(a), RULE)
+                for a in spec.personality.alphas]  # fmt: skip
+    return load_traffic(root, spec, level, [name if name in BASELINES else float(name)])
 
 
 class MixedDriver:

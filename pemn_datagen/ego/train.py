@@ -24,14 +24,18 @@ from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine, StepOutput
 from ..sim.replay import ReplayError, ReplayLog, apply
 from .traffic import (
+    BASELINES,
+    GRID,
     MODES,
+    RULE,
     EgoError,
     Traffic,
     _check_compatible,
     _check_root,
     _restart,
-    load_traffic,
+    check_train_traffic,
     population_spec,
+    reactive_traffic,
 )
 
 log = logging.getLogger(__name__)
@@ -74,6 +78,10 @@ class EgoEnv:
         self.kind = np.zeros(E, np.int64)
         self.num_envs, self.num_agents, self.obs_dim = E, A, eng.obs_dim
         self.episodes_started = 0
+        groups: dict[int, list[int]] = {}  # the traffic indices of each distinct policy
+        for k, tr in enumerate(self.traffic):
+            groups.setdefault(id(tr.policy), []).append(k)
+        self._by_policy = list(groups.values())
 
     @property
     def status(self) -> np.ndarray:
@@ -118,10 +126,10 @@ class EgoEnv:
             return actions
         out = np.array(actions, np.float32, copy=True)
         bg = ~self.ego & (self.eng.status == K.IN_PLAY)
-        for k, tr in enumerate(self.traffic):
-            m = bg & (self.kind == k)[:, None]
+        for kinds in self._by_policy:  # one call per policy (the rule drives all its alphas)
+            m = bg & np.isin(self.kind, kinds)[:, None]
             if m.any():
-                out[m] = tr.policy.act(self.eng.obs[m], self.eng.alpha[m])
+                out[m] = self.traffic[kinds[0]].actions(self.eng, m)
         return out
 
     def step(self, actions: np.ndarray) -> StepOutput:
@@ -204,25 +212,40 @@ def train_logs(
     level: int,
     max_episodes: int | None = 2048,
     seed: int = 0,
+    traffic: str = GRID,
 ) -> list[ReplayLog]:
-    """The dataset's train-split PeMN episodes of ``level`` as replay logs: all, or at most
-    ``max_episodes``, an equal share from every personality pair (drawn with ``seed``)."""
+    """The dataset's train-split episodes of ``level`` and training ``traffic`` as replay
+    logs: all, or at most ``max_episodes``, an equal share from every personality pair
+    (drawn with ``seed``). ``traffic`` (see ``traffic.train_traffic_names``): ``grid``
+    every PeMN pair, "0.4" the PeMN pair (0.4, 0.4), ``rule`` the rule driver's episodes,
+    a baseline its self-play episodes."""
     import polars as pl
 
+    check_train_traffic(spec, traffic)
     folder = Path(root) / "episodes" / level_dir(level)
     files = sorted(folder.glob("*.parquet"))
     if not files:
         raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
-    pemn = (pl.col("policy_left") == "pemn") | (pl.col("policy_right") == "pemn")
+    if traffic == GRID:
+        which = (pl.col("policy_left") == "pemn") | (pl.col("policy_right") == "pemn")
+        desc = "PeMN"
+    elif traffic == RULE or traffic in BASELINES:
+        which, desc = pl.col("policy_left") == traffic, traffic
+    else:
+        a = float(traffic)
+        same = ((pl.col("alpha_left") - a).abs() < 1e-9) & (
+            (pl.col("alpha_right") - a).abs() < 1e-9
+        )
+        which, desc = (pl.col("policy_left") == "pemn") & same, f"PeMN ({traffic}, {traffic})"
     eps = (
         pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
-        .filter((pl.col("split") == "train") & pemn)
+        .filter((pl.col("split") == "train") & which)
         .select("episode_id", "alpha_left", "alpha_right")
         .sort("episode_id")
         .collect()
     )
     if eps.height == 0:
-        raise EgoError(f"{Path(root)}: level {level} has no recorded train-split PeMN episodes")
+        raise EgoError(f"{Path(root)}: level {level} has no recorded train-split {desc} episodes")
     ids = eps["episode_id"].to_list()
     if max_episodes is not None and len(ids) > max_episodes:
         rng = np.random.default_rng([seed, level])
@@ -242,10 +265,22 @@ def train_logs(
 
 
 def ego_key(
-    spec: Spec, pop: Spec, level: int, mode: str, budget: int, seed: int, max_logs: int | None
+    spec: Spec,
+    pop: Spec,
+    level: int,
+    mode: str,
+    budget: int,
+    seed: int,
+    max_logs: int | None,
+    traffic: str = GRID,
 ) -> str:
     """Hash of everything that produces an ego job: its spec's sections, the population's
-    spec (the background traffic and logs), mode, budget, seed."""
+    spec (the background traffic and logs), mode, budget, seed, the traffic it trains
+    against (not in the payload for ``grid``, so that those keys stay as they were)."""
+    ego = {"mode": mode, "budget": budget, "seed": seed,
+           "max_logs": max_logs if mode == "replay" else None}  # fmt: skip
+    if traffic != GRID:
+        ego["traffic"] = traffic
     payload = {
         "engine": spec.engine.model_dump(mode="json"),
         "reward": spec.reward.model_dump(mode="json"),
@@ -253,8 +288,7 @@ def ego_key(
         "personality": spec.personality.model_dump(mode="json"),
         "training": spec.training.model_dump(mode="json"),
         "dataset": pop.spec_hash(),
-        "ego": {"mode": mode, "budget": budget, "seed": seed,
-                "max_logs": max_logs if mode == "replay" else None},
+        "ego": ego,
         # 2: a warm-started ego keeps its observation statistics; 3: the PPO update uses the
         # ego's own critic inputs (an earlier update fell back to MAPPO's masked ones)
         "recipe": 3,
@@ -285,16 +319,24 @@ def ego_dir(
     budget: int | None = None,
     seed: int = 0,
     max_logs: int | None = 2048,
+    traffic: str = GRID,
 ) -> Path:
-    """``<root>/ego/level=<L>/ours-<mode>-<key>``: where that ego job is (to be) written."""
+    """``<root>/ego/level=<L>/<name>-<key>``: where that ego job is (to be) written; the name
+    is ``ours-<mode>`` for the ego of the grid's traffic, else ``ego-<traffic>-<mode>``."""
     if mode not in MODES:
         raise EgoError(f"mode: unknown mode {mode!r}; use {' or '.join(MODES)}")
     pop = population_spec(root, spec)
     spec = spec or pop
     _check_compatible(spec, pop, level)
+    check_train_traffic(pop, traffic)
     budget = budget or default_budget(spec)
-    key = ego_key(spec, pop, level, mode, budget, seed, max_logs)
-    return Path(root) / "ego" / f"level={level}" / f"ours-{mode}-{key}"
+    key = ego_key(spec, pop, level, mode, budget, seed, max_logs, traffic)
+    return Path(root) / "ego" / f"level={level}" / f"{ego_name(traffic, mode)}-{key}"
+
+
+def ego_name(traffic: str, mode: str) -> str:
+    """``ours-<mode>`` (the grid's traffic) or ``ego-<traffic>-<mode>``."""
+    return f"ours-{mode}" if traffic == GRID else f"ego-{traffic}-{mode}"
 
 
 def train_ego(
@@ -308,14 +350,16 @@ def train_ego(
     max_logs: int | None = 2048,
     overwrite: bool = False,
     on_iter: Callable[[IterStats], None] | None = None,
+    traffic: str = GRID,
 ) -> Path:
-    """Train the ego of ``level`` against the dataset's background traffic and write its
-    job directory (see the module docstring); returns it. ``spec`` (default: the dataset's)
+    """Train the ego of ``level`` against the dataset's background ``traffic`` (see
+    ``traffic.train_traffic_names``; default the whole grid) and write its job directory
+    (see the module docstring); returns it. ``spec`` (default: the dataset's)
     gives the PPO settings (``training.num_envs`` envs, ``training.ppo``, the warm start);
     the background traffic and logs are always the dataset's. ``budget``: ego agent-steps
     (default :func:`default_budget`); ``max_logs``: recorded episodes replayed (replay
     mode). ``out_dir`` (default ``root``): where ``ego/`` and the warm start's cached clone
-    go (:func:`ego_table` reads ``root``). A finished job is reused unless ``overwrite``."""
+    go (:func:`~.study.ego_study` reads ``root``). A finished job is reused unless ``overwrite``."""
     from ..rl.checkpoints import write_job
     from ..rl.clone import warm_start
 
@@ -323,19 +367,21 @@ def train_ego(
     pop = population_spec(root, spec)
     spec = spec or pop
     out = Path(out_dir) if out_dir is not None else root
-    final = out / ego_dir(root, spec, level, mode, budget, seed, max_logs).relative_to(root)
+    final = out / ego_dir(root, spec, level, mode, budget, seed, max_logs, traffic).relative_to(
+        root
+    )
     if (final / "job.json").is_file() and not overwrite:
         log.info("%s: finished, reused", final)
         return final
     budget = budget or default_budget(spec)
     t0 = time.perf_counter()
-    traffic: list[Traffic] = []
+    background: list[Traffic] = []
     logs: list[ReplayLog] = []
     if mode == "reactive":
-        traffic = load_traffic(root, pop, level, list(pop.personality.alphas))
+        background = reactive_traffic(root, pop, level, traffic)
     else:
-        logs = train_logs(root, pop, level, max_logs, seed)
-    trainer = EgoTrainer(spec, level, mode, traffic, logs, seed)
+        logs = train_logs(root, pop, level, max_logs, seed, traffic)
+    trainer = EgoTrainer(spec, level, mode, background, logs, seed)
     bc_mse = None
     if spec.training.warm_start == "rule_bc":  # the ego's actor is plain: one clone, no choice
         bc_mse = warm_start(spec, level, trainer.policy, out)[0]
@@ -343,22 +389,22 @@ def train_ego(
     # fitted with (moving them wrecks the clone without a gradient step)
     trainer.update_norm = spec.training.warm_start == "none"
     rows = trainer.train(budget, on_iter)
-    background = (
+    used = (
         {"traffic": [{"name": t.name, "alpha": t.alpha, "checkpoint": t.checkpoint}
-                     for t in traffic]}
+                     for t in background]}
         if mode == "reactive"
         else {"logs": len(logs), "episode_ids": [lg.episode_id for lg in logs]}
     )  # fmt: skip
     meta = {
         "job": {"level": level, "mode": mode, "budget": budget, "seed": seed,
-                "num_envs": trainer.E, "max_logs": max_logs},
-        "name": f"ours-{mode}",
+                "num_envs": trainer.E, "max_logs": max_logs, "traffic": traffic},
+        "name": ego_name(traffic, mode),
         "key": final.name.rsplit("-", 1)[-1],
         "dataset": str(root),
         "dataset_spec_hash": pop.spec_hash(),
         "policy": trainer.policy.meta(),
         "critic": "ego: V(o_ego, o_others) on the MAPPO layout, own reward r_d + r_p",
-        "background": background,
+        "background": used,
         "agent_steps": trainer.agent_steps,
         "episodes": trainer.env.episodes_started,
         "bc_mse": bc_mse,
@@ -376,17 +422,20 @@ def load_ego(
     budget: int | None = None,
     seed: int = 0,
     max_logs: int | None = 2048,
+    traffic: str = GRID,
 ) -> tuple[Policy, Path]:
     """A finished ego job's policy and directory; :class:`EgoError` if it is not there."""
     from ..rl.checkpoints import load_policy
 
-    d = ego_dir(root, spec, level, mode, budget, seed, max_logs)
+    d = ego_dir(root, spec, level, mode, budget, seed, max_logs, traffic)
     if not (d / "job.json").is_file():
-        others = sorted(p.name for p in d.parent.glob(f"ours-{mode}-*") if not is_temp(p))
+        name = ego_name(traffic, mode)
+        others = sorted(p.name for p in d.parent.glob(f"{name}-*") if not is_temp(p))
         seen = f" (other ego jobs there: {', '.join(others)})" if others else ""
         n = budget or default_budget(spec or population_spec(root))
         flags = f"--level {level} --mode {mode} --budget {n}"
         flags += f" --seed {seed}" + (f" --max-logs {max_logs}" if mode == "replay" else "")
+        flags += f" --traffic {traffic}" if traffic != GRID else ""
         raise EgoError(
             f"{d}: no trained ego for level {level} ({mode}){seen}; run "
             f"`pemn-datagen ego train {root} {flags}` (with the same --set, if any)"

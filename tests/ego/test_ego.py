@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -29,14 +28,9 @@ BUDGET = 300  # ego agent-steps: a few PPO iterations of the smoke spec
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, smoke: Spec) -> Path:
     root = tmp_path_factory.mktemp("ego") / "smoke"
-    build(smoke, root, workers=1, report=False)
+    gen = smoke.generation.model_copy(update={"rule": True})  # rule traffic to replay too
+    build(smoke.model_copy(update={"generation": gen}), root, workers=1, report=False)
     return root
-
-
-@pytest.fixture(scope="module")
-def ours(dataset: Path, smoke: Spec) -> dict[int, Path]:
-    """The replay ego (the default) of every smoke level, on a tiny budget."""
-    return {lv.level: G.train_ego(dataset, None, lv.level, "replay", BUDGET) for lv in smoke.levels}
 
 
 def _levels(spec: Spec) -> list[int]:
@@ -156,55 +150,129 @@ def test_ego_critic_sees_the_other_car_and_loads_as_mappo():
     assert not torch.allclose(pol.critic(other, valid, act, alpha)[:, 0], v[:, 0])
 
 
-# ------------------------------------------------------------------ evaluation
-def test_ego_table_has_every_cell(dataset, ours, smoke, tmp_path):
-    levels = _levels(smoke)
-    rows = G.ego_table(dataset, None, levels, episodes=5, seed=0, budget=BUDGET)
-    traffic = ["0.0", "1.0", "ippo", "mappo", "mfpo"]
-    methods = ["ippo", "mappo", "mfpo", "ours"]
-    cells = {(r["level"], r["traffic"], r["method"]) for r in rows}
-    assert len(rows) == len(cells) == len(levels) * len(traffic) * len(methods)
-    assert cells == {(lv, t, m) for lv in levels for t in traffic for m in methods}
+# ------------------------------------------------------------------ training traffic
+def test_train_logs_of_each_training_traffic(dataset, smoke):
+    """Replay logs come from the traffic asked for, train split only."""
+    want = {"grid": "-train-pemn-", "0.0": "-train-pemn-0.0-0.0-", "rule": "-train-rule-",
+            "mfpo": "-train-mfpo"}  # fmt: skip
+    for traffic, part in want.items():
+        logs = G.train_logs(dataset, smoke, 1, None, traffic=traffic)
+        assert logs and all(part in lg.episode_id for lg in logs), traffic
+    assert len(G.train_logs(dataset, smoke, 1, 1, traffic="rule")) == 1
+    with pytest.raises(G.EgoError, match=r"unknown training traffic '0\.5'.*grid, 0\.0, 1\.0"):
+        G.train_logs(dataset, smoke, 1, None, traffic="0.5")
+
+
+def test_reactive_rule_traffic_is_the_rule_driver(dataset, smoke):
+    """Against ``rule`` traffic every background car drives as the rule driver with the
+    personality prior and the alpha of its episode's traffic."""
+    from pemn_datagen.sim.rule import RuleDriver, prior_config
+
+    traffic = G.reactive_traffic(dataset, smoke, 1, "rule")
+    assert [t.name for t in traffic] == ["rule 0.0", "rule 1.0"]
+    tr = G.EgoTrainer(smoke, 1, "reactive", traffic, seed=2, num_envs=6)
+    env, eng = tr.env, tr.env.eng
+    acts = np.full((eng.num_envs, eng.num_agents, 2), 0.5, np.float32)
+    for _ in range(20):
+        env.step(acts)
+    got = env.background_actions(acts)
+    bg = ~env.ego & (eng.status == codes.IN_PLAY)
+    assert bg.any() and (got[env.ego] == 0.5).all()
+    want = RuleDriver(prior_config(smoke.training.bc_prior, 1))(eng)
+    np.testing.assert_array_equal(got[bg], want[bg])
+    assert set(eng.alpha[bg].tolist()) <= {0.0, 1.0}
+
+
+def test_an_ego_per_training_traffic(dataset):
+    """Each training traffic is its own job (the grid's keeps its old name and key)."""
+    grid = G.ego_dir(dataset, None, 1, "replay", BUDGET)
+    rule = G.ego_dir(dataset, None, 1, "replay", BUDGET, traffic="rule")
+    assert grid.name.startswith("ours-replay-") and rule.name.startswith("ego-rule-replay-")
+    assert grid.name.rsplit("-", 1)[1] != rule.name.rsplit("-", 1)[1]
+    with pytest.raises(G.EgoError, match="unknown training traffic 'nope'"):
+        G.ego_dir(dataset, None, 1, "replay", BUDGET, traffic="nope")
+
+
+# ------------------------------------------------------------------ the study
+STUDY = {"levels": [1], "modes": ("replay", "reactive"),
+         "traffics": ["grid", "0.0", "rule", "mfpo"], "seeds": (0, 1), "budget": BUDGET,
+         "episodes": 3, "jobs": 1}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def study(dataset):
+    return G.ego_study(dataset, None, **STUDY)
+
+
+def test_study_has_every_row_at_one_budget(dataset, study):
+    rows, record = study
+    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"}
+    methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play")}
+    methods |= {(m, mode) for mode in ("replay", "reactive")
+                for m in ("ours", "ego-0.0", "ego-rule", "ego-mfpo")}  # fmt: skip
+    cells = {(r["method"], r["mode"], r["traffic"]) for r in rows}
+    assert len(rows) == len(cells) == len(methods) * len(traffic)
+    assert cells == {(m, mode, t) for m, mode in methods for t in traffic}
     for r in rows:
-        assert r["episodes"] == 5
-        for k in ("success", "success_lo", "success_hi", "safety", "collision", "timeout"):
-            assert 0.0 <= r[k] <= 1.0, (k, r)
-        assert r["success_lo"] <= r["success"] <= r["success_hi"]
-        assert math.isfinite(r["efficiency"]) and r["ego_minutes"] > 0
-        # efficiency = (N_success - N_failure) / T [min]
-        n_s = round(r["success"] * 5)
-        assert r["efficiency"] == pytest.approx((2 * n_s - 5) / r["ego_minutes"])
-    ours_rows = [r for r in rows if r["method"] == "ours"]
-    assert {r["method_checkpoint"] for r in ours_rows} == {d.name for d in ours.values()}
-    csv_path, md = G.write_table(rows, tmp_path / "t1" / "table.csv")
+        assert r["seeds"] == 2 and r["episodes"] == 6 and r["budget_agent_steps"] == BUDGET
+        per_seed = [float(x) for x in r["success_by_seed"].split()]
+        assert len(per_seed) == 2 and r["success"] == pytest.approx(np.mean(per_seed))
+        assert r["success_lo"] <= r["success"] <= r["success_hi"]  # Wilson, pooled
+        assert r["success_seed_lo"] <= r["success"] <= r["success_seed_hi"]  # t over seeds
+        assert r["train_traffic"] == (
+            "self-play"
+            if r["mode"] == "self-play"
+            else {"ours": "grid"}.get(r["method"], r["method"][4:])
+        )
+        n_s = round(r["success"] * 6)  # efficiency = (N_success - N_failure) / T [min]
+        assert r["efficiency"] == pytest.approx((2 * n_s - 6) / r["ego_minutes"])
+    # every run trained for the budget, from its seed's warm start
+    mse: dict[int, set] = {0: set(), 1: set()}
+    for run in record["runs"]:
+        meta = json.loads((dataset / run["dir"] / "job.json").read_text())
+        assert meta["agent_steps"] >= BUDGET
+        mse[run["seed"]].add(json.dumps(meta["bc_mse"]))
+        if run["mode"] == "replay":  # as many recorded episodes from every traffic
+            assert meta["background"]["logs"] == record["max_logs"] == 2
+    assert len(mse[0]) == len(mse[1]) == 1 and mse[0] != mse[1]
+
+
+def test_study_reuses_its_jobs_and_is_deterministic(dataset, study):
+    rows, record = study
+    again, record2 = G.ego_study(dataset, None, **STUDY)
+    assert again == rows and record2["runs"] == record["runs"]
+    assert record2["seconds"]["egos"] < record["seconds"]["egos"]
+
+
+def test_study_tables(study, tmp_path):
+    rows, record = study
+    csv_path, md = G.write_table(rows, tmp_path / "t1" / "table.csv", record)
     with csv_path.open() as f:
         reader = csv.DictReader(f)
-        assert set(G.CSV_COLUMNS[:9]) <= set(reader.fieldnames or [])
+        assert list(reader.fieldnames or []) == list(G.CSV_COLUMNS)
         assert len(list(reader)) == len(rows)
+    assert json.loads(csv_path.with_suffix(".json").read_text())["seeds"] == [0, 1]
     text = md.read_text()
     assert "| method | 0.0 | 1.0 | mean | ippo | mappo | mfpo |" in text
-    assert all(f"Level {lv}:" in text for lv in levels)
+    assert "| ours (replay) |" in text and "| mfpo (self-play) |" in text
+    assert "| paper: ours | 0.85 | 0.68 | 0.85 | 0.58 | 0.83 | 0.97 |" in text
+    assert "## Ablation: what the ego trained against" in text
+    assert "| rule | reactive |" in text
 
 
-def test_ego_table_is_deterministic_for_a_seed(dataset, ours):
-    a = G.ego_table(dataset, None, [1], episodes=4, seed=2, budget=BUDGET)
-    b = G.ego_table(dataset, None, [1], episodes=4, seed=2, budget=BUDGET)
-    assert a == b
-
-
-def test_missing_checkpoints_are_clear_errors(dataset, tmp_path):
-    with pytest.raises(G.EgoError, match=r"ego/level=1/ours-replay-.*ego train"):
-        G.ego_table(dataset, None, [1], episodes=2, budget=BUDGET + 1)
+def test_missing_inputs_are_clear_errors(dataset, tmp_path):
     bare = tmp_path / "bare"  # a dataset's manifest without its population
     bare.mkdir()
     shutil.copy(dataset / "manifest.json", bare / "manifest.json")
     with pytest.raises(G.EgoError, match=r"population/level=1/.*pemn-datagen"):
         G.train_ego(bare, None, 1, "reactive", BUDGET)
     with pytest.raises(G.EgoError, match="unknown level 6"):
-        G.ego_table(dataset, None, [1, 6], episodes=2)
+        G.ego_study(dataset, None, [1, 6], episodes=2)
+    with pytest.raises(G.EgoError, match="unknown training traffic 'x'"):
+        G.ego_study(dataset, None, [1], traffics=["x"], episodes=2)
 
 
-def test_cli_ego(dataset, ours, tmp_path):
+def test_cli_ego(dataset, study, tmp_path):
     runner = CliRunner()
 
     def run(*args: str):
@@ -217,30 +285,32 @@ def test_cli_ego(dataset, ours, tmp_path):
     assert r.exit_code != 0 and "no such dataset directory" in r.output
     r = run("eval", str(dataset), "--level", "6")
     assert r.exit_code != 0 and "unknown level 6" in r.output
-    r = run("eval", str(dataset), "--level", "1", "--episodes", "2")  # default budget: untrained
-    assert r.exit_code != 0 and "ego train" in r.output and "ours-replay-" in r.output
+    r = run("eval", str(dataset), "--level", "1", "--traffic", "nope")
+    assert r.exit_code != 0 and "unknown training traffic 'nope'" in r.output
     r = run("train", str(dataset), "--level", "4")
     assert r.exit_code != 0 and "unknown level 4" in r.output
-    r = run("train", str(dataset), "--level", "3", "--mode", "replay", "--budget", "200")
-    assert r.exit_code == 0 and "wrote" in r.output and "ours-replay-" in r.output
-    r = run("train", str(dataset), "--level", "3", "--mode", "replay", "--budget", "200")
+    r = run("train", str(dataset), "--level", "3", "--budget", "200", "--traffic", "rule")
+    assert r.exit_code == 0 and "wrote" in r.output and "ego-rule-replay-" in r.output
+    r = run("train", str(dataset), "--level", "3", "--budget", "200", "--traffic", "rule")
     assert r.exit_code == 0 and "finished already" in r.output
     out = tmp_path / "table.csv"
     r = run("eval", str(dataset), "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
+            "--train-seed", "0", "--traffic", "grid", "--mode", "replay",
             "--out", str(out))  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert "| ours |" in r.stdout and out.is_file() and out.with_suffix(".md").is_file()
+    assert "| ours (replay) |" in r.stdout and out.with_suffix(".md").is_file()
     with out.open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 5 * 4 and {r["level"] for r in rows} == {"1"}
-    assert all(r["episodes"] == "2" for r in rows)
+    assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
 
 
-def test_default_table_goes_into_the_report(dataset, ours):
+def test_default_table_goes_into_the_report(dataset, study):
     """``ego eval`` without --out writes DATASET/ego/table.csv and re-renders the report with
     a Table 1 section: the figure, and per method the mean over the personality traffic."""
     r = CliRunner().invoke(app, ["ego", "eval", str(dataset), "--level", "1", "--episodes", "3",
-                                 "--budget", str(BUDGET)])  # fmt: skip
+                                 "--budget", str(BUDGET), "--train-seed", "0", "--traffic",
+                                 "grid", "--mode", "replay"])  # fmt: skip
     assert r.exit_code == 0, r.output
     with (dataset / "ego" / "table.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r["traffic"] in ("0.0", "1.0")]
@@ -249,7 +319,7 @@ def test_default_table_goes_into_the_report(dataset, ours):
     assert (dataset / "report" / "ego_table1.png").stat().st_size > 1000
     ours_mean = np.mean([float(r["success"]) for r in rows if r["method"] == "ours"])
     section = page[page.index('<table id="ego-level-1"') :]
-    start = section.index("<td>ours</td>")
+    start = section.index("<td>ours (replay)</td>")
     ours_row = section[start : section.index("</tr>", start)]
     assert f">{ours_mean:.2f}<" in ours_row
 

@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from ...ego.table import PAPER_TABLE1  # noqa: E402
 from .figures import _save  # noqa: E402
 from .html import _img, _table  # noqa: E402
 from .tables import DPI  # noqa: E402
@@ -20,8 +21,8 @@ from .tables import DPI  # noqa: E402
 EGO_TABLE = Path("ego") / "table.csv"  # where ``pemn-datagen ego eval`` writes by default
 EGO_FIGURE = "ego_table1.png"
 EGO_METRICS = ("success", "safety", "efficiency")
-# the paper's Table 1 (paper-notes.md): "Ours" column means over the six personality rows
-PAPER_OURS = {1: 0.855, 3: 0.620, 6: 0.527}
+# the paper's Table 1: "Ours" means over the six personality rows (L1 0.855, L3 0.620, ...)
+PAPER_OURS = {lv: float(np.mean(m["ours"][:6])) for lv, m in PAPER_TABLE1.items()}
 
 
 def ego_rows(root: Path) -> pl.DataFrame | None:
@@ -29,10 +30,13 @@ def ego_rows(root: Path) -> pl.DataFrame | None:
     path = root / EGO_TABLE
     if not path.is_file():
         return None
-    df = pl.read_csv(path, schema_overrides={"traffic": pl.Utf8, "method": pl.Utf8})
+    df = pl.read_csv(path, schema_overrides={"traffic": pl.Utf8, "method": pl.Utf8,
+                                             "mode": pl.Utf8})  # fmt: skip
     missing = {"level", "traffic", "method", "episodes", *EGO_METRICS} - set(df.columns)
     if missing:
         raise ValueError(f"{path}: missing columns {sorted(missing)}")
+    if "mode" in df.columns:  # a row is a method in a mode: "ours (replay)"
+        df = df.with_columns(pl.format("{} ({})", "method", "mode").alias("method"))
     return df
 
 

@@ -1,0 +1,359 @@
+"""Table 1 as a controlled comparison: every ego at the same budget and warm start, over
+several training seeds, and the ablation that varies only the traffic an ego trains against.
+
+A *run* is one ego policy to evaluate, of one level and one training seed ``s``:
+
+- ``ippo`` / ``mappo`` / ``mfpo`` (mode ``self-play``): the population's baseline job,
+  trained by self-play with ``training.seed`` s and ``budget`` agent-steps (the
+  population's own checkpoint when those are the dataset's seed and baseline budget);
+- ``ours`` and the ablation ``ego-<traffic>`` (mode ``replay`` or ``reactive``): the ego
+  learner of :mod:`.train` trained against one training traffic
+  (``traffic.train_traffic_names``): ``grid`` (ours: every personality pair), one
+  personality (``0.4``: the pair (0.4, 0.4) only), ``rule`` (the rule driver over the
+  grid) or a baseline's self-play traffic; ``budget`` ego agent-steps with
+  ``training.seed`` s. Replay mode draws the same number of recorded episodes
+  (``max_logs``) from every traffic, so that only their diversity differs.
+
+Every run of seed s starts from the same warm start, the level's plain rule-driver clone
+of ``training.seed`` s, and trains for the same number of agent-steps (the ego's own
+transitions; self-play counts every car's, all of which train the one shared policy).
+
+Evaluation: every run drives the ego against every evaluation traffic (each personality
+of the grid and each baseline: the dataset's own checkpoints, as in :func:`.table.run_cell`),
+``episodes`` held-out test maps per cell and training seed, seed i on its own maps (the
+same maps for every run of seed i). A row of the table pools a cell's seeds: its success
+is the mean over seeds (the pooled rate), ``success_lo`` / ``success_hi`` the Wilson
+interval of the pooled episodes, ``success_seed_lo`` / ``success_seed_hi`` the t interval
+over the seeds' success rates (the training noise included).
+
+Training and evaluation run as tasks on ``jobs`` worker processes, one thread each; every
+trained job is cached by its key, so a rerun only evaluates.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Spec
+from ..stats import t_interval, wilson
+from .table import CellResult, run_cell
+from .traffic import (
+    BASELINES,
+    GRID,
+    MODES,
+    PAPER_LEVELS,
+    EgoError,
+    _check_compatible,
+    _check_root,
+    check_train_traffic,
+    load_traffic,
+    population_spec,
+    train_traffic_names,
+)
+
+SELF_PLAY = "self-play"
+SEEDS = (0, 1, 2)
+EPISODES = 100  # held-out episodes per cell and training seed
+MIDDLE = "0.4"  # the single personality of the ablation: the grid's middle pair
+
+
+@dataclass(frozen=True)
+class Run:
+    """One policy to evaluate: a level's self-play baseline or ego, of one training seed."""
+
+    level: int
+    mode: str  # "self-play", "replay" or "reactive"
+    traffic: str  # what it trained against: "self-play", or a training traffic name
+    seed: int
+    algo: str = "mappo"  # self-play: the baseline; an ego is saved as a mappo policy
+
+    @property
+    def method(self) -> str:
+        if self.mode == SELF_PLAY:
+            return self.algo
+        return "ours" if self.traffic == GRID else f"ego-{self.traffic}"
+
+
+def seed_spec(spec: Spec, seed: int, budget: int) -> Spec:
+    """``spec`` with ``training.seed`` ``seed`` and the baselines' budget ``budget``: the
+    settings every run of that seed trains with (its clone, its PPO)."""
+    tr = spec.training
+    update: dict = {"seed": seed}
+    if budget != (tr.baseline_budget_agent_steps or tr.budget_agent_steps):
+        update["baseline_budget_agent_steps"] = budget  # else as it is: the same job keys
+    return spec.model_copy(update={"training": tr.model_copy(update=update)})
+
+
+def study_runs(
+    spec: Spec,
+    levels: Sequence[int],
+    modes: Sequence[str] = MODES,
+    traffics: Sequence[str] | None = None,
+    seeds: Sequence[int] = SEEDS,
+) -> list[Run]:
+    """Every run of the study: per level and seed the self-play baselines of the
+    population, then the egos of each mode and training traffic (default: ``grid``, the
+    middle personality, ``rule`` if the dataset recorded it, and each baseline)."""
+    baselines = [b for b in BASELINES if b in spec.training.algorithms]
+    if traffics is None:
+        middle = [MIDDLE] if MIDDLE in train_traffic_names(spec) else []
+        rule = ["rule"] if spec.generation.rule else []  # replay needs its recorded episodes
+        traffics = [GRID, *middle, *rule, *baselines]
+    for t in traffics:
+        check_train_traffic(spec, t)
+    for m in modes:
+        if m not in MODES:
+            raise EgoError(f"mode: unknown mode {m!r}; use {' or '.join(MODES)}")
+    runs = []
+    for lv in levels:
+        for s in seeds:
+            runs += [Run(lv, SELF_PLAY, SELF_PLAY, s, b) for b in baselines]
+            runs += [Run(lv, m, t, s) for m in modes for t in traffics]
+    return runs
+
+
+# ---------------------------------------------------------------------------- tasks
+def _train_self_play(spec_dict: dict, root: str, level: int, algos: list[str]) -> dict[str, str]:
+    """The self-play baselines of a level for a seed spec (its clone first): algo -> dir."""
+    from ..rl.jobs import baseline_job
+    from ..rl.population import train_population
+
+    spec = Spec.model_validate(spec_dict)
+    jobs = [baseline_job(spec, level, a) for a in algos]
+    dirs = train_population(spec, Path(root), jobs)
+    return {j.algo: str(dirs[f"level{level}/{j.name}"]) for j in jobs}
+
+
+def _train_ego(spec_dict: dict, root: str, run: Run, budget: int, max_logs: int) -> str:
+    from .train import train_ego
+
+    spec = Spec.model_validate(spec_dict)
+    d = train_ego(root, spec, run.level, run.mode, budget, run.seed, None, max_logs,
+                  traffic=run.traffic)  # fmt: skip
+    return str(d)
+
+
+def _evaluate(
+    spec_dict: dict, root: str, level: int, run_dir: str, episodes: int, seed: int, index: int
+) -> list[tuple[str, str, dict[str, int], float]]:
+    """One run against every evaluation traffic on the maps of its seed's index:
+    (traffic, traffic checkpoint, outcome counts, ego seconds) per traffic."""
+    from ..rl.checkpoints import load_policy
+    from ..sim.rollout import held_out_maps
+
+    spec, root = Spec.model_validate(spec_dict), Path(root)
+    pop = population_spec(root)
+    kinds = [*pop.personality.alphas, *(b for b in BASELINES if b in pop.training.algorithms)]
+    maps = held_out_maps(spec, level, episodes * (index + 1), seed=seed, split="test")
+    maps = maps[episodes * index :]
+    policy = load_policy(run_dir)
+    out = []
+    for tr in load_traffic(root, pop, level, kinds):
+        res = run_cell(spec, level, maps, policy, tr, 1)
+        out.append((tr.name, tr.checkpoint, res.counts, res.ego_seconds))
+    return out
+
+
+class _Tasks:
+    """Calls on a process pool of ``jobs`` workers (in this process when 1)."""
+
+    def __init__(self, jobs: int):
+        self.jobs = jobs
+        self._cm = None
+        self.pool = None
+        if jobs > 1:
+            from ..rl.workers import process_pool
+
+            self._cm = process_pool(jobs, 1)
+            self.pool = self._cm.__enter__()
+
+    def map(self, fn: Callable, calls: list[tuple], on_done: Callable[[int], None]) -> list:
+        """``fn(*c)`` for each of ``calls``, results in order; ``on_done(i)`` as each ends."""
+        if self.pool is None:
+            out = []
+            for i, c in enumerate(calls):
+                out.append(fn(*c))
+                on_done(i)
+            return out
+        futures = {self.pool.submit(fn, *c): i for i, c in enumerate(calls)}
+        results: list = [None] * len(calls)
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                results[futures[f]] = f.result()  # the first failure raises here
+                on_done(futures[f])
+        return results
+
+    def close(self) -> None:
+        if self._cm is not None:
+            self._cm.__exit__(None, None, None)
+
+
+# ---------------------------------------------------------------------------- the study
+def ego_study(
+    root: str | os.PathLike[str],
+    spec: Spec | None = None,
+    levels: Sequence[int] = PAPER_LEVELS,
+    modes: Sequence[str] = MODES,
+    traffics: Sequence[str] | None = None,
+    seeds: Sequence[int] = SEEDS,
+    budget: int | None = None,
+    episodes: int = EPISODES,
+    max_logs: int | None = None,
+    eval_seed: int = 0,
+    jobs: int = 2,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[dict], dict]:
+    """Train every run of the study that is not trained yet (see the module docstring),
+    evaluate them all, and return the table rows (one per level, method, mode and
+    evaluation traffic, seeds pooled) and a record of the study (budget, warm start,
+    seeds, logs, seconds per stage).
+
+    ``budget``: agent-steps of every run (default: the population's baseline budget, so that
+    the seed-0 baselines are the dataset's own); ``max_logs``: recorded episodes an ego
+    replays (default: the fewest that any training traffic has, so that each has as many)."""
+    if episodes < 1:
+        raise EgoError(f"episodes: need at least 1, got {episodes}")
+    if not seeds:
+        raise EgoError("seeds: need at least one training seed")
+    root = _check_root(Path(root))
+    pop = population_spec(root, spec)
+    spec = spec or pop
+    for lv in levels:
+        _check_compatible(spec, pop, lv)
+    if "pemn" not in pop.training.algorithms:
+        raise EgoError(f"{root}: the dataset has no PeMN population to draw traffic from")
+    from ..rl.jobs import baseline_job
+
+    budget = budget or baseline_job(pop, levels[0], "ippo").budget
+    runs = study_runs(pop, levels, modes, traffics, seeds)
+    if max_logs is None:
+        max_logs = _fewest_logs(root, pop, levels, sorted({r.traffic for r in runs
+                                                          if r.mode == "replay"}))  # fmt: skip
+    say = progress or (lambda text: None)
+    t0 = time.perf_counter()
+    tasks = _Tasks(jobs)
+    dirs: dict[Run, str] = {}
+    try:
+        # 1. self-play baselines, one task per (level, seed): their clone, then each baseline
+        groups: dict[tuple[int, int], list[Run]] = {}
+        for r in runs:
+            if r.mode == SELF_PLAY:
+                groups.setdefault((r.level, r.seed), []).append(r)
+        calls = [(seed_spec(spec, s, budget).model_dump(mode="json"), str(root), lv,
+                  [r.algo for r in g]) for (lv, s), g in groups.items()]  # fmt: skip
+        keys = list(groups)
+        got = tasks.map(
+            _train_self_play,
+            calls,
+            lambda i: say(f"self-play level {keys[i][0]} seed {keys[i][1]}: done"),
+        )
+        for (lv, s), res in zip(keys, got, strict=True):
+            for r in groups[(lv, s)]:
+                dirs[r] = res[r.algo]
+        t_self = time.perf_counter() - t0
+        # 2. the egos (their warm start, the same clone of the seed, is fitted by now)
+        egos = [r for r in runs if r.mode != SELF_PLAY]
+        calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r,
+                  budget, max_logs) for r in egos]  # fmt: skip
+        got = tasks.map(_train_ego, calls, lambda i: say(
+            f"ego level {egos[i].level} {egos[i].method} ({egos[i].mode}) seed {egos[i].seed}: "
+            f"trained ({i + 1}/{len(egos)} planned)"))  # fmt: skip
+        dirs.update(zip(egos, got, strict=True))
+        t_ego = time.perf_counter() - t0 - t_self
+        # 3. every run against every evaluation traffic
+        index = {s: i for i, s in enumerate(seeds)}
+        calls = [(spec.model_dump(mode="json"), str(root), r.level, dirs[r], episodes,
+                  eval_seed, index[r.seed]) for r in runs]  # fmt: skip
+        got = tasks.map(
+            _evaluate,
+            calls,
+            lambda i: say(
+                f"eval level {runs[i].level} {runs[i].method} ({runs[i].mode}) seed {runs[i].seed}"
+            ),
+        )
+    finally:
+        tasks.close()
+    t_eval = time.perf_counter() - t0 - t_self - t_ego
+    cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}
+    for r, res in zip(runs, got, strict=True):
+        for name, ckpt, counts, seconds in res:
+            cells.setdefault((r.level, r.method, r.mode, name), []).append(
+                (r, CellResult(episodes, counts, seconds), ckpt)
+            )
+    rows = [_row(key, parts, budget, dirs, eval_seed) for key, parts in cells.items()]
+    record = {
+        "levels": list(levels), "modes": list(modes), "seeds": list(seeds),
+        "budget_agent_steps": budget, "max_logs": max_logs, "episodes_per_seed": episodes,
+        "eval_seed": eval_seed, "jobs": jobs,
+        "warm_start": f"the level's plain rule-driver clone of training.seed s "
+                      f"(warm_start: {spec.training.warm_start})",
+        "seconds": {"self_play": t_self, "egos": t_ego, "eval": t_eval,
+                    "total": time.perf_counter() - t0},
+        "runs": [{"level": r.level, "method": r.method, "mode": r.mode, "seed": r.seed,
+                  "dir": str(Path(dirs[r]).relative_to(root))} for r in runs],
+    }  # fmt: skip
+    return rows, record
+
+
+def _fewest_logs(root: Path, pop: Spec, levels: Sequence[int], traffics: list[str]) -> int:
+    """The fewest train-split episodes that any (level, training traffic) has."""
+    import polars as pl
+
+    from ..data.schema import level_dir
+
+    fewest = None
+    for lv in levels:
+        files = sorted((root / "episodes" / level_dir(lv)).glob("*.parquet"))
+        if not files:
+            raise EgoError(f"{root / 'episodes' / level_dir(lv)}: no episodes tables; run "
+                           "`pemn-datagen build` for this dataset")  # fmt: skip
+        eps = (pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
+               .filter(pl.col("split") == "train")
+               .select("policy_left", "alpha_left", "alpha_right").collect())  # fmt: skip
+        for t in traffics:
+            if t == GRID:
+                n = eps.filter(pl.col("policy_left") == "pemn").height
+            elif t in BASELINES or t == "rule":
+                n = eps.filter(pl.col("policy_left") == t).height
+            else:
+                a = float(t)
+                same = ((pl.col("alpha_left") - a).abs() < 1e-9) & (
+                    (pl.col("alpha_right") - a).abs() < 1e-9)  # fmt: skip
+                n = eps.filter((pl.col("policy_left") == "pemn") & same).height
+            if n == 0:
+                raise EgoError(f"{root}: level {lv} has no recorded train-split episodes of "
+                               f"traffic {t!r} to replay")  # fmt: skip
+            fewest = n if fewest is None else min(fewest, n)
+    return fewest or 1
+
+
+def _row(key: tuple, parts: list, budget: int, dirs: dict, eval_seed: int) -> dict:
+    level, method, mode, traffic = key
+    n = sum(c.episodes for _, c, _ in parts)
+    counts = {k: sum(c.counts[k] for _, c, _ in parts) for k in parts[0][1].counts}
+    pooled = CellResult(n, counts, sum(c.ego_seconds for _, c, _ in parts)).row()
+    per_seed = [c.counts["goal"] / c.episodes for _, c, _ in parts]
+    lo, hi = wilson(counts["goal"], n)
+    slo, shi = t_interval(per_seed)
+    run = parts[0][0]
+    return {
+        "level": level, "traffic": traffic, "method": method, **pooled,
+        "success": float(np.mean(per_seed)), "success_lo": lo, "success_hi": hi,
+        "seeds": len(parts), "budget_agent_steps": budget, "train_traffic": run.traffic,
+        "mode": mode, "success_seed_lo": slo, "success_seed_hi": shi,
+        "success_seed_sd": float(np.std(per_seed, ddof=1)) if len(parts) > 1 else math.nan,
+        "success_by_seed": " ".join(repr(x) for x in per_seed),
+        "seed": eval_seed, "train_seeds": " ".join(str(r.seed) for r, _, _ in parts),
+        "method_checkpoint": " ".join(Path(dirs[r]).name for r, _, _ in parts),
+        "traffic_checkpoint": parts[0][2],
+    }  # fmt: skip
