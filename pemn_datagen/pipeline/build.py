@@ -27,7 +27,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,12 +39,11 @@ from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
 from ..rl.workers import (
     RayMissing,
-    environ,
     limit_threads,
+    process_pool,
     ray_env,
     ray_session,
     start_worker,
-    worker_env,
 )
 from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
@@ -241,10 +240,6 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
 
 
 # ---------------------------------------------------------------------------- executors
-def _worker_init(threads: int) -> None:
-    start_worker(threads)  # the environment is worker_env's, set when the worker started
-
-
 def run_local(
     spec: Spec, root: Path, shards: list[Shard], workers: int,
     on_done: Callable[[ShardResult], None],
@@ -256,15 +251,7 @@ def run_local(
         for s in shards:
             on_done(run_shard(spec_dict, str(root), s, 1))
         return
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    with (
-        environ(worker_env(1)),
-        ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_worker_init, initargs=(1,)
-        ) as pool,
-    ):
+    with process_pool(workers, 1) as pool:
         pending = {pool.submit(run_shard, spec_dict, str(root), s, 1) for s in shards}
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -294,7 +281,7 @@ def run_ray(
 
 
 def _ray_shard(spec_dict: dict, root: str, shard: Shard) -> ShardResult:
-    _worker_init(1)
+    start_worker(1)
     return run_shard(spec_dict, root, shard, 1)
 
 

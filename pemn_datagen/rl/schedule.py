@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import Spec
 from .graph import Node
-from .workers import environ, limit_threads, ray_env, start_worker, worker_env
+from .workers import limit_threads, process_pool, ray_env
 
 Runner = Callable[..., dict]  # (spec or its dict, root, node[, on_iter]) -> result
 
@@ -72,18 +72,10 @@ class LocalPool:
     ``worker_env(threads)``)."""
 
     def __init__(self, spec: Spec, root: Path, runner: Runner, jobs: int, threads: int):
-        import multiprocessing as mp
-
         self.slots = jobs
         self.spec_dict, self.root, self.runner = spec.model_dump(mode="json"), str(root), runner
-        # the pool starts its processes on the first submit: the environment stays set until
-        # close, so that every one of them inherits it
-        self._env = environ(worker_env(threads))
-        self._env.__enter__()
-        self.pool = ProcessPoolExecutor(
-            jobs, mp_context=mp.get_context("spawn"), initializer=start_worker,
-            initargs=(threads,),
-        )  # fmt: skip
+        self._pool = process_pool(jobs, threads)  # open until close
+        self.pool = self._pool.__enter__()
 
     def submit(self, node: Node):
         return self.pool.submit(self.runner, self.spec_dict, self.root, node)
@@ -93,10 +85,7 @@ class LocalPool:
         return [(f, f.result()) for f in done]
 
     def close(self) -> None:
-        try:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-        finally:
-            self._env.__exit__(None, None, None)
+        self._pool.__exit__(None, None, None)
 
 
 class RayTasks:

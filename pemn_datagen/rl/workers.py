@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 
 
@@ -69,6 +70,26 @@ def environ(env: dict[str, str]) -> Iterator[None]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@contextmanager
+def process_pool(workers: int, threads: int) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``workers`` spawned processes, each started with ``worker_env(threads)`` and
+    ``start_worker(threads)``; shut down (running work let finish, queued work cancelled)
+    when the block ends."""
+    import multiprocessing as mp
+
+    # the pool starts its processes on the first submit: the environment stays set for the
+    # whole block, so that every one of them inherits it
+    with environ(worker_env(threads)):
+        pool = ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=start_worker,
+            initargs=(threads,),
+        )  # fmt: skip
+        try:
+            yield pool
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 class RayMissing(RuntimeError):
