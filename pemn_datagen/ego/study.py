@@ -17,6 +17,9 @@ A *run* is one ego policy to evaluate, of one level and one training seed ``s``:
 Every run of seed s starts from the same warm start, the level's plain rule-driver clone
 of ``training.seed`` s, and trains for the same number of agent-steps (the ego's own
 transitions; self-play counts every car's, all of which train the one shared policy).
+The self-play baselines keep the population's recipe, its anchor to the rule driver
+included (``training.bc_anchor``); the egos have no anchor: they are there to adapt to
+their traffic.
 
 Evaluation: every run drives the ego against every evaluation traffic (each personality
 of the grid and each baseline: the dataset's own checkpoints, as in :func:`.table.run_cell`),
@@ -297,6 +300,7 @@ def ego_study(
         "eval_seed": eval_seed, "jobs": jobs,
         "warm_start": f"the level's plain rule-driver clone of training.seed s "
                       f"(warm_start: {spec.training.warm_start})",
+        "anchor": {"self-play": spec.training.bc_anchor, "ego": 0.0},
         "seconds": {"self_play": t_self, "egos": t_ego, "eval": t_eval,
                     "total": time.perf_counter() - t0},
         "runs": [{"level": r.level, "method": r.method, "mode": r.mode, "seed": r.seed,
