@@ -69,6 +69,7 @@ from .traffic import (
     load_traffic,
     population_spec,
     reactive_traffic,
+    traffic_filter,
     traffic_name,
     train_traffic_names,
 )
@@ -93,6 +94,6 @@ __all__ = [
     "EgoError", "EgoPolicy", "EgoTrainer", "MixedDriver", "Run", "Traffic",
     "ablation_markdown", "default_budget", "ego_dir", "ego_key", "ego_name", "ego_study",
     "load_ego", "load_traffic", "markdown", "population_spec", "reactive_traffic", "run_cell",
-    "seed_spec", "study_runs", "table_markdown", "traffic_name", "train_ego", "train_logs",
-    "train_traffic_names", "write_table",
+    "seed_spec", "study_runs", "table_markdown", "traffic_filter", "traffic_name", "train_ego",
+    "train_logs", "train_traffic_names", "write_table",
 ]  # fmt: skip

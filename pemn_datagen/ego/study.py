@@ -59,6 +59,7 @@ from .traffic import (
     check_train_traffic,
     load_traffic,
     population_spec,
+    traffic_filter,
     train_traffic_names,
 )
 
@@ -323,17 +324,10 @@ def _fewest_logs(root: Path, pop: Spec, levels: Sequence[int], traffics: list[st
                            "`pemn-datagen build` for this dataset")  # fmt: skip
         eps = (pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
                .filter(pl.col("split") == "train")
-               .select("policy_left", "alpha_left", "alpha_right").collect())  # fmt: skip
+               .select("policy_left", "policy_right", "alpha_left", "alpha_right")
+               .collect())  # fmt: skip
         for t in traffics:
-            if t == GRID:
-                n = eps.filter(pl.col("policy_left") == "pemn").height
-            elif t in BASELINES or t == "rule":
-                n = eps.filter(pl.col("policy_left") == t).height
-            else:
-                a = float(t)
-                same = ((pl.col("alpha_left") - a).abs() < 1e-9) & (
-                    (pl.col("alpha_right") - a).abs() < 1e-9)  # fmt: skip
-                n = eps.filter((pl.col("policy_left") == "pemn") & same).height
+            n = eps.filter(traffic_filter(t)).height
             if n == 0:
                 raise EgoError(f"{root}: level {lv} has no recorded train-split episodes of "
                                f"traffic {t!r} to replay")  # fmt: skip

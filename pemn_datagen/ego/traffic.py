@@ -141,6 +141,20 @@ def check_train_traffic(spec: Spec, name: str) -> str:
     return name
 
 
+def traffic_filter(name: str):
+    """The polars expression that selects the recorded episodes of training traffic ``name``
+    in an episodes table (alphas are float32 there: compared within 1e-6)."""
+    import polars as pl
+
+    if name == GRID:
+        return (pl.col("policy_left") == "pemn") | (pl.col("policy_right") == "pemn")
+    if name == RULE or name in BASELINES:
+        return pl.col("policy_left") == name
+    a = float(name)
+    near = [(pl.col(c).cast(pl.Float64) - a).abs() < 1e-6 for c in ("alpha_left", "alpha_right")]
+    return (pl.col("policy_left") == "pemn") & near[0] & near[1]
+
+
 def reactive_traffic(
     root: str | os.PathLike[str], spec: Spec, level: int, name: str
 ) -> list[Traffic]:

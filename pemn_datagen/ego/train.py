@@ -36,6 +36,7 @@ from .traffic import (
     check_train_traffic,
     population_spec,
     reactive_traffic,
+    traffic_filter,
 )
 
 log = logging.getLogger(__name__)
@@ -226,20 +227,12 @@ def train_logs(
     files = sorted(folder.glob("*.parquet"))
     if not files:
         raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
-    if traffic == GRID:
-        which = (pl.col("policy_left") == "pemn") | (pl.col("policy_right") == "pemn")
-        desc = "PeMN"
-    elif traffic == RULE or traffic in BASELINES:
-        which, desc = pl.col("policy_left") == traffic, traffic
-    else:
-        a = float(traffic)
-        same = ((pl.col("alpha_left") - a).abs() < 1e-9) & (
-            (pl.col("alpha_right") - a).abs() < 1e-9
-        )
-        which, desc = (pl.col("policy_left") == "pemn") & same, f"PeMN ({traffic}, {traffic})"
+    desc = {GRID: "PeMN", RULE: RULE, **{b: b for b in BASELINES}}.get(
+        traffic, f"PeMN ({traffic}, {traffic})"
+    )
     eps = (
         pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
-        .filter((pl.col("split") == "train") & which)
+        .filter((pl.col("split") == "train") & traffic_filter(traffic))
         .select("episode_id", "alpha_left", "alpha_right")
         .sort("episode_id")
         .collect()

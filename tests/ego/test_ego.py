@@ -333,3 +333,17 @@ def test_ego_outcomes_are_the_ego_cars(dataset, smoke):
     res = G.run_cell(smoke, 3, maps, traffic.policy, traffic)
     assert res.episodes == 6 and sum(res.counts.values()) == 6
     assert set(res.counts) == {codes.OUTCOME_NAMES[c] for c in codes.ENDED}
+
+
+def test_traffic_filter_matches_float32_alphas():
+    """The tables hold alphas as float32 (0.4 is 0.4000000059604645 there)."""
+    df = pl.DataFrame(
+        {"policy_left": ["pemn", "pemn", "rule", "ippo"],
+         "policy_right": ["pemn", "pemn", "rule", "ippo"],
+         "alpha_left": [0.4, 0.4, 0.4, 1.0], "alpha_right": [0.4, 0.6, 0.4, 1.0]},
+        schema_overrides={"alpha_left": pl.Float32, "alpha_right": pl.Float32},
+    )  # fmt: skip
+    assert df.filter(G.traffic_filter("0.4")).height == 1
+    assert df.filter(G.traffic_filter("grid")).height == 2
+    assert df.filter(G.traffic_filter("rule")).height == 1
+    assert df.filter(G.traffic_filter("ippo")).height == 1
