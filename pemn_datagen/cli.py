@@ -912,7 +912,7 @@ def ego_eval(
 
     [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --train-seed 0 --episodes 50[/bold]
     """
-    from .ego import MODES, PAPER_LEVELS, EgoError, ego_study, table_markdown, write_table
+    from .ego import MODES, PAPER_LEVELS, SEEDS, EgoError, ego_study, table_markdown, write_table
 
     s = _ego_spec(dataset, set_)
     modes = [_mode(m) for m in mode] if mode else list(MODES)
@@ -928,7 +928,7 @@ def ego_eval(
 
     try:
         rows, record = ego_study(dataset, s, levels, modes, traffic or None,
-                                 train_seed or [0, 1, 2], budget, episodes, max_logs, seed, jobs,
+                                 train_seed or SEEDS, budget, episodes, max_logs, seed, jobs,
                                  progress)  # fmt: skip
     except EgoError as err:
         _fail(f"error: {err}", 1)

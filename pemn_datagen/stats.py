@@ -71,11 +71,12 @@ def t_quantile(p: float, df: int) -> float:
         raise ValueError(f"t_quantile: need 0.5 < p < 1 and df >= 1, got p={p}, df={df}")
     log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
 
-    def upper_tail(x: float) -> float:  # P(T > x), x >= 0: the density on [x, inf) via u = x / t
-        u = np.linspace(0.0, 1.0, 20001)[1:]  # t = x / u; dt = x / u^2 du
-        t = x / u
-        dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * x / (u * u)
-        return float(np.trapezoid(np.concatenate([[0.0], dens]), np.linspace(0.0, 1.0, 20001)))
+    u = np.linspace(0.0, 1.0, 20001)  # t = x / u maps [x, inf) onto (0, 1]; dt = x / u^2 du
+
+    def upper_tail(x: float) -> float:  # P(T > x), x >= 0; the integrand is 0 at u = 0
+        t = x / u[1:]
+        dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * x / (u[1:] * u[1:])
+        return float(np.trapezoid(np.concatenate([[0.0], dens]), u))
 
     lo, hi = 0.0, 1.0
     while upper_tail(hi) > 1 - p:

@@ -39,13 +39,14 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, wait
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..config import Spec
+from ..rl.workers import map_calls, process_pool
 from ..stats import t_interval, wilson
 from .table import CellResult, run_cell
 from .traffic import (
@@ -62,6 +63,7 @@ from .traffic import (
     traffic_filter,
     train_traffic_names,
 )
+from .train import train_ego, train_episodes
 
 SELF_PLAY = "self-play"
 SEEDS = (0, 1, 2)
@@ -137,8 +139,6 @@ def _train_self_play(spec_dict: dict, root: str, level: int, algos: list[str]) -
 
 
 def _train_ego(spec_dict: dict, root: str, run: Run, budget: int, max_logs: int) -> str:
-    from .train import train_ego
-
     spec = Spec.model_validate(spec_dict)
     d = train_ego(root, spec, run.level, run.mode, budget, run.seed, None, max_logs,
                   traffic=run.traffic)  # fmt: skip
@@ -164,42 +164,6 @@ def _evaluate(
         res = run_cell(spec, level, maps, policy, tr, 1)
         out.append((tr.name, tr.checkpoint, res.counts, res.ego_seconds))
     return out
-
-
-class _Tasks:
-    """Calls on a process pool of ``jobs`` workers (in this process when 1)."""
-
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self._cm = None
-        self.pool = None
-        if jobs > 1:
-            from ..rl.workers import process_pool
-
-            self._cm = process_pool(jobs, 1)
-            self.pool = self._cm.__enter__()
-
-    def map(self, fn: Callable, calls: list[tuple], on_done: Callable[[int], None]) -> list:
-        """``fn(*c)`` for each of ``calls``, results in order; ``on_done(i)`` as each ends."""
-        if self.pool is None:
-            out = []
-            for i, c in enumerate(calls):
-                out.append(fn(*c))
-                on_done(i)
-            return out
-        futures = {self.pool.submit(fn, *c): i for i, c in enumerate(calls)}
-        results: list = [None] * len(calls)
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                results[futures[f]] = f.result()  # the first failure raises here
-                on_done(futures[f])
-        return results
-
-    def close(self) -> None:
-        if self._cm is not None:
-            self._cm.__exit__(None, None, None)
 
 
 # ---------------------------------------------------------------------------- the study
@@ -241,52 +205,52 @@ def ego_study(
     budget = budget or baseline_job(pop, levels[0], "ippo").budget
     runs = study_runs(pop, levels, modes, traffics, seeds)
     if max_logs is None:
-        max_logs = _fewest_logs(root, pop, levels, sorted({r.traffic for r in runs
-                                                          if r.mode == "replay"}))  # fmt: skip
+        replayed = sorted({r.traffic for r in runs if r.mode == "replay"})
+        max_logs = _fewest_logs(root, levels, replayed)
     say = progress or (lambda text: None)
+
+    def report(names: list[str], what: str) -> Callable[[int, object], None]:
+        done = [0]  # map_calls' on_done: "<name>: <what> (k/n)" as each call ends
+
+        def on_done(i: int, _result: object) -> None:
+            done[0] += 1
+            say(f"{names[i]}: {what} ({done[0]}/{len(names)})")
+
+        return on_done
+
+    def name(r: Run) -> str:
+        return f"level {r.level} {r.method} ({r.mode}) seed {r.seed}"
+
     t0 = time.perf_counter()
-    tasks = _Tasks(jobs)
     dirs: dict[Run, str] = {}
-    try:
+    with ExitStack() as stack:
+        pool = stack.enter_context(process_pool(jobs, 1)) if jobs > 1 else None
         # 1. self-play baselines, one task per (level, seed): their clone, then each baseline
         groups: dict[tuple[int, int], list[Run]] = {}
         for r in runs:
             if r.mode == SELF_PLAY:
                 groups.setdefault((r.level, r.seed), []).append(r)
-        calls = [(seed_spec(spec, s, budget).model_dump(mode="json"), str(root), lv,
-                  [r.algo for r in g]) for (lv, s), g in groups.items()]  # fmt: skip
         keys = list(groups)
-        got = tasks.map(
-            _train_self_play,
-            calls,
-            lambda i: say(f"self-play level {keys[i][0]} seed {keys[i][1]}: done"),
-        )
-        for (lv, s), res in zip(keys, got, strict=True):
-            for r in groups[(lv, s)]:
+        calls = [(seed_spec(spec, s, budget).model_dump(mode="json"), str(root), lv,
+                  [r.algo for r in groups[(lv, s)]]) for lv, s in keys]  # fmt: skip
+        names = [f"self-play level {lv} seed {sd}" for lv, sd in keys]
+        got = map_calls(pool, _train_self_play, calls, report(names, "trained"))
+        for key, res in zip(keys, got, strict=True):
+            for r in groups[key]:
                 dirs[r] = res[r.algo]
         t_self = time.perf_counter() - t0
         # 2. the egos (their warm start, the same clone of the seed, is fitted by now)
         egos = [r for r in runs if r.mode != SELF_PLAY]
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r,
                   budget, max_logs) for r in egos]  # fmt: skip
-        got = tasks.map(_train_ego, calls, lambda i: say(
-            f"ego level {egos[i].level} {egos[i].method} ({egos[i].mode}) seed {egos[i].seed}: "
-            f"trained ({i + 1}/{len(egos)} planned)"))  # fmt: skip
+        got = map_calls(pool, _train_ego, calls, report([name(r) for r in egos], "trained"))
         dirs.update(zip(egos, got, strict=True))
         t_ego = time.perf_counter() - t0 - t_self
         # 3. every run against every evaluation traffic
         index = {s: i for i, s in enumerate(seeds)}
         calls = [(spec.model_dump(mode="json"), str(root), r.level, dirs[r], episodes,
                   eval_seed, index[r.seed]) for r in runs]  # fmt: skip
-        got = tasks.map(
-            _evaluate,
-            calls,
-            lambda i: say(
-                f"eval level {runs[i].level} {runs[i].method} ({runs[i].mode}) seed {runs[i].seed}"
-            ),
-        )
-    finally:
-        tasks.close()
+        got = map_calls(pool, _evaluate, calls, report([name(r) for r in runs], "evaluated"))
     t_eval = time.perf_counter() - t0 - t_self - t_ego
     cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}
     for r, res in zip(runs, got, strict=True):
@@ -310,24 +274,14 @@ def ego_study(
     return rows, record
 
 
-def _fewest_logs(root: Path, pop: Spec, levels: Sequence[int], traffics: list[str]) -> int:
+def _fewest_logs(root: Path, levels: Sequence[int], traffics: list[str]) -> int:
     """The fewest train-split episodes that any (level, training traffic) has."""
     import polars as pl
 
-    from ..data.schema import level_dir
-
     fewest = None
     for lv in levels:
-        files = sorted((root / "episodes" / level_dir(lv)).glob("*.parquet"))
-        if not files:
-            raise EgoError(f"{root / 'episodes' / level_dir(lv)}: no episodes tables; run "
-                           "`pemn-datagen build` for this dataset")  # fmt: skip
-        eps = (pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
-               .filter(pl.col("split") == "train")
-               .select("policy_left", "policy_right", "alpha_left", "alpha_right")
-               .collect())  # fmt: skip
         for t in traffics:
-            n = eps.filter(traffic_filter(t)).height
+            n = train_episodes(root, lv).filter(traffic_filter(t)).select(pl.len()).collect().item()
             if n == 0:
                 raise EgoError(f"{root}: level {lv} has no recorded train-split episodes of "
                                f"traffic {t!r} to replay")  # fmt: skip

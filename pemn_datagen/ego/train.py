@@ -79,10 +79,15 @@ class EgoEnv:
         self.kind = np.zeros(E, np.int64)
         self.num_envs, self.num_agents, self.obs_dim = E, A, eng.obs_dim
         self.episodes_started = 0
-        groups: dict[int, list[int]] = {}  # the traffic indices of each distinct policy
-        for k, tr in enumerate(self.traffic):
-            groups.setdefault(id(tr.policy), []).append(k)
-        self._by_policy = list(groups.values())
+        # traffic of one policy is driven by one call (the rule drives all its alphas): the
+        # group of each traffic index, and a traffic of each group to call
+        groups: dict[int, int] = {}
+        self._group_traffic: list[Traffic] = []
+        for t in self.traffic:
+            if id(t.policy) not in groups:
+                groups[id(t.policy)] = len(self._group_traffic)
+                self._group_traffic.append(t)
+        self._group = np.array([groups[id(t.policy)] for t in self.traffic], np.int64)
 
     @property
     def status(self) -> np.ndarray:
@@ -127,10 +132,11 @@ class EgoEnv:
             return actions
         out = np.array(actions, np.float32, copy=True)
         bg = ~self.ego & (self.eng.status == K.IN_PLAY)
-        for kinds in self._by_policy:  # one call per policy (the rule drives all its alphas)
-            m = bg & np.isin(self.kind, kinds)[:, None]
+        group = self._group[self.kind]  # (E,) the policy group of each env's traffic
+        for g, tr in enumerate(self._group_traffic):
+            m = bg & (group == g)[:, None]
             if m.any():
-                out[m] = self.traffic[kinds[0]].actions(self.eng, m)
+                out[m] = tr.actions(self.eng, m)
         return out
 
     def step(self, actions: np.ndarray) -> StepOutput:
@@ -207,6 +213,20 @@ class EgoTrainer(Trainer):
         return (out.reward_dense + out.reward_terminal)[..., None]
 
 
+def train_episodes(root: str | os.PathLike[str], level: int):
+    """The train-split rows of the dataset's episodes table of ``level`` (a polars lazy
+    frame); :class:`EgoError` if the level has no table."""
+    import polars as pl
+
+    folder = Path(root) / "episodes" / level_dir(level)
+    files = sorted(folder.glob("*.parquet"))
+    if not files:
+        raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
+    return pl.scan_parquet([str(f) for f in files], hive_partitioning=False).filter(
+        pl.col("split") == "train"
+    )
+
+
 def train_logs(
     root: str | os.PathLike[str],
     spec: Spec,
@@ -220,19 +240,13 @@ def train_logs(
     (drawn with ``seed``). ``traffic`` (see ``traffic.train_traffic_names``): ``grid``
     every PeMN pair, "0.4" the PeMN pair (0.4, 0.4), ``rule`` the rule driver's episodes,
     a baseline its self-play episodes."""
-    import polars as pl
-
     check_train_traffic(spec, traffic)
-    folder = Path(root) / "episodes" / level_dir(level)
-    files = sorted(folder.glob("*.parquet"))
-    if not files:
-        raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
     desc = {GRID: "PeMN", RULE: RULE, **{b: b for b in BASELINES}}.get(
         traffic, f"PeMN ({traffic}, {traffic})"
     )
     eps = (
-        pl.scan_parquet([str(f) for f in files], hive_partitioning=False)
-        .filter((pl.col("split") == "train") & traffic_filter(traffic))
+        train_episodes(root, level)
+        .filter(traffic_filter(traffic))
         .select("episode_id", "alpha_left", "alpha_right")
         .sort("episode_id")
         .collect()

@@ -27,7 +27,6 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +39,7 @@ from ..io import atomic_write_text, is_temp
 from ..rl.workers import (
     RayMissing,
     limit_threads,
+    map_calls,
     process_pool,
     ray_env,
     ray_session,
@@ -247,16 +247,12 @@ def run_local(
     """Shards on a process pool of ``workers`` processes, one thread each (in this process
     when workers == 1)."""
     spec_dict = spec.model_dump(mode="json")
+    calls = [(spec_dict, str(root), s, 1) for s in shards]
     if workers <= 1:
-        for s in shards:
-            on_done(run_shard(spec_dict, str(root), s, 1))
+        map_calls(None, run_shard, calls, lambda i, res: on_done(res))
         return
     with process_pool(workers, 1) as pool:
-        pending = {pool.submit(run_shard, spec_dict, str(root), s, 1) for s in shards}
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                on_done(f.result())
+        map_calls(pool, run_shard, calls, lambda i, res: on_done(res))
 
 
 def run_ray(

@@ -4,8 +4,8 @@ connection that the population and the rollouts share."""
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 
 
@@ -90,6 +90,34 @@ def process_pool(workers: int, threads: int) -> Iterator[ProcessPoolExecutor]:
             yield pool
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def map_calls(
+    pool: ProcessPoolExecutor | None,
+    fn: Callable,
+    calls: Sequence[tuple],
+    on_done: Callable[[int, object], None] | None = None,
+) -> list:
+    """``fn(*c)`` for each of ``calls`` on ``pool`` (in this process, in order, when None);
+    the results in the order of ``calls``, and ``on_done(i, result)`` as each call ends. The
+    first failure raises (the pool's owner cancels what is still queued)."""
+    results: list = [None] * len(calls)
+    if pool is None:
+        for i, c in enumerate(calls):
+            results[i] = fn(*c)
+            if on_done:
+                on_done(i, results[i])
+        return results
+    futures = {pool.submit(fn, *c): i for i, c in enumerate(calls)}
+    pending = set(futures)
+    while pending:
+        done, pending = wait(pending, return_when=FIRST_COMPLETED)
+        for f in done:
+            i = futures[f]
+            results[i] = f.result()
+            if on_done:
+                on_done(i, results[i])
+    return results
 
 
 class RayMissing(RuntimeError):
