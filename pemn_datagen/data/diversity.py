@@ -23,6 +23,8 @@ For every level and every policy whose cars carry an alpha (``pemn``, ``rule``):
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Sequence
 from os import PathLike
@@ -33,10 +35,17 @@ import polars as pl
 
 from ..scenario import box_corners
 from ..stats import wilson
-from .manifest import read_manifest, table_files
+from .manifest import package_version, read_manifest, table_files
 from .record import time_to_collision
 
-__all__ = ["CAR_FEATURES", "STEP_FEATURES", "car_features", "diversity", "recoverability"]
+__all__ = [
+    "CAR_FEATURES",
+    "STEP_FEATURES",
+    "car_features",
+    "data_key",
+    "diversity",
+    "recoverability",
+]
 
 #: per-step quantities whose distributions are compared across alphas: (name, unit,
 #: histogram range); values outside the range count in the end bins
@@ -448,7 +457,11 @@ def diversity(root: str | PathLike[str], levels: Sequence[int] | None = None) ->
     """The diversity report of a dataset (see the module docstring), as plain data:
     ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``."""
     cars, styles = car_features(root)
-    out: dict = {"car_features": list(CAR_FEATURES), "levels": {}}
+    out: dict = {
+        "car_features": list(CAR_FEATURES),
+        "data_key": data_key(root, levels),
+        "levels": {},
+    }
     if cars.is_empty():
         return out
     for (level, policy), group in cars.sort("level", "policy").group_by(
@@ -465,3 +478,20 @@ def diversity(root: str | PathLike[str], levels: Sequence[int] | None = None) ->
             "rates": rates(test, classes),
         }
     return out
+
+
+def data_key(root: str | PathLike[str], levels: Sequence[int] | None = None) -> str:
+    """What a diversity report measured: a digest of the manifest's entries (path and
+    sha256) of the tables it reads, of ``levels`` (all when none) and of the package
+    version. A report whose ``data_key`` matches is the same measurement, so the HTML
+    report reuses it."""
+    entries = read_manifest(root)["files"]
+    read = sorted(
+        (str(e.get("path")), str(e.get("sha256")))
+        for e in entries
+        if isinstance(e, dict)
+        and str(e.get("path", "")).startswith(("agents/", "episodes/", "steps/", "maps/"))
+    )
+    what = {"version": package_version(), "levels": sorted(levels or []), "files": read}
+    blob = json.dumps(what, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()

@@ -124,3 +124,27 @@ def test_report_and_cli(rule_built, tmp_path):
     assert "rule" in res.output and json.loads(out.read_text())["levels"].keys() == {"3"}
     res = CliRunner().invoke(app, ["diversity", str(tmp_path)])
     assert res.exit_code != 0
+
+
+def test_report_reuses_the_measurement_of_the_same_data(rule_built, monkeypatch):
+    """Re-rendering the report (as ``ego eval`` does) reuses ``report/diversity.json``
+    while its ``data_key`` matches the dataset's files, and measures again otherwise."""
+    import pemn_datagen.data.diversity as div
+    from pemn_datagen.pipeline.report import render_report
+
+    path = rule_built / "report" / "diversity.json"
+    kept = json.loads(path.read_text())
+    assert kept["data_key"] == div.data_key(rule_built)
+    assert div.data_key(rule_built, [3]) != kept["data_key"]
+    calls = []
+
+    def measure(root, levels=None):
+        calls.append(root)
+        return kept
+
+    monkeypatch.setattr(div, "diversity", measure)
+    render_report(rule_built)
+    assert calls == [] and json.loads(path.read_text()) == kept
+    path.write_text(json.dumps({**kept, "data_key": "other data"}))
+    render_report(rule_built)
+    assert len(calls) == 1 and json.loads(path.read_text()) == kept

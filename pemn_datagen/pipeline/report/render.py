@@ -188,15 +188,25 @@ def _level_section(
     return "\n".join(parts)
 
 
-def _diversity(root: Path) -> dict:
-    """The dataset's diversity measurement (none without a manifest: it lists the files)."""
-    from ...data.diversity import diversity
+def _diversity(root: Path, out: Path) -> dict:
+    """The dataset's diversity measurement (none without a manifest: it lists the files):
+    ``out``'s ``diversity.json`` while its ``data_key`` matches the data, else measured."""
+    import json
+
+    from ...data.diversity import data_key, diversity
     from ...data.manifest import DatasetError
 
     try:
-        return diversity(root)
+        key = data_key(root)
     except DatasetError:
         return {}
+    try:
+        kept = json.loads((out / DIVERSITY_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        kept = None
+    if isinstance(kept, dict) and kept.get("data_key") == key:
+        return kept
+    return diversity(root)
 
 
 def render_report(root: Path) -> Path:
@@ -261,7 +271,7 @@ def render_report(root: Path) -> Path:
         _level_section(root, out, lv, agents, episodes, pa, size_cols, written) for lv in levels
     ]
     ego = _ego_section(root, out, written)
-    spread = diversity_section(out, _diversity(root), written)
+    spread = diversity_section(out, _diversity(root, out), written)
     nav = " ".join(f'<a href="#level-{lv}">Level {lv}</a>' for lv in levels)
     nav += ' <a href="#diversity">Diversity</a>'
     if ego:
