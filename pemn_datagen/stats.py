@@ -87,11 +87,14 @@ def t_quantile(p: float, df: int) -> float:
     return (lo + hi) / 2
 
 
-def t_interval(values, level: float = 0.95) -> tuple[float, float]:
+def t_interval(
+    values, level: float = 0.95, bounds: tuple[float, float] = (0.0, 1.0)
+) -> tuple[float, float]:
     """The ``level`` t interval of the mean of ``values`` (independent runs, e.g. one rate per
-    training seed), clipped to [0, 1] as the values are rates; (nan, nan) for fewer than 2."""
+    training seed), clipped to ``bounds`` (default [0, 1]: the values are rates; (-1, 1) for
+    differences of rates); (nan, nan) for fewer than 2."""
     v = np.asarray(values, float)
     if len(v) < 2:
         return math.nan, math.nan
     half = t_quantile(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))
-    return max(0.0, float(v.mean() - half)), min(1.0, float(v.mean() + half))
+    return max(bounds[0], float(v.mean() - half)), min(bounds[1], float(v.mean() + half))

@@ -107,5 +107,7 @@ def test_t_interval_over_seeds():
     assert (lo, hi) == pytest.approx((0.85 - half, 0.85 + half), abs=1e-4)
     assert t_interval([0.98, 1.0, 1.0])[1] == 1.0  # a rate's interval stays in [0, 1]
     assert all(math.isnan(x) for x in t_interval([0.9]))  # one seed: no spread to show
+    lo, hi = t_interval([-0.05, 0.0, -0.1], bounds=(-1.0, 1.0))  # differences of rates
+    assert (lo, hi) == pytest.approx((-0.05 - half, -0.05 + half), abs=1e-4)
     with pytest.raises(ValueError, match="t_quantile"):
         t_quantile(0.4, 3)

@@ -149,14 +149,27 @@ def _fmt(x: float | None) -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
 
 
-def _mean_cell(vals: list[float]) -> str:
+def _mean_cell(vals: list[float], difference: bool = False) -> str:
+    """The mean of per-seed values with their t interval; ``difference``: of differences
+    of rates (signed, in [-1, 1])."""
     from ..stats import t_interval
 
     if not vals:
         return "–"
-    lo, hi = t_interval(vals)
-    mean = float(np.mean(vals))
-    return f"{mean:.2f}" if math.isnan(lo) else f"{mean:.2f} [{lo:.2f}, {hi:.2f}]"
+    lo, hi = t_interval(vals, bounds=(-1.0, 1.0) if difference else (0.0, 1.0))
+    f = "{:+.2f}" if difference else "{:.2f}"
+    mean = f.format(float(np.mean(vals)))
+    return mean if math.isnan(lo) else f"{mean} [{f.format(lo)}, {f.format(hi)}]"
+
+
+def _paired(ours: list[dict] | None, rs: list[dict]) -> str:
+    """Ours' success over the personalities minus ``rs``', seed by seed (the same warm start
+    and held-out maps), with the t interval of the differences; "–" for ours itself, or
+    when the two did not train on the same seeds."""
+    if not ours or ours is rs or ours[0]["train_seeds"] != rs[0]["train_seeds"]:
+        return "–"
+    diff = np.subtract(seed_means(ours), seed_means(rs))
+    return _mean_cell(diff.tolist(), difference=True)
 
 
 def _groups(sub: Sequence[dict]) -> dict[tuple[str, str], list[dict]]:
@@ -166,10 +179,28 @@ def _groups(sub: Sequence[dict]) -> dict[tuple[str, str], list[dict]]:
     return out
 
 
-def markdown(rows: Sequence[dict], metric: str = "success") -> str:
-    """One Markdown table per level: rows the ego's method and mode, columns the evaluation
-    traffic (the personalities, their mean over seeds with the t interval over seeds, then
-    the baselines), and, for success, the paper's rows beside ours."""
+@dataclass(frozen=True)
+class TextTable:
+    """One table of the study's output as text cells, for Markdown (:meth:`markdown`) and
+    the HTML report alike; its first ``names`` columns are names, the rest numbers."""
+
+    level: int
+    caption: str
+    headers: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+    names: int = 1
+
+    def markdown(self) -> str:
+        align = "|" + "---|" * self.names + "---:|" * (len(self.headers) - self.names)
+        lines = [f"{self.caption}\n", "| " + " | ".join(self.headers) + " |", align]
+        lines += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return "\n".join([*lines, ""])
+
+
+def table1_tables(rows: Sequence[dict], metric: str = "success") -> list[TextTable]:
+    """Table 1 per level: rows the ego's method and mode, columns the evaluation traffic
+    (the personalities, their mean over seeds with the t interval over seeds, then the
+    baselines), and, for success, the paper's rows beside ours."""
     if metric not in METRICS:
         raise EgoError(f"metric: unknown metric {metric!r}; use one of {', '.join(METRICS)}")
     out = []
@@ -178,54 +209,62 @@ def markdown(rows: Sequence[dict], metric: str = "success") -> str:
         traffic = list(dict.fromkeys(str(r["traffic"]) for r in sub))
         pers = [t for t in traffic if is_personality(t)]
         base = [t for t in traffic if not is_personality(t)]
-        cols = [*pers, "mean", *base]
         eps = sorted({int(r["episodes"]) for r in sub})
         seeds = sorted({int(r["seeds"]) for r in sub})
-        out.append(f"Level {lv}: {METRICS[metric]}; {'/'.join(map(str, eps))} held-out "
+        caption = (f"Level {lv}: {METRICS[metric]}; {'/'.join(map(str, eps))} held-out "
                    f"episodes per cell over {'/'.join(map(str, seeds))} training seeds; mean: "
-                   "over the personalities, with the 95 % t interval over seeds\n")  # fmt: skip
-        out.append("| method | " + " | ".join(cols) + " |")
-        out.append("|---|" + "---:|" * len(cols))
+                   "over the personalities, with the 95 % t interval over seeds")  # fmt: skip
+        lines = []
         for (m, mode), rs in _groups(sub).items():
             cell = {str(r["traffic"]): float(r[metric]) for r in rs}
-            line = [*(_fmt(cell.get(t)) for t in pers), _mean_cell(seed_means(rs, metric)),
-                    *(_fmt(cell.get(t)) for t in base)]  # fmt: skip
-            out.append(f"| {label(m, mode)} | " + " | ".join(line) + " |")
+            lines.append((label(m, mode), *(_fmt(cell.get(t)) for t in pers),
+                          _mean_cell(seed_means(rs, metric)),
+                          *(_fmt(cell.get(t)) for t in base)))  # fmt: skip
         if metric == "success" and lv in PAPER_TABLE1:
             for m, vals in PAPER_TABLE1[lv].items():
                 paper = dict(zip(PAPER_TRAFFIC, vals, strict=True))
                 pv = [paper[t] for t in PAPER_TRAFFIC[:6]]
-                line = [*(_fmt(paper.get(t)) for t in pers), f"{np.mean(pv):.2f}",
-                        *(_fmt(paper.get(t)) for t in base)]  # fmt: skip
-                out.append(f"| paper: {m} | " + " | ".join(line) + " |")
-        out.append("")
-    return "\n".join(out)
+                mean = f"{np.mean(pv):.2f}"
+                lines.append((f"paper: {m}", *(_fmt(paper.get(t)) for t in pers), mean,
+                              *(_fmt(paper.get(t)) for t in base)))  # fmt: skip
+        out.append(TextTable(lv, caption, ("method", *pers, "mean", *base), tuple(lines)))
+    return out
 
 
-def ablation_markdown(rows: Sequence[dict]) -> str:
+def ablation_tables(rows: Sequence[dict]) -> list[TextTable]:
     """Per level, every ego learner row (same learner, budget and warm start) by what it
-    trained against: success over the personalities (mean over seeds, t interval), over
-    the baselines' traffic, safety and efficiency over the personalities."""
+    trained against: success over the personalities (mean over seeds, t interval), ours'
+    success minus it seed by seed (:func:`_paired`), success over the baselines' traffic,
+    safety and efficiency over the personalities."""
     out = []
     for lv in sorted({int(r["level"]) for r in rows}):
         sub = [r for r in rows if int(r["level"]) == lv and str(r["mode"]) in MODES]
         if not sub:
             continue
-        out.append(f"Level {lv}\n")
-        out.append("| trained against | mode | success (personalities) | success (baselines) "
-                   "| safety | efficiency | seeds |")  # fmt: skip
-        out.append("|---|---|---:|---:|---:|---:|---:|")
-        groups = list(_groups(sub).items())  # by mode, each in the study's order
-        for (_, mode), rs in sorted(groups, key=lambda kv: MODES.index(kv[0][1])):
+        lines = []
+        groups = _groups(sub)  # by mode, each in the study's order
+        for (_, mode), rs in sorted(groups.items(), key=lambda kv: MODES.index(kv[0][1])):
             base = [float(r["success"]) for r in rs if not is_personality(str(r["traffic"]))]
-            out.append(
-                f"| {rs[0]['train_traffic']} | {mode} | {_mean_cell(seed_means(rs))} | "
-                f"{_fmt(float(np.mean(base)) if base else None)} | "
-                f"{_fmt(seed_means(rs, 'safety')[0])} | {_fmt(seed_means(rs, 'efficiency')[0])} "
-                f"| {rs[0]['seeds']} |"
-            )
-        out.append("")
-    return "\n".join(out)
+            lines.append((str(rs[0]["train_traffic"]), mode, _mean_cell(seed_means(rs)),
+                          _paired(groups.get(("ours", mode)), rs),
+                          _fmt(float(np.mean(base)) if base else None),
+                          _fmt(seed_means(rs, "safety")[0]),
+                          _fmt(seed_means(rs, "efficiency")[0]), str(rs[0]["seeds"])))  # fmt: skip
+        headers = ("trained against", "mode", "success (personalities)",
+                   "ours minus it, paired by seed", "success (baselines)", "safety",
+                   "efficiency", "seeds")  # fmt: skip
+        out.append(TextTable(lv, f"Level {lv}", headers, tuple(lines), names=2))
+    return out
+
+
+def markdown(rows: Sequence[dict], metric: str = "success") -> str:
+    """:func:`table1_tables` as Markdown."""
+    return "\n".join(t.markdown() for t in table1_tables(rows, metric))
+
+
+def ablation_markdown(rows: Sequence[dict]) -> str:
+    """:func:`ablation_tables` as Markdown."""
+    return "\n".join(t.markdown() for t in ablation_tables(rows))
 
 
 def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:

@@ -258,6 +258,17 @@ def test_study_tables(study, tmp_path):
     assert "| paper: ours | 0.85 | 0.68 | 0.85 | 0.58 | 0.83 | 0.97 |" in text
     assert "## Ablation: what the ego trained against" in text
     assert "| rule | reactive |" in text
+    # ours minus an ablation row, seed by seed: from the rows' per-seed success
+    [line] = [ln for ln in text.splitlines() if ln.startswith("| rule | replay |")]
+
+    def per_seed(method: str, mode: str) -> np.ndarray:
+        got = [r for r in rows if r["method"] == method and r["mode"] == mode
+               and r["level"] == 1 and r["traffic"] not in G.BASELINES]  # fmt: skip
+        return np.mean([[float(x) for x in r["success_by_seed"].split()] for r in got], 0)
+
+    want = float(np.mean(per_seed("ours", "replay") - per_seed("ego-rule", "replay")))
+    assert line.split(" | ")[3].split(" ")[0] == f"{want:+.2f}"
+    assert "| grid | replay |" in text and "ours minus it, paired by seed" in text
 
 
 def test_missing_inputs_are_clear_errors(dataset, tmp_path):
@@ -307,7 +318,8 @@ def test_cli_ego(dataset, study, tmp_path):
 
 def test_default_table_goes_into_the_report(dataset, study):
     """``ego eval`` without --out writes DATASET/ego/table.csv and re-renders the report with
-    a Table 1 section: the figure, and per method the mean over the personality traffic."""
+    a Table 1 section: the figure, per method the mean over the personality traffic beside
+    the paper's rows, and the ablation table."""
     r = CliRunner().invoke(app, ["ego", "eval", str(dataset), "--level", "1", "--episodes", "3",
                                  "--budget", str(BUDGET), "--train-seed", "0", "--traffic",
                                  "grid", "--mode", "replay"])  # fmt: skip
@@ -322,6 +334,9 @@ def test_default_table_goes_into_the_report(dataset, study):
     start = section.index("<td>ours (replay)</td>")
     ours_row = section[start : section.index("</tr>", start)]
     assert f">{ours_mean:.2f}<" in ours_row
+    assert "<td>paper: ours</td>" in section  # the paper's rows beside ours
+    ablation = page[page.index('<table id="ego-ablation-level-1"') :]
+    assert "<td>grid</td><td>replay</td>" in ablation[: ablation.index("</table>")]
 
 
 def test_ego_outcomes_are_the_ego_cars(dataset, smoke):

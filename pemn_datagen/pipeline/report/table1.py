@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import matplotlib
@@ -12,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from ...ego.table import PAPER_TABLE1  # noqa: E402
+from ...ego.table import PAPER_TABLE1, TextTable, ablation_tables, table1_tables  # noqa: E402
 from .figures import _save  # noqa: E402
 from .html import _img, _table  # noqa: E402
 from .tables import DPI  # noqa: E402
@@ -21,6 +22,9 @@ from .tables import DPI  # noqa: E402
 EGO_TABLE = Path("ego") / "table.csv"  # where ``pemn-datagen ego eval`` writes by default
 EGO_FIGURE = "ego_table1.png"
 EGO_METRICS = ("success", "safety", "efficiency")
+#: the columns of ``ego/table.csv`` the section reads
+STUDY_COLUMNS = ("level", "traffic", "method", "mode", "episodes", "seeds", "train_traffic",
+                 "success_by_seed", *EGO_METRICS)  # fmt: skip
 # the paper's Table 1: "Ours" means over the six personality rows (L1 0.855, L3 0.620, ...)
 PAPER_OURS = {lv: float(np.mean(m["ours"][:6])) for lv, m in PAPER_TABLE1.items()}
 
@@ -32,12 +36,13 @@ def ego_rows(root: Path) -> pl.DataFrame | None:
         return None
     df = pl.read_csv(path, schema_overrides={"traffic": pl.Utf8, "method": pl.Utf8,
                                              "mode": pl.Utf8})  # fmt: skip
-    missing = {"level", "traffic", "method", "episodes", *EGO_METRICS} - set(df.columns)
+    missing = set(STUDY_COLUMNS) - set(df.columns)
     if missing:
-        raise ValueError(f"{path}: missing columns {sorted(missing)}")
-    if "mode" in df.columns:  # a row is a method in a mode: "ours (replay)"
-        df = df.with_columns(pl.format("{} ({})", "method", "mode").alias("method"))
-    return df
+        raise ValueError(
+            f"{path}: missing columns {sorted(missing)} (run pemn-datagen ego eval again)"
+        )
+    # a row is a method in a mode: "ours (replay)"
+    return df.with_columns(pl.format("{} ({})", "method", "mode").alias("method"))
 
 
 def ego_means(df: pl.DataFrame) -> pl.DataFrame:
@@ -76,50 +81,43 @@ def ego_figure(means: pl.DataFrame) -> Figure:
     return fig
 
 
+def _html_table(t: TextTable, table_id: str) -> str:
+    rows = [[(c, i >= t.names) for i, c in enumerate(r)] for r in t.rows]
+    return _table(list(t.headers), rows, table_id, t.caption)
+
+
 def _ego_section(root: Path, out: Path, written: set[str]) -> str:
-    """The Table 1 section, from ``root/ego/table.csv``; empty if there is none."""
+    """The Table 1 section, from ``root/ego/table.csv``: the figure, Table 1 per level with
+    the paper's rows, and the ablation; empty if there is no table."""
     df = ego_rows(root)
     if df is None or df.height == 0:
         return ""
+    with (root / EGO_TABLE).open(newline="") as f:
+        rows = list(csv.DictReader(f))
     parts = ['<section id="ego"><h2>Ego policies against the diverse traffic (Table 1)</h2>',
              '<p class="lead">From <code>ego/table.csv</code> (<code>pemn-datagen ego eval</code>)'
              ": each method drives the ego car against each background traffic on held-out "
-             "maps. Success with its 95 % Wilson interval; safety = 1 - collision rate; "
-             "efficiency = (N_success - N_failure) / T, T in minutes.</p>"]  # fmt: skip
+             "maps. Rows: ippo / mappo / mfpo (self-play), the baseline trained by self-play; "
+             "ours, the ego trained against the dataset's whole personality grid (replay: its "
+             "recorded episodes; reactive: its policies); ego-X, the same ego learner trained "
+             "against X only. Every row trained for the same agent-steps from the same warm "
+             "start. Columns: the background traffic, a personality's PeMN pair or a baseline. "
+             "The cells pool the training seeds; the Wilson intervals of each cell are in the "
+             "CSV. Safety = 1 - collision rate; efficiency = (N_success - N_failure) / T, T in "
+             "minutes.</p>"]  # fmt: skip
     means = ego_means(df)
     _save(ego_figure(means), out / EGO_FIGURE)
     written.add(EGO_FIGURE)
     parts.append(_img(EGO_FIGURE, "ego metrics per level and method",
                       "Mean over the personality traffic of each metric, per level and method; "
                       "dashed: the paper's Ours success mean.", out))  # fmt: skip
-    for lv in df["level"].unique().sort().to_list():
-        sub = df.filter(pl.col("level") == lv)
-        traffic = list(dict.fromkeys(sub["traffic"].to_list()))
-        methods = list(dict.fromkeys(sub["method"].to_list()))
-        cell = {(r["method"], r["traffic"]): r for r in sub.iter_rows(named=True)}
-        rows = []
-        for m in methods:
-            row = [(m, False)]
-            for t in traffic:
-                r = cell.get((m, t))
-                if r is None:
-                    row.append(("–", True))
-                elif "success_lo" in r and r["success_lo"] is not None:
-                    row.append((f"{r['success']:.2f} [{r['success_lo']:.2f}, "
-                                f"{r['success_hi']:.2f}]", True))  # fmt: skip
-                else:
-                    row.append((f"{r['success']:.2f}", True))
-            mr = means.filter((pl.col("level") == lv) & (pl.col("method") == m))
-            for metric in EGO_METRICS:
-                row.append((f"{mr[metric][0]:.2f}" if mr.height else "–", True))
-            rows.append(row)
-        paper = PAPER_OURS.get(lv)
-        cap = (
-            f"Level {lv}: ego success per background traffic, {sub['episodes'].min()} or more "
-            "held-out episodes per cell; last columns: means over the personality traffic"
-            + (f" (paper's Ours success mean: {paper:.3f})" if paper is not None else "")
-        )
-        headers = ["method", *traffic, *(f"mean {m}" for m in EGO_METRICS)]
-        parts.append(_table(headers, rows, f"ego-level-{lv}", cap))
+    parts += [_html_table(t, f"ego-level-{t.level}") for t in table1_tables(rows)]
+    ablation = ablation_tables(rows)
+    if ablation:
+        parts.append("<h3>Ablation: what the ego trained against</h3>"
+                     '<p class="lead">The same ego learner, budget and warm start; only its '
+                     "training traffic differs. Success over the personalities: mean over "
+                     "seeds with the 95 % t interval over seeds.</p>")  # fmt: skip
+        parts += [_html_table(t, f"ego-ablation-level-{t.level}") for t in ablation]
     parts.append("</section>")
     return "\n".join(parts)
