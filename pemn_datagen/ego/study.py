@@ -12,7 +12,9 @@ A *run* is one ego policy to evaluate, of one level and one training seed ``s``:
   personality (``0.4``: the pair (0.4, 0.4) only), ``rule`` (the rule driver over the
   grid) or a baseline's self-play traffic; ``budget`` ego agent-steps with
   ``training.seed`` s. Replay mode draws the same number of recorded episodes
-  (``max_logs``) from every traffic, so that only their diversity differs.
+  (``max_logs``) from every traffic, so that only their diversity differs;
+- ``clone`` (mode ``warm-start``): the control, that warm start untrained (what training
+  added to it).
 
 Every run of seed s starts from the same warm start, the level's plain rule-driver clone
 of ``training.seed`` s, and trains for the same number of agent-steps (the ego's own
@@ -48,7 +50,7 @@ import numpy as np
 from ..config import Spec
 from ..rl.workers import map_calls, process_pool
 from ..stats import t_interval, wilson
-from .table import CellResult, run_cell
+from .table import WARM_START, CellResult, run_cell
 from .traffic import (
     BASELINES,
     GRID,
@@ -63,7 +65,7 @@ from .traffic import (
     traffic_filter,
     train_traffic_names,
 )
-from .train import train_ego, train_episodes
+from .train import train_ego, train_episodes, warm_start_policy
 
 SELF_PLAY = "self-play"
 SEEDS = (0, 1, 2)
@@ -76,8 +78,8 @@ class Run:
     """One policy to evaluate: a level's self-play baseline or ego, of one training seed."""
 
     level: int
-    mode: str  # "self-play", "replay" or "reactive"
-    traffic: str  # what it trained against: "self-play", or a training traffic name
+    mode: str  # "self-play", "replay", "reactive" or "warm-start"
+    traffic: str  # what it trained against: "self-play", "none", or a training traffic name
     seed: int
     algo: str = "mappo"  # self-play: the baseline; an ego is saved as a mappo policy
 
@@ -85,6 +87,8 @@ class Run:
     def method(self) -> str:
         if self.mode == SELF_PLAY:
             return self.algo
+        if self.mode == WARM_START:
+            return "clone"
         return "ours" if self.traffic == GRID else f"ego-{self.traffic}"
 
 
@@ -106,7 +110,8 @@ def study_runs(
     seeds: Sequence[int] = SEEDS,
 ) -> list[Run]:
     """Every run of the study: per level and seed the self-play baselines of the
-    population, then the egos of each mode and training traffic (default: ``grid``, the
+    population, the warm start untrained (when there is one, ``training.warm_start``
+    ``rule_bc``), then the egos of each mode and training traffic (default: ``grid``, the
     middle personality, ``rule`` if the dataset recorded it, and each baseline)."""
     baselines = [b for b in BASELINES if b in spec.training.algorithms]
     if traffics is None:
@@ -122,6 +127,8 @@ def study_runs(
     for lv in levels:
         for s in seeds:
             runs += [Run(lv, SELF_PLAY, SELF_PLAY, s, b) for b in baselines]
+            if spec.training.warm_start == "rule_bc":
+                runs.append(Run(lv, WARM_START, "none", s))
             runs += [Run(lv, m, t, s) for m in modes for t in traffics]
     return runs
 
@@ -146,10 +153,17 @@ def _train_ego(spec_dict: dict, root: str, run: Run, budget: int, max_logs: int)
 
 
 def _evaluate(
-    spec_dict: dict, root: str, level: int, run_dir: str, episodes: int, seed: int, index: int
+    spec_dict: dict,
+    root: str,
+    level: int,
+    run_dir: str | None,
+    episodes: int,
+    seed: int,
+    index: int,
 ) -> list[tuple[str, str, dict[str, int], float]]:
-    """One run against every evaluation traffic on the maps of its seed's index:
-    (traffic, traffic checkpoint, outcome counts, ego seconds) per traffic."""
+    """One run (its job directory; None: the warm start of ``spec``'s seed) against every
+    evaluation traffic on the maps of its seed's index: (traffic, traffic checkpoint,
+    outcome counts, ego seconds) per traffic."""
     from ..rl.checkpoints import load_policy
     from ..sim.rollout import held_out_maps
 
@@ -158,7 +172,7 @@ def _evaluate(
     kinds = [*pop.personality.alphas, *(b for b in BASELINES if b in pop.training.algorithms)]
     maps = held_out_maps(spec, level, episodes * (index + 1), seed=seed, split="test")
     maps = maps[episodes * index :]
-    policy = load_policy(run_dir)
+    policy = load_policy(run_dir) if run_dir else warm_start_policy(root, spec, level)[0]
     out = []
     for tr in load_traffic(root, pop, level, kinds):
         res = run_cell(spec, level, maps, policy, tr, 1)
@@ -240,16 +254,20 @@ def ego_study(
                 dirs[r] = res[r.algo]
         t_self = time.perf_counter() - t0
         # 2. the egos (their warm start, the same clone of the seed, is fitted by now)
-        egos = [r for r in runs if r.mode != SELF_PLAY]
+        egos = [r for r in runs if r.mode in MODES]
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r,
                   budget, max_logs) for r in egos]  # fmt: skip
         got = map_calls(pool, _train_ego, calls, report([name(r) for r in egos], "trained"))
         dirs.update(zip(egos, got, strict=True))
+        for r in runs:  # the warm start: its clone (fitted with the self-play baselines)
+            if r.mode == WARM_START:
+                dirs[r] = str(warm_start_policy(root, seed_spec(spec, r.seed, budget), r.level)[1])
         t_ego = time.perf_counter() - t0 - t_self
         # 3. every run against every evaluation traffic
         index = {s: i for i, s in enumerate(seeds)}
-        calls = [(spec.model_dump(mode="json"), str(root), r.level, dirs[r], episodes,
-                  eval_seed, index[r.seed]) for r in runs]  # fmt: skip
+        calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r.level,
+                  None if r.mode == WARM_START else dirs[r], episodes, eval_seed,
+                  index[r.seed]) for r in runs]  # fmt: skip
         got = map_calls(pool, _evaluate, calls, report([name(r) for r in runs], "evaluated"))
     t_eval = time.perf_counter() - t0 - t_self - t_ego
     cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}

@@ -22,6 +22,8 @@ from ..sim.engine import NarrowRoadEngine
 from ..stats import wilson
 from .traffic import BASELINES, MODES, EgoError, MixedDriver, Traffic, _first_of_end
 
+WARM_START = "warm-start"  # the study's control row: the warm start, not trained
+
 CSV_COLUMNS = (
     "level", "traffic", "method", "episodes", "success", "success_lo", "success_hi", "safety",
     "efficiency", "seeds", "budget_agent_steps", "train_traffic", "mode", "success_seed_lo",
@@ -232,24 +234,29 @@ def table1_tables(rows: Sequence[dict], metric: str = "success") -> list[TextTab
 
 
 def ablation_tables(rows: Sequence[dict]) -> list[TextTable]:
-    """Per level, every ego learner row (same learner, budget and warm start) by what it
-    trained against: success over the personalities (mean over seeds, t interval), ours'
-    success minus it seed by seed (:func:`_paired`), success over the baselines' traffic,
-    safety and efficiency over the personalities."""
+    """Per level and mode, every ego learner row (same learner, budget and warm start) by
+    what it trained against, then the warm start untrained (the control: what training
+    added): success over the personalities (mean over seeds, t interval), ours' success
+    minus it seed by seed (:func:`_paired`), success over the baselines' traffic, safety
+    and efficiency over the personalities."""
     out = []
     for lv in sorted({int(r["level"]) for r in rows}):
-        sub = [r for r in rows if int(r["level"]) == lv and str(r["mode"]) in MODES]
-        if not sub:
-            continue
+        groups = _groups([r for r in rows if int(r["level"]) == lv])  # in the study's order
+        warm = groups.get(("clone", WARM_START))
         lines = []
-        groups = _groups(sub)  # by mode, each in the study's order
-        for (_, mode), rs in sorted(groups.items(), key=lambda kv: MODES.index(kv[0][1])):
-            base = [float(r["success"]) for r in rs if not is_personality(str(r["traffic"]))]
-            lines.append((str(rs[0]["train_traffic"]), mode, _mean_cell(seed_means(rs)),
-                          _paired(groups.get(("ours", mode)), rs),
-                          _fmt(float(np.mean(base)) if base else None),
-                          _fmt(seed_means(rs, "safety")[0]),
-                          _fmt(seed_means(rs, "efficiency")[0]), str(rs[0]["seeds"])))  # fmt: skip
+        for mode in MODES:
+            learners = [rs for (_, m), rs in groups.items() if m == mode]
+            for rs in learners + ([warm] if learners and warm else []):
+                base = [float(r["success"]) for r in rs if not is_personality(str(r["traffic"]))]
+                lines.append((
+                    "nothing: the warm start" if rs is warm else str(rs[0]["train_traffic"]),
+                    mode, _mean_cell(seed_means(rs)), _paired(groups.get(("ours", mode)), rs),
+                    _fmt(float(np.mean(base)) if base else None),
+                    _fmt(seed_means(rs, "safety")[0]), _fmt(seed_means(rs, "efficiency")[0]),
+                    str(rs[0]["seeds"]),
+                ))  # fmt: skip
+        if not lines:
+            continue
         headers = ("trained against", "mode", "success (personalities)",
                    "ours minus it, paired by seed", "success (baselines)", "safety",
                    "efficiency", "seeds")  # fmt: skip
@@ -276,7 +283,8 @@ def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
         "baseline trained by self-play; ours: the ego learner trained against the whole "
         "personality grid of the dataset (replay: its recorded episodes; reactive: its "
         "policies); ego-X: the same learner trained against X only (a personality's pair, "
-        "the rule driver, a baseline's self-play traffic). Every row trained for "
+        "the rule driver, a baseline's self-play traffic); clone (warm-start): the warm start "
+        "itself, untrained (the control: what training added). Every row trained for "
         f"{'/'.join(f'{b:,}' for b in budget)} agent-steps from the same warm start (the "
         "level's plain rule-driver clone of the training seed); the self-play baselines keep "
         "the population's anchor to the rule driver, the egos have none. Columns: the background "

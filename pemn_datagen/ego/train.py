@@ -181,6 +181,27 @@ class EgoPolicy(Policy):
         self.critic = EgoCritic(obs_dim, n_agents, hidden)
 
 
+def ego_policy(spec: Spec, level: int) -> EgoPolicy:
+    """A fresh ego policy of ``level`` (torch's current seed draws its weights)."""
+    es, ppo = spec.engine, spec.training.ppo
+    obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
+    n_agents = 2 * spec.level(level).spawn.agents_per_end
+    return EgoPolicy(obs_dim, n_agents, ppo.hidden, ppo.init_log_std)
+
+
+def warm_start_policy(root: str | os.PathLike[str], spec: Spec, level: int) -> tuple[Policy, Path]:
+    """The ego's warm start by itself, untrained: the level's plain rule-driver clone of
+    ``spec`` (of its ``training.seed``, cached under ``root``, fitted first if missing) in an
+    ego policy; and the clone's directory."""
+    from ..rl.clone import clone_dir, warm_start
+
+    with torch.random.fork_rng(devices=[]):
+        policy = ego_policy(spec, level)
+    warm_start(spec, level, policy, Path(root))
+    policy.eval()
+    return policy, clone_dir(spec, level, policy, Path(root))
+
+
 class EgoTrainer(Trainer):
     """The population's PPO for one ego car per env (see :class:`EgoEnv`): the ego's own
     reward r_d + r_p, its transitions only, a centralised critic."""
@@ -195,12 +216,8 @@ class EgoTrainer(Trainer):
         seed: int = 0,
         num_envs: int | None = None,
     ):
-        es, ppo = spec.engine, spec.training.ppo
         torch.manual_seed(seed)  # the ego's initial weights (the Trainer seeds again)
-        obs_dim = K.obs_size(es.lidar_rays, es.route_points, es.nearest_cars, es.route_zones)
-        n_agents = 2 * spec.level(level).spawn.agents_per_end
-        policy = EgoPolicy(obs_dim, n_agents, ppo.hidden, ppo.init_log_std)
-        super().__init__(spec, level, "mappo", None, seed, num_envs, policy)
+        super().__init__(spec, level, "mappo", None, seed, num_envs, ego_policy(spec, level))
         self.env = EgoEnv(self.eng, mode, traffic, logs, seed)
         self.eng = self.env
         self.obs = self.env.reset().copy()

@@ -207,7 +207,8 @@ def study(dataset):
 def test_study_has_every_row_at_one_budget(dataset, study):
     rows, record = study
     traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"}
-    methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play")}
+    methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play"),
+               ("clone", "warm-start")}  # fmt: skip
     methods |= {(m, mode) for mode in ("replay", "reactive")
                 for m in ("ours", "ego-0.0", "ego-rule", "ego-mfpo")}  # fmt: skip
     cells = {(r["method"], r["mode"], r["traffic"]) for r in rows}
@@ -220,15 +221,18 @@ def test_study_has_every_row_at_one_budget(dataset, study):
         assert r["success_lo"] <= r["success"] <= r["success_hi"]  # Wilson, pooled
         assert r["success_seed_lo"] <= r["success"] <= r["success_seed_hi"]  # t over seeds
         assert r["train_traffic"] == (
-            "self-play"
-            if r["mode"] == "self-play"
-            else {"ours": "grid"}.get(r["method"], r["method"][4:])
+            {"self-play": "self-play", "warm-start": "none"}.get(r["mode"])
+            or {"ours": "grid"}.get(r["method"], r["method"][4:])
         )
         n_s = round(r["success"] * 6)  # efficiency = (N_success - N_failure) / T [min]
         assert r["efficiency"] == pytest.approx((2 * n_s - 6) / r["ego_minutes"])
-    # every run trained for the budget, from its seed's warm start
+    # every run trained for the budget, from its seed's warm start, the control row's clone
     mse: dict[int, set] = {0: set(), 1: set()}
     for run in record["runs"]:
+        if run["mode"] == "warm-start":
+            bc = json.loads((dataset / run["dir"] / "bc.json").read_text())
+            mse[run["seed"]].add(json.dumps(bc["mse"]))
+            continue
         meta = json.loads((dataset / run["dir"] / "job.json").read_text())
         assert meta["agent_steps"] >= BUDGET
         mse[run["seed"]].add(json.dumps(meta["bc_mse"]))
@@ -312,7 +316,8 @@ def test_cli_ego(dataset, study, tmp_path):
     assert "| ours (replay) |" in r.stdout and out.with_suffix(".md").is_file()
     with out.open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 5 * 4 and {r["level"] for r in rows} == {"1"}
+    # the three baselines, the warm start and ours, against 5 traffics
+    assert len(rows) == 5 * 5 and {r["level"] for r in rows} == {"1"}
     assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
 
 

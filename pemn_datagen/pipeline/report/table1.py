@@ -101,10 +101,10 @@ def _ego_section(root: Path, out: Path, written: set[str]) -> str:
              "ours, the ego trained against the dataset's whole personality grid (replay: its "
              "recorded episodes; reactive: its policies); ego-X, the same ego learner trained "
              "against X only. Every row trained for the same agent-steps from the same warm "
-             "start. Columns: the background traffic, a personality's PeMN pair or a baseline. "
-             "The cells pool the training seeds; the Wilson intervals of each cell are in the "
-             "CSV. Safety = 1 - collision rate; efficiency = (N_success - N_failure) / T, T in "
-             "minutes.</p>"]  # fmt: skip
+             "start; clone (warm-start) is that warm start untrained. Columns: the background "
+             "traffic, a personality's PeMN pair or a baseline. The cells pool the training "
+             "seeds; the Wilson intervals of each cell are in the CSV. Safety = 1 - collision "
+             "rate; efficiency = (N_success - N_failure) / T, T in minutes.</p>"]  # fmt: skip
     means = ego_means(df)
     _save(ego_figure(means), out / EGO_FIGURE)
     written.add(EGO_FIGURE)
