@@ -903,8 +903,9 @@ def ego_eval(
     """The paper's Table 1 at equal budgets, over training seeds, with the traffic ablation.
 
     Trains what is missing (the self-play baselines of every seed, and an ego per mode,
-    training traffic and seed; finished jobs are reused), then drives each against every
-    personality and baseline traffic on held-out maps: success (Wilson interval of the
+    training traffic and seed; finished jobs are reused), then drives each, and each
+    seed's warm start untrained (the control), against every personality and baseline
+    traffic on held-out maps: success (Wilson interval of the
     pooled episodes, t interval over seeds), safety, efficiency. Written as CSV, Markdown
     and JSON, and into the report when written to DATASET/ego/table.csv.
 
