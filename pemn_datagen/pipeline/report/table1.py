@@ -60,15 +60,17 @@ def ego_figure(means: pl.DataFrame) -> Figure:
     """Figure 8's metrics: per level, each method's mean over the personality traffic."""
     levels = means["level"].unique().sort().to_list()
     methods = list(dict.fromkeys(means["method"].to_list()))
-    fig, axes = plt.subplots(1, len(EGO_METRICS), figsize=(4.2 * len(EGO_METRICS), 3.4), dpi=DPI)
+    fig, axes = plt.subplots(1, len(EGO_METRICS), figsize=(4.2 * len(EGO_METRICS) + 2.2, 3.4),
+                             dpi=DPI)  # fmt: skip
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(levels))
+    colors = plt.get_cmap("tab20").colors  # one colour per row, up to 20 rows
     for ax, metric in zip(np.atleast_1d(axes), EGO_METRICS, strict=True):
         for k, m in enumerate(methods):
             sub = means.filter(pl.col("method") == m)
             val = {r["level"]: r[metric] for r in sub.iter_rows(named=True)}
             ax.bar(x + (k - (len(methods) - 1) / 2) * width, [val.get(lv, np.nan) for lv in levels],
-                   width, label=m)  # fmt: skip
+                   width, label=m, color=colors[k % len(colors)])  # fmt: skip
         if metric == "success":
             for i, lv in enumerate(levels):
                 if lv in PAPER_OURS:
@@ -76,7 +78,7 @@ def ego_figure(means: pl.DataFrame) -> Figure:
         ax.set_xticks(x, [f"L{lv}" for lv in levels])
         ax.set_title(metric)
         ax.grid(axis="y", alpha=0.3)
-    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower left")
+    np.atleast_1d(axes)[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     return fig
 
