@@ -7,13 +7,20 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
-import polars as pl
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from ...ego.table import PAPER_TABLE1, TextTable, ablation_tables, table1_tables  # noqa: E402
+from ...ego.table import (  # noqa: E402
+    PAPER_TABLE1,
+    TextTable,
+    _groups,
+    ablation_tables,
+    is_personality,
+    label,
+    table1_tables,
+)
 from .figures import _save  # noqa: E402
 from .html import _img, _table  # noqa: E402
 from .tables import DPI  # noqa: E402
@@ -29,37 +36,39 @@ STUDY_COLUMNS = ("level", "traffic", "method", "mode", "episodes", "seeds", "tra
 PAPER_OURS = {lv: float(np.mean(m["ours"][:6])) for lv, m in PAPER_TABLE1.items()}
 
 
-def ego_rows(root: Path) -> pl.DataFrame | None:
+def ego_rows(root: Path) -> list[dict] | None:
     """The rows of ``root/ego/table.csv`` (``pemn-datagen ego eval``), or None if absent."""
     path = root / EGO_TABLE
     if not path.is_file():
         return None
-    df = pl.read_csv(path, schema_overrides={"traffic": pl.Utf8, "method": pl.Utf8,
-                                             "mode": pl.Utf8})  # fmt: skip
-    missing = set(STUDY_COLUMNS) - set(df.columns)
-    if missing:
-        raise ValueError(
-            f"{path}: missing columns {sorted(missing)} (run pemn-datagen ego eval again)"
-        )
-    # a row is a method in a mode: "ours (replay)"
-    return df.with_columns(pl.format("{} ({})", "method", "mode").alias("method"))
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        missing = set(STUDY_COLUMNS) - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(
+                f"{path}: missing columns {sorted(missing)} (run pemn-datagen ego eval again)"
+            )
+        return list(reader)
 
 
-def ego_means(df: pl.DataFrame) -> pl.DataFrame:
-    """Per (level, method): each metric's mean over the personality traffic columns."""
-    # personality columns are numbers ("0.0" ... "1.0"); the baselines' are names
-    pers = df.filter(pl.col("traffic").cast(pl.Float64, strict=False).is_not_null())
-    return (
-        pers.group_by("level", "method", maintain_order=True)
-        .agg([pl.col(m).mean() for m in EGO_METRICS])
-        .sort("level")
-    )
+def ego_means(rows: list[dict]) -> dict[tuple[int, str], dict[str, float]]:
+    """Per (level, row label such as "ours (replay)"), levels in order: each metric's mean
+    over the personality traffic."""
+    out = {}
+    for lv in sorted({int(r["level"]) for r in rows}):
+        for (m, mode), rs in _groups([r for r in rows if int(r["level"]) == lv]).items():
+            pers = [r for r in rs if is_personality(str(r["traffic"]))]
+            if pers:
+                out[(lv, label(m, mode))] = {
+                    k: float(np.mean([float(r[k]) for r in pers])) for k in EGO_METRICS
+                }
+    return out
 
 
-def ego_figure(means: pl.DataFrame) -> Figure:
+def ego_figure(means: dict[tuple[int, str], dict[str, float]]) -> Figure:
     """Figure 8's metrics: per level, each method's mean over the personality traffic."""
-    levels = means["level"].unique().sort().to_list()
-    methods = list(dict.fromkeys(means["method"].to_list()))
+    levels = sorted({lv for lv, _ in means})
+    methods = list(dict.fromkeys(m for _, m in means))
     fig, axes = plt.subplots(1, len(EGO_METRICS), figsize=(4.2 * len(EGO_METRICS) + 2.2, 3.4),
                              dpi=DPI)  # fmt: skip
     width = 0.8 / max(len(methods), 1)
@@ -67,10 +76,9 @@ def ego_figure(means: pl.DataFrame) -> Figure:
     colors = plt.get_cmap("tab20").colors  # one colour per row, up to 20 rows
     for ax, metric in zip(np.atleast_1d(axes), EGO_METRICS, strict=True):
         for k, m in enumerate(methods):
-            sub = means.filter(pl.col("method") == m)
-            val = {r["level"]: r[metric] for r in sub.iter_rows(named=True)}
-            ax.bar(x + (k - (len(methods) - 1) / 2) * width, [val.get(lv, np.nan) for lv in levels],
-                   width, label=m, color=colors[k % len(colors)])  # fmt: skip
+            val = [means[(lv, m)][metric] if (lv, m) in means else np.nan for lv in levels]
+            ax.bar(x + (k - (len(methods) - 1) / 2) * width, val, width, label=m,
+                   color=colors[k % len(colors)])  # fmt: skip
         if metric == "success":
             for i, lv in enumerate(levels):
                 if lv in PAPER_OURS:
@@ -91,11 +99,9 @@ def _html_table(t: TextTable, table_id: str) -> str:
 def _ego_section(root: Path, out: Path, written: set[str]) -> str:
     """The Table 1 section, from ``root/ego/table.csv``: the figure, Table 1 per level with
     the paper's rows, and the ablation; empty if there is no table."""
-    df = ego_rows(root)
-    if df is None or df.height == 0:
+    rows = ego_rows(root)
+    if not rows:
         return ""
-    with (root / EGO_TABLE).open(newline="") as f:
-        rows = list(csv.DictReader(f))
     parts = ['<section id="ego"><h2>Ego policies against the diverse traffic (Table 1)</h2>',
              '<p class="lead">From <code>ego/table.csv</code> (<code>pemn-datagen ego eval</code>)'
              ": each method drives the ego car against each background traffic on held-out "
@@ -107,7 +113,7 @@ def _ego_section(root: Path, out: Path, written: set[str]) -> str:
              "traffic, a personality's PeMN pair or a baseline. The cells pool the training "
              "seeds; the Wilson intervals of each cell are in the CSV. Safety = 1 - collision "
              "rate; efficiency = (N_success - N_failure) / T, T in minutes.</p>"]  # fmt: skip
-    means = ego_means(df)
+    means = ego_means(rows)
     _save(ego_figure(means), out / EGO_FIGURE)
     written.add(EGO_FIGURE)
     parts.append(_img(EGO_FIGURE, "ego metrics per level and method",
