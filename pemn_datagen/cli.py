@@ -331,7 +331,7 @@ def train(
     from .rl.checkpoints import CheckpointError
     from .rl.jobs import plan
     from .rl.population import train_population
-    from .rl.workers import RayMissing
+    from .rl.workers import RayUnavailable
 
     s = _spec(spec, set_)
     out = _dataset_root(s, out)
@@ -374,7 +374,7 @@ def train(
                     s, out, planned, None, on_iter, executor=executor, workers=jobs,
                     address=address, on_progress=on_progress,
                 )  # fmt: skip
-        except (BuildError, CheckpointError, RayMissing) as err:
+        except (BuildError, CheckpointError, RayUnavailable) as err:
             _fail(f"error: {err}", 1)
     typer.echo(f"population: {len(planned)} jobs in {time.perf_counter() - t0:.0f} s -> {out}")
 

@@ -37,7 +37,7 @@ from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
 from ..rl.workers import (
-    RayMissing,
+    RayUnavailable,
     limit_threads,
     map_calls,
     process_pool,
@@ -272,7 +272,7 @@ def run_ray(
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
                     on_done(ray.get(ref))
-    except RayMissing as err:
+    except RayUnavailable as err:
         raise BuildError(str(err)) from None
 
 
@@ -348,7 +348,7 @@ def build(
             with ray_session(workers, address):  # one connection for both stages
                 return _build(spec, root, executor, workers, address, levels, progress, report,
                               jobs)  # fmt: skip
-        except RayMissing as err:
+        except RayUnavailable as err:
             raise BuildError(str(err)) from None
 
 
@@ -387,7 +387,7 @@ def _build(
                                          on_progress=on_progress).values())  # fmt: skip
     except CheckpointError as err:
         raise BuildError(f"{err}; nothing of the dataset was deleted") from None
-    except RayMissing as err:
+    except RayUnavailable as err:
         raise BuildError(str(err)) from None
     # a job file that the previous manifest lists with other bytes is refused here, before
     # any rollout loads it

@@ -120,23 +120,42 @@ def map_calls(
     return results
 
 
-class RayMissing(RuntimeError):
-    """``--executor ray`` without Ray installed."""
+class RayUnavailable(RuntimeError):
+    """``--executor ray`` without Ray installed, or with a cluster that refuses this client."""
+
+
+# what a user of a cluster with token authentication (Ray's default from 2.61) must do
+TOKEN_HINT = (
+    "copy the head node's token (`ray get-auth-token` there) to ~/.ray/auth_token on this "
+    "machine, or to a file that RAY_AUTH_TOKEN_PATH names, and start every node and this "
+    "build with the same RAY_AUTH_MODE"
+)
 
 
 @contextmanager
 def ray_session(cpus: int | None, address: str | None) -> Iterator[object]:
     """The ``ray`` module, connected: to the cluster at ``address`` (``HOST:PORT``), else to a
     local Ray instance with ``cpus`` CPUs; one already connected is used as it is and left
-    connected, one started here is shut down after the block."""
+    connected, one started here is shut down after the block. A cluster with token
+    authentication is joined with the token Ray finds (``RAY_AUTH_TOKEN``,
+    ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token``); without it, ``RayUnavailable`` says
+    how to give it one."""
     try:
         import ray
     except ImportError:
-        raise RayMissing("--executor ray: Ray is not installed (pip install 'ray')") from None
+        raise RayUnavailable("--executor ray: Ray is not installed (pip install 'ray')") from None
     started = False
     if not ray.is_initialized():
         if address:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            except ray.exceptions.AuthenticationError:
+                raise RayUnavailable(
+                    f"--address {address}: the Ray cluster requires an authentication token "
+                    f"and this client has none that it accepts: {TOKEN_HINT}"
+                ) from None
+            except ConnectionError as err:
+                raise RayUnavailable(f"--address {address}: no Ray cluster there ({err})") from None
         else:
             ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
         started = True

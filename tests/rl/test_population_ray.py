@@ -1,6 +1,6 @@
 """The population on every executor gives the same bytes: jobs side by side on this machine
 (``--jobs 2``) as one at a time, and a build on a real two-node Ray cluster (``ray start``,
-one CPU a node) as a local build."""
+one CPU a node, with token authentication) as a local build."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ import tempfile
 import time
 from contextlib import ExitStack
 from pathlib import Path
+
+import ray
 
 from pemn_datagen.rl.jobs import plan
 from pemn_datagen.rl.population import train_population
@@ -97,15 +99,48 @@ def _ray_start(temp: Path, ports: list[int], head: int | None) -> list[str]:
     return cmd + [f"--address=127.0.0.1:{head}"]
 
 
-def _wait_for_nodes(head: int, n: int, env: dict) -> None:
+def _wait_for_nodes(head: int, n: int, env: dict, nodes: list[subprocess.Popen], temp: Path):
+    """Until ``n`` nodes are alive at ``head``; a node that exits, or a cluster that is not
+    up within two minutes, fails with the Ray version and the nodes' own logs."""
     code = (f"import ray, time; ray.init(address='127.0.0.1:{head}', log_to_driver=False)\n"
             "for _ in range(120):\n"
             f"    if sum(x['Alive'] for x in ray.nodes()) >= {n}: break\n"
             "    time.sleep(0.5)\n"
             "else: raise SystemExit('the nodes did not join')\n")  # fmt: skip
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                       timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
+    probe = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, env=env)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while probe.poll() is None:
+        dead = [i for i, p in enumerate(nodes) if p.poll() is not None]
+        if dead or time.monotonic() > deadline:
+            probe.kill()
+            probe.wait()
+            why = f"node {dead[0]} exited" if dead else "not up within 120 s"
+            raise AssertionError(f"Ray {ray.__version__} could not start a cluster ({why}):\n"
+                                 + _logs(temp, probe.stdout.read()))  # fmt: skip
+        time.sleep(0.2)
+    if probe.returncode != 0:
+        raise AssertionError(f"Ray {ray.__version__}: no client could join the cluster:\n"
+                             + _logs(temp, probe.stdout.read()))  # fmt: skip
+
+
+def _logs(temp: Path, client: str) -> str:
+    starts = "".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(temp.glob("*.log")))
+    return f"{starts}--- client\n{client[-1500:]}"
+
+
+def _token(temp: Path) -> Path:
+    """A token of the cluster's own, made by Ray as the README tells a user to (``ray
+    get-auth-token --generate``, with this test's folder as its home rather than the user's),
+    readable by its owner only."""
+    r = subprocess.run([str(RAY), "get-auth-token", "--generate"], capture_output=True,
+                       text=True, env=os.environ | {"HOME": str(temp), "RAY_AUTH_MODE": "token"},
+                       timeout=60)  # fmt: skip
+    assert r.returncode == 0, f"Ray {ray.__version__}: {r.stderr[-2000:]}"
+    path = temp / ".ray" / "auth_token"
+    path.chmod(0o600)  # Ray 2.61 writes it so; 2.52 leaves it readable by all
+    assert len(path.read_text().strip()) >= 32
+    return path
 
 
 def _stop(nodes: list[subprocess.Popen], temp: Path) -> None:
@@ -134,7 +169,10 @@ def test_build_on_a_two_node_ray_cluster_equals_a_local_build(built, tmp_path):
     # Unix socket address: pytest's tmp path is too deep, so the nodes' dirs are short ones
     # of this test's own, removed after it
     temp = Path(tempfile.mkdtemp(prefix="rt", dir="/tmp"))
-    env = os.environ | {"RAY_USAGE_STATS_ENABLED": "0"}
+    base = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
+    base["RAY_USAGE_STATS_ENABLED"] = "0"
+    # every node and the build's client: token authentication on, with the cluster's token
+    env = base | {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(_token(temp))}
     head_ports, node_ports = _free_ports(15), _free_ports(15)
     head = head_ports[6]
     nodes: list[subprocess.Popen] = []
@@ -145,11 +183,18 @@ def test_build_on_a_two_node_ray_cluster_equals_a_local_build(built, tmp_path):
             nodes.append(subprocess.Popen(cmd + ["--block"], stdout=log, stderr=log, env=env,
                                           start_new_session=True))  # fmt: skip
             if len(nodes) == 1:
-                _wait_for_nodes(head, 1, env)
-        _wait_for_nodes(head, 2, env)
+                _wait_for_nodes(head, 1, env, nodes, temp)
+        _wait_for_nodes(head, 2, env, nodes, temp)
         out = tmp_path / "ds"
         cmd = [sys.executable, "-m", "pemn_datagen.cli", "build", str(SMOKE), "--out", str(out),
                "--executor", "ray", "--address", f"127.0.0.1:{head}"]  # fmt: skip
+        # a client without the token is refused in one line that says how to get it, and
+        # writes nothing
+        bare = base | {"RAY_AUTH_MODE": "token", "HOME": str(temp / "stranger")}
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=bare, timeout=300)
+        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr[-3000:]
+        assert "authentication token" in r.stderr and "RAY_AUTH_TOKEN_PATH" in r.stderr
+        assert not any(p.name.endswith(".pt") for p in out.rglob("*"))
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]
         want = data_hashes(built)
