@@ -37,6 +37,7 @@ class Installed:
     command: Path
     cwd: Path  # a directory outside the checkout, with no spec files
     env: dict[str, str]
+    site: Path  # the new environment's site-packages
 
     def run(self, *args: str | Path) -> subprocess.CompletedProcess:
         return subprocess.run(
@@ -49,11 +50,17 @@ class Installed:
         )
 
 
-def _share_compiled_kernels(installed: Path) -> None:
-    """Copy the checkout's numba cache of every module that the wheel installed unchanged, and
-    give the installed file the checkout file's mtime (numba keys its cache by the source's
-    mtime and size): the kernels then load instead of compiling, which takes a minute or more
-    on two cores. A module that differs, or a cold cache, compiles as on a user's first run."""
+def _share_compiled_kernels(installed: Path, cache: Path) -> None:
+    """Copy the checkout's numba cache of every module that the wheel installed unchanged to
+    where the installed package keeps its kernels (``cache``, a user cache folder: numba's
+    sub-folder of it for each source folder), and give the installed file the checkout file's
+    mtime (numba keys its cache by the source's mtime and size): the kernels then load instead
+    of compiling, which takes a minute or more on two cores. A module that differs, or a cold
+    cache, compiles as on a user's first run."""
+    from numba.core import caching
+
+    names = vars(caching)  # the locator lost its underscore in a numba release
+    locator = names.get("UserProvidedCacheLocator") or names["_UserProvidedCacheLocator"]
     package = ROOT / "pemn_datagen"
     same: dict[Path, bool] = {}
     for cached in sorted(package.rglob("__pycache__/*.nb[ic]")):
@@ -65,8 +72,8 @@ def _share_compiled_kernels(installed: Path) -> None:
                 st = ours.stat()
                 os.utime(theirs, ns=(st.st_atime_ns, st.st_mtime_ns))
         if same[module]:
-            target = installed / module.parent / "__pycache__"
-            target.mkdir(exist_ok=True)
+            target = cache / locator.get_suitable_cache_subpath(str(installed / module))
+            target.mkdir(parents=True, exist_ok=True)
             shutil.copy2(cached, target / cached.name)
 
 
@@ -92,8 +99,10 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Installed:
         src / "pemn_datagen",
         ignore=shutil.ignore_patterns("__pycache__", "*.pyc"),
     )
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("PYTHON", "VIRTUAL_ENV", "NUMBA_CACHE_DIR"))}  # fmt: skip
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+    env["XDG_CACHE_HOME"] = str(tmp / "cache")  # the user's cache folder, numba's in it
     pip = [sys.executable, "-m", "pip"]
     _checked([*pip, "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-w", tmp / "dist",
               src], env=env)  # fmt: skip
@@ -109,11 +118,11 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Installed:
     site = Path(_checked([python, "-c", code], env=env).stdout.strip())
     ours = sorted({sysconfig.get_path("purelib"), sysconfig.get_path("platlib")})
     (site / "_third_party.pth").write_text("".join(f"{p}\n" for p in ours))
-    _share_compiled_kernels(site / "pemn_datagen")
+    _share_compiled_kernels(site / "pemn_datagen", tmp / "cache" / "pemn-datagen" / "numba")
 
     cwd = tmp / "elsewhere"
     cwd.mkdir()
-    return Installed(wheel, venv, python, venv / "bin" / "pemn-datagen", cwd, env)
+    return Installed(wheel, venv, python, venv / "bin" / "pemn-datagen", cwd, env, site)
 
 
 def test_the_wheel_holds_every_file_of_the_package_and_the_license(installed: Installed):
@@ -209,6 +218,27 @@ def test_the_installed_library_runs_the_environments_and_a_loader(installed, bui
     assert out["hw_ok"] and out["hw_map_seed"] == map_seed("train", 5, 0)
     assert out["windows"] == len(TrajectoryWindows(built, history=10, future=30)) > 0
     assert out["batch"] == [16, 10, len(STATE_FEATURES)] and out["current_valid"]
+
+
+def test_an_uninstall_leaves_nothing_that_shadows_the_next_install(installed, built):
+    """The kernels an installed package compiles are cached outside it (the user's cache
+    folder), so an uninstall removes the whole package folder: nothing is left to shadow an
+    editable install that comes after."""
+    pip = [sys.executable, "-m", "pip", "--python", installed.python]
+    r = installed.run(installed.python, "-c", LIBRARY_USE, built)  # compiles or loads kernels
+    assert r.returncode == 0, r.stderr
+    package = installed.site / "pemn_datagen"
+    assert sorted(package.rglob("*.nb[ic]")) == []
+    cache = Path(installed.env["XDG_CACHE_HOME"]) / "pemn-datagen" / "numba"
+    assert any(cache.rglob("*.nbi")) and any(cache.rglob("*.nbc"))
+    try:
+        _checked([*pip, "uninstall", "--yes", "pemn-datagen"], env=installed.env)
+        assert not package.exists(), sorted(package.rglob("*"))[:10]
+    finally:
+        _checked([*pip, "install", "--no-deps", "--no-index", installed.wheel], env=installed.env)
+        _share_compiled_kernels(package, cache)
+    r = installed.run(installed.command, "validate", "smoke")
+    assert r.returncode == 0, r.stderr
 
 
 def test_importing_the_package_leaves_the_environment_alone():

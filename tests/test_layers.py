@@ -11,7 +11,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "pemn_datagen"
 
 # lowest first; each entry is a top-level module or subpackage of pemn_datagen
 LAYERS: list[tuple[str, ...]] = [
-    ("io", "stats"),
+    ("io", "jit", "stats"),
     ("config",),
     ("scenario",),
     ("sim",),

@@ -59,7 +59,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-import numba as nb
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
@@ -82,6 +81,7 @@ from numba import types as nt
 
 from .. import __version__
 from ..io import atomic_output
+from ..jit import njit
 from ..sim import codes
 from .record import EpisodeBatch
 
@@ -178,7 +178,7 @@ I8, F8 = nt.int64, nt.float64
 U8, IA, FA, F2 = nt.uint8[::1], nt.int64[::1], nt.float64[::1], nt.float64[:, ::1]
 
 
-@nb.njit(I8(I8), cache=True)
+@njit(I8(I8), cache=True)
 def _vsize(v: int) -> int:
     n = 1
     while v >= 128:
@@ -187,7 +187,7 @@ def _vsize(v: int) -> int:
     return n
 
 
-@nb.njit(I8(U8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8), cache=True)
 def _put_varint(buf, o, v):
     while v >= 128:
         buf[o] = (v & 127) | 128
@@ -197,29 +197,29 @@ def _put_varint(buf, o, v):
     return o + 1
 
 
-@nb.njit(nt.boolean(F8), cache=True)
+@njit(nt.boolean(F8), cache=True)
 def _isz(v: float) -> bool:
     return v == 0.0 and math.copysign(1.0, v) > 0.0
 
 
-@nb.njit(I8(F8), cache=True)
+@njit(I8(F8), cache=True)
 def _dsize(v):
     return 0 if _isz(v) else 9
 
 
-@nb.njit(I8(I8), cache=True)
+@njit(I8(I8), cache=True)
 def _fsize(n):
     """Size of a length-delimited field (number < 16) with an n-byte payload."""
     return 1 + _vsize(n) + n
 
 
-@nb.njit(I8(U8, I8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8, I8), cache=True)
 def _put_len(buf, o, field, n):
     buf[o] = (field << 3) | 2
     return _put_varint(buf, o + 1, n)
 
 
-@nb.njit(I8(U8, I8, I8, F8, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F8, FA, U8), cache=True)
 def _put_double(buf, o, field, v, f8, u8):
     if _isz(v):
         return o
@@ -230,20 +230,20 @@ def _put_double(buf, o, field, v, f8, u8):
     return o + 9
 
 
-@nb.njit(I8(U8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8), cache=True)
 def _put_u64(buf, o, v):
     for i in range(8):
         buf[o + i] = (v >> (8 * i)) & 255
     return o + 8
 
 
-@nb.njit(I8(I8), cache=True)
+@njit(I8(I8), cache=True)
 def _ts_size(t):
     sec, nsec = t // 1_000_000_000, t % 1_000_000_000
     return (0 if sec == 0 else 1 + _vsize(sec)) + (0 if nsec == 0 else 1 + _vsize(nsec))
 
 
-@nb.njit(I8(U8, I8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8, I8), cache=True)
 def _put_ts(buf, o, field, t):
     """A google.protobuf.Timestamp field from a time in ns."""
     sec, nsec = t // 1_000_000_000, t % 1_000_000_000
@@ -257,7 +257,7 @@ def _put_ts(buf, o, field, t):
     return o
 
 
-@nb.njit(I8(U8, I8, I8, U8, IA, I8), cache=True)
+@njit(I8(U8, I8, I8, U8, IA, I8), cache=True)
 def _put_str(buf, o, field, strs, str_off, k):
     a, b = str_off[k], str_off[k + 1]
     o = _put_len(buf, o, field, b - a)
@@ -267,14 +267,14 @@ def _put_str(buf, o, field, strs, str_off, k):
     return o
 
 
-@nb.njit(I8(U8, I8, U8, I8), cache=True)
+@njit(I8(U8, I8, U8, I8), cache=True)
 def _copy(buf, o, src, n):
     for i in range(n):
         buf[o + i] = src[i]
     return o + n
 
 
-@nb.njit(I8(U8, I8, U8, IA, I8), cache=True)
+@njit(I8(U8, I8, U8, IA, I8), cache=True)
 def _copy_part(buf, o, parts, part_off, k):
     """Copy part k of a packed byte array (``parts[part_off[k]:part_off[k + 1]]``)."""
     for i in range(part_off[k], part_off[k + 1]):
@@ -283,17 +283,17 @@ def _copy_part(buf, o, parts, part_off, k):
     return o
 
 
-@nb.njit(I8(IA, I8), cache=True)
+@njit(I8(IA, I8), cache=True)
 def _str_fsize(str_off, k):
     return _fsize(str_off[k + 1] - str_off[k])
 
 
-@nb.njit(I8(F8, F8, F8), cache=True)
+@njit(I8(F8, F8, F8), cache=True)
 def _vec3_size(x, y, z):
     return _dsize(x) + _dsize(y) + _dsize(z)
 
 
-@nb.njit(I8(U8, I8, I8, F8, F8, F8, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F8, F8, F8, FA, U8), cache=True)
 def _put_vec3(buf, o, field, x, y, z, f8, u8):
     o = _put_len(buf, o, field, _vec3_size(x, y, z))
     o = _put_double(buf, o, 1, x, f8, u8)
@@ -301,12 +301,12 @@ def _put_vec3(buf, o, field, x, y, z, f8, u8):
     return _put_double(buf, o, 3, z, f8, u8)
 
 
-@nb.njit(I8(F8, F8), cache=True)
+@njit(I8(F8, F8), cache=True)
 def _quat_size(qz, qw):
     return _dsize(qz) + _dsize(qw)
 
 
-@nb.njit(I8(U8, I8, I8, F8, F8, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F8, F8, FA, U8), cache=True)
 def _put_quat(buf, o, field, qz, qw, f8, u8):
     """A yaw-only quaternion (0, 0, qz, qw)."""
     o = _put_len(buf, o, field, _quat_size(qz, qw))
@@ -314,12 +314,12 @@ def _put_quat(buf, o, field, qz, qw, f8, u8):
     return _put_double(buf, o, 4, qw, f8, u8)
 
 
-@nb.njit(I8(FA), cache=True)
+@njit(I8(FA), cache=True)
 def _rgba_size(c):
     return _dsize(c[0]) + _dsize(c[1]) + _dsize(c[2]) + _dsize(c[3])
 
 
-@nb.njit(I8(U8, I8, I8, FA, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, FA, FA, U8), cache=True)
 def _put_rgba(buf, o, field, c, f8, u8):
     o = _put_len(buf, o, field, _rgba_size(c))
     for i in range(4):
@@ -327,19 +327,19 @@ def _put_rgba(buf, o, field, c, f8, u8):
     return o
 
 
-@nb.njit(I8(F8, F8, F8, F8, F8), cache=True)
+@njit(I8(F8, F8, F8, F8, F8), cache=True)
 def _pose_size(px, py, pz, qz, qw):
     return _fsize(_vec3_size(px, py, pz)) + _fsize(_quat_size(qz, qw))
 
 
-@nb.njit(I8(U8, I8, I8, F8, F8, F8, F8, F8, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F8, F8, F8, F8, F8, FA, U8), cache=True)
 def _put_pose(buf, o, field, px, py, pz, qz, qw, f8, u8):
     o = _put_len(buf, o, field, _pose_size(px, py, pz, qz, qw))
     o = _put_vec3(buf, o, 1, px, py, pz, f8, u8)
     return _put_quat(buf, o, 2, qz, qw, f8, u8)
 
 
-@nb.njit(I8(F8, F8, F8, F8, F8, F8, F8, F8, FA), cache=True)
+@njit(I8(F8, F8, F8, F8, F8, F8, F8, F8, FA), cache=True)
 def _cube_size(px, py, pz, qz, qw, sx, sy, sz, c):
     return (
         _fsize(_pose_size(px, py, pz, qz, qw))
@@ -348,7 +348,7 @@ def _cube_size(px, py, pz, qz, qw, sx, sy, sz, c):
     )
 
 
-@nb.njit(I8(U8, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA, FA, U8), cache=True)
 def _put_cube(buf, o, field, px, py, pz, qz, qw, sx, sy, sz, c, f8, u8):
     o = _put_len(buf, o, field, _cube_size(px, py, pz, qz, qw, sx, sy, sz, c))
     o = _put_pose(buf, o, 1, px, py, pz, qz, qw, f8, u8)
@@ -356,7 +356,7 @@ def _put_cube(buf, o, field, px, py, pz, qz, qw, sx, sy, sz, c, f8, u8):
     return _put_rgba(buf, o, 3, c, f8, u8)
 
 
-@nb.njit(I8(I8, IA, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA), cache=True)
+@njit(I8(I8, IA, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA), cache=True)
 def _cube_entity_size(t, str_off, k_frame, k_id, px, py, pz, qz, qw, sx, sy, sz, c):
     return (
         _fsize(_ts_size(t))
@@ -366,7 +366,7 @@ def _cube_entity_size(t, str_off, k_frame, k_id, px, py, pz, qz, qw, sx, sy, sz,
     )
 
 
-@nb.njit(I8(U8, I8, I8, I8, U8, IA, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, I8, U8, IA, I8, I8, F8, F8, F8, F8, F8, F8, F8, F8, FA, FA, U8), cache=True)
 def _put_cube_entity(
     buf, o, field, t, strs, str_off, k_frame, k_id, px, py, pz, qz, qw, sx, sy, sz, c, f8, u8
 ):
@@ -379,7 +379,7 @@ def _put_cube_entity(
     return _put_cube(buf, o, 8, px, py, pz, qz, qw, sx, sy, sz, c, f8, u8)
 
 
-@nb.njit(I8(F2, I8, I8, F8, FA), cache=True)
+@njit(I8(F2, I8, I8, F8, FA), cache=True)
 def _line_size(pts, a, b, width, c):
     """A LINE_STRIP LinePrimitive (type 0 left out) through pts[a:b] at z = 0."""
     n = _fsize(_pose_size(0.0, 0.0, 0.0, 0.0, 1.0)) + _dsize(width) + _fsize(_rgba_size(c))
@@ -388,7 +388,7 @@ def _line_size(pts, a, b, width, c):
     return n
 
 
-@nb.njit(I8(U8, I8, I8, F2, I8, I8, F8, FA, FA, U8), cache=True)
+@njit(I8(U8, I8, I8, F2, I8, I8, F8, FA, FA, U8), cache=True)
 def _put_line(buf, o, field, pts, a, b, width, c, f8, u8):
     o = _put_len(buf, o, field, _line_size(pts, a, b, width, c))
     o = _put_pose(buf, o, 2, 0.0, 0.0, 0.0, 0.0, 1.0, f8, u8)
@@ -398,7 +398,7 @@ def _put_line(buf, o, field, pts, a, b, width, c, f8, u8):
     return _put_rgba(buf, o, 6, c, f8, u8)
 
 
-@nb.njit(I8(U8, I8, I8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8, I8, I8), cache=True)
 def _put_msg_header(buf, o, channel, t, data_len):
     """MCAP Message record header (sequence 0, publish time = log time)."""
     buf[o] = 5
@@ -412,7 +412,7 @@ def _put_msg_header(buf, o, channel, t, data_len):
     return o + _MSG_HEADER
 
 
-@nb.njit(I8(U8, I8, I8, I8), cache=True)
+@njit(I8(U8, I8, I8, I8), cache=True)
 def _put_delete_all(buf, o, channel, t):
     """A Message record of a SceneUpdate deleting every entity created up to t."""
     d = _fsize(_ts_size(t)) + 2  # SceneEntityDeletion: timestamp, type ALL
@@ -424,7 +424,7 @@ def _put_delete_all(buf, o, channel, t):
     return o + 2
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def _encode_batch(
     x, y, yaw, valid, crashed, state, num_steps, start_ns, dt_ns, car_l, car_w, car_h,
     palette, role_rgba, strs, str_off, k_car, k_obs, labels, label_off, lines, line_off, obs,

@@ -13,10 +13,10 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 
 from ..config import Spec
+from ..jit import njit
 from ..scenario import RoadMap
 from ..sim import kernels as K
 from ..sim.engine import NarrowRoadEngine
@@ -97,7 +97,7 @@ class EpisodeBatch:
         return int((self.steps["valid"] & ~ended).sum())
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def _snapshot(t, live, kin, applied, cl, cs, n_seg, seg, direction, length, status,
               outcome_step, collided, offroad, half_l, lidar_range, obs, cols, flags,
               lidar):  # fmt: skip

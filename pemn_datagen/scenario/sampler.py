@@ -14,6 +14,7 @@ import numba as nb
 import numpy as np
 
 from ..config import EngineSpec, LevelSpec
+from ..jit import njit
 
 GEOMETRIES = ("straight", "arc", "s_bend")
 
@@ -75,7 +76,7 @@ def seed_state(seed: int, level: int) -> np.uint64:
     return np.uint64(mixed)
 
 
-_jit = nb.njit(cache=True, nogil=True)
+_jit = njit(cache=True, nogil=True)
 
 
 @_jit
@@ -293,7 +294,7 @@ def corners_into(x, y, yaw, length, width, out):
         out[k, 1] = y + sn * lx[k] + c * ly[k]
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def sample_into(
     env_ids,
     states,

@@ -23,6 +23,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ..jit import njit
 from ..scenario.sampler import corners_into as car_corners
 
 # the codes, layout and parameter indices, re-exported here for the modules that read them
@@ -73,7 +74,7 @@ from .state import (
 
 EDGE_SEG_MAX = 1.5  # no road-edge segment is longer than this times the centreline spacing
 
-_jit = nb.njit(cache=True, fastmath=False, nogil=True)
+_jit = njit(cache=True, fastmath=False, nogil=True)
 
 
 @_jit
@@ -278,7 +279,7 @@ def _collinear(ax, ay, bx, by, cx, cy):
     )
 
 
-@nb.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def edge_runs(envs, road):
     """For the envs ``envs``: ``road.edge_run[e, side, k]`` = the last point of the straight
     run of road-edge segments that starts at point k (side 0 left, 1 right): points k ..
@@ -575,7 +576,7 @@ def _terminal_reward(code, prm):
     return 0.0
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _advance(stepping, mask, actions, road, cars, logs, any_replay, cfg, out):
     """Step every env (``stepping``) or reset the envs in ``mask``, then observe them: the
     body of :func:`step_kernel` and :func:`reset_kernel`, one loop over the envs so that
@@ -935,14 +936,14 @@ def _advance(stepping, mask, actions, road, cars, logs, any_replay, cfg, out):
                     obs[e, a, k] = 0.0
 
 
-@nb.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def reset_kernel(mask, road, cars, logs, cfg, out):
     """Put the envs with ``mask`` at the start of the episode their map arrays describe,
     and observe them. (``logs`` is not read; cars.last_action stands in for the actions.)"""
     _advance(False, mask, cars.last_action, road, cars, logs, False, cfg, out)
 
 
-@nb.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def step_kernel(actions, road, cars, logs, any_replay, cfg, out):
     """Advance every env by one step of ``cfg.params[P_DT]`` seconds (see module docstring):
     move the cars in play (or replay them), judge collisions, departures from the road,

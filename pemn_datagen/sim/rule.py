@@ -30,6 +30,7 @@ import numba as nb
 import numpy as np
 
 from ..config import RulePriorSpec
+from ..jit import njit
 from . import kernels as K
 from .engine import NarrowRoadEngine
 
@@ -104,7 +105,7 @@ def prior_config(prior: RulePriorSpec, level: int) -> RuleConfig:
     )
 
 
-_jit = nb.njit(cache=True, nogil=True)
+_jit = njit(cache=True, nogil=True)
 _COMMIT_M = 2.0  # a car this far into a zone goes on through it; less, and it may still stop
 
 
@@ -176,7 +177,7 @@ def _point_at(cl, cs, n_seg, s, d):
     return cl[j, 0] + w * ex - ey / ln * d, cl[j, 1] + w * ey + ex / ln * d, j
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def rule_kernel(
     cl,
     cs,

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
+
+from ...jit import njit
 
 
 def _flat2(x: np.ndarray) -> np.ndarray:
@@ -13,7 +14,7 @@ def _flat2(x: np.ndarray) -> np.ndarray:
     return out
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _put(dst, r, k, state, e, t, a, C, agent, x0, y0, c, s, ix, iy, iyaw, ivx, ivy, yaw0):
     """dst[r, k, :C] = the first C channels of state[e, t, a], in the frame at (x0, y0,
     yaw0) (c, s: its cos and sin) if agent (full indices: no array views in the loop)."""
@@ -41,7 +42,7 @@ def _put(dst, r, k, state, e, t, a, C, agent, x0, y0, c, s, ix, iy, iyaw, ivx, i
             dst[r, k, ivy] = c * vy - s * vx
 
 
-@nb.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _fill_windows(state, valid, present, alpha, role, outcome, level, episode, e, a, t, rows,
                   H, F, agent, ix, iy, iyaw, ivx, ivy, C, hist, hist_ok, fut, fut_ok, nb_x,
                   nb_ok, nb_mask, nb_id, nb_alpha, nb_role, nb_outcome, origin, o_alpha, o_role,
@@ -121,7 +122,7 @@ def _fill_windows(state, valid, present, alpha, role, outcome, level, episode, e
                      ivx, ivy, yaw0)  # fmt: skip
 
 
-@nb.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _fill_nearest(centre, ok, pts, pts_ok, e, rows, origin, radius, agent, out, out_ok,
                   feature_ok):  # fmt: skip
     """For each window j, the k = out.shape[1] map features of episode e[j] whose centres
