@@ -32,7 +32,8 @@ class EgoError(Exception):
 
 # ---------------------------------------------------------------------------- the dataset
 def _check_root(root: Path) -> Path:
-    root = Path(root)
+    """``root`` as an absolute path (the run directories under it are), if it is a folder."""
+    root = Path(root).absolute()
     if not root.is_dir():
         raise EgoError(
             f"{root}: no such dataset directory; build one with "

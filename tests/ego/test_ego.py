@@ -287,7 +287,7 @@ def test_missing_inputs_are_clear_errors(dataset, tmp_path):
         G.ego_study(dataset, None, [1], traffics=["x"], episodes=2)
 
 
-def test_cli_ego(dataset, study, tmp_path):
+def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     runner = CliRunner()
 
     def run(*args: str):
@@ -309,7 +309,8 @@ def test_cli_ego(dataset, study, tmp_path):
     r = run("train", str(dataset), "--level", "3", "--budget", "200", "--traffic", "rule")
     assert r.exit_code == 0 and "finished already" in r.output
     out = tmp_path / "table.csv"
-    r = run("eval", str(dataset), "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
+    monkeypatch.chdir(dataset.parent)  # the dataset by a relative path, as the README writes it
+    r = run("eval", dataset.name, "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
             "--train-seed", "0", "--traffic", "grid", "--mode", "replay",
             "--out", str(out))  # fmt: skip
     assert r.exit_code == 0, r.output
