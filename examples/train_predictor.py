@@ -15,8 +15,10 @@ seed stream (held-out maps); "interacting" restricts both to windows with anothe
 the road within ``--near`` m at the current step. A constant-velocity extrapolation is the
 reference row.
 
-Only PeMN episodes are used (``where={"policy": "pemn"}``): there every agent has an
-alpha, and the alpha input cannot leak which baseline policy drives a car.
+Only the episodes of one personality-driven policy are used (``--policy``: ``pemn`` where
+the dataset has a PeMN population, else ``rule``, the rule drivers of ``build quick``):
+there every agent has an alpha, and the alpha input cannot leak which baseline policy
+drives a car.
 
 Without ``--data`` it builds ``specs/smoke.yaml`` with 100 / 10 / 20 episodes per policy
 pair (about a minute on 2 cores) into ``--work``.
@@ -54,7 +56,11 @@ def windows(root: Path, split: str, args: argparse.Namespace) -> TrajectoryWindo
         history=args.history,
         future=args.future,
         frame="agent",
-        where={"split": split, "policy": "pemn", **({"level": args.level} if args.level else {})},
+        where={
+            "split": split,
+            "policy": args.policy,
+            **({"level": args.level} if args.level else {}),
+        },  # fmt: skip
         neighbours=args.neighbours,
         features=FEATURES,
         stride=args.stride,
@@ -237,11 +243,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--near", type=float, default=40.0, help="m: interacting (as the reward)")
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers (<= 2)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument(
+        "--policy",
+        choices=("pemn", "rule"),
+        default=None,
+        help="whose episodes (default: pemn if the dataset has them, else rule)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     root = args.data if args.data is not None else build_data(args.work)
-    train_ds, test_ds = windows(root, "train", args), windows(root, "test", args)
+    for policy in [args.policy] if args.policy else ["pemn", "rule"]:
+        args.policy = policy
+        train_ds, test_ds = windows(root, "train", args), windows(root, "test", args)
+        if len(train_ds) and len(test_ds):
+            break
+    else:
+        msg = (f"{root}: no train and test windows of policy {args.policy!r} (levels "
+               f"{args.level or 'all'}); this example needs PeMN or rule-driver episodes in "
+               "both splits, as `pemn-datagen build quick` makes")  # fmt: skip
+        ap.exit(1, msg + "\n")
     doc = json.loads((root / "manifest.json").read_text())
     args.dt = float(doc["spec"]["engine"]["dt_s"])
     print(f"train: {train_ds}\ntest:  {test_ds}", flush=True)

@@ -27,3 +27,19 @@ def built(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("smoke") / "ds"
     build(load_spec(ROOT / "specs" / "smoke.yaml"), root, workers=1)
     return root
+
+
+@pytest.fixture(scope="session")
+def rule_only(tmp_path_factory) -> Path:
+    """The smoke levels with rule drivers only and nothing trained, as ``build quick`` makes
+    them (no ``population/``), with its report: a few seconds."""
+    from pemn_datagen.pipeline.build import build
+
+    spec = load_spec(
+        ROOT / "specs" / "smoke.yaml",
+        ["training.algorithms=[]", "generation.rule=true",
+         "generation.episodes_per_pair={train: 4, val: 1, test: 2}"],
+    )  # fmt: skip
+    root = tmp_path_factory.mktemp("rule-only") / "ds"
+    build(spec, root, workers=1)
+    return root

@@ -1,0 +1,33 @@
+"""The scripts in ``examples/`` that the README points a user to run on the data the
+Quickstart makes (rule drivers, no trained population)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _example(name: str, *args: str | Path) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(ROOT / "examples" / name), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def test_train_predictor_runs_on_a_dataset_without_a_population(rule_only, tmp_path):
+    out = tmp_path / "result.json"
+    r = _example("train_predictor.py", "--data", rule_only, "--epochs", "1", "--stride", "10",
+                 "--hidden", "32", "--json", out)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    lines = r.stdout.splitlines()
+    assert any(line.startswith("MLP + neighbours' alpha") for line in lines), r.stdout
+    assert '"policy": "rule"' in out.read_text()  # chose the rule drivers by itself
+
+
+def test_train_predictor_names_what_it_needs(rule_only):
+    r = _example("train_predictor.py", "--data", rule_only, "--policy", "pemn", "--epochs", "1")
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert "no train and test windows of policy 'pemn'" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
