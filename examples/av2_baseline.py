@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -49,11 +50,12 @@ def main() -> None:
     files = sorted((args.export / args.split).glob("*/scenario_*.parquet"))
     if not files:
         raise SystemExit(f"{args.export / args.split}: no AV2 scenarios")
-    errors = pl.DataFrame(
-        [constant_velocity_errors(p) for p in files],
-        schema=["scenario_id", "track_id", "ade", "fde"],
-        orient="row",
-    )
+    rows = []
+    for i, p in enumerate(files, 1):
+        rows.append(constant_velocity_errors(p))
+        if i % 1000 == 0 or i == len(files):  # a line every 1,000 scenarios
+            print(f"read {i:,} of {len(files):,} scenarios", file=sys.stderr, flush=True)
+    errors = pl.DataFrame(rows, schema=["scenario_id", "track_id", "ade", "fde"], orient="row")
     side = pl.read_parquet(args.export / "tracks.parquet")
     df = errors.join(side, on=["scenario_id", "track_id"], how="left")
     table = (

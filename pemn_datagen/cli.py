@@ -3,14 +3,18 @@ every command is a thin call into the library."""
 
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+from typer.core import TyperGroup
 
 from .config import OVERRIDE_HELP, Spec, SpecError, load_spec
 from .pipeline.verdict import RuleThresholds, verdict
@@ -18,25 +22,75 @@ from .pipeline.verdict import RuleThresholds, verdict
 if TYPE_CHECKING:
     from .pipeline.checks import RuleCheck
 
-HELP = """Generate diverse, labeled driving data: cars of different personalities (PeMN)
-meeting on narrow roads with obstacles, written as Parquet and MCAP shards.
+# paragraphs on one line each (the help wraps them to the terminal); the flow's lines as they
+# are, each within 80 columns
+HELP = (
+    "Generate diverse, labeled driving data: cars of different personalities (PeMN) meeting "
+    "on narrow roads with obstacles, written as Parquet and MCAP shards.\n\n"
+    "Typical flow (SPEC a packaged spec, level1-6, quick or smoke, or a YAML file; "
+    "datasets/NAME is its dataset, NAME the spec's name):\n\n"
+    "  pemn-datagen validate level1-6             every problem of the spec at once\n"
+    "  pemn-datagen build level1-6                train, then write the dataset\n"
+    "  pemn-datagen verify datasets/level1-6      files, sizes and checksums\n"
+    "  pemn-datagen report datasets/level1-6      figures and report/index.html\n"
+    "  pemn-datagen show datasets/level1-6 ID     one episode, in the browser\n"
+    "  pemn-datagen ego train datasets/level1-6   an ego policy against the traffic\n"
+    "  pemn-datagen ego eval datasets/level1-6    the paper's Table 1\n\n"
+    "Real data in minutes: pemn-datagen build quick (rule drivers of every personality, all "
+    "six levels, about 3 minutes, nothing trained); smoke is a one-minute pipeline check. "
+    "Run pemn-datagen COMMAND -h for a command's options and an example."
+)
 
-Typical flow (a spec is a YAML file; datasets/NAME is its dataset, NAME the spec's name):
+# what an option's value is, where its type's name says less ("N" for an int, "X" for a float)
+METAVARS = {"--set": "PATH=VALUE", "--level": "L", "--out": "DIR", "--address": "HOST:PORT",
+            "--executor": "local|ray", "--where": "KEY=VALUE", "--json": "FILE",
+            "--format": "av2|scenarionet", "--pair": "A,B"}  # fmt: skip
 
-  pemn-datagen validate specs/level1-6.yaml          check the spec, every problem at once
-  pemn-datagen build specs/level1-6.yaml             train the population, write the dataset
-  pemn-datagen verify datasets/level1-6              files, sizes and checksums
-  pemn-datagen report datasets/level1-6              figures and report/index.html
-  pemn-datagen show datasets/level1-6 EPISODE_ID     one episode, replayed in the browser
-  pemn-datagen ego train datasets/level1-6 -l 1      an ego policy against the traffic
-  pemn-datagen ego eval datasets/level1-6            the ego's success, safety, efficiency
 
-Real data in minutes: pemn-datagen build quick (rule drivers of every personality, all six
-levels, about 3 minutes, nothing trained). A spec is a file or a packaged name: level1-6
-(the default), quick, smoke (a one-minute pipeline check).
-Run pemn-datagen COMMAND -h for a command's options and an example."""
+def _paragraphs(text: str | None) -> str | None:
+    """A docstring's paragraphs each on one line, so that the help wraps them to the terminal
+    (the docstring's own line breaks would leave orphan words at 80 columns)."""
+    if not text:
+        return text
+    parts = inspect.cleandoc(text).split("\n\n")
+    return "\n\n".join(" ".join(line.strip() for line in p.splitlines()) for p in parts)
+
+
+# what an option's value is called, by its type's name, where METAVARS names none
+TYPE_METAVARS = (("int", "N"), ("float", "X"), ("path", "PATH"))
+
+
+def _tidy(cmd: Any) -> Any:
+    """A command's help as its users read it: paragraphs that wrap, and each option's value
+    named (``--jobs N``) instead of its type and range (``<int range> [x>=1]``); a range
+    still holds, and the option's help says it where it matters."""
+    if not getattr(cmd, "_tidy", False):
+        cmd.help = _paragraphs(cmd.help)
+        for p in cmd.params:  # typer's own click parameters: told apart by their kind's name
+            if p.param_type_name == "option" and p.metavar is None:
+                name = next((o for o in p.opts if o.startswith("--")), "")
+                kind = (p.bare_type() if hasattr(p, "bare_type") else p.type.name).lower()
+                value = next((m for t, m in TYPE_METAVARS if t in kind), "TEXT")
+                p.metavar = "" if getattr(p, "is_flag", False) else METAVARS.get(name, value)
+            elif p.param_type_name == "argument" and p.metavar is None:
+                p.metavar = p.name.upper()
+                p.display_type_rich = lambda ctx: None  # the name says it: SPEC, DIR, ...
+            if hasattr(p, "min") and hasattr(p, "max"):
+                p.min = p.max = None  # shown only; the type (click's IntRange) checks it
+        cmd._tidy = True
+    return cmd
+
+
+class _Group(TyperGroup):
+    """The command group whose commands' help :func:`_tidy` writes."""
+
+    def get_command(self, ctx: Any, name: str) -> Any:
+        cmd = super().get_command(ctx, name)
+        return cmd if cmd is None or hasattr(cmd, "commands") else _tidy(cmd)
+
 
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     no_args_is_help=True,
     help=HELP,
@@ -67,6 +121,24 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _user_file(option: str, path: Path | None, *suffixes: str) -> Path | None:
+    """``path``, a file a command writes at the user's request (replaced if it exists, as
+    each option's help says), unless it is a folder or one of a dataset's own files (its
+    tables, records, population, manifest or card), which no such option writes over.
+    ``suffixes``: the other files written beside it (``.md`` beside a CSV)."""
+    from .data.manifest import dataset_file_at
+
+    if path is None:
+        return None
+    if path.is_dir():
+        _fail(f"{option}: {path} is a directory; give a file path")
+    for p in (path, *(path.with_suffix(s) for s in suffixes)):
+        if (root := dataset_file_at(p)) is not None:
+            _fail(f"{option}: {p} is a file of the dataset {root} (its tables, records, "
+                  "population, manifest or card); write it somewhere else")  # fmt: skip
+    return path
+
+
 def _spec(path: Path, overrides: list[str] | None = None) -> Spec:
     """The spec of a spec file or of a packaged spec's bare name (``level1-6``, ``smoke``)."""
     try:
@@ -87,7 +159,9 @@ def _levels(spec: Spec, level: list[int] | None) -> list[int]:
     return level
 
 
-SpecArg = Annotated[Path, typer.Argument(help="A spec file, e.g. specs/level1-6.yaml")]
+SpecArg = Annotated[
+    Path, typer.Argument(help="A spec file, or a packaged spec by name: level1-6, quick, smoke")
+]
 LevelOpt = Annotated[list[int] | None, typer.Option("--level", "-l", help="Level(s); default all")]
 SetOpt = Annotated[
     list[str] | None,
@@ -124,7 +198,7 @@ def validate(spec: SpecArg, set_: SetOpt = None) -> None:
 
     Example:
 
-    [bold]pemn-datagen validate specs/level1-6.yaml --set levels.0.horizon_steps=300[/bold]
+    [bold]pemn-datagen validate level1-6 --set levels.0.horizon_steps=300[/bold]
     """
     s = _spec(spec, set_)
     typer.echo(
@@ -136,19 +210,22 @@ def validate(spec: SpecArg, set_: SetOpt = None) -> None:
 @app.command()
 def maps(
     spec: SpecArg,
-    out: Annotated[Path, typer.Option(help="PNG to write")] = Path("datasets/maps.png"),
+    out: Annotated[Path, typer.Option(help="PNG to write (replaced if it exists)")] = Path(
+        "datasets/maps.png"
+    ),
     seed: Annotated[int, typer.Option(help="Map seed (the same seed for every level)")] = 0,
 ) -> None:
     """Draw one sampled map of every level to a PNG.
 
     Example:
 
-    [bold]pemn-datagen maps specs/level1-6.yaml --seed 3 --out maps.png[/bold]
+    [bold]pemn-datagen maps level1-6 --seed 3 --out maps.png[/bold]
     """
     from .pipeline.plot import map_title, save_level_maps
     from .scenario import sample_map
 
     s = _spec(spec)
+    _user_file("--out", out)
     drawn = [sample_map(lv, s.engine, seed) for lv in s.levels]
     titles = [map_title(lv.level, m, seed) for lv, m in zip(s.levels, drawn, strict=True)]
     path = save_level_maps(drawn, out, titles)
@@ -243,7 +320,7 @@ def rule_check(
 
     Example:
 
-    [bold]pemn-datagen rule-check specs/level1-6.yaml --level 6 --maps 200[/bold]
+    [bold]pemn-datagen rule-check level1-6 --level 6 --maps 200[/bold]
     """
     s = _spec(spec, set_)
     levels = _levels(s, level)
@@ -274,7 +351,7 @@ def demo(
 
     Example:
 
-    [bold]pemn-datagen demo specs/smoke.yaml --maps 20[/bold]
+    [bold]pemn-datagen demo smoke --maps 20[/bold]
     """
     s = _spec(spec)
     typer.echo(f"{spec}: ok (spec hash {s.spec_hash()})")
@@ -317,7 +394,7 @@ def train(
 
     Example:
 
-    [bold]pemn-datagen train specs/smoke.yaml --level 1 --pair 0,1 --algo pemn[/bold]
+    [bold]pemn-datagen train smoke --level 1 --pair 0,1 --algo pemn[/bold]
     """
     from rich.progress import (
         BarColumn,
@@ -388,7 +465,8 @@ def grid(
     ] = 100,
     out: OutOpt = None,
     json_: Annotated[
-        Path | None, typer.Option("--json", help="Also write the tables here (JSON)")
+        Path | None,
+        typer.Option("--json", help="Also write the tables here (JSON; replaced if it exists)"),
     ] = None,
     set_: SetOpt = None,
 ) -> None:
@@ -399,7 +477,7 @@ def grid(
 
     Example:
 
-    [bold]pemn-datagen grid specs/smoke.yaml --episodes 20 --json grid.json[/bold]
+    [bold]pemn-datagen grid smoke --episodes 20 --json grid.json[/bold]
     """
     import json
 
@@ -408,12 +486,13 @@ def grid(
 
     s = _spec(spec, set_)
     out = _dataset_root(s, out)
-    if json_ is not None and json_.is_dir():
-        _fail(f"--json: {json_} is a directory; give a file path")
+    _user_file("--json", json_)
     report = {}
     for lv in _levels(s, level):
         try:
-            g = grid_report(out, s, lv, episodes)
+            with _progress(every=6) as progress:
+                g = grid_report(out, s, lv, episodes,
+                                on_progress=lambda d, n, t: progress("grid", d, n, t))  # fmt: skip
         except FileNotFoundError as err:
             _fail(str(err))
         alphas, rate, se = g["alphas"], g["collision_by_alpha"], g["collision_by_alpha_se"]
@@ -455,7 +534,9 @@ def build(
     jobs: JobsOpt = 2,
     overwrite: Annotated[
         bool,
-        typer.Option(help="Replace a dataset of another spec (removes only its own files)"),
+        typer.Option(
+            "--overwrite", help="Replace a dataset of another spec (removes only its own files)"
+        ),
     ] = False,
     level: LevelOpt = None,
     set_: SetOpt = None,
@@ -467,17 +548,9 @@ def build(
 
     Example:
 
-    [bold]pemn-datagen build specs/smoke.yaml --workers 2[/bold]
+    [bold]pemn-datagen build smoke --jobs 2[/bold]
     """
     from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
     from rich.table import Table
 
     from .pipeline.build import BuildError, build, summary_rows
@@ -485,21 +558,7 @@ def build(
     s = _spec(spec, set_)
     levels = _levels(s, level) if level else None
     root = _dataset_root(s, out)
-    cols = (TextColumn("{task.description:<12}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-            TextColumn("{task.fields[note]}"))  # fmt: skip
-    console = Console(stderr=True)
-    with Progress(*cols, console=console, transient=False) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage: str, done: int, total: int, text: str) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total, note="")
-            bar.update(tasks[stage], completed=done, total=total, note=text)
-            if not console.is_terminal and (done == total or done % 50 == 0 or
-                                            stage == "population"):  # fmt: skip
-                console.print(f"{stage} {done}/{total} {text}")
-
+    with _progress() as progress:
         try:
             summary = build(s, root, executor, workers, overwrite, address, levels, progress,
                             jobs=jobs)  # fmt: skip
@@ -511,6 +570,38 @@ def build(
     for k, v in summary_rows(summary):
         table.add_row(k, v)
     Console().print(table)
+
+
+@contextmanager
+def _progress(every: int = 50) -> Iterator[Callable[[str, int, int, str], None]]:
+    """``progress(stage, done, total, text)`` on stderr: a bar per stage on a terminal, else a
+    line every ``every`` items, at each stage's end and for every population job."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    cols = (TextColumn("{task.description:<12}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+            TextColumn("{task.fields[note]}"))  # fmt: skip
+    console = Console(stderr=True)
+    with Progress(*cols, console=console, transient=False) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int, text: str) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total, note="")
+            bar.update(tasks[stage], completed=done, total=total, note=text)
+            if not console.is_terminal and (done == total or done % every == 0 or
+                                            stage == "population"):  # fmt: skip
+                console.print(f"{stage} {done}/{total} {text}")
+
+        yield progress
 
 
 @app.command()
@@ -548,7 +639,9 @@ def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
 
     if not (root / "agents").is_dir():
         _fail(f"{root}: no agents tables; not a dataset directory (run build first)")
-    typer.echo(f"wrote {render_report(root)}")
+    with _progress(every=20) as progress:
+        page = render_report(root, lambda d, n, what: progress("report", d, n, what))
+    typer.echo(f"wrote {page}")
 
 
 @app.command()
@@ -558,7 +651,8 @@ def show(
     out: Annotated[
         Path | None,
         typer.Option(
-            help="HTML file to write (default: ./EPISODE_ID.html, in the current directory)"
+            help="HTML file to write, replaced if it exists (default: "
+            "datasets/pages/EPISODE_ID.html, under the current directory)"
         ),  # fmt: skip
     ] = None,
     list_: Annotated[
@@ -585,6 +679,7 @@ def show(
             return
         if episode_id is None:
             _fail(f"give an EPISODE_ID (list them with: pemn-datagen show {root} --list)")
+        _user_file("--out", out)
         typer.echo(f"wrote {write_episode_page(root, episode_id, out)}")
     except ViewerError as err:
         _fail(str(err))
@@ -615,7 +710,11 @@ def diversity(
     root: Annotated[Path, typer.Argument(help="A dataset directory")],
     json_out: Annotated[
         Path | None,
-        typer.Option("--json", help="Also write every number (histograms, confusion) to F"),
+        typer.Option(
+            "--json",
+            help="Also write every number (histograms, confusion) to this "
+            "file, replaced if it exists",
+        ),  # fmt: skip
     ] = None,
     level: LevelOpt = None,
 ) -> None:
@@ -637,7 +736,9 @@ def diversity(
     from .io import atomic_write_text
     from .pipeline.report.diversity import summary_rows
 
-    report = measure(root, level)
+    _user_file("--json", json_out)
+    with _progress(every=20) as progress:
+        report = measure(root, level, lambda d, n, name: progress("diversity", d, n, name))
     rows = summary_rows(report)
     if not rows:
         _fail(f"{root}: no cars with a personality (policies pemn, rule) to measure")
@@ -653,6 +754,13 @@ def diversity(
             f"{r['jsd_neighbours']:>7.3f} {r['jsd_noise_floor']:>6.3f} "
             f"{r['collision_low']:>5.3f}>{r['collision_high']:.3f}"
         )
+    typer.echo(
+        "alpha acc: a test car's alpha told from its driving (chance: 1/number of alphas); "
+        "MAE: mean absolute error in alpha; JSD ext / JSD nbr: Jensen-Shannon divergence (0-1) "
+        "of the per-step styles between the lowest and the highest alpha / neighbouring "
+        "alphas; floor: the same between two halves of one alpha's episodes (noise); "
+        "coll lo>hi: collision rate of the lowest alpha > of the highest"
+    )
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(report, indent=1, sort_keys=True) + "\n")
         typer.echo(f"wrote {json_out}")
@@ -684,7 +792,7 @@ def export(
 
     Example:
 
-    [bold]pemn-datagen export datasets/smoke --format av2 --out exports/av2 --where level=1[/bold]
+    [bold]pemn-datagen export datasets/smoke -f av2 --out datasets/exports/l1 --where level=1[/bold]
     """
     from rich.console import Console
     from rich.progress import (
@@ -748,6 +856,7 @@ def export(
 
 # ---------------------------------------------------------------------------- ego
 ego_app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     no_args_is_help=True,
     help="""An ego policy against background traffic of diverse personalities (Table 1).
@@ -807,7 +916,9 @@ def ego_train(
     max_logs: Annotated[
         int, typer.Option(min=1, help="Recorded episodes to replay at most (replay mode)")
     ] = 2048,
-    overwrite: Annotated[bool, typer.Option(help="Retrain a finished ego job")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Retrain a finished ego job")
+    ] = False,
     traffic: Annotated[
         str,
         typer.Option(
@@ -896,7 +1007,10 @@ def ego_eval(
     jobs: Annotated[int, typer.Option(min=1, help="Worker processes, one thread each")] = 2,
     out: Annotated[
         Path | None,
-        typer.Option(help="CSV to write (and .md, .json beside it); default DATASET/ego/"),
+        typer.Option(
+            help="CSV to write (and .md, .json beside it), replaced if they exist; default "
+            "DATASET/ego/"
+        ),  # fmt: skip
     ] = None,
     set_: SetOpt = None,
 ) -> None:
@@ -916,6 +1030,7 @@ def ego_eval(
     from .ego import MODES, PAPER_LEVELS, SEEDS, EgoError, ego_study, table_markdown, write_table
 
     s = _ego_spec(dataset, set_)
+    _user_file("--out", out, ".md", ".json")  # checked before the study, not after it
     modes = [_mode(m) for m in mode] if mode else list(MODES)
     if level:
         levels = _levels(s, level)

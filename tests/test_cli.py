@@ -169,6 +169,39 @@ def test_set_help_shows_both_index_forms():
     assert "levels.0.horizon_steps=300" in text and "levels[0].horizon_steps=300" in text
 
 
+def test_help_reads_well_at_80_columns():
+    """At a terminal's 80 columns: paragraphs wrap whole (no orphan word where the
+    docstring broke its line), options show what their value is rather than its type and
+    range, --set's help is whole, and examples use the packaged spec names that work from
+    any directory."""
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+
+    for path, _ in _commands():
+        r = CliRunner().invoke(app, [*path, "-h"], env={"COLUMNS": "80", "NO_COLOR": "1"})
+        assert r.exit_code == 0, r.output
+        text = r.stdout
+        for tag in ("<int", "<float", "<str>", "<list[", "[x>=", "…"):
+            assert tag not in text, (path, tag, text)
+        assert "specs/" not in text.split("Example:")[-1], (path, text)
+    # each paragraph of a command's description is one line, wrapped by the help alone
+    import typer
+
+    group = typer.main.get_command(app)
+    for name in group.commands:
+        cmd = group.get_command(None, name)
+        if hasattr(cmd, "commands"):
+            continue  # a group's help keeps its examples' lines
+        for para in (cmd.help or "").split("\n\n"):
+            assert "\n" not in para, (name, para)
+    text = CliRunner().invoke(app, ["build", "-h"], env={"COLUMNS": "80"}).stdout
+    assert "shards, writes the manifest and renders the report. A rerun reuses every" in text
+    build = " ".join(_help("build").split())
+    assert "pemn-datagen build smoke --jobs 2" in build and "--workers 2" not in build
+    assert "packaged spec by name: level1-6, quick, smoke" in build
+
+
 # ------------------------------------------------------------------ --out defaults
 
 
@@ -187,7 +220,7 @@ def test_every_dataset_command_of_a_spec_defaults_out_to_datasets_spec_name(tmp_
     def fake_train(spec, root, jobs, on_job, on_iter, **kwargs):
         seen["train"] = root
 
-    def fake_grid(root, spec, level, episodes, seed=0):
+    def fake_grid(root, spec, level, episodes, seed=0, on_progress=None):
         seen["grid"] = root
         raise FileNotFoundError(f"{root}: no population (stopped by the test)")
 
@@ -284,30 +317,86 @@ def test_rule_check_thresholds_decide_the_verdict():
 # ------------------------------------------------------------------ report figures
 
 
-def test_the_reports_manifest_summary_rounds_its_figures(tmp_path):
+def test_the_reports_manifest_summary_labels_and_rounds_its_figures(tmp_path):
     import json
 
     from pemn_datagen.pipeline.report.html import _manifest_html, fmt_number, fmt_value
 
     manifest = {
         "spec_hash": "28ea473252821ea4",
+        "spec": {"name": "smoke", "seed": 7},
+        "created_by": "pemn-datagen 0.1.0",
+        "schema_version": 2,
         "counts": {"episodes": 56, "agent_steps": 7064},
         "timings": {
             "manifest": 0.5232827019999604,
             "population": 12.12627039400104,
+            "rollouts": 3.0122559719999344,
+            "rollouts.rollout": 4.276649311000142,
             "rollouts.mcap": 0.6643826590043318,
         },  # fmt: skip
         "totals": {"bytes": 3832882, "files": 308},
-        "extra": {"ratio": 0.123456, "tiny": 0.0000123, "executor": "local"},
+        "extra": {"executor": "local", "workers": 2},
     }
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     page = _manifest_html(tmp_path)
     shown = dict(re.findall(r"<dt>([^<]*)</dt><dd>([^<]*)</dd>", page))
-    assert shown["timings.manifest"] == "0.5 s"
-    assert shown["timings.population"] == "12.1 s"
-    assert shown["timings.rollouts.mcap"] == "0.7 s"
-    assert shown["totals.bytes"] == "3.7 MiB" and shown["totals.files"] == "308"
-    assert shown["counts.agent_steps"] == "7064" and shown["spec_hash"] == "28ea473252821ea4"
-    assert shown["extra.ratio"] == "0.123" and shown["extra.tiny"] == "1.23e-05"
+    assert shown["spec"] == "smoke, hash 28ea473252821ea4"
+    assert shown["built by"] == "pemn-datagen 0.1.0, schema version 2"
+    assert shown["episodes"] == "56" and shown["agent-steps"] == "7,064"
+    assert shown["files"] == "308, 3.7 MiB in all"
+    assert shown["executor"] == "local, 2 rollout workers"
+    assert shown["time: manifest (wall)"] == "0.5 s"
+    assert shown["time: population (wall)"] == "12.1 s"
+    # the workers' parts are labelled as sums, so that 4.3 s above the 3.0 s wall reads right
+    assert shown["time: rollouts (wall)"] == "3.0 s"
+    assert shown["time: rollouts: simulation (summed over workers)"] == "4.3 s"
+    assert shown["time: rollouts: MCAP writing (summed over workers)"] == "0.7 s"
+    assert not any("." in k.split(":")[0] for k in shown), shown  # no dotted keys
     assert not re.search(r"\d\.\d{4,}", page), page
     assert fmt_value("stage_s", 3599.96) == "3,600.0 s" and fmt_number(0.0) == "0.000"
+
+
+def test_grid_shows_its_progress_pair_by_pair(built):
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+
+    smoke = str(ROOT / "specs" / "smoke.yaml")
+    r = CliRunner().invoke(app, ["grid", smoke, "--out", str(built), "-l", "1", "--episodes", "2"])
+    assert r.exit_code == 0, r.output
+    assert "grid 4/4 level 1 pair (1, 1)" in r.output and "trend:" in r.output, r.output
+
+
+def test_no_user_named_output_writes_over_a_datasets_own_files(built, tmp_path):
+    """show --out, diversity --json, grid --json, maps --out and ego eval --out refuse a
+    path among a dataset's tables, records or population, or over its manifest or card,
+    before any work, and leave the file as it was; report/ and other folders are the user's."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+
+    ds = tmp_path / "ds"
+    shutil.copytree(built, ds)
+    part = sorted((ds / "steps").rglob("*.parquet"))[0]
+    eid = sorted(p.name for p in (ds / "report" / "episodes").iterdir())[0].removesuffix(".html")
+    smoke = str(ROOT / "specs" / "smoke.yaml")
+    before = {p: p.read_bytes() for p in (ds / "manifest.json", ds / "README.md", part)}
+    cases = [
+        ["show", str(ds), eid, "--out", str(ds / "manifest.json")],
+        ["diversity", str(ds), "--json", str(part)],
+        ["grid", smoke, "--out", str(ds), "--json", str(ds / "manifest.json")],
+        ["maps", smoke, "--out", str(ds / "README.md")],
+        ["ego", "eval", str(ds), "--out", str(ds / "agents" / "table.csv")],
+        ["ego", "eval", str(ds), "--out", str(ds / "manifest.csv")],  # its .json beside it
+    ]
+    for args in cases:
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert "is a file of the dataset" in r.output and "Traceback" not in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1, r.output
+    assert {p: p.read_bytes() for p in before} == before
+    r = CliRunner().invoke(app, ["show", str(ds), eid, "--out", str(ds / "report" / "mine.html")])
+    assert r.exit_code == 0 and (ds / "report" / "mine.html").is_file(), r.output

@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from os import PathLike
 from pathlib import Path
 
@@ -35,7 +35,7 @@ import polars as pl
 
 from ..scenario import box_corners
 from ..stats import wilson
-from .manifest import package_version, read_manifest, table_files
+from .manifest import MANIFEST, DatasetError, checked_table_files, package_version, read_manifest
 from .record import time_to_collision
 
 __all__ = [
@@ -78,7 +78,7 @@ STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx"
 
 # ============================================================================ reading
 def _scan(root: Path, entries: list, table: str, columns: Sequence[str]) -> pl.LazyFrame:
-    files = table_files(root, entries, table)
+    files = checked_table_files(root, entries, table)
     if not files:
         raise ValueError(f"{root}: the manifest lists no {table} files")
     return pl.scan_parquet(files, hive_partitioning=False).select(columns)
@@ -330,10 +330,12 @@ class _Styles:
 def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
+    on_progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
     """One row per labelled car and episode of ``splits`` with its :data:`CAR_FEATURES`,
     level, split, policy and alpha; and the per-step histograms of the cars of
-    ``styles_of``. Reads one steps file at a time (memory: one shard)."""
+    ``styles_of``. Reads one steps file at a time (memory: one shard), and calls
+    ``on_progress(done, total, file name)`` after each."""
     root = Path(root)
     entries = read_manifest(root)["files"]
     cars = _cars(root, entries, splits)
@@ -342,13 +344,19 @@ def car_features(
         return cars, styles
     split_of = dict(zip(cars["episode_id"], cars["split"], strict=True))
     parts = []
-    for path in table_files(root, entries, "steps"):
+    files = checked_table_files(root, entries, "steps")
+    listed_maps = set(checked_table_files(root, entries, "maps"))
+    for done, path in enumerate(files, 1):
+        if on_progress:
+            on_progress(done, len(files), path.name)
         ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)["episode_id"]
         split = split_of.get(ids[0]) if len(ids) else None
         if split is None:
             continue  # a shard without labelled cars (a baseline's, or another split's)
         mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
         maps = root / "maps" / path.relative_to(root / "steps")  # the shard's maps file
+        if maps not in listed_maps:
+            raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
         st = _steps(path, maps, mine, obstacles=split in styles_of)
         parts.append(_aggregate(st, mine))
         if split in styles_of:
@@ -453,10 +461,14 @@ def rates(cars: pl.DataFrame, classes: list[float]) -> dict:
 
 
 # ============================================================================ the report
-def diversity(root: str | PathLike[str], levels: Sequence[int] | None = None) -> dict:
+def diversity(
+    root: str | PathLike[str], levels: Sequence[int] | None = None,
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> dict:  # fmt: skip
     """The diversity report of a dataset (see the module docstring), as plain data:
-    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``."""
-    cars, styles = car_features(root)
+    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``;
+    ``on_progress(done, total, file name)`` as it reads the steps files."""
+    cars, styles = car_features(root, on_progress=on_progress)
     out: dict = {
         "car_features": list(CAR_FEATURES),
         "data_key": data_key(root, levels),

@@ -25,7 +25,10 @@ __all__ = [
     "entry_mismatch",
     "file_entry",
     "read_manifest",
+    "checked_table_files",
+    "dataset_file_at",
     "safe_relpath",
+    "stage_label",
     "table_counts",
     "verify",
     "write_manifest",
@@ -49,6 +52,25 @@ def package_version() -> str:
         return version("pemn-datagen")
     except Exception:  # not installed (a source checkout on sys.path)
         return "0+unknown"
+
+
+# a dataset's own files that no command writes over at a user's request: the tables, the
+# records, the population, the manifest, the card and the build's bookkeeping
+OWN_DIRS = (*DATA_DIRS, "shards", "population")
+
+
+def dataset_file_at(path: str | os.PathLike[str]) -> Path | None:
+    """The dataset root whose own file (or folder of its own files) ``path`` is, if any:
+    the nearest folder above it with a manifest (or a build marker), and ``path`` is one of
+    that dataset's tables, records, population files, its manifest, card or bookkeeping."""
+    p = Path(path).absolute()
+    for root in p.parents:
+        if (root / MANIFEST).is_file() or (root / ROOT_FILES[0]).is_file():
+            rel = p.relative_to(root).parts
+            if rel[0] in OWN_DIRS or (len(rel) == 1 and rel[0] in (MANIFEST, CARD, *ROOT_FILES)):
+                return root
+            return None
+    return None
 
 
 def safe_relpath(rel: object) -> str | None:
@@ -108,11 +130,57 @@ def file_entry(root: Path, path: Path) -> dict:
     }
 
 
+# the build's stages as the manifest's ``timings`` name them: wall-clock stages, then the
+# rollout workers' parts, whose seconds are summed over the workers (so above the wall time)
+STAGE_LABELS = {
+    "population": "population (wall)",
+    "rollouts": "rollouts (wall)",
+    "manifest": "manifest (wall)",
+    "report": "report (wall)",
+    "rollouts.setup": "rollouts: loading policies and maps (summed over workers)",
+    "rollouts.rollout": "rollouts: simulation (summed over workers)",
+    "rollouts.parquet": "rollouts: Parquet writing (summed over workers)",
+    "rollouts.mcap": "rollouts: MCAP writing (summed over workers)",
+}
+
+
+def stage_label(key: str) -> str:
+    """A build stage's name as the report and the build's summary write it."""
+    return STAGE_LABELS.get(key, f"{key} (summed over workers)" if "." in key else key)
+
+
 def table_files(root: Path, entries: list, table: str) -> list[Path]:
     """The Parquet files of ``table`` (``steps``, ``agents``, ...) among a manifest's file
     ``entries`` (its ``files``) of the dataset at ``root``, sorted."""
     rels = (str(e.get("path", "")) for e in entries if isinstance(e, dict))
     return sorted(root / r for r in rels if r.startswith(f"{table}/") and r.endswith(".parquet"))
+
+
+_CHECKED: dict[tuple[str, int, int, str], None] = {}  # (path, size, mtime, sha256) found intact
+
+
+def checked_table_files(root: Path, entries: list, table: str) -> list[Path]:
+    """:func:`table_files`, each checked against its entry: present, of its size and sha256
+    (hashed once per file state in a process). A reader that takes its files from here
+    never reads a file the manifest does not list, nor one that changed since. Raises
+    :class:`DatasetError` naming the first file that is not as listed."""
+    root = Path(root)
+    out = []
+    for e in entries:
+        rel = e.get("path") if isinstance(e, dict) else None
+        if not (isinstance(rel, str) and rel.startswith(f"{table}/") and rel.endswith(".parquet")):
+            continue
+        if safe_relpath(rel) is None:
+            raise DatasetError(root / MANIFEST, f"file entry {rel!r} is not a path inside it")
+        p = root / rel
+        st = p.stat() if p.is_file() and not p.is_symlink() else None
+        key = (str(p), st.st_size, st.st_mtime_ns, str(e.get("sha256"))) if st else None
+        if key not in _CHECKED:
+            if (why := entry_mismatch(root, e)) is not None:
+                raise DatasetError(p, why.split(": ", 1)[1] + "; pemn-datagen verify names all")
+            _CHECKED[key] = None
+        out.append(p)
+    return sorted(out)
 
 
 def table_counts(agents: list[Path], steps: list[Path]) -> dict:

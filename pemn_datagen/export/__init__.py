@@ -2,7 +2,7 @@
 Argoverse 2 motion forecasting (:mod:`.av2`) and ScenarioNet (:mod:`.scenarionet`).
 
 >>> from pemn_datagen.export import export_dataset
->>> export_dataset("datasets/level1-6", "av2", "exports/av2", where={"level": 1})
+>>> export_dataset("datasets/level1-6", "av2", "datasets/exports/av2", where={"level": 1})
 
 Streamed shard by shard, resumable, with a sidecar table (``tracks.parquet``) of what the
 formats cannot hold (personality, policy, outcome, who gave way). ``docs/export.md`` gives

@@ -118,9 +118,9 @@ def export_dataset(
     root, out = Path(root), Path(out)
     fmt = make_format(format, window)
     filt = Filter.of(where)
-    sel = select_episodes(root, filt, verify)
-    if _inside(out, root):
+    if _inside(out, root):  # before the dataset is read and checked: minutes on a large one
         raise ExportError(f"{out}: inside the dataset {root}; export somewhere else")
+    sel = select_episodes(root, filt, verify)
     marker = _jsonable({
         "format": fmt.name, "options": fmt.options(), "where": dataclasses.asdict(filt),
         "source": _source(root),

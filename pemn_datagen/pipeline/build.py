@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Spec
-from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry
+from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry, stage_label
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
 from ..rl.workers import (
@@ -480,7 +480,7 @@ def _build(
 
         t1 = time.perf_counter()
         try:
-            render_report(root)
+            render_report(root, lambda d, n, what: say("report", d, n, what))
         except Exception as err:
             msg = f"the report failed ({err!r}); the dataset itself is complete (manifest)"
             raise BuildError(f"{root / 'report'}: {msg}") from err
@@ -538,5 +538,5 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
     for k, v in sorted(summary.bytes.items()):
         rows.append((f"bytes {k}", f"{v / 2**20:,.1f} MiB"))
     for k, v in summary.stage_seconds.items():
-        rows.append((f"time {k}", f"{v:,.1f} s"))
+        rows.append((f"time {stage_label(k)}", f"{v:,.1f} s"))
     return rows

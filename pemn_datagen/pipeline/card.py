@@ -28,7 +28,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..data.manifest import CARD, MANIFEST, DatasetError, read_manifest, table_files
+from ..data.manifest import CARD, MANIFEST, DatasetError, checked_table_files, read_manifest
 from ..data.schema import (
     LEVEL_DIR_GLOB,
     OPTIONAL_COLUMNS,
@@ -157,8 +157,8 @@ def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
     import polars as pl
 
     agents, steps = (
-        table_files(root, doc["files"], "agents"),
-        table_files(root, doc["files"], "steps"),
+        checked_table_files(root, doc["files"], "agents"),
+        checked_table_files(root, doc["files"], "steps"),
     )
     if not agents:
         return []
@@ -166,6 +166,21 @@ def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
         return _table_counts(agents, steps)
     except (OSError, pl.exceptions.PolarsError) as exc:
         raise DatasetError(root, f"cannot read the agents and steps tables ({exc})") from exc
+
+
+def _check_counts(root: Path, doc: Mapping[str, Any]) -> None:
+    """The manifest's totals (``counts``), which the card states, against the tables it
+    lists; a manifest that says otherwise was edited or damaged: :class:`DatasetError`."""
+    from ..data.manifest import table_counts as totals
+
+    counts = doc.get("counts")
+    real = totals(checked_table_files(root, doc["files"], "agents"),
+                  checked_table_files(root, doc["files"], "steps"))  # fmt: skip
+    for k in ("episodes", "agent_steps"):
+        have = counts.get(k) if isinstance(counts, dict) else None
+        if have != real[k]:
+            why = f"counts.{k} is {have!r}, the tables it lists hold {real[k]!r}"
+            raise DatasetError(root / MANIFEST, f"{why}: edited or damaged; rebuild the dataset")
 
 
 def _table_counts(agents: list[Path], steps: list[Path]) -> list[dict[str, Any]]:
@@ -256,7 +271,15 @@ def _files_md(doc: Mapping[str, Any]) -> list[str]:
         k = by_kind[kind]
         rows = "" if kind == "shards" else f"{k['rows']:,}"  # records: JSON, no rows
         out.append(f"| `{kind}/` | {k['files']:,} | {rows} | {k['bytes'] / 2**20:,.1f} MiB |")
+    total = sum(int(k["bytes"]) for k in by_kind.values())
+    files = sum(int(k["files"]) for k in by_kind.values())
+    out.append(f"| all | {files:,} | | {total / 2**20:,.1f} MiB |")
     return out
+
+
+def _kind_bytes(doc: Mapping[str, Any], kind: str) -> int:
+    """The bytes of one folder of the dataset (``steps``, ``mcap``, ...) by its manifest."""
+    return int(((doc.get("totals") or {}).get("by_kind") or {}).get(kind, {}).get("bytes", 0))
 
 
 def _yaml_header(name: str, tables: Mapping[str, list[str]]) -> list[str]:
@@ -282,7 +305,10 @@ def _yaml_header(name: str, tables: Mapping[str, list[str]]) -> list[str]:
     return out
 
 
-def _loading_md(levels: list[int], splits: list[str], has_pemn: bool) -> list[str]:
+def _loading_md(
+    levels: list[int], splits: list[str], has_pemn: bool, steps_bytes: int = 0
+) -> list[str]:
+    steps_mib = steps_bytes / 2**20
     lv = levels[0] if levels else 1
     split = "train" if "train" in splits else (splits[0] if splits else "train")
     where = json.dumps({"split": split, "level": lv})
@@ -339,7 +365,10 @@ def _loading_md(levels: list[int], splits: list[str], has_pemn: bool) -> list[st
         "```",
         "",
         "Hugging Face `datasets`, with the file lists, or by the configs of this card's YAML "
-        "header (one per table, with its splits; give the directory's path, not `.`):",
+        "header (one per table, with its splits; give the directory's path, not `.`). "
+        "`load_dataset` first converts what it loads into an Arrow cache "
+        "(`~/.cache/huggingface/datasets`) of about three times its Parquet size: about "
+        f"{3 * steps_mib:,.0f} MiB for the steps table here.",
         "",
         "```python",
         "import os",
@@ -470,6 +499,13 @@ def _generation_md(f: _Facts) -> list[str]:
     per_pair = gen.get("episodes_per_pair", {})
     obs_extra = ", the next obstacle zones" if eng.get("route_zones", 0) else ""
     lidar = " The lidar ranges are in `steps.lidar`." if gen.get("lidar") else ""
+    training = "- Training: none; every car is a rule driver, no policy was learned."
+    if f.algorithms:
+        training = (
+            f"- Training: {tr.get('budget_agent_steps', 0):,} agent-steps per base and "
+            f"baseline, {tr.get('pair_budget_agent_steps', 0):,} per pair fine-tune, warm "
+            f"start `{tr.get('warm_start', '')}`{_prior_text(tr, f.algorithms)}."
+        )
     return [
         f"- Spec `{f.name}`, spec hash `{f.spec_hash}` (the resolved spec is in "
         f"`manifest.json`), built by pemn-datagen {f.version}; schema version "
@@ -477,9 +513,7 @@ def _generation_md(f: _Facts) -> list[str]:
         f"- Population, per level: {', '.join(f.algorithms) or 'none'}{pemn}. Policies in the "
         f"tables: {', '.join(f.policies) or 'none'}.",
         *[f"  - `{p}`: {POLICY_TEXT[p]}" for p in f.policies if p in POLICY_TEXT],
-        f"- Training: {tr.get('budget_agent_steps', 0):,} agent-steps per base and baseline, "
-        f"{tr.get('pair_budget_agent_steps', 0):,} per pair fine-tune, warm start "
-        f"`{tr.get('warm_start', '')}`{_prior_text(tr, f.algorithms)}.",
+        training,
         "- Episodes per policy pair and split: "
         + ", ".join(f"{s} {per_pair[s]:,}" for s in SPLIT_ORDER if s in per_pair)
         + f"; map seed stream {gen.get('seed', 0)}: train, val and test maps come from "
@@ -539,14 +573,16 @@ def _counts_section(f: _Facts) -> list[str]:
     ]
 
 
-def _layout_md() -> list[str]:
+def _layout_md(trained: bool) -> list[str]:
+    population = ["population/level=<L>/<job>/         the trained policies (checkpoints, "
+                  "training curves)"] if trained else []  # fmt: skip
     return [
         "```",
         "manifest.json                       spec, spec hash, version, files' sha256 and rows",
         f"episodes/{_LV}/part-<split>-<policy>[-<alpha_left>-<alpha_right>]-<chunk>.parquet",
         f"agents/{_LV}/...   steps/{_LV}/...   maps/{_LV}/...   (the same file names)",
         f"mcap/{_LV}/part-....mcap        the same episodes for Foxglove (3D panel)",
-        "population/level=<L>/<job>/         the trained policies (checkpoints, training curves)",
+        *population,
         "report/index.html                   figures and tables of the outcomes",
         "```",
         "",
@@ -565,18 +601,27 @@ def _limitations_md(f: _Facts) -> list[str]:
              if "pemn" in f.algorithms and tr.get("warm_start") == "rule_bc" else "")  # fmt: skip
     cars = sum(int(r["cars"]) for r in f.rows)
     goals = sum(int(r["goal"]) for r in f.rows)
+    reached = f"{goals:,} of {cars:,} cars ({goals / cars if cars else 0:.0%}) reached their goal"
+    driving = [
+        "- The personality is a parameter of a hand-written rule driver, not a learned or "
+        "measured trait: its styles are as far apart as the rule makes them (see the report).",
+        f"- {reached} in this dataset.",
+    ]
+    if f.algorithms:
+        driving = [
+            "- The personality is a reward weight of the trained policy, not a measured human "
+            "trait; personalities come from a grid of pairs, and how far apart their driving "
+            "styles are depends on the level and the training (see the report). PeMN policies "
+            f"start from a clone of the rule driver{prior}.",
+            f"- The driving is as good as the training budget: {reached} in this dataset.",
+        ]
     return [
         f"- Simulated: a kinematic bicycle model at {1 / f.dt:g} Hz, no tyre forces, no sensor "
         "noise, exact poses; the maps are sampled narrow roads (straight, one arc or an S-bend, "
         "parked obstacles), not surveyed ones; nothing here was recorded from human drivers.",
         f"- One scenario: cars meeting on a narrow road, {_car_count(f.spec)}; no "
         "intersections, lanes, traffic rules, pedestrians or other road users.",
-        "- The personality is a reward weight of the trained policy, not a measured human "
-        "trait; personalities come from a grid of pairs, and how far apart their driving "
-        "styles are depends on the level and the training (see the report). PeMN policies "
-        f"start from a clone of the rule driver{prior}.",
-        f"- The driving is as good as the training budget: {goals:,} of {cars:,} cars "
-        f"({goals / cars if cars else 0:.0%}) reached their goal in this dataset.",
+        *driving,
         "- Reproducible on the same machine and software: the same spec gives the same files. "
         "Learned policies differ across CPU instruction sets (and torch builds or thread "
         "counts), so a rebuild elsewhere can train other checkpoints and record other "
@@ -607,13 +652,22 @@ def _citation_md(f: _Facts) -> list[str]:
 PURPOSE = (
     "Labeled multi-agent driving interactions on narrow two-way roads: parked obstacles on "
     "alternating sides leave room for one car only, so two cars that meet must settle who "
-    "waits in a gap between obstacles (an avoidance area) and who goes. The cars are driven "
-    "by a population of policies trained with multi-agent reinforcement learning, among "
-    "them Personality Modeling Network (PeMN) policies whose *personality* alpha sets how "
-    "much a car cares about its own progress against the others'. The data serve "
-    "trajectory prediction and behaviour models conditioned on (or inferring) personality, "
-    "studies of who yields and where, and training or testing an ego policy against "
-    "diverse background traffic (log replay), as in the paper cited below."
+    "waits in a gap between obstacles (an avoidance area) and who goes. "
+)
+DRIVEN_LEARNED = (
+    "The cars are driven by a population of policies trained with multi-agent reinforcement "
+    "learning, among them Personality Modeling Network (PeMN) policies whose *personality* "
+    "alpha sets how much a car cares about its own progress against the others'. "
+)
+DRIVEN_RULE = (
+    "The cars are driven by a rule-based driver, nothing learned: its *personality* alpha "
+    "sets its give-way margin, how long it holds its right of way and its cruise speed, over "
+    "every pair of the grid. "
+)
+USES = (
+    "The data serve trajectory prediction and behaviour models conditioned on (or inferring) "
+    "personality, studies of who yields and where, and training or testing an ego policy "
+    "against diverse background traffic (log replay), as in the paper cited below."
 )
 
 
@@ -629,18 +683,22 @@ def card_text(root: str | Path) -> str:
             f"schema version {doc.get('schema_version')!r} is not supported (this pemn-datagen "
             f"reads version {SCHEMA_VERSION}); rebuild the dataset",
         )
+    _check_counts(root, doc)
     f = _Facts(root, doc, table_counts(root, doc))
     sections = [
-        ("Purpose", [PURPOSE]),
+        ("Purpose", [PURPOSE + (DRIVEN_LEARNED if f.algorithms else DRIVEN_RULE) + USES]),
         ("Generation", _generation_md(f)),
         ("Personality: what alpha means", _personality_md(f)),
         ("Counts", _counts_section(f)),
-        ("Layout", _layout_md()),
+        ("Layout", _layout_md(bool(f.algorithms))),
         ("Schema", [schema_markdown(3).rstrip()]),
         ("Outcomes", _outcomes_md(f.spec)),
         ("Limitations", _limitations_md(f)),
         ("License", ["MIT, like pemn-datagen that generated it."]),
-        ("How to load it", _loading_md(f.levels, f.splits, "pemn" in f.policies)),
+        (
+            "How to load it",
+            _loading_md(f.levels, f.splits, "pemn" in f.policies, _kind_bytes(f.doc, "steps")),
+        ),  # fmt: skip
         ("Citation", _citation_md(f)),
     ]
     out = _yaml_header(f.name, {t: f.splits for t in TABLE_ORDER})

@@ -5,6 +5,7 @@ with the personality prior, and the population over the personality grid (``grid
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,11 +58,14 @@ def prior_check(
     ]
 
 
-def grid_report(root: Path, spec: Spec, level: int, episodes: int, seed: int = 0) -> dict:
+def grid_report(
+    root: Path, spec: Spec, level: int, episodes: int, seed: int = 0,
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> dict:  # fmt: skip
     """The population over the personality grid on held-out test maps: per-pair success and
     collision tables, the collision rate by alpha with standard errors (episodes as the
     unit) and its least-squares trend in the pair's mean alpha (``grid --json``)."""
-    g = population_grid(root, spec, level, episodes, seed)
+    g = population_grid(root, spec, level, episodes, seed, on_progress)
     rate, se = by_alpha(g.collision), by_alpha_se(g.collision_se)
     slope, slope_se = alpha_trend(g.alphas, g.collision, g.collision_se)
     return {

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -178,9 +178,13 @@ class GridTables(NamedTuple):
     sources: list[str]
 
 
-def population_grid(root, spec: Spec, level: int, episodes: int = 100, seed: int = 0) -> GridTables:
+def population_grid(
+    root, spec: Spec, level: int, episodes: int = 100, seed: int = 0,
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> GridTables:  # fmt: skip
     """Success and collision rates over the personality grid on held-out test maps, each pair
-    driven by its population policy (``pair_policy``)."""
+    driven by its population policy (``pair_policy``); ``on_progress(done, total, pair)``
+    after each pair."""
     grid = spec.personality.alphas
     n = len(grid)
     succ, coll, se = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
@@ -196,6 +200,8 @@ def population_grid(root, spec: Spec, level: int, episodes: int = 100, seed: int
                                                 alphas=alphas)  # fmt: skip
             succ[i, j] = ratio_rate((status == codes.GOAL) & present, present)[0]
             coll[i, j], se[i, j] = ratio_rate((status == codes.COLLISION) & present, present)
+            if on_progress:
+                on_progress(i * n + j + 1, n * n, f"level {level} pair ({al:g}, {ar:g})")
     return GridTables(list(grid), succ, coll, se, sources)
 
 

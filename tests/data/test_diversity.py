@@ -122,8 +122,15 @@ def test_report_and_cli(rule_built, tmp_path):
     res = CliRunner().invoke(app, ["diversity", str(rule_built), "--json", str(out), "-l", "3"])
     assert res.exit_code == 0, res.output
     assert "rule" in res.output and json.loads(out.read_text())["levels"].keys() == {"3"}
+    # progress as it reads the steps files, up to the last of them
+    n = len(list((rule_built / "steps").rglob("*.parquet")))
+    assert f"diversity {n}/{n} part-" in res.output, res.output
+    assert "JSD ext / JSD nbr: Jensen-Shannon divergence" in res.output  # the headers explained
     res = CliRunner().invoke(app, ["diversity", str(tmp_path)])
     assert res.exit_code != 0
+    res = CliRunner().invoke(app, ["report", str(rule_built)])
+    assert res.exit_code == 0, res.output
+    assert "report 2/2 level 3: tables, figures, episode pages" in res.output, res.output
 
 
 def test_report_reuses_the_measurement_of_the_same_data(rule_built, monkeypatch):
@@ -138,7 +145,7 @@ def test_report_reuses_the_measurement_of_the_same_data(rule_built, monkeypatch)
     assert div.data_key(rule_built, [3]) != kept["data_key"]
     calls = []
 
-    def measure(root, levels=None):
+    def measure(root, levels=None, on_progress=None):
         calls.append(root)
         return kept
 

@@ -199,3 +199,15 @@ def test_write_card_leaves_no_temp_file(copy: Path):
     (copy / CARD).unlink()
     assert write_card(copy) == copy / CARD
     assert sorted(p.name for p in copy.iterdir() if p.name.startswith(CARD)) == [CARD]
+
+
+def test_the_card_of_a_rule_only_dataset_describes_no_training(rule_only: Path):
+    """A dataset of rule drivers (``build quick``) has no population: its card says what it
+    holds, with no training budget and no ``population/`` folder."""
+    text = (rule_only / "README.md").read_text()
+    assert "Training: none; every car is a rule driver" in text
+    assert "driven by a rule-based driver, nothing learned" in text
+    for trained in ("reinforcement learning", "population/level=", "agent-steps per base",
+                    "as good as the training budget"):  # fmt: skip
+        assert trained not in text, trained
+    assert not (rule_only / "population").exists()

@@ -202,7 +202,22 @@ def build_dataset(root: Path, levels: dict[int, list[tuple]], seed: int = 7) -> 
         half = steps.height // 2
         steps[:half].write_parquet(d / "part-00000.parquet")
         steps[half:].write_parquet(d / "part-00001.parquet")
+    list_files(root)
     return agents_by_level
+
+
+def list_files(root: Path, **fields: Any) -> None:
+    """A manifest listing every table file of ``root`` (the report reads only those), and
+    an empty diversity measurement of them for the report to reuse (these tables have only
+    the columns the report's own sections read)."""
+    from pemn_datagen.data.diversity import data_key
+    from pemn_datagen.data.manifest import file_entry
+
+    files = [file_entry(root, p) for p in sorted(root.glob("*/level-*/*.parquet"))]
+    (root / "manifest.json").write_text(json.dumps({**fields, "files": files}))
+    (root / "report").mkdir(exist_ok=True)
+    kept = {"data_key": data_key(root), "levels": {}, "car_features": []}
+    (root / "report" / "diversity.json").write_text(json.dumps(kept))
 
 
 class _Tables(HTMLParser):
@@ -253,9 +268,7 @@ def _parse(index: Path) -> _Tables:
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[int, list], Path]:
     root = tmp_path_factory.mktemp("ds")
     agents = build_dataset(root, LEVELS)
-    (root / "manifest.json").write_text(
-        json.dumps({"spec_hash": "abc123", "version": "0.1.0", "totals": {"episodes": 42}})
-    )
+    list_files(root, spec_hash="abc123", version="0.1.0", totals={"episodes": 42})
     return root, agents, render_report(root)
 
 
@@ -309,6 +322,7 @@ def test_level_without_pairs(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     levels = {3: [("rule", None, "ippo", None, 2, "train")]}
     build_dataset(tmp_path, levels)
     shutil.rmtree(tmp_path / "maps")  # a missing table is tolerated too
+    list_files(tmp_path)
     assert report_main(tmp_path) == 0
     assert "index.html" in capsys.readouterr().out
     text = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
@@ -357,3 +371,46 @@ def test_page_renders_in_chromium(
     m = re.search(r"<title>loaded (\d+) of (\d+)</title>", dom)
     assert m, dom[:500]
     assert int(m.group(1)) == int(m.group(2)) == n_img > 0
+
+
+def _cli(*args: str | Path) -> subprocess.CompletedProcess:
+    import sys
+
+    cmd = [sys.executable, "-m", "pemn_datagen.cli", *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def test_readers_name_a_damaged_file_and_read_no_unlisted_one(built: Path, tmp_path: Path):
+    """report, show, card and diversity read a dataset through its manifest: a file that
+    changed since (one flipped byte) stops each with one line naming it; a file it does not
+    list (a shard's tables copied under another name) is not read; a manifest whose counts
+    were edited is not put into the card."""
+    root = tmp_path / "ds"
+    shutil.copytree(built, root, ignore=shutil.ignore_patterns("population"))
+    eid = sorted(p.name for p in (root / "report" / "episodes").iterdir())[0][: -len(".html")]
+    manifest = json.loads((root / "manifest.json").read_text())
+    # unlisted copies of one shard's tables: the report still counts the listed episodes
+    for table in ("agents", "episodes", "steps", "maps"):
+        src = sorted((root / table).rglob("*.parquet"))[0]
+        shutil.copy(src, src.with_name(src.stem + "-001.parquet"))
+    assert report_main(root) == 0
+    overall = _parse(root / "report" / "index.html").tables["overall-levels"]
+    assert int(overall[-1][1]) == manifest["counts"]["episodes"], overall
+
+    steps = sorted((root / "steps").rglob("*.parquet"))[-1]
+    data = bytearray(steps.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    steps.write_bytes(bytes(data))
+    for args in (["report", root], ["show", root, eid], ["card", root], ["diversity", root]):
+        r = _cli(*args)
+        assert r.returncode == 1, (args, r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr)
+        assert steps.name in lines[0] and "altered" in lines[0], (args, lines)
+
+    shutil.copytree(built, tmp_path / "counts", ignore=shutil.ignore_patterns("population"))
+    path = tmp_path / "counts" / "manifest.json"
+    path.write_text(json.dumps({**manifest, "counts": {**manifest["counts"], "episodes": 999}}))
+    r = _cli("card", tmp_path / "counts")
+    assert r.returncode == 1 and "counts.episodes is 999" in r.stderr, r.stderr
+    assert "999" not in (tmp_path / "counts" / "README.md").read_text()

@@ -178,16 +178,39 @@ def test_page_plays_in_chromium(built: Path, tmp_path: Path, chromium: list[str]
     assert (np.abs(shots[0] - shots[1]) > 30).sum() > 200, "the picture did not change"
 
 
+def test_page_opens_on_the_first_car_and_keeps_every_digit_of_the_seed(
+    built: Path, chromium: list[str]
+) -> None:
+    """A page without ``#t=`` opens at the first step a car is on the road, and shows the
+    map seed as the episodes table holds it (seeds pass 2^53, where JavaScript's numbers
+    round)."""
+    page = sorted((built / "report" / "episodes").iterdir())[0]
+    data = _data(page)
+    on = [t for c in data["cars"] for t, x in enumerate(c["x"]) if x is not None]
+    assert data["first_step"] == min(on)
+    seeds = _table(built, "episodes", "episode_id", "map_seed")
+    seed = seeds.filter(pl.col("episode_id") == data["episode_id"])["map_seed"].item()
+    assert seed > 2**53 and data["map_seed"] == str(seed)
+    dom = subprocess.run([*chromium, "--dump-dom", page.as_uri()], check=True,
+                         capture_output=True, text=True, timeout=90).stdout  # fmt: skip
+    p = _Root()
+    p.feed(dom)
+    assert p.attrs["data-step"] == str(data["first_step"])
+    lead = re.search(r'id="lead"[^>]*>([^<]*)<', dom)
+    assert lead and f"map seed {seed} " in lead.group(1), lead
+
+
 def test_show_writes_a_page(built: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     eid = sorted(_agents(built)["episode_id"].unique().to_list())[-1]
     out = tmp_path / "pages" / "one.html"
     r = CliRunner().invoke(app, ["show", str(built), eid, "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert str(out) in r.stdout and _data(out)["episode_id"] == eid
-    monkeypatch.chdir(tmp_path)  # the default: ./EPISODE_ID.html
+    monkeypatch.chdir(tmp_path)  # the default: datasets/pages/EPISODE_ID.html, not the cwd
     r = CliRunner().invoke(app, ["show", str(built), eid])
     assert r.exit_code == 0, r.output
-    assert _data(tmp_path / f"{eid}.html")["episode_id"] == eid
+    assert _data(tmp_path / "datasets" / "pages" / f"{eid}.html")["episode_id"] == eid
+    assert not list(tmp_path.glob("*.html"))
     r = CliRunner().invoke(app, ["show", str(built), "--list"])
     assert r.exit_code == 0 and eid in r.stdout.split()
 
@@ -209,13 +232,20 @@ def test_pages_are_the_reports_own(built: Path, tmp_path: Path) -> None:
     shutil.copytree(built, root, ignore=shutil.ignore_patterns("population"))
     pages = root / "report" / "episodes"
     linked = sorted(pages.iterdir())
+    # a page an earlier render wrote (its record lists it) and this one no longer links
     stale = pages / "L9-test-gone-000000.html"
     stale.write_text("an old page")
-    mine = [pages / "notes.txt", root / "report" / "mine.html"]
+    record = root / "report" / "files.json"
+    listed = json.loads(record.read_text())["files"]
+    record.write_text(json.dumps({"files": [*listed, "episodes/L9-test-gone-000000.html"]}))
+    # the user's own files, named as the report names its figures and pages
+    mine = [pages / "notes.txt", root / "report" / "mine.html", pages / "L1-myepisode.html",
+            root / "report" / "level1_myplot.png"]  # fmt: skip
     for p in mine:
         p.write_text("the user's")
     render_report(root)  # a page the report no longer links goes; the user's files stay
-    assert sorted(pages.iterdir()) == sorted([*linked, mine[0]])
+    assert not stale.exists()
+    assert sorted(pages.iterdir()) == sorted([*linked, mine[0], mine[2]])
     owned = set(own_files(root))
     assert set(linked) <= owned and not set(mine) & owned
     remove_dataset(root)  # what --overwrite does

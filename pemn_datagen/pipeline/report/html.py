@@ -9,6 +9,7 @@ from typing import Any
 
 import polars as pl
 
+from ...data.manifest import stage_label
 from .figures import png_size  # noqa: E402
 from .tables import OUTCOMES  # noqa: E402
 
@@ -112,6 +113,8 @@ def _img(name: str, alt: str, caption: str, out: Path) -> str:
 
 
 def _manifest_html(root: Path) -> str:
+    """What the manifest says of the dataset, as labelled facts: the spec, the package that
+    built it, the counts, the files and the time each build stage took."""
     path = root / "manifest.json"
     if not path.is_file():
         return ""
@@ -121,17 +124,28 @@ def _manifest_html(root: Path) -> str:
         return f'<p class="note">manifest.json could not be read: {_e(err)}</p>'
     if not isinstance(m, dict):
         return ""
-    items: list[tuple[str, Any]] = []
-    for k, v in m.items():
-        if isinstance(v, (str, int, float, bool)) or v is None:
-            items.append((k, v))
-        elif isinstance(v, dict):
-            items += [
-                (f"{k}.{k2}", v2)
-                for k2, v2 in v.items()
-                if isinstance(v2, (str, int, float, bool)) or v2 is None
-            ]
-    first = ("spec_hash", "version", "spec_name", "name", "created")
-    items.sort(key=lambda kv: (0, first.index(kv[0])) if kv[0] in first else (1, 0))
-    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(fmt_value(k, v))}</dd>" for k, v in items[:40])
-    return f'<h3>Manifest</h3><dl class="meta">{dl}</dl>' if dl else ""
+
+    def part(key: str) -> dict:
+        v = m.get(key)
+        return v if isinstance(v, dict) else {}
+
+    spec, counts, totals, extra = part("spec"), part("counts"), part("totals"), part("extra")
+    facts: list[tuple[str, str]] = []
+    if m.get("spec_hash") is not None:
+        facts.append(("spec", f"{spec.get('name', '?')}, hash {m['spec_hash']}"))
+    if m.get("created_by") is not None:
+        facts.append(("built by", f"{m['created_by']}, schema version {m.get('schema_version')}"))
+    for key, label in (("episodes", "episodes"), ("agent_steps", "agent-steps")):
+        if isinstance(counts.get(key), int):
+            facts.append((label, f"{counts[key]:,}"))
+    if isinstance(totals.get("files"), int):
+        size = fmt_value("bytes", totals["bytes"]) if "bytes" in totals else "?"
+        facts.append(("files", f"{totals['files']:,}, {size} in all"))
+    if extra.get("executor") is not None:
+        workers = f", {extra['workers']} rollout workers" if extra.get("workers") else ""
+        facts.append(("executor", f"{extra['executor']}{workers}"))
+    for key, v in part("timings").items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            facts.append((f"time: {stage_label(key)}", fmt_seconds(v)))
+    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in facts)
+    return f'<h3>About this dataset</h3><dl class="meta">{dl}</dl>' if dl else ""

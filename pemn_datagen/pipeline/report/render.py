@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -24,9 +26,8 @@ from .figures import (  # noqa: E402
     heatmap_figure,
 )
 from .html import CSS, _e, _img, _manifest_html, _outcome_html, _table, fmt_rate  # noqa: E402
-from .table1 import EGO_FIGURE, _ego_section  # noqa: E402
+from .table1 import _ego_section  # noqa: E402
 from .tables import (  # noqa: E402
-    _FIGURE_NAME,
     EPISODE_COLUMNS,
     MAP_COLUMNS,
     OUTCOMES,
@@ -41,7 +42,7 @@ from .tables import (  # noqa: E402
     pair_agents,
     pair_grid,
 )
-from .viewer import PAGES_DIR, is_page, viewer_section  # noqa: E402
+from .viewer import viewer_section  # noqa: E402
 
 # ----------------------------------------------------------------------------- main
 
@@ -188,11 +189,12 @@ def _level_section(
     return "\n".join(parts)
 
 
-def _diversity(root: Path, out: Path) -> dict:
+Progress = Callable[[int, int, str], None]  # (done, total, what)
+
+
+def _diversity(root: Path, out: Path, on_progress: Progress | None = None) -> dict:
     """The dataset's diversity measurement (none without a manifest: it lists the files):
     ``out``'s ``diversity.json`` while its ``data_key`` matches the data, else measured."""
-    import json
-
     from ...data.diversity import data_key, diversity
     from ...data.manifest import DatasetError
 
@@ -206,11 +208,14 @@ def _diversity(root: Path, out: Path) -> dict:
         kept = None
     if isinstance(kept, dict) and kept.get("data_key") == key:
         return kept
-    return diversity(root)
+    step = on_progress and (lambda d, n, name: on_progress(d, n, f"diversity: {name}"))
+    return diversity(root, on_progress=step)
 
 
-def render_report(root: Path) -> Path:
-    """Write ``root/report/index.html`` and its PNG figures; returns the HTML path."""
+def render_report(root: Path, on_progress: Progress | None = None) -> Path:
+    """Write ``root/report/index.html`` and its PNG figures; returns the HTML path.
+    ``on_progress(done, total, what)`` after each level's section, then as the diversity
+    measurement reads the steps files."""
     root = Path(root)
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -267,11 +272,13 @@ def render_report(root: Path) -> Path:
         "outcomes-all",
         "All levels: agent-level outcome rates by policy kind and split.",
     )
-    sections = [
-        _level_section(root, out, lv, agents, episodes, pa, size_cols, written) for lv in levels
-    ]
+    sections = []
+    for i, lv in enumerate(levels, 1):
+        sections.append(_level_section(root, out, lv, agents, episodes, pa, size_cols, written))
+        if on_progress:
+            on_progress(i, len(levels), f"level {lv}: tables, figures, episode pages")
     ego = _ego_section(root, out, written)
-    spread = diversity_section(out, _diversity(root, out), written)
+    spread = diversity_section(out, _diversity(root, out, on_progress), written)
     nav = " ".join(f'<a href="#level-{lv}">Level {lv}</a>' for lv in levels)
     nav += ' <a href="#diversity">Diversity</a>'
     if ego:
@@ -296,31 +303,34 @@ def render_report(root: Path) -> Path:
         f"<title>Report: {_e(root.resolve().name)}</title><style>{CSS}</style></head>\n"
         "<body>\n" + "\n".join(p for p in body if p) + "\n</body></html>\n"
     )
-    for stale in report_files(out):
+    for stale in report_files(out):  # what the last render wrote and this one did not
         rel = stale.relative_to(out).as_posix()
-        if rel not in written and rel != "index.html":
+        if rel not in written and rel not in ("index.html", RECORD):
             stale.unlink()
     index = out / "index.html"
     _write_text(index, page)
+    record = {"files": sorted(written | {"index.html"})}
+    _write_text(out / RECORD, json.dumps(record, indent=1) + "\n")
     return index
 
 
+RECORD = "files.json"  # the report's record of the files it wrote, its own among them
+
+
 def report_files(out: Path) -> list[Path]:
-    """The files of a report directory that the report writes (its page and figures, by
-    their names, and its episode viewer pages, ``episodes/<episode id>.html``); anything
-    else there is not the report's."""
-    if not out.is_dir():
+    """The files of a report directory that the report wrote, as its record (``RECORD``)
+    lists them, and the record itself; anything else there is not the report's (a user's
+    own figure or page beside them, whatever its name)."""
+    from ...data.manifest import safe_relpath
+
+    try:
+        listed = json.loads((out / RECORD).read_text(encoding="utf-8"))["files"]
+    except (OSError, ValueError, KeyError, TypeError):
         return []
-    files = [
-        p
-        for p in out.iterdir()
-        if p.is_file()
-        and (_FIGURE_NAME.match(p.name) or p.name in (EGO_FIGURE, DIVERSITY_JSON, "index.html"))
-    ]
-    pages = out / PAGES_DIR
-    if pages.is_dir():
-        files += [p for p in pages.iterdir() if p.is_file() and is_page(f"{PAGES_DIR}/{p.name}")]
-    return sorted(files)
+    if not isinstance(listed, list):
+        return []
+    files = {out / rel for rel in listed if safe_relpath(rel) is not None}
+    return sorted(p for p in files | {out / RECORD} if p.is_file())
 
 
 def report_main(root: str | Path) -> int:

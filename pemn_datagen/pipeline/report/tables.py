@@ -4,7 +4,6 @@ columns), and the outcome statistics by policy, level, personality pair and alph
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -12,7 +11,6 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from ...data.schema import LEVEL_DIR_GLOB
 from ...sim.codes import OUTCOMES  # noqa: E402
 from ...stats import wilson  # noqa: E402
 
@@ -23,7 +21,6 @@ DPI = 100
 ALPHA_DECIMALS = 4  # personality values are grouped after rounding (float32 in the tables)
 SPLIT_ORDER = ("train", "val", "validation", "test")
 POLICY_ORDER = (PEMN, "mappo", "ippo", "mfpo", "rule")
-_FIGURE_NAME = re.compile(r"^level\d+_[a-z_]+\.png$")
 
 AGENT_COLUMNS: dict[str, Any] = {
     "level": pl.Int32,
@@ -76,11 +73,12 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 
 
 def _scan(root: Path, table: str) -> pl.LazyFrame | None:
-    """Lazy scan of one table, or None when it has no Parquet files: the dataset's own
-    files only (``<table>/level-<L>/part-*.parquet``; a file of another name put there is
-    not read). Every file stores its ``level``."""
-    d = root / table
-    files = sorted(p for p in d.glob(f"{LEVEL_DIR_GLOB}/part-*.parquet") if p.is_file())
+    """Lazy scan of one table, or None when it has no Parquet files: the files the
+    manifest lists, each checked against it (a file it does not list is not read, one that
+    changed is named in a :class:`DatasetError`). Every file stores its ``level``."""
+    from ...data.manifest import checked_table_files, read_manifest
+
+    files = checked_table_files(root, read_manifest(root)["files"], table)
     if not files:
         return None
     return pl.scan_parquet([str(p) for p in files], hive_partitioning=False)

@@ -235,6 +235,8 @@ def _view(ep: dict, agents: pl.DataFrame, steps: pl.DataFrame, maps: pl.DataFram
             road["centerline"] = pts
         elif r["kind"] == "obstacle":
             road["obstacles"].append(pts)
+    # the page opens where the first car is on the road, not on an empty road at step 0
+    first_step = min((t for c in cars for t, x in enumerate(c["x"]) if x is not None), default=0)
     labels = {k: ep[k] for k in ("pass_step", "first_collision_step", "yielder", "yield_step")}
     for k in ("min_distance_m", "min_ttc_s", "time_to_pass_s", "yield_s", "yield_x", "yield_y"):
         labels[k] = _num(ep[k], 3)
@@ -244,10 +246,12 @@ def _view(ep: dict, agents: pl.DataFrame, steps: pl.DataFrame, maps: pl.DataFram
         "episode_id": ep["episode_id"],
         "level": ep["level"],
         "split": ep["split"],
-        "map_seed": ep["map_seed"],
+        # a string: JavaScript's numbers hold integers up to 2^53 only, seeds go to 2^63
+        "map_seed": None if ep["map_seed"] is None else str(ep["map_seed"]),
         "geometry": ep["geometry"],
         "road_length_m": _num(ep["road_length_m"], 1),
         "num_steps": T,
+        "first_step": first_step,
         "dt": dt,
         "outcome": episode_outcome([c["outcome"] for c in cars]),
         "labels": labels,
@@ -280,10 +284,12 @@ def default_page_name(episode_id: str) -> str:
 
 
 def write_episode_page(root: Path, episode_id: str, out: Path | None = None) -> Path:
-    """Write the viewer page of one episode to ``out`` (default ``./<episode id>.html``, in
-    the current directory); returns its path."""
+    """Write the viewer page of one episode to ``out`` (default
+    ``datasets/pages/<episode id>.html`` under the current directory, beside the datasets
+    that ``build`` writes there); returns its path."""
     view = load_views(root, [episode_id])[episode_id]
-    path = Path(out) if out is not None else Path.cwd() / default_page_name(episode_id)
+    default = Path.cwd() / "datasets" / "pages" / default_page_name(episode_id)
+    path = Path(out) if out is not None else default
     if path.is_dir():
         raise ViewerError(f"--out: {path} is a directory; give a file path")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -346,9 +352,3 @@ def viewer_section(root: Path, out: Path, agents: pl.DataFrame) -> tuple[str, li
         f'<ul class="watch">{"".join(items)}</ul>',
         names,
     )
-
-
-def is_page(rel: str) -> bool:
-    """Whether a path relative to the report directory names one of its viewer pages."""
-    head, _, name = rel.partition("/")
-    return head == PAGES_DIR and PAGE_NAME.match(name) is not None
