@@ -1059,6 +1059,75 @@ def ego_eval(
         typer.echo(f"wrote {render_report(dataset)} (with the Table 1 section)", err=True)
 
 
+@app.command()
+def predict(
+    dataset: DatasetArg,
+    level: LevelOpt = None,
+    model: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--model", "-m", help="Models (repeatable): cv, cv-k, nn, mlp, mlp+alpha; default all"
+        ),  # fmt: skip
+    ] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="Training seeds of the MLPs: 0, 1, ...")] = 1,
+    policy: Annotated[
+        str | None,
+        typer.Option(help="Only the windows of cars of this policy (pemn, rule, ...); default all"),
+    ] = None,
+    future: Annotated[int, typer.Option(min=1, help="Future steps to forecast: 30 (3 s), 60")] = 30,
+    epochs: Annotated[int, typer.Option(min=1, help="MLP training epochs")] = 20,
+    max_train: Annotated[
+        int, typer.Option(min=1, help="Training windows at most (drawn)")
+    ] = 50_000,
+    max_test: Annotated[int, typer.Option(min=1, help="Test windows at most (drawn)")] = 20_000,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="CSV to write (and .md, .json beside it), replaced if they exist; "
+            "default DATASET/predict/table.csv"
+        ),  # fmt: skip
+    ] = None,
+) -> None:
+    """Motion forecasting on the dataset: train the reference forecasters, score them.
+
+    Windows as Argoverse 2 motion forecasting has them: every car focal in turn, 2 s of
+    history, 3 s of future (--future 60: 6 s), in its own frame, the other cars and the map
+    as context; trained on the train split, scored on the held-out test maps: minADE,
+    minFDE, miss rate (FDE > 2 m) and brier-minFDE at K = 1 and 6, each with a 95 % interval
+    clustered by episode, overall and per slice (level, interacting or free, alpha). The
+    paired rows "mlp+alpha - mlp" give the effect of the cars' personality as an input and
+    the smallest effect the run could detect (mde).
+
+    Example:
+
+    [bold]pemn-datagen predict datasets/quick --level 3 --seeds 3[/bold]
+    """
+    from .predict import PredictError, Task, benchmark, write_table
+    from .predict.bench import table_markdown
+
+    csv_path = _user_file("--out", out, ".md", ".json") or dataset / "predict" / "table.csv"
+
+    def progress(text: str) -> None:
+        print(f"predict: {text}", file=sys.stderr, flush=True)
+
+    try:
+        rows, record = benchmark(dataset, model or list(_predict_models()),
+                                 list(range(seeds)), level or None, policy,
+                                 Task(future=future), max_train, max_test, epochs=epochs,
+                                 progress=progress)  # fmt: skip
+    except PredictError as err:
+        _fail(f"error: {err}", 2)
+    paths = write_table(rows, record, csv_path)
+    typer.echo(table_markdown(rows))
+    typer.echo(f"wrote {', '.join(map(str, paths))}")
+
+
+def _predict_models() -> tuple[str, ...]:
+    from .predict import MODELS
+
+    return tuple(MODELS)
+
+
 def _named_errors() -> tuple[type[Exception], ...]:
     """Errors whose message names the file at fault: shown as one line (imported only when
     an exception reaches main, so that a plain command does not import torch)."""

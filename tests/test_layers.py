@@ -16,7 +16,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("scenario",),
     ("sim",),
     ("rl", "data"),
-    ("envs", "ego", "export"),
+    ("envs", "ego", "export", "predict"),
     ("pipeline",),
     ("cli",),
 ]

@@ -40,7 +40,7 @@ DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
 # the directory is being built for), the build lock
 ROOT_FILES = ("build.json", "build.lock")
 # written after the manifest by other commands, and not vouched for by it
-DERIVED_DIRS = ("report", "ego")
+DERIVED_DIRS = ("report", "ego", "predict")
 CARD = "README.md"  # the dataset card (pipeline.card), made from the manifest
 DERIVED_FILES = (CARD,)
 

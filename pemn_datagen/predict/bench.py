@@ -1,0 +1,150 @@
+"""The prediction benchmark: train the reference forecasters on a dataset's train windows,
+score them on its held-out test maps (:mod:`.metrics`), per slice, with the paired effect
+of giving the MLP the cars' personality.
+
+The paired effect compares ``mlp+alpha`` (every car's true alpha among its inputs, an
+oracle) with ``mlp`` (the same network, seed and batches, the alpha inputs zero) on the
+same test windows: the per-window difference of each metric, its mean with an interval
+clustered by episode, and the smallest difference the run could have detected (80 % power
+at the 5 % level: 2.8 standard errors).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..io import atomic_write_text
+from .metrics import METRICS, clustered_mean, forecast_metrics
+from .models import MODELS
+from .task import Task, load_windows, slices, where_of
+
+__all__ = ["PredictError", "benchmark", "write_table"]
+
+KS = (1, 6)
+MDE_SE = 2.8  # standard errors: the smallest effect found with 80 % power at the 5 % level
+COLUMNS = ("model", "seed", "slice", "k", "metric", "mean", "lo", "hi", "mde", "windows",
+           "episodes", "parameters", "train_windows_per_s")  # fmt: skip
+
+
+class PredictError(ValueError):
+    """A benchmark request that cannot run: the message names what and how to fix it."""
+
+
+def benchmark(
+    root: str | os.PathLike[str], models: Sequence[str] = tuple(MODELS),
+    seeds: Sequence[int] = (0,), levels: Sequence[int] | None = None,
+    policy: str | None = None, task: Task | None = None,
+    max_train: int = 50_000, max_test: int = 20_000, within_m: float = 20.0,
+    epochs: int = 20, progress: Callable[[str], None] | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
+    """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
+    ``policy``: the cars whose windows are used (None: every car of the dataset)."""
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise PredictError(f"--model: unknown {unknown}; use {', '.join(MODELS)}")
+    say = progress or (lambda _t: None)
+    task = task or Task()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    try:
+        train = load_windows(root, task, where_of("train", levels, policy), max_train, 0)
+        test = load_windows(root, task, where_of("test", levels, policy), max_test, 1)
+    except ValueError as err:
+        raise PredictError(f"{err}; build a dataset with train and test episodes there") from None
+    say(f"{len(train):,} train and {len(test):,} test windows ({time.perf_counter() - t0:.0f} s)")
+    cuts = slices(test, within_m)
+    rows: list[dict[str, Any]] = []
+    scored: dict[tuple[str, int], dict[int, dict[str, np.ndarray]]] = {}
+    for name in models:
+        for seed in seeds if name.startswith("mlp") else seeds[:1]:
+            model = MODELS[name](max(KS))
+            if hasattr(model, "epochs"):
+                model.epochs = epochs
+            t1 = time.perf_counter()
+            model.fit(train, seed)
+            pred, prob = model.predict(test)
+            per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
+                     if k <= pred.shape[1]}  # fmt: skip
+            scored[(name, seed)] = per_k
+            wps = getattr(model, "windows_per_s", float("nan"))
+            say(f"{name} seed {seed}: {model.parameters:,} parameters, "
+                f"{time.perf_counter() - t1:.1f} s" + (f", {wps:,.0f} train windows/s"
+                                                       if wps == wps else ""))  # fmt: skip
+            for k, mets in per_k.items():
+                for cut, keep in cuts.items():
+                    for metric in METRICS:
+                        iv = clustered_mean(mets[metric][keep], test.episode[keep])
+                        rows.append(_row(name, seed, cut, k, metric, iv, model.parameters, wps))
+    for seed in seeds:
+        a, b = scored.get(("mlp+alpha", seed)), scored.get(("mlp", seed))
+        if a is None or b is None:
+            continue
+        for k in a:
+            for cut, keep in cuts.items():
+                for metric in METRICS:
+                    diff = a[k][metric][keep] - b[k][metric][keep]
+                    iv = clustered_mean(diff, test.episode[keep])
+                    rows.append(_row("mlp+alpha - mlp", seed, cut, k, metric, iv, 0, float("nan")))
+    record = {"train_windows": len(train), "test_windows": len(test),
+              "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
+              "levels": list(levels or []), "policy": policy, "within_m": within_m,
+              "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
+    return rows, record
+
+
+def _row(model: str, seed: int, cut: str, k: int, metric: str, iv, params: int, wps: float):
+    return {"model": model, "seed": seed, "slice": cut, "k": k, "metric": metric,
+            "mean": iv.mean, "lo": iv.lo, "hi": iv.hi, "mde": MDE_SE * iv.se,
+            "windows": iv.n, "episodes": iv.clusters, "parameters": params,
+            "train_windows_per_s": wps}  # fmt: skip
+
+
+def table_markdown(rows: list[dict[str, Any]], cut: str = "all") -> str:
+    """The rows of one slice as a Markdown table: a row per model, seed and K, a column per
+    metric (mean [95 % interval]); the paired rows with the smallest detectable effect."""
+    keyed: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        if r["slice"] == cut:
+            keyed.setdefault((r["model"], r["seed"], r["k"]), {})[r["metric"]] = r
+    head = "| model | seed | K | " + " | ".join(METRICS) + " | windows (episodes) |"
+    out = [head, "|" + "---|" * (len(METRICS) + 4)]
+    for (model, seed, k), m in keyed.items():
+        cells = []
+        for metric in METRICS:
+            r = m[metric]
+            cell = f"{r['mean']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}]"
+            if " - " in model:
+                cell += f" (mde {r['mde']:.3f})"
+            cells.append(cell)
+        any_r = next(iter(m.values()))
+        out.append(f"| {model} | {seed} | {k} | " + " | ".join(cells)
+                   + f" | {any_r['windows']:,} ({any_r['episodes']:,}) |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
+def write_table(rows: list[dict[str, Any]], record: dict[str, Any], csv_path: Path) -> list[Path]:
+    """``csv_path`` and, beside it, the same name's ``.md`` (the ``all`` slice) and ``.json``
+    (the rows and the run's record); each written whole or not at all."""
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    md, js = csv_path.with_suffix(".md"), csv_path.with_suffix(".json")
+    atomic_write_text(csv_path, buf.getvalue())
+    atomic_write_text(md, table_markdown(rows))
+    doc = {"record": record, "rows": rows}
+    atomic_write_text(js, json.dumps(doc, indent=1, allow_nan=True) + "\n")
+    return [csv_path, md, js]

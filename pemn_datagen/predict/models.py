@@ -1,0 +1,219 @@
+"""Reference forecasters of the prediction benchmark: constant velocity (one mode, and K
+speed-scaled modes), nearest neighbour over the training histories, and a multi-modal MLP.
+
+Every model sees a :class:`Windows` in the focal car's frame at its current step (the car at
+the origin facing +x) and forecasts ``(B, K, F, 2)`` positions with ``(B, K)``
+probabilities, the most probable first where K is more than asked for.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["MODELS", "ConstantVelocity", "MultiModalMLP", "NearestNeighbour", "Windows"]
+
+POS_SCALE = 10.0  # [m] positions, distances and speeds are divided by this for the MLP
+
+
+@dataclass
+class Windows:
+    """Prediction windows as arrays (from :func:`.task.load_windows`). H history steps (the
+    last is the current step), F future steps, C channels (:data:`.task.FEATURES`), N
+    neighbours, M map pieces of P points, O obstacles."""
+
+    history: np.ndarray  # (B, H, C) float32
+    history_valid: np.ndarray  # (B, H) bool
+    future: np.ndarray  # (B, F, 2) float32 x, y [m]
+    neighbours: np.ndarray  # (B, N, H, C) float32
+    neighbours_valid: np.ndarray  # (B, N, H) bool
+    map_polylines: np.ndarray  # (B, M, P, 2) float32
+    map_polylines_valid: np.ndarray  # (B, M, P) bool
+    obstacles: np.ndarray  # (B, O, 4, 2) float32
+    obstacles_valid: np.ndarray  # (B, O) bool
+    alpha: np.ndarray  # (B,) float32, NaN for none
+    neighbours_alpha: np.ndarray  # (B, N) float32, NaN for none or an empty slot
+    level: np.ndarray  # (B,) int64
+    episode: np.ndarray  # (B,) int64: one id per episode (the intervals' cluster)
+    dt: float  # [s] between steps
+    episode_ids: list[str] = field(default_factory=list)  # episode -> its id
+
+    def __len__(self) -> int:
+        return len(self.history)
+
+    def take(self, index: np.ndarray) -> Windows:
+        """The windows at ``index`` (the episode ids kept whole)."""
+        arrays = {k: v[index] for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        return Windows(**arrays, dt=self.dt, episode_ids=self.episode_ids)
+
+
+def _velocity(w: Windows) -> np.ndarray:
+    """(B, 2) the current velocity vx, vy [m/s] in the car's frame."""
+    return w.history[:, -1, 4:6].astype(np.float64)
+
+
+class ConstantVelocity:
+    """The current velocity held over the future; with ``modes`` > 1, that velocity scaled
+    by each of :attr:`SCALES` (from stopping to speeding up), each mode's probability its
+    share of the training windows it forecasts best (add-one smoothed)."""
+
+    SCALES = (1.0, 0.0, 0.5, 0.75, 1.25, 1.5)
+
+    def __init__(self, modes: int = 1):
+        self.modes = modes
+        self.name = "cv" if modes == 1 else f"cv-{modes}"
+        self.prob = np.full(modes, 1.0 / modes)
+        self.parameters = modes - 1  # the probabilities
+
+    def _forecast(self, w: Windows) -> np.ndarray:
+        steps = np.arange(1, w.future.shape[1] + 1) * w.dt  # (F,)
+        scales = np.asarray(self.SCALES[: self.modes])
+        v = _velocity(w)[:, None, None, :] * scales[None, :, None, None]  # (B, K, 1, 2)
+        return v * steps[None, None, :, None]
+
+    def fit(self, train: Windows, seed: int = 0) -> None:
+        if self.modes == 1:
+            return
+        err = np.linalg.norm(self._forecast(train)[:, :, -1] - train.future[:, None, -1], axis=-1)
+        wins = np.bincount(err.argmin(axis=1), minlength=self.modes)
+        self.prob = (wins + 1.0) / (wins.sum() + self.modes)
+
+    def predict(self, w: Windows) -> tuple[np.ndarray, np.ndarray]:
+        return self._forecast(w), np.broadcast_to(self.prob, (len(w), self.modes)).copy()
+
+
+def _cv(w: Windows) -> np.ndarray:
+    """(B, F, 2) float32 the constant-velocity forecast [m]."""
+    steps = np.arange(1, w.future.shape[1] + 1, dtype=np.float32) * w.dt
+    return (_velocity(w)[:, None, :] * steps[None, :, None]).astype(np.float32)
+
+
+def _history_features(w: Windows) -> np.ndarray:
+    """(B, H * 4) the car's own history: x, y, vx, vy [m, m/s], zero where not valid."""
+    h = w.history[:, :, [0, 1, 4, 5]] * w.history_valid[:, :, None]
+    return h.reshape(len(w), -1).astype(np.float32)
+
+
+class NearestNeighbour:
+    """The futures of the ``modes`` training windows whose own histories (positions and
+    velocities in the car's frame) are nearest, each with probability inversely
+    proportional to its distance."""
+
+    def __init__(self, modes: int = 6):
+        self.modes = modes
+        self.name = f"nn-{modes}"
+        self.parameters = 0
+
+    def fit(self, train: Windows, seed: int = 0) -> None:
+        self.keys = torch.from_numpy(_history_features(train))
+        self.futures = train.future.astype(np.float64)
+        self.parameters = int(self.keys.numel() + self.futures.size)  # what it keeps
+
+    def predict(self, w: Windows) -> tuple[np.ndarray, np.ndarray]:
+        q = torch.from_numpy(_history_features(w))
+        k = min(self.modes, len(self.keys))
+        dist, idx = [], []
+        for s in range(0, len(q), 2048):
+            d = torch.cdist(q[s : s + 2048], self.keys)
+            top = torch.topk(d, k, dim=1, largest=False)
+            dist.append(top.values.numpy())
+            idx.append(top.indices.numpy())
+        d, i = np.concatenate(dist), np.concatenate(idx)
+        weight = 1.0 / (d + 1e-3)
+        return self.futures[i], weight / weight.sum(axis=1, keepdims=True)
+
+
+def mlp_inputs(w: Windows, personality: bool) -> np.ndarray:
+    """(B, D) the MLP's input: the car's history, its neighbours' histories and validity,
+    the map pieces and obstacles with their validity, scaled by :data:`POS_SCALE`; then the
+    car's own alpha and its neighbours' with a known flag (zeros unless ``personality``, so
+    that both variants have one input size)."""
+    B = len(w)
+    n = w.neighbours[..., [0, 1, 4, 5]] * w.neighbours_valid[..., None]
+    parts = [
+        _history_features(w) / POS_SCALE,
+        n.reshape(B, -1) / POS_SCALE,
+        w.neighbours_valid.reshape(B, -1),
+        (w.map_polylines * w.map_polylines_valid[..., None]).reshape(B, -1) / POS_SCALE,
+        w.map_polylines_valid.reshape(B, -1),
+        (w.obstacles * w.obstacles_valid[:, :, None, None]).reshape(B, -1) / POS_SCALE,
+        w.obstacles_valid.reshape(B, -1),
+    ]
+    alphas = np.concatenate([w.alpha[:, None], w.neighbours_alpha], axis=1)  # (B, 1 + N)
+    known = ~np.isnan(alphas)
+    if not personality:
+        known = np.zeros_like(known)
+    parts += [np.where(known, alphas, 0.0), known]
+    return np.concatenate([p.astype(np.float32) for p in parts], axis=1)
+
+
+class MultiModalMLP:
+    """K trajectories and their probabilities from :func:`mlp_inputs`: two hidden layers
+    whose K trajectories are offsets from the constant-velocity forecast, trained by
+    winner-takes-all regression (the mode of the lowest mean displacement is pulled toward
+    the recorded future) plus cross-entropy on that mode's logit. ``personality``: the
+    cars' alpha among the inputs (the oracle variant)."""
+
+    def __init__(self, modes: int = 6, personality: bool = False, hidden: int = 256,
+                 epochs: int = 20, batch: int = 256, lr: float = 1e-3):  # fmt: skip
+        self.modes, self.personality, self.hidden = modes, personality, hidden
+        self.epochs, self.batch, self.lr = epochs, batch, lr
+        self.name = f"mlp-{modes}" + ("+alpha" if personality else "")
+        self.parameters = 0
+        self.windows_per_s = math.nan
+
+    def fit(self, train: Windows, seed: int = 0) -> None:
+        x = torch.from_numpy(mlp_inputs(train, self.personality))
+        base = torch.from_numpy(_cv(train) / POS_SCALE)  # (B, F, 2)
+        y = torch.from_numpy(train.future.astype(np.float32) / POS_SCALE)  # (B, F, 2)
+        F = y.shape[1]
+        torch.manual_seed(seed)
+        self.net = nn.Sequential(
+            nn.Linear(x.shape[1], self.hidden), nn.ReLU(),
+            nn.Linear(self.hidden, self.hidden), nn.ReLU(),
+            nn.Linear(self.hidden, self.modes * (F * 2 + 1)),
+        )  # fmt: skip
+        self.parameters = sum(p.numel() for p in self.net.parameters())
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        gen = torch.Generator().manual_seed(seed)
+        t0 = time.perf_counter()
+        for _ in range(self.epochs):
+            for idx in torch.randperm(len(x), generator=gen).split(self.batch):
+                traj, logits = self._heads(self.net(x[idx]), F)
+                traj = traj + base[idx, None]
+                dist = torch.linalg.norm(traj - y[idx, None], dim=-1).mean(-1)  # (b, K)
+                win = dist.argmin(dim=1)
+                rows = torch.arange(len(idx))
+                loss = nn.functional.smooth_l1_loss(traj[rows, win], y[idx], beta=0.1)
+                loss = loss + 0.1 * nn.functional.cross_entropy(logits, win)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        self.windows_per_s = self.epochs * len(x) / (time.perf_counter() - t0)
+
+    def _heads(self, out: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor]:
+        out = out.view(len(out), self.modes, F * 2 + 1)
+        return out[..., :-1].reshape(len(out), self.modes, F, 2), out[..., -1]
+
+    @torch.no_grad()
+    def predict(self, w: Windows) -> tuple[np.ndarray, np.ndarray]:
+        x = torch.from_numpy(mlp_inputs(w, self.personality))
+        F = w.future.shape[1]
+        traj, logits = self._heads(self.net(x), F)
+        traj = traj.double().numpy() * POS_SCALE + _cv(w)[:, None].astype(np.float64)
+        return traj, torch.softmax(logits, 1).double().numpy()
+
+
+MODELS = {
+    "cv": lambda k: ConstantVelocity(1),
+    "cv-k": ConstantVelocity,
+    "nn": NearestNeighbour,
+    "mlp": lambda k: MultiModalMLP(k, personality=False),
+    "mlp+alpha": lambda k: MultiModalMLP(k, personality=True),
+}
+"""Each model's name as ``predict --model`` takes it, and how it is made for K modes."""

@@ -1,0 +1,99 @@
+"""The forecasting task on a dataset, in the Argoverse 2 motion-forecasting convention: every
+present car focal in turn, its history (2 s) and future (3 s, or 6 s) at the dataset's
+10 Hz in its own frame at the current step, the other cars and the map (road-edge pieces,
+obstacle boxes) as context. Training windows come from the ``train`` split, evaluation
+windows from the held-out ``test`` maps; only windows whose whole future is recorded."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..data.loaders import TrajectoryWindows
+from .models import Windows
+
+__all__ = ["FEATURES", "Task", "load_windows"]
+
+FEATURES = ("x", "y", "yaw", "speed", "vx", "vy")  # the channels: models read x, y, vx, vy
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a window holds; the defaults are the benchmark's."""
+
+    history: int = 20  # [steps] up to and including the current one (2 s at 10 Hz)
+    future: int = 30  # [steps] after it (3 s; 60 for the 6 s option)
+    stride: int = 5  # [steps] between the current steps of one car's windows
+    neighbours: int = 3
+    map_polylines: int = 8
+    map_points: int = 8
+    obstacles: int = 4
+
+
+def load_windows(
+    root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
+    max_windows: int | None = None, seed: int = 0, chunk: int = 4096,
+) -> Windows:  # fmt: skip
+    """The windows of the dataset at ``root`` that ``where`` keeps (see
+    :class:`~pemn_datagen.data.Filter`), as arrays; at most ``max_windows`` of them, drawn
+    without replacement by ``seed`` (the same draw for the same dataset and arguments)."""
+    ds = TrajectoryWindows(
+        root, history=task.history, future=task.future, frame="agent", where=dict(where),
+        neighbours=task.neighbours, features=FEATURES, stride=task.stride, full_future=True,
+        map_polylines=task.map_polylines, map_points=task.map_points, obstacles=task.obstacles,
+    )  # fmt: skip
+    n = len(ds)
+    index = np.arange(n)
+    if max_windows is not None and n > max_windows:
+        index = np.sort(np.random.default_rng(seed).choice(n, max_windows, replace=False))
+    keys = ("history", "history_valid", "future", "neighbours", "neighbours_valid",
+            "map_polylines", "map_polylines_valid", "obstacles", "obstacles_valid", "alpha",
+            "neighbours_alpha", "level", "episode")  # fmt: skip
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    for s in range(0, len(index), chunk):
+        items = ds.__getitems__(index[s : s + chunk].tolist())
+        for k in keys:
+            parts[k].append(items.arrays[k].copy())
+    if not len(index):
+        raise ValueError(f"{root}: no windows where {dict(where)}")
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    arrays["future"] = arrays["future"][..., :2]
+    return Windows(**arrays, dt=_dt(root), episode_ids=list(ds.episode_ids))
+
+
+def _dt(root: str | os.PathLike[str]) -> float:
+    from ..data.manifest import read_manifest
+
+    return float(read_manifest(root)["spec"]["engine"]["dt_s"])
+
+
+def interacting(w: Windows, within_m: float) -> np.ndarray:
+    """(B,) bool: another car on the road within ``within_m`` of the focal car at its
+    current step."""
+    last = w.neighbours[:, :, -1, :2]  # (B, N, 2), the car's frame: it is at the origin
+    near = (np.linalg.norm(last, axis=-1) <= within_m) & w.neighbours_valid[:, :, -1]
+    return near.any(axis=1)
+
+
+def slices(w: Windows, within_m: float) -> dict[str, np.ndarray]:
+    """The windows of each slice the table reports, by name: all; each level; interacting
+    (:func:`interacting`) or free; the focal car's alpha."""
+    out = {"all": np.ones(len(w), bool)}
+    for lv in np.unique(w.level):
+        out[f"level {int(lv)}"] = w.level == lv
+    near = interacting(w, within_m)
+    out[f"interacting (<= {within_m:g} m)"] = near
+    out["free"] = ~near
+    for a in np.unique(w.alpha[~np.isnan(w.alpha)]):
+        out[f"alpha {a:g}"] = w.alpha == a
+    return out
+
+
+def where_of(split: str, levels: Sequence[int] | None, policy: str | None) -> dict[str, Any]:
+    """The loader filter of a split, levels and policy (None: all)."""
+    return {"split": split, **({"level": list(levels)} if levels else {}),
+            **({"policy": policy} if policy else {})}  # fmt: skip

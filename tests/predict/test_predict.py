@@ -1,0 +1,160 @@
+"""The prediction benchmark: its metrics against av2's own and hand-computed cases, the
+clustered interval, constant velocity exact on constant-velocity motion, the learned model
+beating constant velocity on held-out maps, and the command's output and errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from av2.datasets.motion_forecasting.eval import metrics as av2
+
+from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics
+from pemn_datagen.predict.models import ConstantVelocity, Windows
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_metrics_are_av2s_on_random_forecasts():
+    rng = np.random.default_rng(0)
+    B, K, F = 200, 6, 30
+    pred = rng.normal(0, 3, (B, K, F, 2))
+    truth = rng.normal(0, 3, (B, F, 2))
+    prob = rng.random((B, K))
+    for k in (1, 6):
+        got = forecast_metrics(pred, prob, truth, k)
+        for b in range(B):
+            top = np.argsort(-prob[b], kind="stable")[:k]
+            fde = av2.compute_fde(pred[b, top], truth[b])
+            best = int(np.argmin(fde))
+            ade = av2.compute_ade(pred[b, top], truth[b])
+            brier = av2.compute_brier_fde(pred[b, top], truth[b], prob[b, top], normalize=True)
+            missed = av2.compute_is_missed_prediction(pred[b, top], truth[b])
+            assert got["min_fde"][b] == pytest.approx(fde[best])
+            assert got["min_ade"][b] == pytest.approx(ade[best])
+            assert got["brier_min_fde"][b] == pytest.approx(brier[best])
+            assert got["miss_rate"][b] == float(missed[best])
+
+
+def test_metrics_by_hand():
+    truth = np.zeros((1, 2, 2))
+    truth[0, :, 0] = [1.0, 2.0]  # along +x
+    pred = np.zeros((1, 2, 2, 2))
+    pred[0, 0, :, 0] = [1.0, 2.0]  # exact, probability 0.25
+    pred[0, 1, :, 1] = [3.0, 4.0]  # off by (1, 3) then (2, 4)
+    prob = np.array([[0.25, 0.75]])
+    k1 = forecast_metrics(pred, prob, truth, 1)  # only the more probable, wrong mode
+    assert k1["min_fde"][0] == pytest.approx(np.hypot(2, 4))
+    assert k1["min_ade"][0] == pytest.approx((np.hypot(1, 3) + np.hypot(2, 4)) / 2)
+    assert k1["miss_rate"][0] == 1.0 and k1["brier_min_fde"][0] == pytest.approx(np.hypot(2, 4))
+    k2 = forecast_metrics(pred, prob, truth, 2)
+    assert k2["min_fde"][0] == 0.0 and k2["miss_rate"][0] == 0.0
+    assert k2["brier_min_fde"][0] == pytest.approx(0.75**2)
+
+
+def test_clustered_mean_counts_an_episode_once():
+    v = np.array([1.0, 1.0, 1.0, 3.0])
+    iv = clustered_mean(v, np.array([0, 0, 0, 1]))
+    assert iv.mean == pytest.approx(1.5) and iv.clusters == 2 and iv.n == 4
+    # residual sums per cluster: -1.5 and +1.5; se = sqrt(2 * 4.5) / 4
+    assert iv.se == pytest.approx(np.sqrt(2 * 4.5) / 4)
+    assert iv.lo < iv.mean < iv.hi
+    # the same values as four independent clusters: a narrower interval
+    assert clustered_mean(v, np.arange(4)).se < iv.se
+    assert np.isnan(clustered_mean(v, np.zeros(4)).se)
+
+
+def _straight(B: int = 5, H: int = 20, F: int = 30, dt: float = 0.1) -> Windows:
+    v = np.linspace(1.0, 9.0, B)
+    t_hist = np.arange(-H + 1, 1) * dt
+    hist = np.zeros((B, H, 6), np.float32)
+    hist[:, :, 0] = v[:, None] * t_hist  # x
+    hist[:, :, 3] = hist[:, :, 4] = v[:, None]  # speed, vx
+    fut = np.zeros((B, F, 2), np.float32)
+    fut[:, :, 0] = v[:, None] * np.arange(1, F + 1) * dt
+    z = np.zeros
+    return Windows(hist, np.ones((B, H), bool), fut, z((B, 1, H, 6), np.float32),
+                   z((B, 1, H), bool), z((B, 1, 2, 2), np.float32), z((B, 1, 2), bool),
+                   z((B, 1, 4, 2), np.float32), z((B, 1), bool), np.full(B, np.nan),
+                   np.full((B, 1), np.nan), np.ones(B, np.int64), np.arange(B), dt)  # fmt: skip
+
+
+def test_constant_velocity_is_exact_on_constant_velocity_motion():
+    w = _straight()
+    pred, prob = ConstantVelocity(1).predict(w)
+    m = forecast_metrics(pred, prob, w.future, 1)
+    assert m["min_fde"] == pytest.approx(np.zeros(len(w)), abs=1e-5)
+    cvk = ConstantVelocity(6)
+    cvk.fit(w)  # the unscaled mode is best on every window: the most probable
+    assert int(np.argmax(cvk.prob)) == 0 and cvk.prob.sum() == pytest.approx(1.0)
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory) -> Path:
+    """The smoke levels driven by the rule drivers of both alphas, enough episodes for a
+    forecaster to learn from: a few seconds, nothing trained."""
+    from pemn_datagen.config import load_spec
+    from pemn_datagen.pipeline.build import build
+
+    spec = load_spec(
+        "smoke",
+        [
+            "training.algorithms=[]",
+            "generation.rule=true",
+            "generation.episodes_per_pair={train: 24, val: 0, test: 6}",
+        ],
+    )
+    root = tmp_path_factory.mktemp("predict") / "ds"
+    build(spec, root, workers=1, report=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def bench(drives):
+    return benchmark(drives, ["cv", "nn", "mlp", "mlp+alpha"], seeds=(0,))
+
+
+def _cell(rows, model, metric, k=1, cut="all"):
+    (r,) = [r for r in rows if (r["model"], r["metric"], r["k"], r["slice"]) ==
+            (model, metric, k, cut)]  # fmt: skip
+    return r
+
+
+def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
+    rows, record = bench
+    assert record["test_windows"] > 100 and record["train_windows"] > 100
+    mlp, cv = _cell(rows, "mlp", "min_fde"), _cell(rows, "cv", "min_fde")
+    assert mlp["hi"] < cv["lo"], (mlp, cv)  # its whole interval below constant velocity's
+    # K = 6 modes reach closer than one
+    assert _cell(rows, "mlp", "min_fde", 6)["mean"] < mlp["mean"]
+    paired = _cell(rows, "mlp+alpha - mlp", "min_fde")
+    assert paired["lo"] <= paired["mean"] <= paired["hi"] and paired["mde"] > 0
+    assert {r["slice"] for r in rows} >= {"all", "level 1", "level 3", "free"}
+
+
+def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):
+    out = tmp_path / "p" / "table.csv"
+    cmd = [sys.executable, "-m", "pemn_datagen.cli", "predict", str(drives), "-m", "cv",
+           "-m", "cv-k", "--level", "1", "--out", str(out)]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert {r["model"] for r in rows} == {"cv", "cv-k"} and {r["k"] for r in rows} == {"1", "6"}
+    assert out.with_suffix(".md").is_file()
+    assert json.loads(out.with_suffix(".json").read_text())["record"]["levels"] == [1]
+    for args, what in ((["-m", "gru"], "--model: unknown ['gru']"),
+                       (["--level", "9"], "no windows")):  # fmt: skip
+        r = subprocess.run([*cmd[:5], *args, "--out", str(tmp_path / "x.csv")],
+                           capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
+        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_task_defaults_are_argoverse_like():
+    t = Task()
+    assert (t.history, t.future) == (20, 30)  # 2 s and 3 s at 10 Hz
