@@ -24,6 +24,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -365,6 +366,9 @@ def _build(
 
     previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
     known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}
+    # a --level build adds to the dataset: the levels it does not rebuild keep the entries
+    # the previous manifest gave them, checked before anything is written
+    kept = _other_levels(root, spec, levels, known)
     write_marker(root, spec.spec_hash())
     _remove_temp_files(root)
     summary = BuildSummary(root)
@@ -437,9 +441,9 @@ def _build(
     # 3. manifest, last of the data
     t0 = time.perf_counter()
     shard_entries = [e for s in shards for e in entries[s]]
-    files = shard_entries + population_entries
+    files = shard_entries + population_entries + kept
     files += [file_entry(root, s.record(root)) for s in shards]
-    counts = _counts(root, shards)
+    counts = _counts(root, files)
     summary.episodes, summary.agent_steps = counts["episodes"], counts["agent_steps"]
     summary.outcomes = counts["outcomes"]
     for e in files:
@@ -516,12 +520,43 @@ def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]
     return out
 
 
-def _counts(root: Path, shards: list[Shard]) -> dict:
-    """Episode, agent-step and outcome totals read back from the written tables."""
-    from ..data.manifest import table_counts
+def _counts(root: Path, entries: list[dict]) -> dict:
+    """Episode, agent-step and outcome totals read back from the tables the manifest's
+    ``entries`` list."""
+    from ..data.manifest import table_counts, table_files
 
-    files = [s.files(root) for s in shards]
-    return table_counts([f["agents"] for f in files], [f["steps"] for f in files])
+    return table_counts(table_files(root, entries, "agents"), table_files(root, entries, "steps"))
+
+
+_LEVEL_PATH = re.compile(r"^[a-z]+/level[-=](?P<level>\d+)/")  # steps/level-1/, shards/level=1/
+
+
+def entry_level(rel: str) -> int | None:
+    """The level a manifest path belongs to (``steps/level-1/...``, ``population/level=1/...``,
+    ``shards/level=1/...``); None for a path of no level."""
+    m = _LEVEL_PATH.match(rel)
+    return None if m is None else int(m["level"])
+
+
+def _other_levels(
+    root: Path, spec: Spec, levels: list[int] | None, known: dict[str, dict]
+) -> list[dict]:
+    """The previous manifest's entries of the spec's levels that a ``--level`` build does not
+    rebuild, each file checked against its entry: they stay in the new manifest. A file no
+    longer as listed is refused (the manifest must neither vouch for it nor drop it)."""
+    if not levels:
+        return []
+    others = {lv.level for lv in spec.levels} - set(levels)
+    kept = [e for rel, e in sorted(known.items()) if entry_level(rel) in others]
+    bad = [(entry_level(e["path"]), why) for e in kept if (why := entry_mismatch(root, e))]
+    if bad:
+        lv, why = bad[0]
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise BuildError(
+            f"{root}/{why}{more}: level {lv} is not rebuilt by this --level build; rebuild it "
+            f"with --level {lv} or without --level. Nothing was changed"
+        )
+    return kept
 
 
 def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:

@@ -151,6 +151,33 @@ def test_a_dataset_without_shard_records_is_reused_against_its_manifest(copy: Pa
     assert (copy / "shards").is_dir() and verify(copy) == []
 
 
+def test_a_level_rerun_adds_to_the_dataset(copy: Path):
+    """``--level 1`` after a full build: the manifest keeps vouching for level 3 (its files
+    checked, still as listed), with the same entries and counts; verify passes."""
+    before = json.loads((copy / MANIFEST).read_text())
+    summary = build(load_spec(SMOKE), copy, workers=1, report=False, levels=[1])
+    assert summary.shards_run == 0
+    after = json.loads((copy / MANIFEST).read_text())
+    assert after["files"] == before["files"]
+    assert after["counts"] == before["counts"] and after["totals"] == before["totals"]
+    assert verify(copy) == []
+
+
+def test_a_level_rerun_refuses_a_damaged_level_it_does_not_rebuild(copy: Path):
+    """A level-3 file damaged, then ``--level 1``: refused in one line naming the file (the
+    manifest would otherwise vouch for it or shrink); the manifest and every file stay."""
+    spec = load_spec(SMOKE)
+    shard = next(s for s in plan_shards(spec) if s.level == 3)
+    steps = shard.files(copy)["steps"]
+    steps.write_bytes(steps.read_bytes()[:-10])
+    ours = (BUILD_FILE, "build.lock")  # the marker and the lock: rewritten as they were
+    before = {k: v for k, v in _tree(copy).items() if k not in ours}
+    with pytest.raises(BuildError, match=r"level 3.*--level 3") as err:
+        build(spec, copy, workers=1, report=False, levels=[1])
+    assert steps.relative_to(copy).as_posix() in str(err.value)
+    assert {k: v for k, v in _tree(copy).items() if k not in ours} == before
+
+
 def test_a_rerun_keeps_the_first_builds_timings(copy: Path):
     first = json.loads((copy / MANIFEST).read_text())
     build(load_spec(SMOKE), copy, workers=1, report=False)
