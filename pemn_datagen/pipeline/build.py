@@ -492,31 +492,62 @@ def _build(
     return summary
 
 
+_CLONE_SCORE = re.compile(r"^val-seed\d+-episodes\d+\.json$")  # rl.clone.fit_candidate's
+
+
 def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]) -> list[dict]:
     """Manifest entries of the planned population jobs' files and the warm-start caches of
     their levels (a job of another spec or recipe left in population/ is not part of the
-    dataset). A file that the previous manifest of this spec lists with other bytes is
-    damaged: refused, never re-hashed into the new manifest."""
+    dataset). Each file is vouched for by the previous manifest of this spec (its entry,
+    checked), or else by its directory's own record (a job's ``job.json``, a clone's
+    ``bc.json``: the size and sha256 of every file written before it), checked; the record
+    itself and a clone's validation scores (JSON read as data) are hashed now. A file that
+    neither vouches for (damaged, planted, or of a job that records no hashes) is refused,
+    never hashed into the new manifest."""
+    from ..rl.checkpoints import read_record
+
     levels = {d.parent for d in job_dirs}
     dirs = list(job_dirs) + [b for lv in levels for b in lv.glob("bc-*") if b.is_dir()]
     out = []
     for d in dirs:
         if is_temp(d):
             continue
+        clone = d.name.startswith("bc-")
+        record_file = d / ("bc.json" if clone else "job.json")
+        record = read_record(record_file)
+        retrain = f"remove its job directory {d} to retrain it. Nothing was deleted"
         for p in sorted(q for q in d.rglob("*") if q.is_file()):
             old = known.get(p.relative_to(root).as_posix())
-            if old is None:  # not in the previous manifest: hashed now
-                try:
-                    out.append(file_entry(root, p))
-                except DatasetError as err:
-                    raise BuildError(f"{err}; remove its job directory {d} to retrain it") from None
+            if old is not None:  # the previous manifest vouches for its bytes
+                if (why := entry_mismatch(root, old)) is not None:
+                    raise BuildError(f"{root}/{why} (damaged or replaced); {retrain}")
+                out.append(old)
                 continue
-            if (why := entry_mismatch(root, old)) is not None:
+            try:
+                e = file_entry(root, p)
+            except DatasetError as err:
+                raise BuildError(f"{err}; {retrain}") from None
+            name = p.relative_to(d).as_posix()
+            if p == record_file or (clone and _CLONE_SCORE.match(name)):
+                out.append(e)
+                continue
+            if record is None:
                 raise BuildError(
-                    f"{root}/{why} (damaged or replaced); remove its job directory {d} to "
-                    "retrain it. Nothing was deleted"
+                    f"{p}: no record of its bytes (no manifest of this spec lists it, and "
+                    f"{record_file.name} records no file hashes); {retrain}"
                 )
-            out.append(old)  # its bytes are the ones the manifest vouched for
+            want = record.get(name)
+            if want is None:
+                raise BuildError(
+                    f"{p}: not a file of the job ({record_file.name} does not list it; planted "
+                    f"or left by another program): remove it, or {retrain}"
+                )
+            if (e["bytes"], e["sha256"]) != (want.get("bytes"), want.get("sha256")):
+                raise BuildError(
+                    f"{p}: altered: its size or sha256 differs from {record_file.name} (damaged "
+                    f"or replaced); {retrain}"
+                )
+            out.append(e)
     return out
 
 

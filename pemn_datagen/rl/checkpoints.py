@@ -1,6 +1,10 @@
 """A finished job's directory and its policy: ``policy.pt`` (a state dict, loaded with
 ``weights_only=True``), ``curve.parquet`` (one row per PPO iteration) and ``job.json``
-(written last: a job with it is finished and is skipped on a rerun), written atomically."""
+(written last: a job with it is finished and is skipped on a rerun), written atomically.
+
+``job.json``'s ``files`` records the size and sha256 of every file written before it (a
+clone's ``bc.json`` likewise): a checkpoint is loaded only while it still holds those bytes,
+and a build without a manifest to trust checks a reused job's files against it."""
 
 from __future__ import annotations
 
@@ -11,12 +15,51 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..io import atomic_dir, atomic_output
+from ..io import atomic_dir, atomic_output, sha256_file
 from .ppo import Policy
 
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be loaded; the message names the file and why."""
+
+
+RECORD_KEY = "files"  # of job.json and bc.json: {file name: {"bytes", "sha256"}}
+
+
+def file_record(path: Path) -> dict:
+    """What a job's record says of one of its files: its size and sha256."""
+    return {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
+
+
+def read_record(record_file: Path) -> dict[str, dict] | None:
+    """The ``files`` record of a job's ``job.json`` or a clone's ``bc.json``; None when the
+    file records no hashes (written by an earlier version) or cannot be read."""
+    try:
+        files = json.loads(record_file.read_text(encoding="utf-8")).get(RECORD_KEY)
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(files, dict) or not all(isinstance(v, dict) for v in files.values()):
+        return None
+    return files
+
+
+def check_recorded(path: Path, record_file: Path) -> None:
+    """:class:`CheckpointError` naming ``path`` when the record beside it (``record_file``)
+    lists it with other bytes, or lists other files but not it; a record without hashes
+    checks nothing."""
+    files = read_record(record_file)
+    if files is None:
+        return
+    want = files.get(path.name)
+    if want is None:
+        raise CheckpointError(
+            f"{path}: not a file of the job ({record_file.name} does not list it)"
+        )
+    if file_record(path) != {"bytes": want.get("bytes"), "sha256": want.get("sha256")}:
+        raise CheckpointError(
+            f"{path}: altered: its size or sha256 differs from {record_file.name} (damaged or "
+            "replaced); remove its directory to retrain it"
+        )
 
 
 def save_policy(policy: Policy, path: Path) -> None:
@@ -50,6 +93,7 @@ def load_policy(job_path: str | Path) -> Policy:
                      meta["conditioned"], 0.0)  # fmt: skip
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{meta_file}: unreadable job description ({err!r})") from None
+    check_recorded(d / "policy.pt", meta_file)
     state = load_state(d / "policy.pt")
     try:
         pol.load_state_dict(state)
@@ -62,10 +106,12 @@ def load_policy(job_path: str | Path) -> Policy:
 
 def write_job(final: Path, policy: Policy, rows: list[dict], meta: dict) -> Path:
     """A finished job's directory, written atomically: ``policy.pt``, ``curve.parquet`` and
-    ``job.json`` (last) in a temp directory, then renamed to ``final``."""
+    ``job.json`` (last, with the others' sizes and sha256) in a temp directory, then renamed
+    to ``final``."""
     with atomic_dir(final) as tmp:
         save_policy(policy, tmp / "policy.pt")
         if rows:
             pq.write_table(pa.Table.from_pylist(rows), tmp / "curve.parquet", compression="zstd")
-        (tmp / "job.json").write_text(json.dumps(meta, indent=2))
+        files = {p.name: file_record(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+        (tmp / "job.json").write_text(json.dumps(meta | {RECORD_KEY: files}, indent=2))
     return final

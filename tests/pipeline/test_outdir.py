@@ -223,8 +223,9 @@ def test_a_damaged_checkpoint_is_one_line_and_nothing_is_deleted(copy: Path):
 
 
 def test_a_checkpoint_that_cannot_be_loaded_names_the_file(copy: Path):
-    """A shard to rebuild whose policy was replaced by one that is no state dict (both the
-    manifest and its entry edited to match, so only loading can tell): one line, exit 1."""
+    """A shard to rebuild whose policy was replaced by one that is no state dict (the job's
+    record, the manifest and its entries edited to match, so only loading can tell): one
+    line, exit 1."""
     import torch
 
     spec = load_spec(SMOKE)
@@ -232,18 +233,101 @@ def test_a_checkpoint_that_cannot_be_loaded_names_the_file(copy: Path):
     job = next(p for p in (copy / "population" / f"level={shard.level}").iterdir()
                if p.name.startswith("mappo"))  # fmt: skip
     torch.save([1, 2, 3], job / "policy.pt")
+    meta = json.loads((job / "job.json").read_text())
+    meta["files"]["policy.pt"] = {
+        "bytes": (job / "policy.pt").stat().st_size,
+        "sha256": sha256_file(job / "policy.pt"),
+    }
+    (job / "job.json").write_text(json.dumps(meta))
     doc = json.loads((copy / MANIFEST).read_text())
     for e in doc["files"]:
-        if e["path"] == (job / "policy.pt").relative_to(copy).as_posix():
-            e["bytes"], e["sha256"] = (
-                (job / "policy.pt").stat().st_size,
-                sha256_file(job / "policy.pt"),
-            )
+        if e["path"] in {(job / n).relative_to(copy).as_posix() for n in ("policy.pt", "job.json")}:
+            p = copy / e["path"]
+            e["bytes"], e["sha256"] = p.stat().st_size, sha256_file(p)
     (copy / MANIFEST).write_text(json.dumps(doc))
     shard.files(copy)["mcap"].unlink()
     line = _one_error_line(_cli("build", str(SMOKE), "--out", str(copy), "--workers", "1"))
     assert "policy.pt" in line and "not a state dict" in line
     assert (copy / MANIFEST).is_file()
+
+
+def _flip_a_bit(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def _lose_the_manifest(root: Path, how: str) -> None:
+    """No manifest to trust: removed, or its spec_hash edited (another spec's)."""
+    if how == "removed":
+        (root / MANIFEST).unlink()
+        return
+    doc = json.loads((root / MANIFEST).read_text())
+    doc["spec_hash"] = "0" * 16
+    (root / MANIFEST).write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("how", ["removed", "spec_hash edited"])
+def test_a_damaged_checkpoint_is_not_re_blessed_without_a_manifest(copy: Path, how: str):
+    """One bit flipped in a policy.pt, then no manifest to trust: the build checks the file
+    against its job's own record (job.json) and refuses it, naming it; no new manifest
+    vouches for it."""
+    job = next(p for p in (copy / "population" / "level=1").iterdir() if p.name.startswith("ippo"))
+    _flip_a_bit(job / "policy.pt")
+    _lose_the_manifest(copy, how)
+    with pytest.raises(BuildError, match=r"ippo-[0-9a-f]+/policy\.pt: altered.*job\.json"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
+    assert verify(copy) != []
+
+
+def test_a_checkpoint_is_loaded_only_as_its_job_recorded_it(built: Path, tmp_path: Path):
+    """load_policy (a parent's policy for a fine-tune, a shard's policy) checks policy.pt
+    against job.json first: a flipped bit that torch would load is refused, naming it."""
+    from pemn_datagen.rl.checkpoints import CheckpointError, load_policy
+
+    src = next(
+        p for p in (built / "population" / "level=1").iterdir() if p.name.startswith("pemn-base")
+    )
+    job = tmp_path / src.name
+    shutil.copytree(src, job)
+    load_policy(job)
+    _flip_a_bit(job / "policy.pt")
+    with pytest.raises(CheckpointError, match=r"policy\.pt: altered.*job\.json"):
+        load_policy(job)
+
+
+@pytest.mark.parametrize("how", ["kept", "removed", "spec_hash edited"])
+def test_a_file_planted_in_a_job_is_refused(copy: Path, how: str):
+    """A pickle planted in a job directory is no file of the job (its job.json does not list
+    it): refused with the file named, whether or not a manifest can be trusted."""
+    job = next(
+        p for p in (copy / "population" / "level=3").iterdir() if p.name.startswith("pemn-base")
+    )
+    (job / "extra.pt").write_bytes(b"\x80\x04cos\nsystem\n")
+    if how != "kept":
+        _lose_the_manifest(copy, how)
+    with pytest.raises(BuildError, match=r"extra\.pt: not a file of the job"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
+
+
+def test_a_job_without_file_records_needs_the_manifest(copy: Path):
+    """A job.json that records no file hashes (written by an earlier version) is reused
+    while the manifest vouches for its files; without the manifest it is refused, naming
+    the job and how to retrain it."""
+    meta = next((copy / "population" / "level=1").glob("mappo-*/job.json"))
+    doc = json.loads(meta.read_text())
+    doc.pop("files", None)
+    meta.write_text(json.dumps(doc))
+    entry = next(e for e in json.loads((copy / MANIFEST).read_text())["files"]
+                 if e["path"] == meta.relative_to(copy).as_posix())  # fmt: skip
+    entry |= {"bytes": meta.stat().st_size, "sha256": sha256_file(meta)}
+    doc = json.loads((copy / MANIFEST).read_text())
+    doc["files"] = [entry if e["path"] == entry["path"] else e for e in doc["files"]]
+    (copy / MANIFEST).write_text(json.dumps(doc))
+    assert build(load_spec(SMOKE), copy, workers=1, report=False).shards_run == 0
+    (copy / MANIFEST).unlink()
+    with pytest.raises(BuildError, match=r"mappo-[0-9a-f]+/[a-z]+\.[a-z]+: no record of its bytes"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
 
 
 # ------------------------------------------------------------------ one build at a time
