@@ -31,8 +31,13 @@ Geometry = Literal["straight", "arc", "s_bend"]
 Algorithm = Literal["pemn", "ippo", "mappo", "mfpo"]
 Split = Literal["train", "val", "test"]
 
-NonNeg = Annotated[float, Field(ge=0)]
-Pos = Annotated[float, Field(gt=0)]
+# every length [m], speed [m/s], time [s], angle [deg] and weight of a spec is at most
+# PHYSICAL_MAX in size (level1-6: under 400): the engine's float32 arithmetic and the integer
+# indices it derives from them overflow far above it (a spawn speed of 1e30 m/s did)
+PHYSICAL_MAX = 1e6
+NonNeg = Annotated[float, Field(ge=0, le=PHYSICAL_MAX)]
+Pos = Annotated[float, Field(gt=0, le=PHYSICAL_MAX)]
+Real = Annotated[float, Field(ge=-PHYSICAL_MAX, le=PHYSICAL_MAX)]
 
 # Upper bounds of every size and count. Each is far above what specs/level1-6.yaml uses (the
 # number in brackets) yet far below what exhausts memory or time after hours of training; the
@@ -104,6 +109,7 @@ __all__ = [
     "NAME_MAX",
     "NUM_ENVS_MAX",
     "OBSTACLES_MAX",
+    "PHYSICAL_MAX",
     "ONCOMING_MIN_MPS",
     "OVERRIDE_HELP",
     "ObstacleSpec",
@@ -221,7 +227,7 @@ class SpawnSpec(_Strict):
     """Initial speed [m/s]."""
     delay_s: tuple[NonNeg, NonNeg] = (0.0, 1.5)
     """Start delay: the car stands at its spawn until then [s]."""
-    lateral_jitter_m: Annotated[float, Field(ge=0)] = 0.3
+    lateral_jitter_m: NonNeg = 0.3
     """Uniform lateral offset around the lane centre, +- this [m]."""
     solo_prob: Annotated[float, Field(ge=0, le=1)] = 0.0
     """Probability that only one car (a random end) is on the road this episode."""
@@ -286,7 +292,7 @@ class EngineSpec(_Strict):
     """Policy and integration step [s] (10 Hz, as recorded datasets use)."""
     v_max_mps: Pos = 12.0
     """Speed limit [m/s]."""
-    v_min_mps: Annotated[float, Field(le=0)] = 0.0
+    v_min_mps: Annotated[float, Field(ge=-PHYSICAL_MAX, le=0)] = 0.0
     """Lowest speed [m/s]; negative allows reversing down to it."""
     accel_max: Pos = 5.0
     """Action 1.0 maps to this acceleration; -1.0 to its negative [m/s^2]."""
@@ -314,7 +320,7 @@ class EngineSpec(_Strict):
     give way decides on exactly these distances. 0: the paper's observation. At most 8."""
     goal_margin_m: NonNeg = 6.0
     """A car reaches its goal this far before the far end of the road [m]."""
-    deadlock_time_s: Annotated[float | None, Field(gt=0)] = 4.0
+    deadlock_time_s: Annotated[float | None, Field(gt=0, le=PHYSICAL_MAX)] = 4.0
     """All cars in play moved less than deadlock_distance_m for this long: deadlock. null: off."""
     deadlock_distance_m: Pos = 1.0
     threads: Annotated[int, _WHOLE, Field(ge=1, le=256)] = 2
@@ -324,15 +330,15 @@ class EngineSpec(_Strict):
 class RewardSpec(_Strict):
     """Paper section 3.2: r_d = k1 progress + k2 v / v_max, terminal r_p, personality mixing."""
 
-    k1_progress: float = 0.1
+    k1_progress: Real = 0.1
     """Reward per metre of progress along the route."""
-    k2_speed: float = 0.05
+    k2_speed: Real = 0.05
     """Reward per step at full speed."""
-    goal: float = 20.0
-    collision: float = -30.0
-    offroad: float = -30.0
-    timeout: float = 0.0
-    deadlock: float = -10.0
+    goal: Real = 20.0
+    collision: Real = -30.0
+    offroad: Real = -30.0
+    timeout: Real = 0.0
+    deadlock: Real = -10.0
     """Ours, not the paper's (paper-faithful: 0, with engine.deadlock_time_s null)."""
     coop_radius_m: Pos = 40.0
     """Other agents within this distance share their dense reward."""
@@ -396,7 +402,7 @@ class PPOSpec(_Strict):
     ] = [64, 64]
     """Hidden layer widths: 1 ... HIDDEN_LAYERS_MAX = 8 layers (the critics read hidden[0])
     of 4 ... HIDDEN_MAX = 4096 units."""
-    init_log_std: float = -2.0
+    init_log_std: Real = -2.0
     """Initial log standard deviation of the Gaussian policy (per action)."""
     value_warmup_iters: Annotated[int, _WHOLE, Field(ge=0, le=ITERS_MAX)] = 4
     """Iterations at the start that fit the critic only (protects a warm-started actor; at
@@ -416,16 +422,16 @@ class RulePriorSpec(_Strict):
     personality comes from the reward alone)."""
 
     strength: Annotated[float, Field(ge=0, le=1)] = 1.0
-    margin_span_s: Annotated[float, Field(ge=0)] = 6.0
+    margin_span_s: NonNeg = 6.0
     """Give-way margin lost at alpha 1 [s] (the base margin is 2 s)."""
-    commit_span_m: Annotated[float, Field(ge=0)] = 20.0
+    commit_span_m: NonNeg = 20.0
     """How much further an oncoming car must be into a zone before a car of alpha 1 yields
     its right of way [m]."""
     cruise_span: Annotated[float, Field(ge=0, le=1)] = 0.25
     """Cruise speed x (1 + cruise_span (alpha - 0.5))."""
     oncoming_min_mps: (
-        Annotated[float, Field(ge=ONCOMING_MIN_MPS)]
-        | dict[int, Annotated[float, Field(ge=ONCOMING_MIN_MPS)]]
+        Annotated[float, Field(ge=ONCOMING_MIN_MPS, le=PHYSICAL_MAX)]
+        | dict[int, Annotated[float, Field(ge=ONCOMING_MIN_MPS, le=PHYSICAL_MAX)]]
     ) = ONCOMING_MIN_MPS
     """When a car that must give way times a moving oncoming car's arrival, the slowest speed
     it assumes that car keeps, at alpha 0 [m/s]; it falls linearly to 0.5 at alpha 1 (a
@@ -513,7 +519,8 @@ class TrainingSpec(_Strict):
     """The clone's step size over each DAgger round's passes: constant 1e-3, or cosine-decayed
     1e-3 -> 1e-4 (about half the level-6 clone's error at the same cost)."""
     bc_over_accel_weight: (
-        Annotated[float, Field(ge=1.0)] | dict[int, Annotated[float, Field(ge=1.0)]]
+        Annotated[float, Field(ge=1.0, le=PHYSICAL_MAX)]
+        | dict[int, Annotated[float, Field(ge=1.0, le=PHYSICAL_MAX)]]
     ) = 1.0
     """Weight of a clone's squared acceleration error where it accelerates harder than the
     rule driver (1: plain mean squared error); one weight for every level, or {level:
@@ -945,6 +952,9 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
         except yaml.YAMLError as err:
             problems.append((path, f"not a valid YAML value: {getattr(err, 'problem', err)}"))
             continue
+        except RecursionError:
+            problems.append((path, f"not a valid YAML value: {_TOO_DEEP}"))
+            continue
         wrong = _set_at(data, parts, value)
         if wrong:
             problems.append((path, wrong))
@@ -988,6 +998,10 @@ def resolve_spec_path(path: str | Path) -> Path:
     )
 
 
+_TOO_DEEP = "nested too deeply to read (a spec nests a few levels)"
+EXTENDS_MAX = 32  # specs in one extends chain (the packaged ones: 2)
+
+
 def _known() -> str:
     return f"(packaged specs, by name: {', '.join(spec_names()) or 'none'})"
 
@@ -1016,6 +1030,8 @@ def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
         raise SpecError(
             str(p), [(where, f"not valid YAML: {getattr(err, 'problem', err)}")]
         ) from None
+    except RecursionError:  # the YAML reader recurses once per level of nesting
+        raise SpecError(str(p), [("(file)", _TOO_DEEP)]) from None
     if isinstance(data, dict) and "extends" in data:
         data = _extended(data, p, [p.resolve()])
     if overrides and isinstance(data, dict):
@@ -1048,12 +1064,20 @@ def _extended(data: dict, path: Path, chain: list[Path]) -> dict:
     if base_path.resolve() in chain:
         loop = " -> ".join(str(c) for c in [*chain, base_path.resolve()])
         raise SpecError(str(path), [("extends", f"specs extend each other in a loop: {loop}")])
+    if len(chain) >= EXTENDS_MAX:
+        raise SpecError(
+            str(path),
+            [("extends", f"more than {EXTENDS_MAX} specs extend one another from {chain[0]}: "
+                         "shorten the chain")],
+        )  # fmt: skip
     if not base_path.is_file():
         raise SpecError(str(path), [("extends", f"no such spec {parent!r} {_known()}")])
     try:
         base = yaml.safe_load(base_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
         raise SpecError(str(path), [("extends", f"{base_path}: unreadable ({err})")]) from None
+    except RecursionError:
+        raise SpecError(str(path), [("extends", f"{base_path}: {_TOO_DEEP}")]) from None
     if not isinstance(base, dict):
         raise SpecError(str(path), [("extends", f"{base_path}: not a mapping of spec fields")])
     if "extends" in base:

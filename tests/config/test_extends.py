@@ -52,6 +52,17 @@ def test_bad_extends(tmp_path, text, message):
     assert "extends" in str(err.value)
 
 
+def test_a_long_extends_chain_is_one_problem_not_a_recursion(tmp_path):
+    """1,500 specs each extending the one before: refused naming the chain's bound (the
+    interpreter's recursion limit is never reached)."""
+    (tmp_path / "c0.yaml").write_text("extends: smoke\n")
+    for i in range(1, 1500):
+        (tmp_path / f"c{i}.yaml").write_text(f"extends: c{i - 1}.yaml\n")
+    with pytest.raises(SpecError, match=r"extends: more than 32 specs extend one another"):
+        load_spec(tmp_path / "c1499.yaml")
+    assert load_spec(tmp_path / "c30.yaml").name == "smoke"  # 32 specs: within the bound
+
+
 def test_rule_or_an_algorithm_needed():
     with pytest.raises(SpecError, match="training.algorithms: nothing to roll out"):
         load_spec("smoke", ["training.algorithms=[]"])

@@ -274,6 +274,18 @@ def _with(**sections) -> dict:
             "levels[0].road.length_m[1]",
             "finite",
         ),
+        # physical sizes past PHYSICAL_MAX (a spawn speed of 1e300 overflowed the engine)
+        (
+            {"levels": [{"level": 1, "spawn": {"speed_mps": [1e300, 1e300]}}]},
+            "levels[0].spawn.speed_mps[1]",
+            "less than or equal to 1000000",
+        ),
+        (
+            {"levels": [{"level": 1, "road": {"width_m": [7, 1e30]}}]},
+            "levels[0].road.width_m[1]",
+            "less than or equal to 1000000",
+        ),
+        (_with(reward={"goal": -1e300}), "reward.goal", "greater than or equal to -1000000"),
         # 4. a spec that trains or writes nothing
         ({"levels": []}, "levels", "at least one level"),
         (_with(training={"algorithms": []}), "training.algorithms", "nothing to roll out"),
@@ -374,6 +386,7 @@ def test_an_override_that_is_not_yaml_names_its_path():
         (b"", "a spec is a mapping of sections, got an empty document"),
         (b"levels: [\n", "not valid YAML"),
         (b"levels:\n  - level: 1e30\n", "levels[0].level: expected a whole number"),
+        (b"name: x\nseed: " + b"[" * 5000 + b"]" * 5000 + b"\n", "(file): nested too deeply"),
         (None, "no such spec file"),
         ("dir", "is a directory, not a spec file"),
     ],
@@ -395,3 +408,17 @@ def test_validate_cli_says_what_is_wrong_with_the_file_in_one_line(tmp_path, con
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
     assert lines[0].startswith(f"{path}: ") and words in lines[0], lines[0]
+
+
+def test_an_override_nested_too_deeply_names_its_path():
+    with pytest.raises(SpecError) as err:
+        load_spec("smoke", ["seed=" + "[" * 3000])
+    assert err.value.problems[0][0] == "seed"
+    assert "nested too deeply" in err.value.problems[0][1]
+
+
+def test_a_spawn_speed_past_the_bound_never_reaches_the_engine():
+    """The spawn speed that overflowed the numba kernel (a SystemError after training
+    started) is refused by validation, naming the field."""
+    with pytest.raises(SpecError, match=r"levels\[0\]\.spawn\.speed_mps\[0\]"):
+        load_spec("smoke", ["levels.0.spawn.speed_mps=[1e300, 1e300]"])
