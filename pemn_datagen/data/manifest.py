@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 from pathlib import Path
 
 import pyarrow as pa
@@ -23,6 +24,7 @@ __all__ = [
     "MANIFEST",
     "DatasetError",
     "entry_mismatch",
+    "entry_problem",
     "file_entry",
     "read_manifest",
     "safe_relpath",
@@ -207,7 +209,7 @@ def read_manifest(root: str | os.PathLike[str]) -> dict:
         raise DatasetError(mpath, "missing")
     try:
         doc = json.loads(mpath.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:  # UnicodeDecodeError is a ValueError
+    except (OSError, ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
         raise DatasetError(mpath, f"unreadable ({exc})") from exc
     if not isinstance(doc, dict):
         raise DatasetError(mpath, f"unreadable (a JSON {type(doc).__name__}, not an object)")
@@ -216,11 +218,33 @@ def read_manifest(root: str | os.PathLike[str]) -> dict:
     return doc
 
 
+def entry_problem(e: dict) -> str | None:
+    """What is malformed in a file entry's listed facts (``bytes`` a whole number >= 0,
+    ``sha256`` 64 hex digits, ``rows`` and ``episodes`` whole numbers >= 0 or null); None
+    when they are well formed. The path is checked apart (:func:`safe_relpath`)."""
+    size = e.get("bytes")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 0:
+        return f"'bytes' is {size!r}, not a whole number of bytes"
+    sha = e.get("sha256")
+    if not isinstance(sha, str) or not _SHA256.fullmatch(sha):
+        return f"'sha256' is {str(sha)[:80]!r}, not 64 hex digits"
+    for k in ("rows", "episodes"):
+        v = e.get(k)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            return f"{k!r} is {str(v)[:80]!r}, not a whole number or null"
+    return None
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
 def entry_mismatch(root: Path, e: dict, record: str = "manifest") -> str | None:
     """Why the file of entry ``e`` (a :func:`file_entry`, listed in the ``record``: the
     manifest or a shard record) no longer holds the bytes it was listed with: missing, a
     link, truncated or grown, altered; None when its size and sha256 still match."""
     rel = e["path"]
+    if (bad := entry_problem(e)) is not None:
+        return f"{rel}: malformed entry in the {record} ({bad})"
     p = root / rel
     if p.is_symlink() or not p.is_file():
         what = "a symbolic link" if p.is_symlink() else "missing"
@@ -240,6 +264,8 @@ def _check_entry(root: Path, e: dict) -> list[str]:
         return [f"{MANIFEST}: file entry without a path: {e!r}"]
     if safe_relpath(rel) is None:
         return [f"{MANIFEST}: file entry {rel!r} is not a path inside the dataset"]
+    if (bad := entry_problem(e)) is not None:
+        return [f"{MANIFEST}: file entry {rel}: {bad}"]
     if (why := entry_mismatch(root, e)) is not None:
         return [why]
     p = root / rel

@@ -42,7 +42,7 @@ def claim(out: Path, marker: dict) -> dict | None:
             old = json.loads(path.read_text(encoding="utf-8"))
             if not isinstance(old, dict):
                 raise TypeError("not an object")
-        except (OSError, ValueError, TypeError) as exc:
+        except (OSError, ValueError, RecursionError, TypeError) as exc:
             raise ExportError(f"{path}: unreadable ({exc}); remove the directory") from None
         for k, label in KEY_FIELDS.items():
             if old.get(k) != marker[k]:
@@ -84,7 +84,7 @@ def read_record(path: Path) -> list[dict] | None:
         doc = json.loads(path.read_text(encoding="utf-8"))
         entries = doc["scenarios"]
         return entries if isinstance(entries, list) else None
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, RecursionError, KeyError, TypeError):
         return None
 
 

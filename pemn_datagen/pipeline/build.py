@@ -219,7 +219,7 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
     if rec.is_file():
         try:
             doc = json.loads(rec.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             return None, f"{rec.relative_to(root).as_posix()}: unreadable shard record"
     if isinstance(doc, dict) and doc.get("complete") is True:
         recorded = {e.get("path"): e for e in doc.get("files", []) if isinstance(e, dict)}

@@ -36,7 +36,7 @@ def read_record(record_file: Path) -> dict[str, dict] | None:
     file records no hashes (written by an earlier version) or cannot be read."""
     try:
         files = json.loads(record_file.read_text(encoding="utf-8")).get(RECORD_KEY)
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, RecursionError, AttributeError):
         return None
     if not isinstance(files, dict) or not all(isinstance(v, dict) for v in files.values()):
         return None
@@ -91,7 +91,7 @@ def load_policy(job_path: str | Path) -> Policy:
         meta = json.loads(meta_file.read_text())["policy"]
         pol = Policy(meta["algo"], meta["obs_dim"], meta["n_agents"], meta["hidden"],
                      meta["conditioned"], 0.0)  # fmt: skip
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError, RecursionError, KeyError, TypeError) as err:
         raise CheckpointError(f"{meta_file}: unreadable job description ({err!r})") from None
     check_recorded(d / "policy.pt", meta_file)
     state = load_state(d / "policy.pt")

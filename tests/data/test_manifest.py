@@ -174,3 +174,40 @@ def test_write_manifest_refuses_outside_and_unreadable(tmp_path, smoke):
     with pytest.raises(DatasetError, match="bad.parquet: unreadable Parquet"):
         write_manifest(root, {}, "h", [bad], {}, {}, {})
     assert not (root / MANIFEST).exists()
+
+
+@pytest.mark.parametrize(
+    "field, value, words",
+    [
+        ("bytes", "abc", "'bytes' is 'abc', not a whole number of bytes"),
+        ("bytes", True, "'bytes' is True, not a whole number of bytes"),
+        ("sha256", 7, "'sha256' is '7', not 64 hex digits"),
+        ("rows", "many", "'rows' is 'many', not a whole number or null"),
+    ],
+)
+def test_verify_names_a_malformed_entry(dataset, field, value, words):
+    """A manifest entry whose facts are of the wrong type: one problem naming the entry (no
+    TypeError from comparing sizes), for a table file and for the MCAP file alike."""
+    doc = _manifest(dataset)
+    for e in doc["files"]:
+        if e["path"].startswith(("steps/", "mcap/")):
+            e[field] = value
+    (dataset / MANIFEST).write_text(json.dumps(doc))
+    problems = verify(dataset)
+    assert problems == [
+        f"{MANIFEST}: file entry mcap/level=1/{STEM}.mcap: {words}",
+        f"{MANIFEST}: file entry steps/level=1/{STEM}.parquet: {words}",
+    ]
+
+
+def test_a_manifest_nested_past_the_recursion_limit_is_unreadable(dataset, smoke):
+    """A 100k-deep JSON manifest: one problem naming manifest.json, no RecursionError; a
+    build into its directory refuses it as not ours."""
+    from pemn_datagen.pipeline.build import BuildError, build
+
+    deep = "[" * 100_000 + "]" * 100_000
+    (dataset / MANIFEST).write_text('{"created_by": "pemn-datagen", "files": ' + deep + "}")
+    (problem,) = verify(dataset)
+    assert problem.startswith(f"{MANIFEST}: unreadable")
+    with pytest.raises(BuildError, match="not a pemn-datagen manifest"):
+        build(smoke, dataset, workers=1)

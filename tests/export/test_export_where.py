@@ -50,6 +50,7 @@ def test_parse_where_reads_yaml_values_as_the_loaders_mapping():
         (["alpha=[0,"], "not a YAML value"),
         (["alpha=[0.6, 0.2]"], "low 0.6 > high 0.2"),
         (["level=one"], "expected integers"),
+        (["level=99999999999999999999999"], "outside the column's int32 range"),
         (["outcome=crash"], "unknown outcomes ['crash']"),
     ):
         with pytest.raises(ExportError, match=r"^--where"):

@@ -330,6 +330,22 @@ def test_a_job_without_file_records_needs_the_manifest(copy: Path):
         build(load_spec(SMOKE), copy, workers=1, report=False)
 
 
+# ------------------------------------------------------------------ readers name the file
+def test_the_loaders_name_a_malformed_manifest_entry(copy: Path):
+    """A manifest entry with "bytes": "abc": the loaders stop with DatasetError naming the
+    file and the field (a TypeError from comparing sizes before)."""
+    from pemn_datagen.data import TrajectoryWindows
+    from pemn_datagen.data.manifest import DatasetError
+
+    doc = json.loads((copy / MANIFEST).read_text())
+    entry = next(e for e in doc["files"] if e["path"].startswith("steps/"))
+    entry["bytes"] = "abc"
+    (copy / MANIFEST).write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=r"'bytes' is 'abc'") as err:
+        TrajectoryWindows(copy, history=10, future=30)
+    assert entry["path"] in str(err.value)
+
+
 # ------------------------------------------------------------------ one build at a time
 def test_a_second_concurrent_build_is_refused_at_once(copy: Path):
     before = data_hashes(copy)

@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
 from ...io import sha256_file
-from ..manifest import MANIFEST
+from ..manifest import MANIFEST, entry_problem
 from ..schema import OUTCOMES, SCHEMA_VERSION, STEPS, DatasetError, check_parquet, dir_level
 
 #: the float32 columns of the ``steps`` table that a view can return as channels
@@ -51,6 +51,8 @@ def _tuple_of(value: Any, kind: type, key: str) -> tuple | None:
     for v in items:
         if kind is int and (isinstance(v, bool) or not isinstance(v, (int, np.integer))):
             raise ValueError(f"where[{key!r}]: expected integers, got {v!r}")
+        if kind is int and not -(2**31) <= v < 2**31:  # the int32 columns (level: 1 ... 1000)
+            raise ValueError(f"where[{key!r}]: {v} is outside the column's int32 range")
         if kind is str and not isinstance(v, str):
             raise ValueError(f"where[{key!r}]: expected strings, got {v!r}")
         out.append(kind(v))
@@ -229,6 +231,8 @@ def _check_file(path: Path, entry: Mapping[str, Any], table: str, verify: bool) 
     size, mtime = _stamp(path)
     key = (str(path), size, mtime)
     if verify:
+        if (bad := entry_problem(entry)) is not None:
+            raise DatasetError(path, f"malformed entry in {MANIFEST} ({bad})")
         if size != entry.get("bytes"):
             how = "truncated" if size < (entry.get("bytes") or 0) else "grown"
             raise DatasetError(path, f"{how}: {size} bytes, {MANIFEST} says {entry.get('bytes')}")
@@ -275,7 +279,7 @@ def _load_manifest(root: Path) -> dict:
         doc = json.loads(mpath.read_text(encoding="utf-8"))
         if not isinstance(doc.get("files"), list):
             raise TypeError("'files' is not a list")
-    except (OSError, ValueError, TypeError, AttributeError) as exc:
+    except (OSError, ValueError, RecursionError, TypeError, AttributeError) as exc:
         raise DatasetError(mpath, f"unreadable ({exc})") from exc
     if doc.get("schema_version") != SCHEMA_VERSION:
         raise DatasetError(

@@ -117,7 +117,7 @@ def _manifest_html(root: Path) -> str:
         return ""
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, RecursionError) as err:
         return f'<p class="note">manifest.json could not be read: {_e(err)}</p>'
     if not isinstance(m, dict):
         return ""

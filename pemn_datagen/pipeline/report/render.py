@@ -202,7 +202,7 @@ def _diversity(root: Path, out: Path) -> dict:
         return {}
     try:
         kept = json.loads((out / DIVERSITY_JSON).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         kept = None
     if isinstance(kept, dict) and kept.get("data_key") == key:
         return kept
