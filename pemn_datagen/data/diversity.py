@@ -37,6 +37,7 @@ from ..scenario import box_corners
 from ..stats import wilson
 from .manifest import package_version, read_manifest, table_files
 from .record import time_to_collision
+from .schema import naming_unreadable
 
 __all__ = [
     "CAR_FEATURES",
@@ -455,8 +456,14 @@ def rates(cars: pl.DataFrame, classes: list[float]) -> dict:
 # ============================================================================ the report
 def diversity(root: str | PathLike[str], levels: Sequence[int] | None = None) -> dict:
     """The diversity report of a dataset (see the module docstring), as plain data:
-    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``."""
-    cars, styles = car_features(root)
+    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``. A
+    table file that cannot be read is :class:`DatasetError` naming it."""
+    entries = read_manifest(root)["files"]
+    tables = ("steps", "agents", "episodes", "maps")
+    with naming_unreadable(
+        lambda: [f for t in tables for f in table_files(Path(root), entries, t)]
+    ):
+        cars, styles = car_features(root)
     out: dict = {
         "car_features": list(CAR_FEATURES),
         "data_key": data_key(root, levels),

@@ -23,8 +23,11 @@ columns of the same types.
 
 from __future__ import annotations
 
+import contextlib
 import re
+from collections.abc import Callable, Iterable, Iterator
 from os import PathLike
+from pathlib import Path
 
 import pyarrow as pa
 
@@ -325,3 +328,37 @@ def check_parquet(path: str | PathLike[str]) -> str:
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(path, f"unreadable Parquet file ({exc})") from exc
     return check_schema(path, found)
+
+
+def first_unreadable(files: Iterable[str | PathLike[str]]) -> tuple[Path, str] | None:
+    """The first of ``files`` whose Parquet data cannot be read through, with why; None when
+    every one reads."""
+    import pyarrow.parquet as pq
+
+    for f in files:
+        try:
+            pq.read_table(f)
+        except (OSError, pa.ArrowException) as exc:
+            return Path(f), _first_line(exc)
+    return None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return (text or type(exc).__name__)[:300]
+
+
+@contextlib.contextmanager
+def naming_unreadable(files: Callable[[], Iterable[str | PathLike[str]]]) -> Iterator[None]:
+    """Within the block, a polars or pyarrow error from reading Parquet becomes a
+    :class:`DatasetError` naming the file at fault: the first of ``files()`` (called only on
+    an error) that cannot be read through. An error that no file explains is raised as it is."""
+    import polars as pl
+
+    try:
+        yield
+    except (pl.exceptions.PolarsError, pa.ArrowException, OSError) as exc:
+        bad = first_unreadable(files())
+        if bad is None:
+            raise
+        raise DatasetError(bad[0], f"unreadable Parquet file ({bad[1]})") from exc

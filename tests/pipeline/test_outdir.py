@@ -331,6 +331,25 @@ def test_a_job_without_file_records_needs_the_manifest(copy: Path):
 
 
 # ------------------------------------------------------------------ readers name the file
+def _corrupt_the_footer(path: Path) -> None:
+    """Zero the Parquet footer (the schema and column metadata every reader reads), keeping
+    the closing magic bytes: the file still looks like Parquet."""
+    data = bytearray(path.read_bytes())
+    data[-300:-4] = bytes(296)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("command, table", [("report", "agents"), ("diversity", "steps")])
+def test_a_corrupt_table_file_is_one_line_naming_it(copy: Path, command: str, table: str):
+    """report over a corrupt agents file, diversity over a corrupt steps file (polars raised
+    a ComputeError with no file name): one line naming the file, exit 1."""
+    shard = next(s for s in plan_shards(load_spec(SMOKE)) if s.algo == "pemn")
+    bad = shard.files(copy)[table]
+    _corrupt_the_footer(bad)
+    line = _one_error_line(_cli(command, str(copy)))
+    assert str(bad) in line and "unreadable Parquet" in line
+
+
 def test_the_loaders_name_a_malformed_manifest_entry(copy: Path):
     """A manifest entry with "bytes": "abc": the loaders stop with DatasetError naming the
     file and the field (a TypeError from comparing sizes before)."""

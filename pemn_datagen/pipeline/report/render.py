@@ -11,6 +11,7 @@ import polars as pl
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
 
+from ...data.schema import naming_unreadable  # noqa: E402
 from .diversity import DIVERSITY_JSON, diversity_section  # noqa: E402
 from .figures import (  # noqa: E402
     _fmt_alpha,
@@ -34,6 +35,7 @@ from .tables import (  # noqa: E402
     STEP_COLUMNS,
     TAIL_STEPS,
     _agent_columns,
+    _part_files,
     _project,
     _scan,
     level_table,
@@ -210,8 +212,15 @@ def _diversity(root: Path, out: Path) -> dict:
 
 
 def render_report(root: Path) -> Path:
-    """Write ``root/report/index.html`` and its PNG figures; returns the HTML path."""
+    """Write ``root/report/index.html`` and its PNG figures; returns the HTML path. A table
+    file that cannot be read is :class:`DatasetError` naming it."""
     root = Path(root)
+    tables = ("steps", "agents", "episodes", "maps")
+    with naming_unreadable(lambda: sorted(f for t in tables for f in _part_files(root, t))):
+        return _render_report(root)
+
+
+def _render_report(root: Path) -> Path:
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
     agents_lf = _scan(root, "agents")

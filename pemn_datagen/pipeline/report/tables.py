@@ -75,12 +75,17 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 # ----------------------------------------------------------------------------- reading
 
 
-def _scan(root: Path, table: str) -> pl.LazyFrame | None:
-    """Lazy scan of one table, or None when it has no Parquet files: the dataset's own
-    files only (``<table>/level-<L>/part-*.parquet``; a file of another name put there is
-    not read). Every file stores its ``level``."""
+def _part_files(root: Path, table: str) -> list[Path]:
+    """The dataset's own files of one table (``<table>/level-<L>/part-*.parquet``; a file of
+    another name put there is not read), sorted."""
     d = root / table
-    files = sorted(p for p in d.glob(f"{LEVEL_DIR_GLOB}/part-*.parquet") if p.is_file())
+    return sorted(p for p in d.glob(f"{LEVEL_DIR_GLOB}/part-*.parquet") if p.is_file())
+
+
+def _scan(root: Path, table: str) -> pl.LazyFrame | None:
+    """Lazy scan of one table, or None when it has no Parquet files (:func:`_part_files`).
+    Every file stores its ``level``."""
+    files = _part_files(root, table)
     if not files:
         return None
     return pl.scan_parquet([str(p) for p in files], hive_partitioning=False)
