@@ -61,7 +61,9 @@ def _fsync_dir(d: Path) -> None:
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str], durable: bool = True) -> Iterator[Path]:
     """Yield a temp path beside ``path``; when the block succeeds, the temp file replaces
-    ``path`` (fsynced first if ``durable``); when it raises, the temp file is removed."""
+    ``path`` (fsynced first if ``durable``); when it raises, the temp file is removed. An
+    OSError that names no file (a writer's "No space left on device") is raised naming
+    ``path``."""
     path = Path(path)
     tmp = temp_path(path)
     try:
@@ -75,6 +77,10 @@ def atomic_output(path: str | os.PathLike[str], durable: bool = True) -> Iterato
         os.replace(tmp, path)
         if durable:
             _fsync_dir(path.parent)
+    except OSError as err:
+        if err.filename is not None:
+            raise
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from err
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()

@@ -8,7 +8,9 @@ and a build without a manifest to trust checks a reused job's files against it."
 
 from __future__ import annotations
 
+import errno
 import json
+import shutil
 from pathlib import Path
 
 import pyarrow as pa
@@ -62,9 +64,26 @@ def check_recorded(path: Path, record_file: Path) -> None:
         )
 
 
+def save_state(state: dict, tmp: Path, path: Path) -> None:
+    """``torch.save`` of a state dict to ``tmp`` (the temp file of ``path``). torch reports a
+    failed write, a full disk among them, as a RuntimeError of its zip writer: raised as an
+    OSError naming ``path`` and the space left on its disk."""
+    try:
+        torch.save(state, tmp)
+    except RuntimeError as err:
+        free = shutil.disk_usage(tmp.parent).free
+        why = " ".join(str(err).split())[:200] or type(err).__name__
+        code = errno.ENOSPC if free < _LOW_SPACE else errno.EIO
+        msg = f"cannot write the checkpoint ({why}); {free:,} bytes free on its disk"
+        raise OSError(code, msg, str(path)) from None
+
+
+_LOW_SPACE = 2**20  # bytes free under which a failed write is taken for a full disk
+
+
 def save_policy(policy: Policy, path: Path) -> None:
     with atomic_output(path, durable=False) as tmp:
-        torch.save(policy.state_dict(), tmp)
+        save_state(policy.state_dict(), tmp, path)
 
 
 def load_state(path: Path) -> dict:

@@ -13,7 +13,7 @@ import torch
 
 from ..config import ONCOMING_MIN_MPS, Spec
 from ..io import atomic_dir, atomic_write_text, content_key
-from .checkpoints import RECORD_KEY, check_recorded, file_record, load_state
+from .checkpoints import RECORD_KEY, check_recorded, file_record, load_state, save_state
 from .jobs import _ONCOMING
 from .ppo import Policy, behaviour_clone
 
@@ -125,7 +125,7 @@ def fit_clone(spec: Spec, level: int, policy: Policy, root: Path) -> list[float]
         )  # fmt: skip
         state = {k: v for k, v in start.state_dict().items() if k.startswith(keep)}
         with atomic_dir(d) as tmp:
-            torch.save(state, tmp / "actor.pt")
+            save_state(state, tmp / "actor.pt", d / "actor.pt")
             record = {"actor.pt": file_record(tmp / "actor.pt")}
             doc = {"mse": mse, "samples": samples, RECORD_KEY: record}
             (tmp / "bc.json").write_text(json.dumps(doc))

@@ -365,6 +365,49 @@ def test_the_loaders_name_a_malformed_manifest_entry(copy: Path):
     assert entry["path"] in str(err.value)
 
 
+def test_a_full_disk_while_rolling_out_names_the_file(copy: Path, monkeypatch):
+    """A writer's OSError without a file name ("No space left on device" from the Parquet
+    writer) reaches the command naming the file it was writing; the shard's files stay
+    unfinished (no file of it looks finished)."""
+    import errno
+
+    from pemn_datagen.data import tables
+    from pemn_datagen.pipeline.build import run_shard
+
+    def full(table, tmp, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tables.pq, "write_table", full)
+    spec = load_spec(SMOKE)
+    shard = plan_shards(spec)[0]
+    for f in shard.files(copy).values():
+        f.unlink()
+    with pytest.raises(OSError, match="No space left") as err:
+        run_shard(spec.model_dump(mode="json"), str(copy), shard)
+    tables_of = {str(f) for t, f in shard.files(copy).items() if t != "mcap"}
+    assert err.value.filename in tables_of
+    assert not any(f.exists() for f in shard.files(copy).values())
+
+
+def test_a_full_disk_while_saving_a_checkpoint_names_it(tmp_path: Path, monkeypatch):
+    """torch reports a full disk as a RuntimeError of its zip writer ("unexpected pos 64 vs
+    0", seen on a full tmpfs): raised as an OSError naming the checkpoint, and no temp file
+    is left."""
+    from pemn_datagen.rl import checkpoints
+
+    def full(obj, f, *args, **kwargs):
+        Path(f).write_bytes(b"PK")  # what torch leaves before it fails
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(checkpoints.torch, "save", full)
+    policy = checkpoints.Policy("ippo", 8, 2, [4], False, 0.0)
+    path = tmp_path / "policy.pt"
+    with pytest.raises(OSError, match="cannot write the checkpoint") as err:
+        checkpoints.save_policy(policy, path)
+    assert err.value.filename == str(path)
+    assert list(tmp_path.iterdir()) == []
+
+
 # ------------------------------------------------------------------ one build at a time
 def test_a_second_concurrent_build_is_refused_at_once(copy: Path):
     before = data_hashes(copy)
