@@ -459,11 +459,21 @@ def build(
     ] = False,
     level: LevelOpt = None,
     set_: SetOpt = None,
+    force_resources: Annotated[
+        bool,
+        typer.Option(
+            "--force-resources",
+            help="Build even when the memory estimated from the spec exceeds what this "
+            "machine has available (the build is refused before training otherwise)",
+        ),
+    ] = False,
 ) -> None:
     """The main job: train the population and write its dataset; resumes where it stopped.
 
     Trains the population, rolls it out over randomized maps into Parquet and MCAP shards,
-    writes the manifest and renders the report. A rerun reuses every finished part.
+    writes the manifest and renders the report. A rerun reuses every finished part. The
+    memory the spec needs is estimated first and the build refused, with both figures,
+    when this machine cannot hold it (--force-resources builds anyway).
 
     Example:
 
@@ -502,7 +512,7 @@ def build(
 
         try:
             summary = build(s, root, executor, workers, overwrite, address, levels, progress,
-                            jobs=jobs)  # fmt: skip
+                            jobs=jobs, force_resources=force_resources)  # fmt: skip
         except BuildError as err:
             _fail(f"error: {err}", 1)
     table = Table(title=f"{root} (spec {s.spec_hash()})")

@@ -329,17 +329,26 @@ def build(
     progress: Callable[[str, int, int, str], None] | None = None,
     report: bool = True,
     jobs: int = 1,
+    force_resources: bool = False,
 ) -> BuildSummary:
     """Build the dataset of ``spec`` into ``root`` (resuming an interrupted build).
     ``progress(stage, done, total, text)`` is called as work finishes. ``executor`` runs
     the population's jobs and the rollout shards: ``local`` (``jobs`` population jobs side
     by side, ``workers`` shard processes) or ``ray`` (the cluster at ``address``, else a
-    local Ray instance of ``workers`` CPUs)."""
+    local Ray instance of ``workers`` CPUs). A build that this machine's memory cannot
+    hold (``resources.check_memory``) is refused before anything runs, unless
+    ``force_resources``; on a Ray cluster the memory is the cluster's and is not checked."""
     if executor not in ("local", "ray"):
         raise BuildError(f"--executor: unknown executor {executor!r}; use local or ray")
     workers = workers or os.cpu_count() or 1
     root = Path(root).absolute()  # shard paths are joined to it; manifest paths are relative
     owner(root)  # a foreign directory is refused before anything is written into it
+    if not force_resources and not (executor == "ray" and address):
+        from .resources import check_memory
+
+        # a local Ray instance runs the population as ``workers`` tasks
+        pop_workers = jobs if executor == "local" else workers
+        check_memory(spec, plan_shards(spec, levels), levels, pop_workers, workers, root)
     root.mkdir(parents=True, exist_ok=True)
     with locked(root):
         claim(root, spec.spec_hash(), overwrite)
