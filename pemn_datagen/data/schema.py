@@ -339,11 +339,11 @@ def first_unreadable(files: Iterable[str | PathLike[str]]) -> tuple[Path, str] |
         try:
             pq.read_table(f)
         except (OSError, pa.ArrowException) as exc:
-            return Path(f), _first_line(exc)
+            return Path(f), _one_line(exc)
     return None
 
 
-def _first_line(exc: BaseException) -> str:
+def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return (text or type(exc).__name__)[:300]
 
@@ -358,6 +358,8 @@ def naming_unreadable(files: Callable[[], Iterable[str | PathLike[str]]]) -> Ite
     try:
         yield
     except (pl.exceptions.PolarsError, pa.ArrowException, OSError) as exc:
+        if isinstance(exc, OSError) and exc.filename is not None:
+            raise  # it names its file already (a write, or a file that cannot be opened)
         bad = first_unreadable(files())
         if bad is None:
             raise
