@@ -112,6 +112,16 @@ JobsOpt = Annotated[
 ]
 
 
+ForceResourcesOpt = Annotated[
+    bool,
+    typer.Option(
+        "--force-resources",
+        help="Go ahead even when the memory estimated from the spec exceeds what this machine "
+        "has available (refused before training otherwise)",
+    ),
+]
+
+
 def _dataset_root(spec: Spec, out: Path | None) -> Path:
     """The dataset directory of a command that takes a spec: ``--out``, or else
     ``datasets/<spec name>`` (where ``build`` writes it)."""
@@ -307,13 +317,15 @@ def train(
     executor: ExecutorOpt = "local",
     jobs: JobsOpt = 2,
     address: AddressOpt = None,
+    force_resources: ForceResourcesOpt = False,
 ) -> None:
     """Train the population only, reusing finished jobs (build does this first).
 
     Per level: a personality-conditioned PeMN base, a fine-tune per personality pair, and
     the baselines, written under the dataset's population/ folder. A job starts as soon as
     what it starts from exists: --jobs N side by side on this machine, or as Ray tasks with
-    --executor ray [--address HOST:PORT] (every node must see the output directory).
+    --executor ray [--address HOST:PORT] (every node must see the output directory). The
+    memory the jobs need is estimated first, as build does (--force-resources goes ahead).
 
     Example:
 
@@ -366,6 +378,10 @@ def train(
         t0 = time.perf_counter()
         try:
             owner(out)  # a foreign directory is refused before anything is written into it
+            if not force_resources and not (executor == "ray" and address):
+                from .pipeline.resources import check_memory
+
+                check_memory(s, [], levels, jobs, 1, out.absolute(), planned=planned)
             out.mkdir(parents=True, exist_ok=True)
             with locked(out):
                 if claim(out, None, False) is None:
@@ -459,14 +475,7 @@ def build(
     ] = False,
     level: LevelOpt = None,
     set_: SetOpt = None,
-    force_resources: Annotated[
-        bool,
-        typer.Option(
-            "--force-resources",
-            help="Build even when the memory estimated from the spec exceeds what this "
-            "machine has available (the build is refused before training otherwise)",
-        ),
-    ] = False,
+    force_resources: ForceResourcesOpt = False,
 ) -> None:
     """The main job: train the population and write its dataset; resumes where it stopped.
 

@@ -91,19 +91,20 @@ def _clone_bytes(spec: Spec, level: int, cars: int) -> tuple[int, str]:
 
 def estimate_memory(
     spec: Spec, shards: Sequence, levels: list[int] | None = None, jobs: int = 1,
-    workers: int = 1, root: Path | None = None,
+    workers: int = 1, root: Path | None = None, planned: list | None = None,
 ) -> list[Estimate]:  # fmt: skip
     """The population's and the rollouts' memory: ``jobs`` training processes, ``workers``
     rollout processes recording ``shards`` (``build.plan_shards``), each stage's processes
-    at most its tasks. With ``root``, the population's jobs already finished there are left
-    out (a resumed build trains only the others)."""
+    at most its tasks. The population is ``planned`` (``rl.jobs.plan``; default: every job
+    of ``levels``); with ``root``, its jobs already finished there are left out (a resumed
+    build trains only the others)."""
     from ..data.record import BOOL_COLUMNS, FLOAT_COLUMNS
     from ..rl.graph import population_graph
     from ..rl.jobs import plan
 
     lvs = [spec.level(x) for x in levels] if levels else list(spec.levels)
     out = []
-    nodes = population_graph(spec, plan(spec, [lv.level for lv in lvs]))
+    nodes = population_graph(spec, planned or plan(spec, [lv.level for lv in lvs]))
     todo = [n for n in nodes if n.job is not None and not (root and n.done(root))]
     if todo:
         worst = (0, "")
@@ -160,12 +161,13 @@ def available_memory() -> int | None:
 def check_memory(
     spec: Spec, shards: Sequence, levels: list[int] | None = None, jobs: int = 1,
     workers: int = 1, root: Path | None = None, available: int | None = None,
+    planned: list | None = None,
 ) -> list[Estimate]:  # fmt: skip
     """:class:`ResourceError` with the needed and the available figures when a stage's
     estimate (:func:`estimate_memory`) exceeds ``available`` (default:
     :func:`available_memory`; nothing is checked when it cannot be read); else the
     estimates."""
-    est = estimate_memory(spec, shards, levels, jobs, workers, root)
+    est = estimate_memory(spec, shards, levels, jobs, workers, root, planned)
     have = available_memory() if available is None else available
     if have is None:
         return est
@@ -176,6 +178,6 @@ def check_memory(
                 f"memory: the {e.stage} stage needs about {_gib(e.total)} ({procs}{e.detail}); "
                 f"this machine has {_gib(have)} available. Lower training.num_envs or "
                 "training.ppo.rollout_steps (or --jobs / --workers), or pass --force-resources "
-                "to build anyway. Nothing was written"
+                "to go ahead anyway. Nothing was written"
             )
     return est

@@ -94,3 +94,17 @@ def test_the_cli_refuses_in_one_line_and_force_resources_goes_ahead(tmp_path, mo
     r = CliRunner().invoke(app, [*args, "--force-resources"])
     assert r.exit_code == 0, r.output
     assert calls == [(tmp_path / "ds").absolute()]
+
+
+def test_train_refuses_the_same_way(tmp_path, monkeypatch):
+    """``train`` trains the same population: refused in one line before anything is
+    written."""
+    monkeypatch.setattr(resources, "available_memory", lambda: 32 * GIB)
+    out = tmp_path / "pop"
+    args = ["train", "smoke", "--out", str(out), "--level", "1", "--algo", "ippo"]
+    r = CliRunner().invoke(app, [*args, *(x for s in HUGE for x in ("--set", s))])
+    assert r.exit_code == 1, r.output
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: memory: the population stage needs about 188.9 GiB")
+    assert "32.0 GiB available" in lines[-1]
+    assert not out.exists()
