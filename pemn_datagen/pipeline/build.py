@@ -10,8 +10,10 @@ record, and rebuilds it otherwise; (3) ``manifest.json`` with every file's sha25
 shards' from their records), written last and replaced atomically; (4) the dataset card
 ``README.md`` (``card``), from the manifest; (5) ``report/``.
 
-The output directory is checked and locked first (``outdir``): a build writes only into an
-absent or empty directory or one of its own, one build at a time.
+The memory the spec needs is estimated first and a build this machine cannot hold is
+refused (``resources``); then the output directory is checked and locked (``outdir``): a
+build writes only into an absent or empty directory or one of its own, one build at a
+time. A ``--level`` build adds to the dataset: the manifest keeps the other levels' entries.
 
 Shards run on an executor: ``local`` (a process pool, one thread per worker) or ``ray``
 (the same function as Ray tasks). Every shard is a pure function of (spec, shard), so the
