@@ -35,8 +35,16 @@ import polars as pl
 
 from ..scenario import box_corners
 from ..stats import wilson
-from .manifest import MANIFEST, DatasetError, checked_table_files, package_version, read_manifest
+from .manifest import (
+    MANIFEST,
+    DatasetError,
+    checked_table_files,
+    package_version,
+    read_manifest,
+    table_files,
+)
 from .record import time_to_collision
+from .schema import naming_unreadable
 
 __all__ = [
     "CAR_FEATURES",
@@ -467,8 +475,14 @@ def diversity(
 ) -> dict:  # fmt: skip
     """The diversity report of a dataset (see the module docstring), as plain data:
     ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``;
-    ``on_progress(done, total, file name)`` as it reads the steps files."""
-    cars, styles = car_features(root, on_progress=on_progress)
+    ``on_progress(done, total, file name)`` as it reads the steps files. A table file that
+    cannot be read is :class:`DatasetError` naming it."""
+    entries = read_manifest(root)["files"]
+    tables = ("steps", "agents", "episodes", "maps")
+    with naming_unreadable(
+        lambda: [f for t in tables for f in table_files(Path(root), entries, t)]
+    ):
+        cars, styles = car_features(root, on_progress=on_progress)
     out: dict = {
         "car_features": list(CAR_FEATURES),
         "data_key": data_key(root, levels),

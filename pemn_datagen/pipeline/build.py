@@ -10,8 +10,10 @@ record, and rebuilds it otherwise; (3) ``manifest.json`` with every file's sha25
 shards' from their records), written last and replaced atomically; (4) the dataset card
 ``README.md`` (``card``), from the manifest; (5) ``report/``.
 
-The output directory is checked and locked first (``outdir``): a build writes only into an
-absent or empty directory or one of its own, one build at a time.
+The memory the spec needs is estimated first and a build this machine cannot hold is
+refused (``resources``); then the output directory is checked and locked (``outdir``): a
+build writes only into an absent or empty directory or one of its own, one build at a
+time. A ``--level`` build adds to the dataset: the manifest keeps the other levels' entries.
 
 Shards run on an executor: ``local`` (a process pool, one thread per worker) or ``ray``
 (the same function as Ray tasks). Every shard is a pure function of (spec, shard), so the
@@ -24,6 +26,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -218,7 +221,7 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
     if rec.is_file():
         try:
             doc = json.loads(rec.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             return None, f"{rec.relative_to(root).as_posix()}: unreadable shard record"
     if isinstance(doc, dict) and doc.get("complete") is True:
         recorded = {e.get("path"): e for e in doc.get("files", []) if isinstance(e, dict)}
@@ -328,17 +331,26 @@ def build(
     progress: Callable[[str, int, int, str], None] | None = None,
     report: bool = True,
     jobs: int = 1,
+    force_resources: bool = False,
 ) -> BuildSummary:
     """Build the dataset of ``spec`` into ``root`` (resuming an interrupted build).
     ``progress(stage, done, total, text)`` is called as work finishes. ``executor`` runs
     the population's jobs and the rollout shards: ``local`` (``jobs`` population jobs side
     by side, ``workers`` shard processes) or ``ray`` (the cluster at ``address``, else a
-    local Ray instance of ``workers`` CPUs)."""
+    local Ray instance of ``workers`` CPUs). A build that this machine's memory cannot
+    hold (``resources.check_memory``) is refused before anything runs, unless
+    ``force_resources``; on a Ray cluster the memory is the cluster's and is not checked."""
     if executor not in ("local", "ray"):
         raise BuildError(f"--executor: unknown executor {executor!r}; use local or ray")
     workers = workers or os.cpu_count() or 1
     root = Path(root).absolute()  # shard paths are joined to it; manifest paths are relative
     owner(root)  # a foreign directory is refused before anything is written into it
+    if not force_resources and not (executor == "ray" and address):
+        from .resources import check_memory
+
+        # a local Ray instance runs the population as ``workers`` tasks
+        pop_workers = jobs if executor == "local" else workers
+        check_memory(spec, plan_shards(spec, levels), levels, pop_workers, workers, root)
     root.mkdir(parents=True, exist_ok=True)
     with locked(root):
         claim(root, spec.spec_hash(), overwrite)
@@ -365,6 +377,9 @@ def _build(
 
     previous = _previous_manifest(root, spec)  # kept in place until the new one replaces it
     known = {e["path"]: e for e in previous["files"] if isinstance(e, dict)} if previous else {}
+    # a --level build adds to the dataset: the levels it does not rebuild keep the entries
+    # the previous manifest gave them, checked before anything is written
+    kept = _other_levels(root, spec, levels, known)
     write_marker(root, spec.spec_hash())
     _remove_temp_files(root)
     summary = BuildSummary(root)
@@ -437,9 +452,9 @@ def _build(
     # 3. manifest, last of the data
     t0 = time.perf_counter()
     shard_entries = [e for s in shards for e in entries[s]]
-    files = shard_entries + population_entries
+    files = shard_entries + population_entries + kept
     files += [file_entry(root, s.record(root)) for s in shards]
-    counts = _counts(root, shards)
+    counts = _counts(root, files)
     summary.episodes, summary.agent_steps = counts["episodes"], counts["agent_steps"]
     summary.outcomes = counts["outcomes"]
     for e in files:
@@ -488,40 +503,102 @@ def _build(
     return summary
 
 
+_CLONE_SCORE = re.compile(r"^val-seed\d+-episodes\d+\.json$")  # rl.clone.fit_candidate's
+
+
 def _population_entries(root: Path, job_dirs: list[Path], known: dict[str, dict]) -> list[dict]:
     """Manifest entries of the planned population jobs' files and the warm-start caches of
     their levels (a job of another spec or recipe left in population/ is not part of the
-    dataset). A file that the previous manifest of this spec lists with other bytes is
-    damaged: refused, never re-hashed into the new manifest."""
+    dataset). Each file is vouched for by the previous manifest of this spec (its entry,
+    checked), or else by its directory's own record (a job's ``job.json``, a clone's
+    ``bc.json``: the size and sha256 of every file written before it), checked; the record
+    itself and a clone's validation scores (JSON read as data) are hashed now. A file that
+    neither vouches for (damaged, planted, or of a job that records no hashes) is refused,
+    never hashed into the new manifest."""
+    from ..rl.checkpoints import read_record
+
     levels = {d.parent for d in job_dirs}
     dirs = list(job_dirs) + [b for lv in levels for b in lv.glob("bc-*") if b.is_dir()]
     out = []
     for d in dirs:
         if is_temp(d):
             continue
+        clone = d.name.startswith("bc-")
+        record_file = d / ("bc.json" if clone else "job.json")
+        record = read_record(record_file)
+        retrain = f"remove its job directory {d} to retrain it. Nothing was deleted"
         for p in sorted(q for q in d.rglob("*") if q.is_file()):
             old = known.get(p.relative_to(root).as_posix())
-            if old is None:  # not in the previous manifest: hashed now
-                try:
-                    out.append(file_entry(root, p))
-                except DatasetError as err:
-                    raise BuildError(f"{err}; remove its job directory {d} to retrain it") from None
+            if old is not None:  # the previous manifest vouches for its bytes
+                if (why := entry_mismatch(root, old)) is not None:
+                    raise BuildError(f"{root}/{why} (damaged or replaced); {retrain}")
+                out.append(old)
                 continue
-            if (why := entry_mismatch(root, old)) is not None:
+            try:
+                e = file_entry(root, p)
+            except DatasetError as err:
+                raise BuildError(f"{err}; {retrain}") from None
+            name = p.relative_to(d).as_posix()
+            if p == record_file or (clone and _CLONE_SCORE.match(name)):
+                out.append(e)
+                continue
+            if record is None:
                 raise BuildError(
-                    f"{root}/{why} (damaged or replaced); remove its job directory {d} to "
-                    "retrain it. Nothing was deleted"
+                    f"{p}: no record of its bytes (no manifest of this spec lists it, and "
+                    f"{record_file.name} records no file hashes); {retrain}"
                 )
-            out.append(old)  # its bytes are the ones the manifest vouched for
+            want = record.get(name)
+            if want is None:
+                raise BuildError(
+                    f"{p}: not a file of the job ({record_file.name} does not list it; planted "
+                    f"or left by another program): remove it, or {retrain}"
+                )
+            if (e["bytes"], e["sha256"]) != (want.get("bytes"), want.get("sha256")):
+                raise BuildError(
+                    f"{p}: altered: its size or sha256 differs from {record_file.name} (damaged "
+                    f"or replaced); {retrain}"
+                )
+            out.append(e)
     return out
 
 
-def _counts(root: Path, shards: list[Shard]) -> dict:
-    """Episode, agent-step and outcome totals read back from the written tables."""
-    from ..data.manifest import table_counts
+def _counts(root: Path, entries: list[dict]) -> dict:
+    """Episode, agent-step and outcome totals read back from the tables the manifest's
+    ``entries`` list."""
+    from ..data.manifest import table_counts, table_files
 
-    files = [s.files(root) for s in shards]
-    return table_counts([f["agents"] for f in files], [f["steps"] for f in files])
+    return table_counts(table_files(root, entries, "agents"), table_files(root, entries, "steps"))
+
+
+_LEVEL_PATH = re.compile(r"^[a-z]+/level[-=](?P<level>\d+)/")  # steps/level-1/, shards/level=1/
+
+
+def entry_level(rel: str) -> int | None:
+    """The level a manifest path belongs to (``steps/level-1/...``, ``population/level=1/...``,
+    ``shards/level=1/...``); None for a path of no level."""
+    m = _LEVEL_PATH.match(rel)
+    return None if m is None else int(m["level"])
+
+
+def _other_levels(
+    root: Path, spec: Spec, levels: list[int] | None, known: dict[str, dict]
+) -> list[dict]:
+    """The previous manifest's entries of the spec's levels that a ``--level`` build does not
+    rebuild, each file checked against its entry: they stay in the new manifest. A file no
+    longer as listed is refused (the manifest must neither vouch for it nor drop it)."""
+    if not levels:
+        return []
+    others = {lv.level for lv in spec.levels} - set(levels)
+    kept = [e for rel, e in sorted(known.items()) if entry_level(rel) in others]
+    bad = [(entry_level(e["path"]), why) for e in kept if (why := entry_mismatch(root, e))]
+    if bad:
+        lv, why = bad[0]
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise BuildError(
+            f"{root}/{why}{more}: level {lv} is not rebuilt by this --level build; rebuild it "
+            f"with --level {lv} or without --level. Nothing was changed"
+        )
+    return kept
 
 
 def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:

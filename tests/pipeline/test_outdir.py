@@ -151,6 +151,33 @@ def test_a_dataset_without_shard_records_is_reused_against_its_manifest(copy: Pa
     assert (copy / "shards").is_dir() and verify(copy) == []
 
 
+def test_a_level_rerun_adds_to_the_dataset(copy: Path):
+    """``--level 1`` after a full build: the manifest keeps vouching for level 3 (its files
+    checked, still as listed), with the same entries and counts; verify passes."""
+    before = json.loads((copy / MANIFEST).read_text())
+    summary = build(load_spec(SMOKE), copy, workers=1, report=False, levels=[1])
+    assert summary.shards_run == 0
+    after = json.loads((copy / MANIFEST).read_text())
+    assert after["files"] == before["files"]
+    assert after["counts"] == before["counts"] and after["totals"] == before["totals"]
+    assert verify(copy) == []
+
+
+def test_a_level_rerun_refuses_a_damaged_level_it_does_not_rebuild(copy: Path):
+    """A level-3 file damaged, then ``--level 1``: refused in one line naming the file (the
+    manifest would otherwise vouch for it or shrink); the manifest and every file stay."""
+    spec = load_spec(SMOKE)
+    shard = next(s for s in plan_shards(spec) if s.level == 3)
+    steps = shard.files(copy)["steps"]
+    steps.write_bytes(steps.read_bytes()[:-10])
+    ours = (BUILD_FILE, "build.lock")  # the marker and the lock: rewritten as they were
+    before = {k: v for k, v in _tree(copy).items() if k not in ours}
+    with pytest.raises(BuildError, match=r"level 3.*--level 3") as err:
+        build(spec, copy, workers=1, report=False, levels=[1])
+    assert steps.relative_to(copy).as_posix() in str(err.value)
+    assert {k: v for k, v in _tree(copy).items() if k not in ours} == before
+
+
 def test_a_rerun_keeps_the_first_builds_timings(copy: Path):
     first = json.loads((copy / MANIFEST).read_text())
     build(load_spec(SMOKE), copy, workers=1, report=False)
@@ -196,8 +223,9 @@ def test_a_damaged_checkpoint_is_one_line_and_nothing_is_deleted(copy: Path):
 
 
 def test_a_checkpoint_that_cannot_be_loaded_names_the_file(copy: Path):
-    """A shard to rebuild whose policy was replaced by one that is no state dict (both the
-    manifest and its entry edited to match, so only loading can tell): one line, exit 1."""
+    """A shard to rebuild whose policy was replaced by one that is no state dict (the job's
+    record, the manifest and its entries edited to match, so only loading can tell): one
+    line, exit 1."""
     import torch
 
     spec = load_spec(SMOKE)
@@ -205,18 +233,179 @@ def test_a_checkpoint_that_cannot_be_loaded_names_the_file(copy: Path):
     job = next(p for p in (copy / "population" / f"level={shard.level}").iterdir()
                if p.name.startswith("mappo"))  # fmt: skip
     torch.save([1, 2, 3], job / "policy.pt")
+    meta = json.loads((job / "job.json").read_text())
+    meta["files"]["policy.pt"] = {
+        "bytes": (job / "policy.pt").stat().st_size,
+        "sha256": sha256_file(job / "policy.pt"),
+    }
+    (job / "job.json").write_text(json.dumps(meta))
     doc = json.loads((copy / MANIFEST).read_text())
     for e in doc["files"]:
-        if e["path"] == (job / "policy.pt").relative_to(copy).as_posix():
-            e["bytes"], e["sha256"] = (
-                (job / "policy.pt").stat().st_size,
-                sha256_file(job / "policy.pt"),
-            )
+        if e["path"] in {(job / n).relative_to(copy).as_posix() for n in ("policy.pt", "job.json")}:
+            p = copy / e["path"]
+            e["bytes"], e["sha256"] = p.stat().st_size, sha256_file(p)
     (copy / MANIFEST).write_text(json.dumps(doc))
     shard.files(copy)["mcap"].unlink()
     line = _one_error_line(_cli("build", str(SMOKE), "--out", str(copy), "--workers", "1"))
     assert "policy.pt" in line and "not a state dict" in line
     assert (copy / MANIFEST).is_file()
+
+
+def _flip_a_bit(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def _lose_the_manifest(root: Path, how: str) -> None:
+    """No manifest to trust: removed, or its spec_hash edited (another spec's)."""
+    if how == "removed":
+        (root / MANIFEST).unlink()
+        return
+    doc = json.loads((root / MANIFEST).read_text())
+    doc["spec_hash"] = "0" * 16
+    (root / MANIFEST).write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("how", ["removed", "spec_hash edited"])
+def test_a_damaged_checkpoint_is_not_re_blessed_without_a_manifest(copy: Path, how: str):
+    """One bit flipped in a policy.pt, then no manifest to trust: the build checks the file
+    against its job's own record (job.json) and refuses it, naming it; no new manifest
+    vouches for it."""
+    job = next(p for p in (copy / "population" / "level=1").iterdir() if p.name.startswith("ippo"))
+    _flip_a_bit(job / "policy.pt")
+    _lose_the_manifest(copy, how)
+    with pytest.raises(BuildError, match=r"ippo-[0-9a-f]+/policy\.pt: altered.*job\.json"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
+    assert verify(copy) != []
+
+
+def test_a_checkpoint_is_loaded_only_as_its_job_recorded_it(built: Path, tmp_path: Path):
+    """load_policy (a parent's policy for a fine-tune, a shard's policy) checks policy.pt
+    against job.json first: a flipped bit that torch would load is refused, naming it."""
+    from pemn_datagen.rl.checkpoints import CheckpointError, load_policy
+
+    src = next(
+        p for p in (built / "population" / "level=1").iterdir() if p.name.startswith("pemn-base")
+    )
+    job = tmp_path / src.name
+    shutil.copytree(src, job)
+    load_policy(job)
+    _flip_a_bit(job / "policy.pt")
+    with pytest.raises(CheckpointError, match=r"policy\.pt: altered.*job\.json"):
+        load_policy(job)
+
+
+@pytest.mark.parametrize("how", ["kept", "removed", "spec_hash edited"])
+def test_a_file_planted_in_a_job_is_refused(copy: Path, how: str):
+    """A pickle planted in a job directory is no file of the job (its job.json does not list
+    it): refused with the file named, whether or not a manifest can be trusted."""
+    job = next(
+        p for p in (copy / "population" / "level=3").iterdir() if p.name.startswith("pemn-base")
+    )
+    (job / "extra.pt").write_bytes(b"\x80\x04cos\nsystem\n")
+    if how != "kept":
+        _lose_the_manifest(copy, how)
+    with pytest.raises(BuildError, match=r"extra\.pt: not a file of the job"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
+
+
+def test_a_job_without_file_records_needs_the_manifest(copy: Path):
+    """A job.json that records no file hashes (written by an earlier version) is reused
+    while the manifest vouches for its files; without the manifest it is refused, naming
+    the job and how to retrain it."""
+    meta = next((copy / "population" / "level=1").glob("mappo-*/job.json"))
+    doc = json.loads(meta.read_text())
+    doc.pop("files", None)
+    meta.write_text(json.dumps(doc))
+    entry = next(e for e in json.loads((copy / MANIFEST).read_text())["files"]
+                 if e["path"] == meta.relative_to(copy).as_posix())  # fmt: skip
+    entry |= {"bytes": meta.stat().st_size, "sha256": sha256_file(meta)}
+    doc = json.loads((copy / MANIFEST).read_text())
+    doc["files"] = [entry if e["path"] == entry["path"] else e for e in doc["files"]]
+    (copy / MANIFEST).write_text(json.dumps(doc))
+    assert build(load_spec(SMOKE), copy, workers=1, report=False).shards_run == 0
+    (copy / MANIFEST).unlink()
+    with pytest.raises(BuildError, match=r"mappo-[0-9a-f]+/[a-z]+\.[a-z]+: no record of its bytes"):
+        build(load_spec(SMOKE), copy, workers=1, report=False)
+
+
+# ------------------------------------------------------------------ readers name the file
+def _corrupt_the_footer(path: Path) -> None:
+    """Zero the Parquet footer (the schema and column metadata every reader reads), keeping
+    the closing magic bytes: the file still looks like Parquet."""
+    data = bytearray(path.read_bytes())
+    data[-300:-4] = bytes(296)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("command, table", [("report", "agents"), ("diversity", "steps")])
+def test_a_corrupt_table_file_is_one_line_naming_it(copy: Path, command: str, table: str):
+    """report over a corrupt agents file, diversity over a corrupt steps file (polars raised
+    a ComputeError with no file name): one line naming the file, exit 1."""
+    shard = next(s for s in plan_shards(load_spec(SMOKE)) if s.algo == "pemn")
+    bad = shard.files(copy)[table]
+    _corrupt_the_footer(bad)
+    line = _one_error_line(_cli(command, str(copy)))
+    assert str(bad) in line and "unreadable Parquet" in line
+
+
+def test_the_loaders_name_a_malformed_manifest_entry(copy: Path):
+    """A manifest entry with "bytes": "abc": the loaders stop with DatasetError naming the
+    file and the field (a TypeError from comparing sizes before)."""
+    from pemn_datagen.data import TrajectoryWindows
+    from pemn_datagen.data.manifest import DatasetError
+
+    doc = json.loads((copy / MANIFEST).read_text())
+    entry = next(e for e in doc["files"] if e["path"].startswith("steps/"))
+    entry["bytes"] = "abc"
+    (copy / MANIFEST).write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=r"'bytes' is 'abc'") as err:
+        TrajectoryWindows(copy, history=10, future=30)
+    assert entry["path"] in str(err.value)
+
+
+def test_a_full_disk_while_rolling_out_names_the_file(copy: Path, monkeypatch):
+    """A writer's OSError without a file name ("No space left on device" from the Parquet
+    writer) reaches the command naming the file it was writing; the shard's files stay
+    unfinished (no file of it looks finished)."""
+    import errno
+
+    from pemn_datagen.data import tables
+    from pemn_datagen.pipeline.build import run_shard
+
+    def full(table, tmp, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tables.pq, "write_table", full)
+    spec = load_spec(SMOKE)
+    shard = plan_shards(spec)[0]
+    for f in shard.files(copy).values():
+        f.unlink()
+    with pytest.raises(OSError, match="No space left") as err:
+        run_shard(spec.model_dump(mode="json"), str(copy), shard)
+    tables_of = {str(f) for t, f in shard.files(copy).items() if t != "mcap"}
+    assert err.value.filename in tables_of
+    assert not any(f.exists() for f in shard.files(copy).values())
+
+
+def test_a_full_disk_while_saving_a_checkpoint_names_it(tmp_path: Path, monkeypatch):
+    """torch reports a full disk as a RuntimeError of its zip writer ("unexpected pos 64 vs
+    0", seen on a full tmpfs): raised as an OSError naming the checkpoint, and no temp file
+    is left."""
+    from pemn_datagen.rl import checkpoints
+
+    def full(obj, f, *args, **kwargs):
+        Path(f).write_bytes(b"PK")  # what torch leaves before it fails
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(checkpoints.torch, "save", full)
+    policy = checkpoints.Policy("ippo", 8, 2, [4], False, 0.0)
+    path = tmp_path / "policy.pt"
+    with pytest.raises(OSError, match="cannot write the checkpoint") as err:
+        checkpoints.save_policy(policy, path)
+    assert err.value.filename == str(path)
+    assert list(tmp_path.iterdir()) == []
 
 
 # ------------------------------------------------------------------ one build at a time

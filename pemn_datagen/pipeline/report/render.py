@@ -13,6 +13,7 @@ import polars as pl
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
 
+from ...data.schema import naming_unreadable  # noqa: E402
 from .diversity import DIVERSITY_JSON, diversity_section  # noqa: E402
 from .figures import (  # noqa: E402
     _fmt_alpha,
@@ -35,6 +36,7 @@ from .tables import (  # noqa: E402
     STEP_COLUMNS,
     TAIL_STEPS,
     _agent_columns,
+    _part_files,
     _project,
     _scan,
     level_table,
@@ -204,7 +206,7 @@ def _diversity(root: Path, out: Path, on_progress: Progress | None = None) -> di
         return {}
     try:
         kept = json.loads((out / DIVERSITY_JSON).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         kept = None
     if isinstance(kept, dict) and kept.get("data_key") == key:
         return kept
@@ -215,8 +217,15 @@ def _diversity(root: Path, out: Path, on_progress: Progress | None = None) -> di
 def render_report(root: Path, on_progress: Progress | None = None) -> Path:
     """Write ``root/report/index.html`` and its PNG figures; returns the HTML path.
     ``on_progress(done, total, what)`` after each level's section, then as the diversity
-    measurement reads the steps files."""
+    measurement reads the steps files. A table file that cannot be read is
+    :class:`DatasetError` naming it."""
     root = Path(root)
+    tables = ("steps", "agents", "episodes", "maps")
+    with naming_unreadable(lambda: sorted(f for t in tables for f in _part_files(root, t))):
+        return _render_report(root, on_progress)
+
+
+def _render_report(root: Path, on_progress: Progress | None) -> Path:
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
     agents_lf = _scan(root, "agents")

@@ -72,13 +72,18 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 # ----------------------------------------------------------------------------- reading
 
 
-def _scan(root: Path, table: str) -> pl.LazyFrame | None:
-    """Lazy scan of one table, or None when it has no Parquet files: the files the
-    manifest lists, each checked against it (a file it does not list is not read, one that
-    changed is named in a :class:`DatasetError`). Every file stores its ``level``."""
+def _part_files(root: Path, table: str) -> list[Path]:
+    """The files of one table that the manifest lists, each checked against it: a file it
+    does not list is not read, one that changed is named in a :class:`DatasetError`."""
     from ...data.manifest import checked_table_files, read_manifest
 
-    files = checked_table_files(root, read_manifest(root)["files"], table)
+    return checked_table_files(root, read_manifest(root)["files"], table)
+
+
+def _scan(root: Path, table: str) -> pl.LazyFrame | None:
+    """Lazy scan of one table, or None when it has no Parquet files (:func:`_part_files`).
+    Every file stores its ``level``."""
+    files = _part_files(root, table)
     if not files:
         return None
     return pl.scan_parquet([str(p) for p in files], hive_partitioning=False)
