@@ -1023,7 +1023,7 @@ def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
     except OSError as err:
         raise SpecError(str(p), [("(file)", f"cannot read it: {err.strerror or err}")]) from None
     try:
-        data = yaml.safe_load(text)
+        data = _load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "(file)"
@@ -1037,6 +1037,27 @@ def load_spec(path: str | Path, overrides: list[str] | None = None) -> Spec:
     if overrides and isinstance(data, dict):
         data = apply_overrides(data, overrides, str(p))
     return parse_spec(data, str(p))
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping with a key twice (YAML keeps the last one
+    silently, so a spec's first value would be lost without a word)."""
+
+    def construct_mapping(self, node, deep=False):  # noqa: ANN001 (yaml's signature)
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice in one mapping", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def _load_yaml(text: str) -> object:
+    """A spec document, read safely (plain data only), every key given once."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
 
 
 def _merged(base: object, over: object) -> object:
@@ -1073,7 +1094,7 @@ def _extended(data: dict, path: Path, chain: list[Path]) -> dict:
     if not base_path.is_file():
         raise SpecError(str(path), [("extends", f"no such spec {parent!r} {_known()}")])
     try:
-        base = yaml.safe_load(base_path.read_text(encoding="utf-8"))
+        base = _load_yaml(base_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
         raise SpecError(str(path), [("extends", f"{base_path}: unreadable ({err})")]) from None
     except RecursionError:

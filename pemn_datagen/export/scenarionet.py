@@ -17,6 +17,7 @@ written here, and should be read only from a source one trusts.
 
 from __future__ import annotations
 
+import json
 import pickle
 from collections.abc import Mapping
 from pathlib import Path
@@ -318,7 +319,10 @@ class ScenarioNetFormat:
         by_split: dict[str, dict[str, dict]] = {}
         for e in sorted(entries, key=lambda e: e["path"]):
             split, name = e["path"].split("/", 1)
-            by_split.setdefault(split, {})[name] = _from_record(e["summary"])
+            # every summary as its shard record holds it (JSON), whether this run made it
+            # or read it back: the pickles are then the same bytes for a resumed export
+            record = json.loads(json.dumps(e["summary"]))
+            by_split.setdefault(split, {})[name] = _from_record(record)
         root_summary: dict[str, dict] = {}
         root_mapping: dict[str, str] = {}
         for split, summary in by_split.items():

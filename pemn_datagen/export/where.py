@@ -28,6 +28,8 @@ def parse_where(items: Sequence[str] | None) -> Filter:
         except yaml.YAMLError as exc:
             first = str(exc).splitlines()[0]
             raise ExportError(f"--where {item!r}: not a YAML value ({first})") from None
+        if where[key] is None:  # "policy=" would otherwise filter nothing, silently
+            raise ExportError(f"--where {item!r}: no value; give one, e.g. {key}=...")
     try:
         return Filter.of(where)
     except (TypeError, ValueError) as exc:

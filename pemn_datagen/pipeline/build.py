@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Spec
-from ..data.manifest import MANIFEST, DatasetError, entry_mismatch, file_entry, stage_label
+from ..data.manifest import CARD, MANIFEST, DatasetError, entry_mismatch, file_entry, stage_label
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
 from ..rl.workers import (
@@ -295,6 +295,7 @@ class BuildSummary:
     shards_skipped: int = 0
     shards_rebuilt: list[str] = field(default_factory=list)  # why each damaged one was
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # what the build left undone, and why
     bytes: dict[str, int] = field(default_factory=dict)
 
 
@@ -482,13 +483,19 @@ def _build(
         timings,
         extra,
     )
-    # 4. the dataset card (README.md), from the manifest and the tables it lists
-    from .card import write_card
+    # 4. the dataset card (README.md), from the manifest and the tables it lists; a
+    # README.md of the user's is left as it is, and the build goes on to the report
+    from .card import is_card, write_card
 
-    try:
-        write_card(root)
-    except DatasetError as err:
-        raise BuildError(f"{err}; the dataset itself is complete (manifest)") from None
+    if (root / CARD).exists() and not is_card(root / CARD):
+        note = f"card not written: {root / CARD} is not a pemn-datagen card (yours, left as it is)"
+        summary.notes.append(f"{note}; move it away and run pemn-datagen card")
+        log.warning(summary.notes[-1])
+    else:
+        try:
+            write_card(root)
+        except DatasetError as err:
+            raise BuildError(f"{err}; the dataset itself is complete (manifest)") from None
     # 5. the report, after the manifest: a report that fails loses no data
     if report:
         from .report import render_report
@@ -616,4 +623,5 @@ def summary_rows(summary: BuildSummary) -> list[tuple[str, str]]:
         rows.append((f"bytes {k}", f"{v / 2**20:,.1f} MiB"))
     for k, v in summary.stage_seconds.items():
         rows.append((f"time {stage_label(k)}", f"{v:,.1f} s"))
+    rows += [("note", n) for n in summary.notes]
     return rows

@@ -20,6 +20,7 @@ from the field metadata) for both the card and ``docs/schema.md``
 from __future__ import annotations
 
 import json
+import re
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -166,6 +167,24 @@ def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
         return _table_counts(agents, steps)
     except (OSError, pl.exceptions.PolarsError) as exc:
         raise DatasetError(root, f"cannot read the agents and steps tables ({exc})") from exc
+
+
+def _check_spec(root: Path, doc: Mapping[str, Any]) -> None:
+    """The card writes the manifest's spec, spec hash and package version into Markdown:
+    the spec must be a valid one whose hash is the manifest's, and the version a version,
+    else the manifest was edited (:class:`DatasetError`), and nothing of it is written."""
+    from ..config import SpecError, parse_spec
+
+    try:
+        want = parse_spec(doc.get("spec"), str(root / MANIFEST)).spec_hash()
+    except SpecError as err:
+        raise DatasetError(root / MANIFEST, f"its spec is not a valid spec ({err})") from None
+    if doc.get("spec_hash") != want:
+        raise DatasetError(root / MANIFEST, f"spec_hash {doc.get('spec_hash')!r} is not its "
+                           f"spec's ({want}): edited or damaged; rebuild the dataset")  # fmt: skip
+    version = doc.get("package_version", "unknown")
+    if not (isinstance(version, str) and re.fullmatch(r"[0-9A-Za-z.+_-]{1,40}", version)):
+        raise DatasetError(root / MANIFEST, f"package_version {version!r} is not a version")
 
 
 def _check_counts(root: Path, doc: Mapping[str, Any]) -> None:
@@ -683,6 +702,7 @@ def card_text(root: str | Path) -> str:
             f"schema version {doc.get('schema_version')!r} is not supported (this pemn-datagen "
             f"reads version {SCHEMA_VERSION}); rebuild the dataset",
         )
+    _check_spec(root, doc)
     _check_counts(root, doc)
     f = _Facts(root, doc, table_counts(root, doc))
     sections = [

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import json
+import pickle
 import shutil
 from pathlib import Path
 
@@ -91,6 +92,11 @@ def load_state(path: Path) -> dict:
     :class:`CheckpointError` naming the file when it cannot be."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # what the safe loader refuses: objects beyond tensors
+        raise CheckpointError(
+            f"{path}: not a pemn-datagen checkpoint: it holds objects other than tensors, "
+            "which were refused unread; do not load it with weights_only=False"
+        ) from None
     except Exception as err:  # torch raises many kinds for a damaged or foreign file
         why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(f"{path}: cannot load the checkpoint ({why[:300]})") from None

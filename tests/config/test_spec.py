@@ -422,3 +422,17 @@ def test_a_spawn_speed_past_the_bound_never_reaches_the_engine():
     started) is refused by validation, naming the field."""
     with pytest.raises(SpecError, match=r"levels\[0\]\.spawn\.speed_mps\[0\]"):
         load_spec("smoke", ["levels.0.spawn.speed_mps=[1e300, 1e300]"])
+
+
+def test_a_key_given_twice_is_a_problem_naming_its_line(tmp_path):
+    """YAML keeps the last of a repeated key silently; a spec names it instead, in the file
+    and in a spec it extends."""
+    p = tmp_path / "dup.yaml"
+    p.write_text("extends: smoke\nseed: 1\ntraining:\n  threads: 1\n  threads: 2\n")
+    with pytest.raises(SpecError, match=r"line 5: not valid YAML: key 'threads' given twice"):
+        load_spec(p)
+    (tmp_path / "base.yaml").write_text("name: base\nseed: 1\nseed: 2\n")
+    child = tmp_path / "child.yaml"
+    child.write_text("extends: base.yaml\n")
+    with pytest.raises(SpecError, match="extends.*given twice"):
+        load_spec(child)

@@ -102,3 +102,21 @@ def test_another_export_into_the_same_directory_is_refused(built, tmp_path, shor
         export_dataset(built, "av2", tmp_path / "busy")
     with pytest.raises(ExportError, match="inside the dataset"):
         export_dataset(built, "av2", built / "exports")
+
+
+def test_a_resumed_scenarionet_export_writes_the_same_index_bytes(built, tmp_path):
+    """The summary and mapping pickles of a resumed export (a scenario deleted and
+    rewritten) are the bytes of a clean one, not only equal objects."""
+    out = tmp_path / "sn"
+    export_dataset(built, "scenarionet", out)
+    original = _contents(out)
+    victim = sorted(out.glob("*/sd_*.pkl"))[2]
+    victim.unlink()
+    again = export_dataset(built, "scenarionet", out)
+    assert again.written == 1
+    after = _contents(out)
+    index = [k for k in original if k.endswith(("dataset_summary.pkl", "dataset_mapping.pkl"))]
+    assert index and all(after[k] == original[k] for k in index)
+    assert {k: v for k, v in after.items() if not k.startswith("shards/")} == {
+        k: v for k, v in original.items() if not k.startswith("shards/")
+    }

@@ -52,6 +52,9 @@ def test_parse_where_reads_yaml_values_as_the_loaders_mapping():
         (["level=one"], "expected integers"),
         (["level=99999999999999999999999"], "outside the column's int32 range"),
         (["outcome=crash"], "unknown outcomes ['crash']"),
+        (["alpha=.nan"], "NaN is not a bound"),
+        (["alpha=[0, .nan]"], "NaN is not a bound"),
+        (["policy="], "no value"),
     ):
         with pytest.raises(ExportError, match=r"^--where"):
             parse_where(items)

@@ -211,3 +211,38 @@ def test_the_card_of_a_rule_only_dataset_describes_no_training(rule_only: Path):
                     "as good as the training budget"):  # fmt: skip
         assert trained not in text, trained
     assert not (rule_only / "population").exists()
+
+
+def test_a_build_over_a_readme_of_the_users_goes_on_to_the_report(copy: Path):
+    """A README.md of the user's in the dataset directory is left as it is; the build
+    finishes (the report too) and says why it wrote no card."""
+    mine = copy / CARD
+    mine.write_text("# my notes about this data\n")
+    (copy / "report" / "index.html").unlink()
+    r = _cli("build", str(ROOT / "specs" / "smoke.yaml"), "--out", str(copy))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert mine.read_text() == "# my notes about this data\n"
+    assert (copy / "report" / "index.html").is_file()
+    assert "card not written" in r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("edit", ["name", "hash", "version"])
+def test_a_tampered_manifest_string_never_reaches_the_card(copy: Path, edit: str):
+    """The card writes the manifest's spec name, spec hash and version into Markdown: an
+    edited one (a name with markup, a hash that is not its spec's, a version with a line
+    break) is refused, naming the manifest, and the card is left as it was."""
+    before = (copy / CARD).read_text()
+    path = copy / "manifest.json"
+    doc = json.loads(path.read_text())
+    bad = "<script>alert(1)</script>\n# owned"
+    if edit == "name":
+        doc["spec"]["name"] = bad
+    elif edit == "hash":
+        doc["spec_hash"] = "0123456789abcdef"
+    else:
+        doc["package_version"] = bad
+    path.write_text(json.dumps(doc))
+    r = _cli("card", str(copy))
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert str(path) in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert (copy / CARD).read_text() == before

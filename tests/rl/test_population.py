@@ -99,3 +99,26 @@ def test_checkpoint_selection_keeps_the_best_validation_checkpoint(smoke, tmp_pa
     assert max(scores.values()) >= pair["rule_score"] - 0.02 or last["agent_steps"] >= 6000
     again = pair_success(spec, 1, load_policy(dirs["level1/pemn-0.0-1.0"]), [(0.0, 1.0)], 8)[0]
     assert again == pytest.approx(max(scores.values()))
+
+
+class _Payload:
+    """An object a checkpoint must never bring back (torch.save pickles it)."""
+
+    def __reduce__(self):
+        return (print, ("this must not run",))
+
+
+def test_a_checkpoint_with_objects_beyond_tensors_is_refused_as_foreign(tmp_path):
+    """The safe loader refuses a pickle of other objects unread, and says it is not a
+    checkpoint of this package, never torch's hint that weights_only=False would load it."""
+    import torch
+
+    from pemn_datagen.rl.checkpoints import CheckpointError, load_state
+
+    path = tmp_path / "policy.pt"
+    torch.save({"net": _Payload()}, path)
+    with pytest.raises(CheckpointError) as err:
+        load_state(path)
+    msg = str(err.value)
+    assert str(path) in msg and "not a pemn-datagen checkpoint" in msg
+    assert "will likely succeed" not in msg and "do not load it" in msg

@@ -65,7 +65,7 @@ def _range_of(value: Any, key: str) -> Range | None:
     if value is None:
         return None
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        return (float(value), float(value))
+        value = (value, value)
     try:
         lo, hi = value
     except (TypeError, ValueError):
@@ -73,6 +73,8 @@ def _range_of(value: Any, key: str) -> Range | None:
         raise ValueError(msg) from None
     lo = None if lo is None else float(lo)
     hi = None if hi is None else float(hi)
+    if any(v is not None and v != v for v in (lo, hi)):  # NaN compares false: keeps nothing
+        raise ValueError(f"where[{key!r}]: NaN is not a bound; give numbers or null (open)")
     if lo is not None and hi is not None and lo > hi:
         raise ValueError(f"where[{key!r}]: low {lo} > high {hi}")
     return (lo, hi)
