@@ -1093,6 +1093,12 @@ def predict(
         str | None,
         typer.Option(help="Only the windows of cars of this policy (pemn, rule, ...); default all"),
     ] = None,
+    train_policy: Annotated[
+        str | None,
+        typer.Option(
+            help="Train on this policy's windows instead (cross-traffic); default --policy"
+        ),
+    ] = None,
     future: Annotated[int, typer.Option(min=1, help="Future steps to forecast: 30 (3 s), 60")] = 30,
     epochs: Annotated[int, typer.Option(min=1, help="MLP training epochs")] = 20,
     max_train: Annotated[
@@ -1133,7 +1139,7 @@ def predict(
         rows, record = benchmark(dataset, model or list(_predict_models()),
                                  list(range(seeds)), level or None, policy,
                                  Task(future=future), max_train, max_test, epochs=epochs,
-                                 progress=progress)  # fmt: skip
+                                 progress=progress, train_policy=train_policy)  # fmt: skip
     except PredictError as err:
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)

@@ -45,9 +45,12 @@ def benchmark(
     policy: str | None = None, task: Task | None = None,
     max_train: int = 50_000, max_test: int = 20_000, within_m: float = 20.0,
     epochs: int = 20, progress: Callable[[str], None] | None = None,
+    train_policy: str | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
-    ``policy``: the cars whose windows are used (None: every car of the dataset)."""
+    ``policy``: the cars whose windows are used (None: every car of the dataset);
+    ``train_policy``: other cars to train on (cross-traffic: trained on the rule drivers,
+    scored on the learned population, say), else ``policy``'s."""
     unknown = [m for m in models if m not in MODELS]
     if unknown:
         raise PredictError(f"--model: unknown {unknown}; use {', '.join(MODELS)}")
@@ -56,7 +59,8 @@ def benchmark(
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        train = load_windows(root, task, where_of("train", levels, policy), max_train, 0)
+        train_where = where_of("train", levels, train_policy or policy)
+        train = load_windows(root, task, train_where, max_train, 0)
         test = load_windows(root, task, where_of("test", levels, policy), max_test, 1)
     except ValueError as err:
         raise PredictError(f"{err}; build a dataset with train and test episodes there") from None
@@ -97,6 +101,7 @@ def benchmark(
     record = {"train_windows": len(train), "test_windows": len(test),
               "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
+              "train_policy": train_policy or policy,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
 

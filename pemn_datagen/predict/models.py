@@ -40,6 +40,9 @@ class Windows:
     neighbours_alpha: np.ndarray  # (B, N) float32, NaN for none or an empty slot
     level: np.ndarray  # (B,) int64
     episode: np.ndarray  # (B,) int64: one id per episode (the intervals' cluster)
+    step: np.ndarray  # (B,) int64 the current step
+    outcome: np.ndarray  # (B,) int64 the focal car's outcome (data.schema.OUTCOMES), -1 none
+    yield_step: np.ndarray  # (B,) float64 the episode's give-way step, NaN where none
     dt: float  # [s] between steps
     episode_ids: list[str] = field(default_factory=list)  # episode -> its id
 

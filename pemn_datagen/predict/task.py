@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ def load_windows(
         index = np.sort(np.random.default_rng(seed).choice(n, max_windows, replace=False))
     keys = ("history", "history_valid", "future", "neighbours", "neighbours_valid",
             "map_polylines", "map_polylines_valid", "obstacles", "obstacles_valid", "alpha",
-            "neighbours_alpha", "level", "episode")  # fmt: skip
+            "neighbours_alpha", "level", "episode", "step", "outcome")  # fmt: skip
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for s in range(0, len(index), chunk):
         items = ds.__getitems__(index[s : s + chunk].tolist())
@@ -62,7 +63,23 @@ def load_windows(
         raise ValueError(f"{root}: no windows where {dict(where)}")
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     arrays["future"] = arrays["future"][..., :2]
-    return Windows(**arrays, dt=_dt(root), episode_ids=list(ds.episode_ids))
+    ids = list(ds.episode_ids)
+    arrays["yield_step"] = _yield_steps(root, ids)[arrays["episode"]]
+    return Windows(**arrays, dt=_dt(root), episode_ids=ids)
+
+
+def _yield_steps(root: str | os.PathLike[str], episode_ids: list[str]) -> np.ndarray:
+    """(E,) the give-way step of each episode (``episodes.yield_step``), NaN where no car
+    gave way; from the manifest's checked files."""
+    import polars as pl
+
+    from ..data.manifest import checked_table_files, read_manifest
+
+    files = checked_table_files(Path(root), read_manifest(root)["files"], "episodes")
+    eps = (pl.scan_parquet(files, hive_partitioning=False).select("episode_id", "yield_step")
+           .filter(pl.col("episode_id").is_in(episode_ids)).collect())  # fmt: skip
+    step = dict(zip(eps["episode_id"], eps["yield_step"], strict=True))
+    return np.array([np.nan if step.get(e) is None else float(step[e]) for e in episode_ids])
 
 
 def _dt(root: str | os.PathLike[str]) -> float:
@@ -79,17 +96,32 @@ def interacting(w: Windows, within_m: float) -> np.ndarray:
     return near.any(axis=1)
 
 
+GIVE_WAY_S = 2.0  # [s] a window is at the give-way fork within this of the episode's yield
+
+
 def slices(w: Windows, within_m: float) -> dict[str, np.ndarray]:
     """The windows of each slice the table reports, by name: all; each level; interacting
-    (:func:`interacting`) or free; the focal car's alpha."""
+    (:func:`interacting`) or free; at the give-way fork (the current step within
+    :data:`GIVE_WAY_S` of the episode's yield step) or not; the focal car's outcome; the
+    focal car's alpha and the nearest other car's."""
+    from ..data.schema import OUTCOMES
+
     out = {"all": np.ones(len(w), bool)}
     for lv in np.unique(w.level):
         out[f"level {int(lv)}"] = w.level == lv
     near = interacting(w, within_m)
     out[f"interacting (<= {within_m:g} m)"] = near
     out["free"] = ~near
+    fork = np.abs(w.step - w.yield_step) * w.dt <= GIVE_WAY_S  # NaN: False
+    out[f"give-way fork (+-{GIVE_WAY_S:g} s)"] = fork
+    out["away from a fork"] = ~fork
+    for code in np.unique(w.outcome[w.outcome >= 0]):
+        out[f"outcome {OUTCOMES[int(code)]}"] = w.outcome == code
     for a in np.unique(w.alpha[~np.isnan(w.alpha)]):
         out[f"alpha {a:g}"] = w.alpha == a
+    other = w.neighbours_alpha[:, 0]
+    for a in np.unique(other[~np.isnan(other)]):
+        out[f"other alpha {a:g}"] = other == a
     return out
 
 

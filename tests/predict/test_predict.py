@@ -81,7 +81,8 @@ def _straight(B: int = 5, H: int = 20, F: int = 30, dt: float = 0.1) -> Windows:
     return Windows(hist, np.ones((B, H), bool), fut, z((B, 1, H, 6), np.float32),
                    z((B, 1, H), bool), z((B, 1, 2, 2), np.float32), z((B, 1, 2), bool),
                    z((B, 1, 4, 2), np.float32), z((B, 1), bool), np.full(B, np.nan),
-                   np.full((B, 1), np.nan), np.ones(B, np.int64), np.arange(B), dt)  # fmt: skip
+                   np.full((B, 1), np.nan), np.ones(B, np.int64), np.arange(B),
+                   np.full(B, H - 1), np.zeros(B, np.int64), np.full(B, np.nan), dt)  # fmt: skip
 
 
 def test_constant_velocity_is_exact_on_constant_velocity_motion():
@@ -134,7 +135,22 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
     assert _cell(rows, "mlp", "min_fde", 6)["mean"] < mlp["mean"]
     paired = _cell(rows, "mlp+alpha - mlp", "min_fde")
     assert paired["lo"] <= paired["mean"] <= paired["hi"] and paired["mde"] > 0
-    assert {r["slice"] for r in rows} >= {"all", "level 1", "level 3", "free"}
+    cuts = {r["slice"] for r in rows}
+    assert cuts >= {
+        "all",
+        "level 1",
+        "level 3",
+        "free",
+        "give-way fork (+-2 s)",
+        "away from a fork",
+        "alpha 0",
+        "alpha 1",
+        "other alpha 1",
+    }, cuts
+    # a slice and its complement share the windows out
+    fork, away = (_cell(rows, "cv", "min_fde", 1, c) for c in ("give-way fork (+-2 s)",
+                                                               "away from a fork"))  # fmt: skip
+    assert fork["windows"] + away["windows"] == record["test_windows"] and fork["windows"] > 0
 
 
 def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):
