@@ -342,10 +342,25 @@ def _corrupt_the_footer(path: Path) -> None:
 @pytest.mark.parametrize("command, table", [("report", "agents"), ("diversity", "steps")])
 def test_a_corrupt_table_file_is_one_line_naming_it(copy: Path, command: str, table: str):
     """report over a corrupt agents file, diversity over a corrupt steps file (polars raised
-    a ComputeError with no file name): one line naming the file, exit 1."""
+    a ComputeError with no file name): one line naming the file, exit 1; the file's
+    checksum names it first, and where the manifest lists the corrupt bytes themselves, the
+    read does."""
+    import json
+
+    from pemn_datagen.io import sha256_file
+
     shard = next(s for s in plan_shards(load_spec(SMOKE)) if s.algo == "pemn")
     bad = shard.files(copy)[table]
     _corrupt_the_footer(bad)
+    line = _one_error_line(_cli(command, str(copy)))
+    assert str(bad) in line and "altered" in line
+    path = copy / "manifest.json"
+    doc = json.loads(path.read_text())
+    rel = bad.relative_to(copy).as_posix()
+    for e in doc["files"]:
+        if e["path"] == rel:
+            e["sha256"], e["bytes"] = sha256_file(bad), bad.stat().st_size
+    path.write_text(json.dumps(doc))
     line = _one_error_line(_cli(command, str(copy)))
     assert str(bad) in line and "unreadable Parquet" in line
 
