@@ -889,6 +889,13 @@ Example:
 )
 app.add_typer(ego_app, name="ego")
 
+
+def _table_out(default: str) -> typer.models.OptionInfo:
+    """The ``--out`` of a command that writes a table: a CSV with its .md and .json."""
+    return typer.Option(help="CSV to write (and .md, .json beside it), replaced if they "
+                        f"exist; default {default}")  # fmt: skip
+
+
 DatasetArg = Annotated[Path, typer.Argument(help="A dataset directory (pemn-datagen build)")]
 
 
@@ -1024,13 +1031,7 @@ def ego_eval(
     ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out maps")] = 0,
     jobs: Annotated[int, typer.Option(min=1, help="Worker processes, one thread each")] = 2,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            help="CSV to write (and .md, .json beside it), replaced if they exist; default "
-            "DATASET/ego/"
-        ),  # fmt: skip
-    ] = None,
+    out: Annotated[Path | None, _table_out("DATASET/ego/table.csv")] = None,
     set_: SetOpt = None,
 ) -> None:
     """The paper's Table 1 at equal budgets, over training seeds, with the traffic ablation.
@@ -1105,13 +1106,7 @@ def predict(
         int, typer.Option(min=1, help="Training windows at most (drawn)")
     ] = 50_000,
     max_test: Annotated[int, typer.Option(min=1, help="Test windows at most (drawn)")] = 20_000,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            help="CSV to write (and .md, .json beside it), replaced if they exist; "
-            "default DATASET/predict/table.csv"
-        ),  # fmt: skip
-    ] = None,
+    out: Annotated[Path | None, _table_out("DATASET/predict/table.csv")] = None,
 ) -> None:
     """Motion forecasting on the dataset: train the reference forecasters, score them.
 

@@ -29,17 +29,23 @@ def built(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.fixture(scope="session")
-def rule_only(tmp_path_factory) -> Path:
-    """The smoke levels with rule drivers only and nothing trained, as ``build quick`` makes
-    them (no ``population/``), with its report: a few seconds."""
+def build_rule_only(tmp_path_factory, episodes: str, report: bool = True) -> Path:
+    """The smoke levels driven by rule drivers of both alphas, nothing trained, as ``build
+    quick`` makes them (no ``population/``): a few seconds. ``episodes``: per pair and
+    split, as the spec writes them (``{train: 4, val: 1, test: 2}``)."""
     from pemn_datagen.pipeline.build import build
 
     spec = load_spec(
         ROOT / "specs" / "smoke.yaml",
         ["training.algorithms=[]", "generation.rule=true",
-         "generation.episodes_per_pair={train: 4, val: 1, test: 2}"],
+         f"generation.episodes_per_pair={episodes}"],
     )  # fmt: skip
     root = tmp_path_factory.mktemp("rule-only") / "ds"
-    build(spec, root, workers=1)
+    build(spec, root, workers=1, report=report)
     return root
+
+
+@pytest.fixture(scope="session")
+def rule_only(tmp_path_factory) -> Path:
+    """A small rule-driver dataset with its report (:func:`build_rule_only`)."""
+    return build_rule_only(tmp_path_factory, "{train: 4, val: 1, test: 2}")

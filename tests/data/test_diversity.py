@@ -11,7 +11,6 @@ import numpy as np
 import polars as pl
 import pytest
 
-from pemn_datagen.config import load_spec
 from pemn_datagen.data.diversity import (
     CAR_FEATURES,
     STEP_FEATURES,
@@ -20,23 +19,13 @@ from pemn_datagen.data.diversity import (
     js_divergence,
     recoverability,
 )
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.conftest import build_rule_only
 
 
 @pytest.fixture(scope="module")
 def rule_built(tmp_path_factory) -> Path:
-    """The smoke levels with rule drivers only (no training): a few seconds."""
-    from pemn_datagen.pipeline.build import build
-
-    spec = load_spec(
-        ROOT / "specs" / "smoke.yaml",
-        ["training.algorithms=[]", "generation.rule=true",
-         "generation.episodes_per_pair={train: 12, val: 0, test: 6}"],
-    )  # fmt: skip
-    root = tmp_path_factory.mktemp("rule") / "ds"
-    build(spec, root, workers=1)
-    return root
+    """The smoke levels with rule drivers only (no training), with the report."""
+    return build_rule_only(tmp_path_factory, "{train: 12, val: 0, test: 6}")
 
 
 def test_js_divergence_bounds():

@@ -16,6 +16,7 @@ from av2.datasets.motion_forecasting.eval import metrics as av2
 
 from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics
 from pemn_datagen.predict.models import ConstantVelocity, Windows
+from tests.conftest import build_rule_only
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -97,22 +98,8 @@ def test_constant_velocity_is_exact_on_constant_velocity_motion():
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory) -> Path:
-    """The smoke levels driven by the rule drivers of both alphas, enough episodes for a
-    forecaster to learn from: a few seconds, nothing trained."""
-    from pemn_datagen.config import load_spec
-    from pemn_datagen.pipeline.build import build
-
-    spec = load_spec(
-        "smoke",
-        [
-            "training.algorithms=[]",
-            "generation.rule=true",
-            "generation.episodes_per_pair={train: 24, val: 0, test: 6}",
-        ],
-    )
-    root = tmp_path_factory.mktemp("predict") / "ds"
-    build(spec, root, workers=1, report=False)
-    return root
+    """Rule drivers of both alphas, enough episodes for a forecaster to learn from."""
+    return build_rule_only(tmp_path_factory, "{train: 24, val: 0, test: 6}", report=False)
 
 
 @pytest.fixture(scope="module")
