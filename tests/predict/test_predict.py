@@ -104,7 +104,7 @@ def drives(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def bench(drives):
-    return benchmark(drives, ["cv", "nn", "mlp", "mlp+alpha"], seeds=(0,))
+    return benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10)
 
 
 def _cell(rows, model, metric, k=1, cut="all"):
@@ -143,12 +143,16 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
 def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):
     out = tmp_path / "p" / "table.csv"
     cmd = [sys.executable, "-m", "pemn_datagen.cli", "predict", str(drives), "-m", "cv",
-           "-m", "cv-k", "--level", "1", "--out", str(out)]  # fmt: skip
+           "-m", "cv-k", "-m", "nn", "--level", "1", "--out", str(out)]  # fmt: skip
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     with out.open() as f:
         rows = list(csv.DictReader(f))
-    assert {r["model"] for r in rows} == {"cv", "cv-k"} and {r["k"] for r in rows} == {"1", "6"}
+    assert {r["model"] for r in rows} == {"cv", "cv-k", "nn"}
+    assert {r["k"] for r in rows} == {"1", "6"}
+    cell = {(r["model"], r["k"]): float(r["mean"]) for r in rows
+            if (r["metric"], r["slice"]) == ("min_fde", "all")}  # fmt: skip
+    assert cell[("nn", "6")] < cell[("cv", "1")]  # six neighbours' futures reach closer
     assert out.with_suffix(".md").is_file()
     assert json.loads(out.with_suffix(".json").read_text())["record"]["levels"] == [1]
     for args, what in ((["-m", "gru"], "--model: unknown ['gru']"),
