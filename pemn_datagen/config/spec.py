@@ -61,6 +61,7 @@ HIDDEN_MAX = 4096  # units of one hidden layer (64)
 HIDDEN_LAYERS_MAX = 8  # hidden layers (2)
 ITERS_MAX = 10_000  # PPO iterations between snapshots / of critic warm-up (10 / 4)
 SEED_LIMIT = 2**24  # map_seed() packs a seed into 24 bits: seeds are in [0, 2**24)
+SCENE_SEEDS = 2**31  # a split's map stream gives counterfactual scenes its upper half
 MEMORY_MAX_BYTES = 32 * 2**30  # the largest single array a spec may imply (level1-6: 1.7 GB)
 NAME_MAX = 100  # characters of a spec's name (the directory datasets/<name>)
 
@@ -623,6 +624,30 @@ def _at_level(value, level: int):
     return value.get(level) if isinstance(value, dict) else value
 
 
+class CounterfactualSpec(_Strict):
+    """Counterfactual scenes: the same map and start state driven by every policy pair."""
+
+    scenes: Annotated[int, _WHOLE, Field(ge=0)] = 0
+    """Scenes per level (0: none). Each scene (a map with its spawn offsets, speeds, start
+    delays and solo flag) is driven once by every pair the ordinary episodes have: every
+    personality pair of the population and of the rule driver, and each baseline. Scene k
+    draws map ``map_seed(split, generation.seed, SCENE_SEEDS + k)``, the upper half of the
+    split's stream that ordinary episodes never reach (SCENE_SEEDS = 2**31 scenes at most)."""
+    split: Split = "test"
+    """The split whose map stream the scenes draw from and whose ``split`` value their rows
+    carry; one of the splits of ``generation.episodes_per_pair``."""
+
+    @field_validator("scenes")
+    @classmethod
+    def _fits(cls, v: int) -> int:
+        if v > SCENE_SEEDS:
+            raise ValueError(
+                f"{v:,} scenes do not fit the split's seed stream: scenes draw from its upper "
+                f"half, {SCENE_SEEDS:,} map seeds"
+            )
+        return v
+
+
 class GenerationSpec(_Strict):
     """Rollouts written to the dataset."""
 
@@ -643,6 +668,8 @@ class GenerationSpec(_Strict):
     pair as shards of policy ``rule``, each car's alpha shaping its driving through
     ``training.bc_prior`` (the driver the PeMN clones imitate). Needs no training: with
     ``training.algorithms: []`` a dataset of rule drivers alone builds in minutes."""
+    counterfactual: CounterfactualSpec = CounterfactualSpec()
+    """Counterfactual scenes (off with ``scenes: 0``): their episodes carry a ``scene_id``."""
 
     @model_validator(mode="after")
     def _writes_something(self) -> GenerationSpec:
@@ -650,6 +677,13 @@ class GenerationSpec(_Strict):
             raise ValueError(
                 "@episodes_per_pair: no split writes an episode, the dataset would be empty: "
                 "give at least one of train, val, test a positive count"
+            )
+        cf = self.counterfactual
+        if cf.scenes and cf.split not in self.episodes_per_pair:
+            have = ", ".join(self.episodes_per_pair)
+            raise ValueError(
+                f"@counterfactual.split: {cf.split!r} is not one of this spec's splits "
+                f"(generation.episodes_per_pair has {have})"
             )
         return self
 
@@ -792,7 +826,8 @@ class Spec(_Strict):
                     "observation"
                 )
         per_step = _RECORD_BYTES + (4 * e.lidar_rays if self.generation.lidar else 0)
-        batch = min(_SHARD_EPISODES, max(self.generation.episodes_per_pair.values()))
+        gen = self.generation
+        batch = min(_SHARD_EPISODES, max(*gen.episodes_per_pair.values(), gen.counterfactual.scenes))
         for i, lv in enumerate(self.levels):
             a, t1 = 2 * lv.spawn.agents_per_end, lv.horizon_steps + 1
             size = batch * t1 * a * per_step

@@ -81,6 +81,7 @@ class EpisodeBatch:
     outcome_step: np.ndarray  # (E, A) int32 step of the outcome (-1 if none)
     dt: float
     labels: dict[str, np.ndarray] = field(default_factory=dict)  # see episode_labels()
+    scene_id: list[str | None] | None = None  # (E,) counterfactual scene (None: ordinary)
 
     @property
     def num_episodes(self) -> int:
@@ -162,11 +163,13 @@ def record(
     episode_ids: Sequence[str],
     threads: int | None = None,
     lidar: bool = False,
+    scene_ids: Sequence[str | None] | None = None,
 ) -> EpisodeBatch:
     """Run one episode on each map with ``actor`` (engine -> (E, A, 2) actions) and record
     every step. ``alphas`` is (E, A) or broadcastable; NaN marks "no personality" (the
     engine then mixes with alpha = 1, i.e. the own reward only). ``lidar`` also records each
-    car's lidar ranges [m] as ``steps["lidar"]`` (E, T1, A, rays)."""
+    car's lidar ranges [m] as ``steps["lidar"]`` (E, T1, A, rays). ``scene_ids`` names the
+    counterfactual scene of each episode (None: an ordinary episode)."""
     E = len(maps)
     alphas = np.broadcast_to(np.asarray(alphas, np.float32), (E, maps[0].num_agents)).copy()
     eng_alpha = np.where(np.isnan(alphas), 1.0, alphas)
@@ -224,6 +227,7 @@ def record(
         outcome=outcome,
         outcome_step=eng.outcome_step.copy(),
         dt=spec.engine.dt_s,
+        scene_id=None if scene_ids is None else list(scene_ids),
     )
     return_batch.labels = episode_labels(return_batch)
     return return_batch

@@ -33,7 +33,7 @@ import pyarrow as pa
 
 from ..sim.codes import OUTCOMES as OUTCOMES  # the tables' outcome values, by code order
 
-SCHEMA_VERSION = 2  # 2: partition keys in every table, level-<L> folders
+SCHEMA_VERSION = 3  # 2: partition keys in every table, level-<L> folders; 3: scene_id
 VERSION_KEY = b"pemn_datagen.schema_version"
 TABLE_KEY = b"pemn_datagen.table"
 LEVEL_DIR_GLOB = "level-*"
@@ -104,6 +104,17 @@ def _split() -> pa.Field:
     return _f("split", S, "", 'map stream: "train", "val" or "test" (disjoint map seeds)')
 
 
+def _scene() -> pa.Field:
+    return _f(
+        "scene_id",
+        S,
+        "",
+        "counterfactual scene: every policy pair's episode of the same map and start state "
+        "carries the same id (generation.counterfactual); null for an ordinary episode",
+        True,
+    )
+
+
 STEPS = _schema(
     "steps",
     "one row per (episode, step, agent) for step < num_steps, every present agent",
@@ -142,6 +153,7 @@ AGENTS = _schema(
         _f("episode_id", S, "", _EP),
         _level(),
         _split(),
+        _scene(),
         _f("agent_id", I32, "", "agent slot, unique within the episode"),
         _f("role", S, "", '"left" or "right": the end the agent entered from'),
         _f(
@@ -172,6 +184,7 @@ EPISODES = _schema(
         _f("episode_id", S, "", _EP),
         _level(),
         _split(),
+        _scene(),
         _f("map_seed", I64, "", "seed the map was drawn from"),
         _f("num_agents", I32, "1", "agents present (ids may skip absent slots)"),
         _f("num_steps", I32, "1", "recorded steps (rows per agent in steps)"),

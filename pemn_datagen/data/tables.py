@@ -99,6 +99,14 @@ def steps_table(b: EpisodeBatch) -> pa.Table:
     return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
 
 
+def _scene_ids(b: EpisodeBatch) -> pa.Array:
+    """(E,) the counterfactual scene of each episode, null for an ordinary one."""
+    ids = b.scene_id if b.scene_id is not None else [None] * b.num_episodes
+    if len(ids) != b.num_episodes:
+        raise ValueError(f"scene_id: {len(ids)} ids for {b.num_episodes} episodes")
+    return pa.array(list(ids), pa.string())
+
+
 def agents_table(b: EpisodeBatch) -> pa.Table:
     """One row per (episode, agent slot), absent slots included."""
     E, A = b.present.shape
@@ -119,6 +127,7 @@ def agents_table(b: EpisodeBatch) -> pa.Table:
         "episode_id": pc.take(pa.array(b.episode_id, pa.string()), pa.array(e.astype(np.int32))),
         "level": pa.array(np.full(E * A, b.level, np.int32)),
         "split": pa.array([b.split] * (E * A), pa.string()),
+        "scene_id": pc.take(_scene_ids(b), pa.array(e.astype(np.int32))),
         "agent_id": pa.array(a.astype(np.int32)),
         "role": pa.array(np.asarray(b.role, object)[a], pa.string()),
         "alpha": _nullable(alpha, no_alpha, pa.float32()),
@@ -180,6 +189,7 @@ def episodes_table(b: EpisodeBatch) -> pa.Table:
         "episode_id": pa.array(b.episode_id, pa.string()),
         "level": pa.array(np.full(E, b.level, np.int32)),
         "split": pa.array([b.split] * E, pa.string()),
+        "scene_id": _scene_ids(b),
         "map_seed": pa.array(np.asarray(b.map_seed, np.int64)),
         "num_agents": pa.array(b.present.sum(axis=1).astype(np.int32)),
         "num_steps": pa.array(np.asarray(b.num_steps, np.int32)),

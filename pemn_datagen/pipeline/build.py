@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Spec
+from ..config.spec import SCENE_SEEDS
 from ..data.manifest import CARD, MANIFEST, DatasetError, entry_mismatch, file_entry, stage_label
 from ..data.schema import level_dir
 from ..io import atomic_write_text, is_temp
@@ -61,7 +62,9 @@ from .outdir import (
     write_marker,
 )
 
-__all__ = ["BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards"]
+__all__ = [
+    "BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards", "policy_pairs", "scene_id"
+]
 
 log = logging.getLogger(__name__)
 TABLES = ("steps", "agents", "episodes", "maps")
@@ -74,9 +77,10 @@ class Shard:
     split: str
     algo: str  # the policy kind: pemn, ippo, mappo, mfpo, rule
     alphas: tuple[float, float] | None  # the pair's personalities (None for baselines)
-    first: int  # global episode index (within level and split) of its first episode
+    first: int  # its first episode: global index within (level, split), or scene index
     count: int
     chunk: int = 0
+    scenes: bool = False  # counterfactual scenes first ... first + count - 1
 
     @property
     def tag(self) -> str:
@@ -86,7 +90,8 @@ class Shard:
 
     @property
     def stem(self) -> str:
-        return f"part-{self.split}-{self.tag}-{self.chunk:03d}"
+        kind = "scene-" if self.scenes else ""
+        return f"part-{self.split}-{kind}{self.tag}-{self.chunk:03d}"
 
     def files(self, root: Path) -> dict[str, Path]:
         lv = level_dir(self.level)  # level-<L>: not a hive folder (see data.schema)
@@ -99,26 +104,56 @@ class Shard:
         same file lists their paths with ``"complete": false``)."""
         return root / RECORDS / f"level={self.level}" / f"{self.stem}.json"
 
+    def indices(self) -> range:
+        return range(self.first, self.first + self.count)
+
+    def map_seeds(self, seed: int) -> list[int]:
+        """The map seed of each episode: ordinary episode i draws the split's map i, scene k
+        the split's map SCENE_SEEDS + k (``map_seed``)."""
+        base = SCENE_SEEDS if self.scenes else 0
+        return [map_seed(self.split, seed, base + i) for i in self.indices()]
+
     def episode_ids(self) -> list[str]:
-        return [
-            f"L{self.level}-{self.split}-{self.tag}-{i:06d}"
-            for i in range(self.first, self.first + self.count)
-        ]
+        kind = "scene-" if self.scenes else ""
+        return [f"L{self.level}-{self.split}-{kind}{self.tag}-{i:06d}" for i in self.indices()]
+
+    def scene_ids(self) -> list[str | None]:
+        """The scene of each episode (None for ordinary episodes): :func:`scene_id`."""
+        if not self.scenes:
+            return [None] * self.count
+        return [scene_id(self.level, self.split, k) for k in self.indices()]
 
 
-def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
-    """Every rollout shard of the spec, in a fixed order. Each (level, split) numbers its
-    episodes 0, 1, ... across policy pairs, and episode i draws map ``map_seed(split,
-    generation.seed, i)``: the splits' map streams are disjoint."""
-    gen = spec.generation
+def scene_id(level: int, split: str, k: int) -> str:
+    """The id of counterfactual scene ``k`` of a level and split, ``L<level>-<split>-s<k>``
+    with k in six digits: every pair's episode of the scene carries it."""
+    return f"L{level}-{split}-s{k:06d}"
+
+
+def policy_pairs(spec: Spec) -> list[tuple[str, tuple[float, float] | None]]:
+    """The policy pairs that drive the spec's episodes, in shard order: every personality
+    pair of the population, each baseline, every personality pair of the rule driver."""
     grid = spec.personality.alphas
     pairs: list[tuple[str, tuple[float, float] | None]] = []
     algos = spec.training.algorithms
     if "pemn" in algos:
         pairs += [("pemn", (a, b)) for a in grid for b in grid]
     pairs += [(a, None) for a in algos if a != "pemn"]
-    if gen.rule:
+    if spec.generation.rule:
         pairs += [("rule", (a, b)) for a in grid for b in grid]
+    return pairs
+
+
+def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
+    """Every rollout shard of the spec, in a fixed order. Each (level, split) numbers its
+    episodes 0, 1, ... across policy pairs, and episode i draws map ``map_seed(split,
+    generation.seed, i)``: the splits' map streams are disjoint. Then, per level, the
+    counterfactual scenes: every pair drives scenes 0 ... N - 1 of the scenes' split, scene
+    k on map ``map_seed(split, generation.seed, SCENE_SEEDS + k)``, which no ordinary
+    episode draws."""
+    gen = spec.generation
+    pairs = policy_pairs(spec)
+    n_scenes, cf_split = gen.counterfactual.scenes, gen.counterfactual.split
     shards = []
     for lv in levels or [x.level for x in spec.levels]:
         for split, n in gen.episodes_per_pair.items():
@@ -129,6 +164,11 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
                     count = min(SHARD_EPISODES, n - c * SHARD_EPISODES)
                     first = p * n + c * SHARD_EPISODES
                     shards.append(Shard(lv, split, algo, alphas, first, count, c))
+        for algo, alphas in pairs:
+            for c in range(math.ceil(n_scenes / SHARD_EPISODES)):
+                count = min(SHARD_EPISODES, n_scenes - c * SHARD_EPISODES)
+                first = c * SHARD_EPISODES
+                shards.append(Shard(lv, cf_split, algo, alphas, first, count, c, scenes=True))
     return shards
 
 
@@ -157,10 +197,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     rootp = Path(root)
     t0 = time.perf_counter()
     lv = spec.level(shard.level)
-    maps = [
-        sample_map(lv, spec.engine, map_seed(shard.split, spec.generation.seed, i))
-        for i in range(shard.first, shard.first + shard.count)
-    ]
+    maps = [sample_map(lv, spec.engine, m) for m in shard.map_seeds(spec.generation.seed)]
     n_end = lv.spawn.agents_per_end
     n_agents = 2 * n_end
     if shard.algo == "rule":  # the rule driver, its personality from the spec's prior
@@ -180,7 +217,7 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
     batch = record(
         spec, shard.level, shard.split, maps, actor, alphas[None],
         [shard.algo] * n_agents, [ckpt] * n_agents, shard.episode_ids(), threads=threads,
-        lidar=spec.generation.lidar,
+        lidar=spec.generation.lidar, scene_ids=shard.scene_ids(),
     )  # fmt: skip
     t2 = time.perf_counter()
     for t, table in batch_tables(batch).items():

@@ -93,3 +93,6 @@ generation:
   episodes_per_pair: {train: 200, val: 20, test: 20}
   seed: 0
   rule: true             # also the rule driver over the personality grid (policy "rule")
+  # counterfactual scenes: 32 test maps per level, each driven by all 75 pairs (the 36 PeMN
+  # pairs, 3 baselines, 36 rule pairs): 2,400 episodes a level beside 18,000 (+13 %)
+  counterfactual: {scenes: 32, split: test}

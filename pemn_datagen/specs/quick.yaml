@@ -12,3 +12,5 @@ training:
 generation:
   rule: true
   episodes_per_pair: {train: 25, val: 5, test: 10}
+  # 5 test maps a level, each driven by all 36 rule pairs: 180 episodes beside 1,440 (+13 %)
+  counterfactual: {scenes: 5, split: test}

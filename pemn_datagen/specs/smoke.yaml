@@ -22,3 +22,4 @@ training:
   ppo: {rollout_steps: 16, minibatch: 256, hidden: [16, 16], value_warmup_iters: 1}
 generation:
   episodes_per_pair: {train: 2, val: 1, test: 1}
+  counterfactual: {scenes: 1, split: test}

@@ -7,7 +7,9 @@ one *shard* = the four files of one stem):
   with ``history`` steps up to and including the current step and ``future`` steps after it,
   in the agent's frame or the map frame, the nearest neighbours padded to a fixed count,
   nearby road-edge polylines and obstacle boxes as fixed-size tensors, and labels.
-- :class:`EpisodeDataset` (map-style): one item per episode, every agent, full length.
+- :class:`EpisodeDataset` (map-style): one item per episode, every agent, full length;
+  :class:`SceneBatchSampler` batches it by counterfactual scene (every pair's run of one map
+  and start state together).
 - :class:`StepStream` (iterable): the step rows of the kept episodes, in batches, split by
   DataLoader worker and by distributed rank so that together they read every kept episode
   exactly once; a seeded shuffle of the shard order that :meth:`StepStream.set_epoch` varies.
@@ -42,7 +44,7 @@ from .batches import (
     collate_episodes,
     collate_windows,
 )
-from .episodes import EpisodeDataset, StepStream
+from .episodes import EpisodeDataset, SceneBatchSampler, StepStream
 from .selection import (
     FRAMES,
     ROLES,
@@ -65,6 +67,7 @@ __all__ = [
     "EpisodeDataset",
     "Episodes",
     "Filter",
+    "SceneBatchSampler",
     "Selection",
     "ShardBatchSampler",
     "ShardInfo",

@@ -275,6 +275,7 @@ class Episode(_TensorBatch):
     level: int
     episode_id: str
     split: str
+    scene_id: str | None = None  # the counterfactual scene (None: an ordinary episode)
 
     @property
     def num_steps(self) -> int:
@@ -302,6 +303,7 @@ class Episodes(_Batch):
     level: torch.Tensor  # (B,) int64
     episode_id: list[str]
     split: list[str]
+    scene_id: list[str | None]
 
 
 def _pad_stack(xs: Sequence[torch.Tensor], fill: float | int | bool = 0) -> torch.Tensor:
@@ -329,6 +331,7 @@ def collate_episodes(items: Sequence[Episode]) -> Episodes:
         level=torch.tensor([x.level for x in items], dtype=torch.int64),
         episode_id=[x.episode_id for x in items],
         split=[x.split for x in items],
+        scene_id=[x.scene_id for x in items],
     )
 
 

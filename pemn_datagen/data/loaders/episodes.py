@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pyarrow.compute as pc
 import torch
-from torch.utils.data import Dataset, IterableDataset, get_worker_info
+from torch.utils.data import Dataset, IterableDataset, Sampler, get_worker_info
 
 from ..schema import DatasetError
 from .batches import Episode, StepBatch
@@ -89,7 +89,48 @@ class EpisodeDataset(Dataset):
             level=int(d.level[i]),
             episode_id=str(d.ids[i]),
             split=str(self.selection.split[index]),
+            scene_id=_scene(self.selection.scene_id[index]),
         )
+
+    def scenes(self) -> dict[str, list[int]]:
+        """The kept episodes of each counterfactual scene: scene id -> item indices (every
+        pair's run of the scene that the filter keeps)."""
+        return self.selection.scenes()
+
+
+def _scene(value: object) -> str | None:
+    return None if value is None else str(value)
+
+
+class SceneBatchSampler(Sampler[list[int]]):
+    """Batches that each hold one counterfactual scene: every kept episode of the scene,
+    one per policy pair, so that a batch compares pairs with the map and start held fixed.
+    ``DataLoader(ds, batch_sampler=SceneBatchSampler(ds), collate_fn=collate_episodes)``.
+
+    Scenes come in scene-id order, or shuffled by ``seed`` and the epoch
+    (:meth:`set_epoch`) when ``shuffle``; ordinary episodes are left out."""
+
+    def __init__(self, dataset: EpisodeDataset, shuffle: bool = False, seed: int = 0):
+        self.groups = list(dataset.scenes().values())
+        if not self.groups:
+            raise ValueError(
+                f"{dataset.selection.root}: no counterfactual scene among the kept episodes "
+                "(build with generation.counterfactual.scenes > 0, or widen where=)"
+            )
+        self.shuffle, self.seed, self.epoch = bool(shuffle), int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = np.arange(len(self.groups))
+        if self.shuffle:
+            order = np.random.default_rng((self.seed, self.epoch)).permutation(order)
+        for g in order:
+            yield list(self.groups[g])
 
 
 # ============================================================================ stream

@@ -61,6 +61,12 @@ def _tuple_of(value: Any, kind: type, key: str) -> tuple | None:
     return tuple(out)
 
 
+def _bool_of(value: Any, key: str) -> bool | None:
+    if value is None or isinstance(value, bool):
+        return value
+    raise ValueError(f"where[{key!r}]: expected true or false, got {value!r}")
+
+
 def _range_of(value: Any, key: str) -> Range | None:
     if value is None:
         return None
@@ -114,6 +120,9 @@ class Filter:
     - ``policy``: at least one present agent drove one of these policy kinds
       (``pemn``, ``ippo``, ``mappo``, ``mfpo``, ``rule``, ...).
     - ``episode_id``: these episodes only.
+    - ``scene_id``: the episodes of these counterfactual scenes (every pair's run of each).
+    - ``counterfactual``: True keeps only the episodes of counterfactual scenes, False only
+      the ordinary episodes (each on a map of its own).
 
     Build one from a mapping with :meth:`of`: ``{"level": [1, 3], "alpha": (0.0, 0.4)}``;
     a scalar stands for a one-element list (or, for ranges, the range [v, v]).
@@ -127,6 +136,8 @@ class Filter:
     outcome: tuple[str, ...] | None = None
     policy: tuple[str, ...] | None = None
     episode_id: tuple[str, ...] | None = None
+    scene_id: tuple[str, ...] | None = None
+    counterfactual: bool | None = None
 
     @classmethod
     def of(cls, where: Filter | Mapping[str, Any] | None) -> Filter:
@@ -149,6 +160,8 @@ class Filter:
             outcome=_tuple_of(where.get("outcome"), str, "outcome"),
             policy=_tuple_of(where.get("policy"), str, "policy"),
             episode_id=_tuple_of(where.get("episode_id"), str, "episode_id"),
+            scene_id=_tuple_of(where.get("scene_id"), str, "scene_id"),
+            counterfactual=_bool_of(where.get("counterfactual"), "counterfactual"),
         )
         bad = sorted(set(out.outcome or ()) - set(OUTCOMES))
         if bad:
@@ -170,6 +183,11 @@ class Filter:
             terms.append(_isin("split", self.split))
         if self.episode_id is not None:
             terms.append(_isin("episode_id", self.episode_id))
+        if self.scene_id is not None:
+            terms.append(_isin("scene_id", self.scene_id))
+        if self.counterfactual is not None:
+            null = pc.field("scene_id").is_null()
+            terms.append(~null if self.counterfactual else null)
         for role in ROLES:
             r = getattr(self, f"alpha_{role}")
             if r is not None:
@@ -338,6 +356,7 @@ class Selection:
         offsets: (S + 1,) int64; the episodes of shard s are ``offsets[s]:offsets[s + 1]``.
         num_steps, level: (E,) int64 per kept episode.
         split: (E,) str per kept episode.
+        scene_id: (E,) the counterfactual scene of each kept episode (None: ordinary).
         complete: (S,) bool; the shard's every episode is kept (its reads need no filter).
     """
 
@@ -350,13 +369,13 @@ class Selection:
         all_shards, entries = _shards_of(self.root, doc)
         self._stamps: dict[Path, tuple[int, int]] = {}
         pred = self.where.episodes_predicate()
-        shards, ids, steps, levels, splits, complete = [], [], [], [], [], []
+        shards, ids, steps, levels, splits, scenes, complete = [], [], [], [], [], [], []
         for sh in all_shards:
             if not self.where.keeps_file(sh.level, sh.split):
                 continue
             ep_path = sh.paths["episodes"]
             self._stamps[ep_path] = _check_file(ep_path, entries[ep_path], "episodes", verify)
-            cols = ["episode_id", "level", "split", "num_steps"]
+            cols = ["episode_id", "level", "split", "scene_id", "num_steps"]
             total = entries[ep_path].get("rows")
             df = _read(ep_path, cols, pred)
             if self.where.needs_agents() and len(df):
@@ -376,6 +395,7 @@ class Selection:
             steps.append(_np(df, "num_steps").astype(np.int64))
             levels.append(_np(df, "level").astype(np.int64))
             splits.append(_np(df, "split").astype(object))
+            scenes.append(_np(df, "scene_id").astype(object))
             complete.append(total is not None and len(df) == total)
         self.shards: list[ShardInfo] = shards
         counts = np.array([len(x) for x in ids], np.int64)
@@ -384,11 +404,21 @@ class Selection:
         self.num_steps = _cat(steps, np.int64)
         self.level = _cat(levels, np.int64)
         self.split = _cat(splits, object)
+        self.scene_id = _cat(scenes, object)
         self.complete = np.array(complete, bool)
 
     @property
     def num_episodes(self) -> int:
         return len(self.episode_ids)
+
+    def scenes(self) -> dict[str, list[int]]:
+        """The kept episodes of each counterfactual scene: scene id -> indices into
+        ``episode_ids`` (by scene id; each scene's episodes in selection order)."""
+        out: dict[str, list[int]] = {}
+        for i, sid in enumerate(self.scene_id):
+            if sid is not None:
+                out.setdefault(str(sid), []).append(i)
+        return dict(sorted(out.items()))
 
     def shard_episodes(self, s: int) -> slice:
         return slice(int(self.offsets[s]), int(self.offsets[s + 1]))
