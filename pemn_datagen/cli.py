@@ -724,6 +724,25 @@ def card(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> N
         _fail(f"error: {err}", 1)
 
 
+def _paired_table(effects: dict) -> None:
+    """The paired effect of personality (``data.paired``) as a text table."""
+    from .data.paired import TEXT_HEADERS, TEXT_LEGEND, text_rows
+
+    rows = text_rows(effects)
+    if not rows:
+        typer.echo(
+            "paired effect: no counterfactual scenes of a personality policy in this dataset"
+        )
+        return
+    table = [list(TEXT_HEADERS), *rows]
+    widths = [max(len(r[i]) for r in table) for i in range(len(TEXT_HEADERS))]
+    typer.echo("")
+    for r in table:
+        typer.echo("  ".join(c.rjust(w) if i >= 2 else c.ljust(w)
+                             for i, (c, w) in enumerate(zip(r, widths, strict=True))))  # fmt: skip
+    typer.echo(TEXT_LEGEND)
+
+
 @app.command()
 def diversity(
     root: Annotated[Path, typer.Argument(help="A dataset directory")],
@@ -742,8 +761,10 @@ def diversity(
     A classifier fitted on the train split's cars predicts each test car's alpha from its
     driving in one episode (accuracy against chance, mean absolute error); the per-alpha
     distributions of speed, acceleration, yaw rate, distances, time-to-collision and edge
-    clearance are compared by Jensen-Shannon divergence, beside a noise floor. The report
-    shows the same, with figures.
+    clearance are compared by Jensen-Shannon divergence, beside a noise floor. From the
+    counterfactual scenes, the paired effect of changing one car's alpha with the scene held
+    fixed, beside the same estimated from ordinary episodes. The report shows the same, with
+    figures.
 
     Example:
 
@@ -780,6 +801,7 @@ def diversity(
         "alphas; floor: the same between two halves of one alpha's episodes (noise); "
         "coll lo>hi: collision rate of the lowest alpha > of the highest"
     )
+    _paired_table(report.get("paired") or {})
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(report, indent=1, sort_keys=True) + "\n")
         typer.echo(f"wrote {json_out}")

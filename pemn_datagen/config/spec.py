@@ -827,7 +827,9 @@ class Spec(_Strict):
                 )
         per_step = _RECORD_BYTES + (4 * e.lidar_rays if self.generation.lidar else 0)
         gen = self.generation
-        batch = min(_SHARD_EPISODES, max(*gen.episodes_per_pair.values(), gen.counterfactual.scenes))
+        batch = min(
+            _SHARD_EPISODES, max(*gen.episodes_per_pair.values(), gen.counterfactual.scenes)
+        )
         for i, lv in enumerate(self.levels):
             a, t1 = 2 * lv.spawn.agents_per_end, lv.horizon_steps + 1
             size = batch * t1 * a * per_step

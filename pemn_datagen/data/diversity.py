@@ -17,6 +17,12 @@ For every level and every policy whose cars carry an alpha (``pemn``, ``rule``):
   two halves of one alpha's episodes: what sampling alone gives).
 - **Outcome rates per alpha:** collision and off-road rates of the test split's cars with
   their Wilson intervals.
+- **The paired effect of personality** (:mod:`.paired`): from the counterfactual scenes,
+  what changing one car's alpha does with the scene held fixed, beside the same estimated
+  from the ordinary episodes (``report["paired"]``).
+
+The first three read the ordinary episodes only (each on a map of its own); the episodes of
+counterfactual scenes, many runs of few maps, would weigh those maps many times.
 
 >>> report = diversity(root)          # {"levels": {"1": {"pemn": {...}}}, ...}
 """
@@ -43,6 +49,7 @@ from .manifest import (
     read_manifest,
     table_files,
 )
+from .paired import paired_effects
 from .record import time_to_collision
 from .schema import naming_unreadable
 
@@ -101,8 +108,8 @@ def _cars(root: Path, entries: list, splits: Sequence[str]) -> pl.DataFrame:
     )  # fmt: skip
     episodes = _scan(
         root, entries, "episodes",
-        ["episode_id", "level", "split", "dt", "num_steps", "road_length_m", "yielder",
-         "yield_s", "time_to_pass_s"],
+        ["episode_id", "level", "split", "scene_id", "dt", "num_steps", "road_length_m",
+         "yielder", "yield_s", "time_to_pass_s"],
     )  # fmt: skip
     return (
         agents.filter(
@@ -110,7 +117,12 @@ def _cars(root: Path, entries: list, splits: Sequence[str]) -> pl.DataFrame:
             & pl.col("alpha").is_not_null()
             & pl.col("policy").is_in(list(LABELLED_POLICIES))
         )  # fmt: skip
-        .join(episodes.filter(pl.col("split").is_in(list(splits))), on="episode_id")
+        .join(
+            episodes.filter(
+                pl.col("split").is_in(list(splits)) & pl.col("scene_id").is_null()
+            ).drop("scene_id"),
+            on="episode_id",
+        )
         .with_columns(pl.col("alpha").round(4), pl.col("level").cast(pl.Int32))
         .collect()
     )
@@ -474,7 +486,8 @@ def diversity(
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> dict:  # fmt: skip
     """The diversity report of a dataset (see the module docstring), as plain data:
-    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}}}``;
+    ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}},
+    "paired": paired.paired_effects(...)}``;
     ``on_progress(done, total, file name)`` as it reads the steps files. A table file that
     cannot be read is :class:`DatasetError` naming it."""
     entries = read_manifest(root)["files"]
@@ -483,10 +496,12 @@ def diversity(
         lambda: [f for t in tables for f in table_files(Path(root), entries, t)]
     ):
         cars, styles = car_features(root, on_progress=on_progress)
+        effects = paired_effects(root, levels)
     out: dict = {
         "car_features": list(CAR_FEATURES),
         "data_key": data_key(root, levels),
         "levels": {},
+        "paired": effects,
     }
     if cars.is_empty():
         return out

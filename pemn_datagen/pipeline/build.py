@@ -63,7 +63,13 @@ from .outdir import (
 )
 
 __all__ = [
-    "BUILD_FILE", "MANIFEST", "BuildError", "build", "plan_shards", "policy_pairs", "scene_id"
+    "BUILD_FILE",
+    "MANIFEST",
+    "BuildError",
+    "build",
+    "plan_shards",
+    "policy_pairs",
+    "scene_id",
 ]
 
 log = logging.getLogger(__name__)

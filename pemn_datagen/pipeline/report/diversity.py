@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ...data.diversity import STEP_FEATURES  # noqa: E402
+from ...data.paired import TEXT_HEADERS, TEXT_LEGEND, text_rows  # noqa: E402
 from .figures import _save, _write_text  # noqa: E402
 from .html import _e, _img, _table, fmt_number  # noqa: E402
 
@@ -162,6 +163,7 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
             "Personality recoverability and style divergence per level and policy (test split).",
         )
     )
+    parts.append(paired_section(report.get("paired") or {}))
     for level, policies in report["levels"].items():
         for policy, d in policies.items():
             tag = f"level{level}_{policy}"
@@ -183,3 +185,21 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
                                   "from its driving (share of the row).", out))  # fmt: skip
     parts.append("</section>")
     return "\n".join(parts)
+
+
+def paired_section(effects: dict) -> str:
+    """HTML of the paired effect of personality (``data.paired``), or a note that the dataset
+    has no counterfactual scenes."""
+    rows = text_rows(effects)
+    head = '<h3 id="paired">Personality with the scene held fixed</h3>'
+    if not rows:
+        return (f'{head}<p class="note">No counterfactual scenes of a personality policy '
+                "(generation.counterfactual.scenes: 0): nothing to pair.</p>")  # fmt: skip
+    lead = (
+        '<p class="lead">Each counterfactual scene is one map and start state driven by every '
+        "personality pair, so changing one car's α while the other's stays shows the change's "
+        "effect alone. " + _e(TEXT_LEGEND) + ".</p>"
+    )
+    cells = [[(c, i >= 3) for i, c in enumerate(r)] for r in rows]
+    caption = "The paired effect of one car's α (counterfactual scenes)."
+    return head + lead + _table(list(TEXT_HEADERS), cells, "paired", caption)
