@@ -29,16 +29,19 @@ def built(tmp_path_factory) -> Path:
     return root
 
 
-def build_rule_only(tmp_path_factory, episodes: str, report: bool = True) -> Path:
+def build_rule_only(
+    tmp_path_factory, episodes: str, report: bool = True, overrides: list[str] | None = None
+) -> Path:
     """The smoke levels driven by rule drivers of both alphas, nothing trained, as ``build
     quick`` makes them (no ``population/``): a few seconds. ``episodes``: per pair and
-    split, as the spec writes them (``{train: 4, val: 1, test: 2}``)."""
+    split, as the spec writes them (``{train: 4, val: 1, test: 2}``); ``overrides``: more
+    ``PATH=VALUE`` settings."""
     from pemn_datagen.pipeline.build import build
 
     spec = load_spec(
         ROOT / "specs" / "smoke.yaml",
         ["training.algorithms=[]", "generation.rule=true",
-         f"generation.episodes_per_pair={episodes}"],
+         f"generation.episodes_per_pair={episodes}", *(overrides or [])],
     )  # fmt: skip
     root = tmp_path_factory.mktemp("rule-only") / "ds"
     build(spec, root, workers=1, report=report)
