@@ -599,6 +599,7 @@ def _layout_md(trained: bool) -> list[str]:
         "```",
         "manifest.json                       spec, spec hash, version, files' sha256 and rows",
         f"episodes/{_LV}/part-<split>-<policy>[-<alpha_left>-<alpha_right>]-<chunk>.parquet",
+        f"episodes/{_LV}/part-<split>-scene-<policy>[-...]-<chunk>.parquet   counterfactual scenes",
         f"agents/{_LV}/...   steps/{_LV}/...   maps/{_LV}/...   (the same file names)",
         f"mcap/{_LV}/part-....mcap        the same episodes for Foxglove (3D panel)",
         *population,
@@ -610,6 +611,29 @@ def _layout_md(trained: bool) -> list[str]:
         "tables of one file name are one shard: the same episodes, whole (shards end on "
         "episode boundaries). Join `steps`, `agents` and `maps` to `episodes` on `episode_id`, "
         "and `steps` to `agents` on (`episode_id`, `agent_id`).",
+    ]
+
+
+def _scenes_md(f: _Facts) -> list[str]:
+    cf = f.section("generation").get("counterfactual") or {}
+    n = int(cf.get("scenes") or 0) if isinstance(cf, dict) else 0
+    if not n:
+        return ["None (`generation.counterfactual.scenes: 0`): every episode has a map of its own."]
+    split = cf.get("split", "test")
+    return [
+        f"{n} scenes a level from the {split} split's map stream, each driven once by every "
+        "policy pair of the dataset (every personality pair, and each baseline): the same map, "
+        "spawn offsets, speeds, start delays and solo flag, so what differs between a scene's "
+        "episodes is the policies alone (the policies act on their mean: one run per pair is "
+        "the counterfactual). Their maps are drawn from the upper half of the split's seed "
+        "stream, which no ordinary episode reaches.",
+        "",
+        "`scene_id` (in `episodes` and `agents`; `L<level>-<split>-s<k>`) names a scene; it "
+        "is null for the ordinary episodes, and their files are named `part-<split>-scene-...`. "
+        "The scenes' episodes are part of their split: leave them out of a statistic over maps "
+        'with `scene_id IS NULL` (loaders: `where={"counterfactual": False}`), or batch one '
+        'scene\'s pairs together (`where={"scene_id": ...}`, `SceneBatchSampler`). '
+        "`pemn-datagen diversity` measures the paired effect of one car's alpha from them.",
     ]
 
 
@@ -710,6 +734,7 @@ def card_text(root: str | Path) -> str:
         ("Generation", _generation_md(f)),
         ("Personality: what alpha means", _personality_md(f)),
         ("Counts", _counts_section(f)),
+        ("Counterfactual scenes", _scenes_md(f)),
         ("Layout", _layout_md(bool(f.algorithms))),
         ("Schema", [schema_markdown(3).rstrip()]),
         ("Outcomes", _outcomes_md(f.spec)),
