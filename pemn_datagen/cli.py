@@ -794,7 +794,8 @@ def export(
         list[str] | None,
         typer.Option(
             help="Keep episodes where KEY=VALUE, VALUE in YAML (repeatable): level, "
-            "split, alpha, alpha_left, alpha_right, outcome, policy, episode_id"
+            "split, alpha, alpha_left, alpha_right, outcome, policy, episode_id, scene_id, "
+            "counterfactual (true: only the counterfactual scenes' episodes, false: the others)"
         ),
     ] = None,
     history: Annotated[int | None, typer.Option(help="av2: observed steps [default 50]")] = None,

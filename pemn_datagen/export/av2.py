@@ -4,7 +4,10 @@ Each scenario is a folder ``<split>/<scenario_id>/`` with
 
 - ``scenario_<scenario_id>.parquet``: one row per (track, timestep) with AV2's columns and
   types, read by ``av2.datasets.motion_forecasting.scenario_serialization.
-  load_argoverse_scenario_parquet``;
+  load_argoverse_scenario_parquet``; a scenario of a counterfactual scene's episode has
+  AV2's optional ``slice_id`` column too, the scene id (the reader's
+  ``ArgoverseScenario.slice_id``; None for an ordinary episode, which has no such column,
+  as AV2's own writer leaves it out when there is none);
 - ``log_map_archive_<scenario_id>.json``: the road as AV2's vector map, read by
   ``av2.map.map_api.ArgoverseStaticMap.from_json``: one lane per direction (cut into lane
   segments of at most :data:`LANE_SEGMENT_M`, chained by predecessors and successors), each
@@ -61,6 +64,10 @@ SCHEMA = pa.schema(
         ("city", pa.string()),
     ]
 )
+#: AV2's optional "ID of the slice used to generate the scenario", appended to
+#: :data:`SCHEMA` for a counterfactual scene's episode: the scene id, which every scenario
+#: of every pair's episode of the scene shares
+SLICE_ID = pa.field("slice_id", pa.string())
 
 
 @dataclass(frozen=True)
@@ -243,7 +250,8 @@ class Av2Format:
     def table(self, scene: Scene, focal: int, start: int, sid: str,
               ids: dict[int, str]) -> pa.Table:  # fmt: skip
         """The scenario's rows: each car's timesteps on the road, then every obstacle at
-        every timestep; ``observed`` for the first ``history`` timesteps."""
+        every timestep; ``observed`` for the first ``history`` timesteps; ``slice_id`` (the
+        scene id) only for a counterfactual scene's episode."""
         w = self.window
         L = w.length
         steps = np.arange(L)
@@ -292,7 +300,11 @@ class Av2Format:
             "focal_track_id": pa.array([ids[focal]] * n, pa.string()),
             "city": pa.array([city(scene.level)] * n, pa.string()),
         }
-        return pa.Table.from_arrays([cols[f.name] for f in SCHEMA], schema=SCHEMA)
+        schema = SCHEMA
+        if scene.scene_id is not None:
+            schema = SCHEMA.append(SLICE_ID)
+            cols["slice_id"] = pa.array([scene.scene_id] * n, pa.string())
+        return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
 
     def index_files(self, entries: list[dict]) -> list[str]:
         return []

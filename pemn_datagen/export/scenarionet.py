@@ -5,7 +5,8 @@ native Python types and NumPy arrays: ``id``, ``version``, ``length`` (T, the ep
 steps), ``tracks`` (each car a ``VEHICLE``, each obstacle a ``TRAFFIC_BARRIER``; states of
 length T, zero where not valid), ``dynamic_map_states`` (none: the road has no traffic
 lights), ``map_features`` (one lane per direction with its boundaries, both road edges and
-the centre line) and ``metadata``. Every split folder is a ScenarioNet dataset of its own
+the centre line) and ``metadata`` (with ``scene_id``, the episode's counterfactual scene, None
+for an ordinary episode). Every split folder is a ScenarioNet dataset of its own
 (``dataset_summary.pkl``, ``dataset_mapping.pkl``); the export root's summary and mapping
 cover every split, the way ScenarioNet combines datasets.
 
@@ -242,6 +243,7 @@ def scenario(scene: Scene) -> dict:
         "map_seed": scene.map_seed,
         "dt": scene.dt,
         "yielder": None if scene.yielder is None else str(scene.yielder),
+        "scene_id": scene.scene_id,
         "object_summary": objects,
         "number_summary": _number_summary(tracks, features, objects),
     }

@@ -24,7 +24,8 @@ from ..data.schema import DatasetError
 
 #: per-step channels a scene carries, float32, map frame
 STATE = ("x", "y", "yaw", "vx", "vy")
-_EPISODE_COLUMNS = ("episode_id", "level", "split", "map_seed", "num_steps", "dt", "yielder")
+_EPISODE_COLUMNS = ("episode_id", "level", "split", "scene_id", "map_seed", "num_steps", "dt",
+                    "yielder")  # fmt: skip
 _AGENT_COLUMNS = ("episode_id", "agent_id", "role", "alpha", "beta", "policy", "checkpoint",
                   "outcome", "outcome_step", "present", "length", "width")  # fmt: skip
 
@@ -87,6 +88,7 @@ class Scene:
     valid: np.ndarray
     road: Road
     yielder: int | None  # agent id of the car that gave way (None: no yield found)
+    scene_id: str | None = None  # the counterfactual scene (None: an ordinary episode)
 
     @property
     def num_steps(self) -> int:
@@ -247,5 +249,6 @@ def shard_scenes(sel: Selection, s: int) -> list[Scene]:
             map_seed=int(ep["map_seed"]), dt=_decimal(ep["dt"]), t=times, cars=tuple(cars[i]),
             state=state, valid=valid, road=roads[i],
             yielder=None if yielder is None or yielder not in slot else int(yielder),
+            scene_id=ep["scene_id"],
         ))  # fmt: skip
     return out

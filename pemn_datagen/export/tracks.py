@@ -1,6 +1,6 @@
 """The sidecar table of an export (``tracks.parquet`` at its root): one row per (scenario,
 track) with what the target format cannot hold: personality, policy, outcome, who gave way,
-box sizes, and where the scenario lies in its episode.
+box sizes, the counterfactual scene, and where the scenario lies in its episode.
 
 Join it to a scenario on ``scenario_id`` and ``track_id`` (the ids the format uses).
 """
@@ -35,6 +35,7 @@ SCHEMA = pa.schema(
         _f("agent_id", I32, "", "the car's agent id in the source episode", True),
         _f("level", I32, "", "curriculum level"),
         _f("split", S, "", "train / val / test"),
+        _f("scene_id", S, "", "the counterfactual scene; null for an ordinary episode", True),
         _f("focal", B, "", "the scenario's focal track (AV2) or self-driving car (ScenarioNet)"),
         _f("role", S, "", '"left" (drives +s) or "right"', True),
         _f("alpha", F32, "", "personality weight on the own reward", True),
@@ -62,6 +63,7 @@ def car_row(scene: Scene, car: Car, scenario_id: str, track_id: str, focal: bool
         "episode_id": scene.episode_id,
         "level": scene.level,
         "split": scene.split,
+        "scene_id": scene.scene_id,
         "focal": focal,
         **scene.labels(car),
         "length": car.length,
@@ -83,6 +85,7 @@ def obstacle_row(scene: Scene, box: Sequence[float], scenario_id: str, track_id:
         "episode_id": scene.episode_id,
         "level": scene.level,
         "split": scene.split,
+        "scene_id": scene.scene_id,
         "focal": False,
         "length": float(box[3]),
         "width": float(box[4]),

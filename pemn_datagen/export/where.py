@@ -1,7 +1,9 @@
 """``KEY=VALUE`` filter items (the command line's ``--where``) as the mapping that
 :class:`~pemn_datagen.data.loaders.Filter` takes: each VALUE is read as YAML, so
 ``level=[1,3]``, ``alpha=[0,0.4]`` (a closed range; ``[null,0.4]`` is open below),
-``alpha=0.2``, ``split=train``, ``policy=[pemn,rule]``, ``outcome=goal``."""
+``alpha=0.2``, ``split=train``, ``policy=[pemn,rule]``, ``outcome=goal``,
+``counterfactual=true`` (only the episodes of counterfactual scenes), ``scene_id=L1-test-s000003``
+(every pair's episode of that scene)."""
 
 from __future__ import annotations
 

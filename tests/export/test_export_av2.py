@@ -3,6 +3,7 @@ tables (read independently, from the files the manifest lists)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -56,11 +57,13 @@ def test_every_scenario_loads_and_holds_the_recorded_states(av2_export, tables, 
     assert len(expected) > 50 and {d.name for d in dirs} == expected
     assert set(side["scenario_id"]) == expected
     split_of = dict(tables["episodes"].select("episode_id", "split").iter_rows())
+    scene_of = dict(tables["episodes"].select("episode_id", "scene_id").iter_rows())
     corners = {(eid, fid): np.column_stack([xs, ys]) for eid, fid, xs, ys in tables["maps"]
                .filter(pl.col("kind") == "obstacle")
                .select("episode_id", "feature_id", "xs", "ys").iter_rows()}  # fmt: skip
     rows = {(r["scenario_id"], r["track_id"]): r for r in side.iter_rows(named=True)}
     L = short.length
+    scenes = []
     for d in dirs:
         sid = d.name
         sc = av2_ser.load_argoverse_scenario_parquet(d / f"scenario_{sid}.parquet")
@@ -68,6 +71,8 @@ def test_every_scenario_loads_and_holds_the_recorded_states(av2_export, tables, 
         eid, agent, start = sid.rsplit("-", 2)
         start = int(start[1:])
         assert d.parent.name == split_of[eid]
+        assert sc.slice_id == scene_of[eid]  # the counterfactual scene, None for the others
+        scenes.append(sc.slice_id)
         assert sc.focal_track_id == agent[1:] and sc.city_name.startswith("pemn-level")
         want_ns = (start + np.arange(L)) * 100_000_000
         assert np.allclose(sc.timestamps_ns, want_ns, rtol=0, atol=1)
@@ -103,6 +108,7 @@ def test_every_scenario_loads_and_holds_the_recorded_states(av2_export, tables, 
                 full = len(ts) == L
                 want = TrackCategory.SCORED_TRACK if full else TrackCategory.UNSCORED_TRACK
                 assert tr.category == want
+    assert None in scenes and {"L1-test-s000000", "L3-test-s000000"} <= set(scenes)
 
 
 def test_an_oncoming_car_on_the_road_is_the_av(av2_export, tables, short):
@@ -184,6 +190,9 @@ def test_the_sidecar_carries_personality_outcome_and_the_yielder(av2_export, tab
     assert (side.group_by("scenario_id").agg(pl.col("focal").sum())["focal"] == 1).all()
     agents = {(r["episode_id"], r["agent_id"]): r for r in tables["agents"].iter_rows(named=True)}
     yielder = dict(tables["episodes"].select("episode_id", "yielder").iter_rows())
+    scene_of = dict(tables["episodes"].select("episode_id", "scene_id").iter_rows())
+    assert [scene_of[e] for e in side["episode_id"]] == side["scene_id"].to_list()
+    assert 0 < side["scene_id"].null_count() < len(side)
     cars = side.filter(pl.col("kind") == "car")
     for r in cars.iter_rows(named=True):
         a = agents[(r["episode_id"], r["agent_id"])]
@@ -231,3 +240,22 @@ def test_the_yielder_is_marked_and_every_car_is_focal_in_turn(toy_scene):
         focal = [r for r in it.tracks if r["focal"]]
         tail = f"a{focal[0]['agent_id']}-t{focal[0]['start_step']}"
         assert len(focal) == 1 and it.scenario_id.endswith(tail)
+
+
+def test_a_counterfactual_scenario_carries_its_scene_as_the_slice_id(toy_scene, tmp_path):
+    from pemn_datagen.export import Av2Format
+
+    fmt = Av2Format(Window(history=4, future=6))
+    ordinary = fmt.items(toy_scene)[0]
+    scene = dataclasses.replace(toy_scene, scene_id="L1-test-s000003")
+    (item, *_) = fmt.items(scene)
+    assert {r["scene_id"] for r in item.tracks} == {"L1-test-s000003"}
+    assert {r["scene_id"] for r in ordinary.tracks} == {None}
+    for it, want in ((item, "L1-test-s000003"), (ordinary, None)):
+        dest = tmp_path / it.scenario_id
+        it.write(dest)
+        path = dest / f"scenario_{it.scenario_id}.parquet"
+        assert av2_ser.load_argoverse_scenario_parquet(path).slice_id == want
+        # AV2's columns, with its optional slice_id only where there is a scene
+        names = pl.read_parquet_schema(path)
+        assert ("slice_id" in names) == (want is not None)

@@ -36,6 +36,7 @@ def test_every_scenario_conforms_and_holds_the_recorded_states(scenarionet_expor
     steps = tables["steps"].sort("episode_id", "agent_id", "step")
     by_car = steps.partition_by(["episode_id", "agent_id"], as_dict=True)
     num_steps = dict(episodes.select("episode_id", "num_steps").iter_rows())
+    scene_of = dict(episodes.select("episode_id", "scene_id").iter_rows())
     for name, sd in sds.items():
         assert scenario_problems(sd) == [], name
         if ScenarioDescription is not None:
@@ -44,6 +45,7 @@ def test_every_scenario_conforms_and_holds_the_recorded_states(scenarionet_expor
         assert name == f"sd_pemn_v{sd['version'][1:]}_{eid}.pkl"
         T = sd["length"]
         assert T == num_steps[eid] == len(sd["metadata"]["ts"])
+        assert sd["metadata"]["scene_id"] == scene_of[eid]  # None for an ordinary episode
         cars = [tid for tid, tr in sd["tracks"].items() if tr["type"] == "VEHICLE"]
         assert sd["metadata"]["sdc_id"] in cars
         assert set(sd["metadata"]["tracks_to_predict"]) == set(cars)
@@ -60,6 +62,8 @@ def test_every_scenario_conforms_and_holds_the_recorded_states(scenarionet_expor
                 assert np.array_equal(a[valid], df[col].to_numpy()[valid]), (name, tid, col)
                 assert not a[~valid].any()
         assert np.array_equal(sd["metadata"]["ts"], by_car[(eid, int(cars[0]))]["t"].to_numpy())
+    scenes = [sd["metadata"]["scene_id"] for sd in sds.values()]
+    assert None in scenes and {"L1-test-s000000", "L3-test-s000000"} <= set(scenes)
 
 
 def test_the_tracks_carry_the_personality(scenarionet_export, tables):
@@ -79,6 +83,7 @@ def test_the_tracks_carry_the_personality(scenarionet_export, tables):
             assert md["role"] == a["role"] and md["outcome"] == a["outcome"]
             row = side.filter((pl.col("scenario_id") == sd["id"]) & (pl.col("track_id") == tid))
             assert row["focal"][0] == (tid == sd["metadata"]["sdc_id"])
+            assert row["scene_id"][0] == sd["metadata"]["scene_id"]
             seen += md["alpha"] is not None
     assert seen > 0
 
@@ -98,6 +103,7 @@ def test_the_summaries_index_every_scenario(scenarionet_export):
             for name, md in summary.items():
                 sd = _load(folder / name)
                 assert md["scenario_id"] == sd["id"] and md["ts"] == sd["metadata"]["ts"].tolist()
+                assert md["scene_id"] == sd["metadata"]["scene_id"]
                 assert isinstance(md["number_summary"]["object_types"], tuple)
     assert total == len(_load(out / "dataset_summary.pkl"))
 

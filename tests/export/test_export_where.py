@@ -35,11 +35,28 @@ def test_policy_and_alpha(built, tmp_path):
     assert set(side["policy"]) == {"pemn"} and side["alpha"].max() <= 0.5
 
 
+def test_counterfactual_scenes_only_or_one_scene(built, tmp_path, tables):
+    eps = tables["episodes"]
+    scenes = eps.filter(pl.col("scene_id").is_not_null())
+    assert 0 < len(scenes) < len(eps)
+    out = tmp_path / "cf"
+    export_dataset(built, "scenarionet", out, where=parse_where(["counterfactual=true"]))
+    assert _ids(out) == set(scenes["episode_id"])
+    one = tmp_path / "one"
+    export_dataset(built, "scenarionet", one, where=parse_where(["scene_id=L3-test-s000000"]))
+    want = set(scenes.filter(pl.col("scene_id") == "L3-test-s000000")["episode_id"])
+    assert len(want) > 1 and _ids(one) == want  # every pair's drive of the scene
+    side = pl.read_parquet(one / "tracks.parquet")
+    assert set(side["scene_id"]) == {"L3-test-s000000"}
+
+
 def test_parse_where_reads_yaml_values_as_the_loaders_mapping():
     got = parse_where(["level=[1, 3]", "alpha=[0, 0.4]", "split=train", "outcome=goal",
-                       "alpha_left=[null, 0.5]", "policy=pemn"])  # fmt: skip
+                       "alpha_left=[null, 0.5]", "policy=pemn", "counterfactual=true",
+                       "scene_id=[L1-test-s000000, L3-test-s000001]"])  # fmt: skip
     want = {"level": [1, 3], "alpha": (0, 0.4), "split": "train", "outcome": "goal",
-            "alpha_left": (None, 0.5), "policy": "pemn"}  # fmt: skip
+            "alpha_left": (None, 0.5), "policy": "pemn", "counterfactual": True,
+            "scene_id": ["L1-test-s000000", "L3-test-s000001"]}  # fmt: skip
     assert got == Filter.of(want)
     assert parse_where(None) == Filter()
     for items, what in (
@@ -55,6 +72,7 @@ def test_parse_where_reads_yaml_values_as_the_loaders_mapping():
         (["alpha=.nan"], "NaN is not a bound"),
         (["alpha=[0, .nan]"], "NaN is not a bound"),
         (["policy="], "no value"),
+        (["counterfactual=3"], "expected true or false"),
     ):
         with pytest.raises(ExportError, match=r"^--where"):
             parse_where(items)
