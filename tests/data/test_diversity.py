@@ -64,11 +64,12 @@ def test_car_features_one_row_per_labelled_car(rule_built):
     labelled = agents.filter(pl.col("present") & pl.col("alpha").is_not_null())
     test_train = labelled.join(
         pl.read_parquet(rule_built / "episodes", hive_partitioning=False)
-        .filter(pl.col("split").is_in(["train", "test"]))
+        .filter(pl.col("split").is_in(["train", "test"]) & pl.col("scene_id").is_null())
         .select("episode_id"),
         on="episode_id",
     )
-    assert len(cars) == len(test_train) == 2 * 2 * 4 * 18  # 2 levels, 4 pairs, 18 episodes
+    # 2 levels, 4 pairs, 18 ordinary episodes (the counterfactual scene's are left out)
+    assert len(cars) == len(test_train) == 2 * 2 * 4 * 18
     assert set(cars["policy"]) == {"rule"}
     feats = cars.select(CAR_FEATURES).to_numpy()
     assert np.isfinite(feats).all()

@@ -14,12 +14,13 @@ import polars as pl
 import pytest
 
 TABLES = ("steps", "agents", "episodes", "maps")
-# L<level>-<split>-<policy tag>-<index>, the tag "pemn-0.0-1.0" or a baseline's name
+# L<level>-<split>-[scene-]<policy tag>-<index>, the tag "pemn-0.0-1.0" or a baseline's name
+# ("scene-": a counterfactual scene's episode, its index the scene's)
 EPISODE_ID = re.compile(
-    r"^L(?P<level>\d+)-(?P<split>[a-z]+)-(?P<algo>[a-z]+)(-[\d.]+-[\d.]+)?-\d+$"
+    r"^L(?P<level>\d+)-(?P<split>[a-z]+)-(?:scene-)?(?P<algo>[a-z]+)(-[\d.]+-[\d.]+)?-\d+$"
 )
 FILE = re.compile(
-    r"^(?P<table>[a-z]+)/level-(?P<level>\d+)/part-(?P<split>[a-z]+)-(?P<algo>[a-z]+)"
+    r"^(?P<table>[a-z]+)/level-(?P<level>\d+)/part-(?P<split>[a-z]+)-(?:scene-)?(?P<algo>[a-z]+)"
 )
 
 

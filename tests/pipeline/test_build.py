@@ -43,9 +43,12 @@ def test_build_writes_a_verified_dataset(built: Path):
     assert verify(built) == []
     shards = plan_shards(spec)
     n_pairs = len(spec.personality.alphas) ** 2 + 3
-    per_level = sum(spec.generation.episodes_per_pair.values()) * n_pairs
+    scenes = spec.generation.counterfactual.scenes
+    per_level = (sum(spec.generation.episodes_per_pair.values()) + scenes) * n_pairs
     episodes = pl.read_parquet(built / "episodes", hive_partitioning=True)
     assert episodes.height == per_level * len(spec.levels)
+    cf = episodes.filter(pl.col("scene_id").is_not_null())
+    assert cf.height == scenes * n_pairs * len(spec.levels) > 0
     assert episodes["episode_id"].n_unique() == episodes.height
     assert sorted(episodes["split"].unique()) == ["test", "train", "val"]
     # disjoint map streams per split

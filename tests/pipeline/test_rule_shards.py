@@ -13,14 +13,17 @@ def test_plan_adds_rule_pairs_after_the_learned_ones():
     spec = load_spec("smoke", ["generation.rule=true"])
     learned, both = plan_shards(base), plan_shards(spec)
     assert both[: len(learned)] != [] and [s for s in both if s.algo != "rule"] == learned
-    rule = [s for s in both if s.algo == "rule"]
+    rule = [s for s in both if s.algo == "rule" and not s.scenes]
     grid = spec.personality.alphas
     per_level_split = len(grid) ** 2
     assert len(rule) == per_level_split * len(spec.levels) * 3  # train, val, test
+    # and the counterfactual scene (smoke: one a level) of every rule pair
+    scene = [s for s in both if s.algo == "rule" and s.scenes]
+    assert len(scene) == per_level_split * len(spec.levels)
     assert {s.alphas for s in rule} == {(a, b) for a in grid for b in grid}
     # their episodes come after the learned pairs': new maps, the others' unchanged
     for s in rule:
-        assert s.first >= max(x.first + x.count for x in learned if
+        assert s.first >= max(x.first + x.count for x in learned if not x.scenes and
                               (x.level, x.split) == (s.level, s.split))  # fmt: skip
 
 
@@ -28,7 +31,8 @@ def test_rule_only_dataset(tmp_path):
     spec = load_spec(
         "smoke",
         ["training.algorithms=[]", "generation.rule=true",
-         "generation.episodes_per_pair={train: 2, val: 0, test: 1}"],
+         "generation.episodes_per_pair={train: 2, val: 0, test: 1}",
+         "generation.counterfactual.scenes=0"],
     )  # fmt: skip
     summary = build(spec, tmp_path / "ds", workers=1, report=False)
     assert summary.episodes == 2 * 4 * 3
