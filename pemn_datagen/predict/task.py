@@ -2,7 +2,9 @@
 present car focal in turn, its history (2 s) and future (3 s, or 6 s) at the dataset's
 10 Hz in its own frame at the current step, the other cars and the map (road-edge pieces,
 obstacle boxes) as context. Training windows come from the ``train`` split, evaluation
-windows from the held-out ``test`` maps; only windows whose whole future is recorded."""
+windows from the held-out ``test`` maps; only windows whose whole future is recorded, and
+only of ordinary episodes (a counterfactual scene's many runs of one map would weigh it many
+times)."""
 
 from __future__ import annotations
 
@@ -126,6 +128,7 @@ def slices(w: Windows, within_m: float) -> dict[str, np.ndarray]:
 
 
 def where_of(split: str, levels: Sequence[int] | None, policy: str | None) -> dict[str, Any]:
-    """The loader filter of a split, levels and policy (None: all)."""
-    return {"split": split, **({"level": list(levels)} if levels else {}),
+    """The loader filter of a split's ordinary episodes, levels and policy (None: all)."""
+    return {"split": split, "counterfactual": False,
+            **({"level": list(levels)} if levels else {}),
             **({"policy": policy} if policy else {})}  # fmt: skip
