@@ -1,8 +1,11 @@
-"""The episode viewer: the report links one page per level and outcome, a page is
+"""The viewer. Episode pages: the report links one page per level and outcome, a page is
 self-contained and plays in headless Chromium (the cars move between two moments, the
 console stays clean), ``pemn-datagen show`` writes one and names an unknown id, and the
 report's pages are its own files (re-rendering and ``--overwrite`` remove them, nothing
-else)."""
+else). Scene pages (a counterfactual scene as small multiples, a panel per policy pair on
+one time slider): the report links one per level, the page draws every panel and one slider
+(or the ``#t=`` fragment, or play) moves them all, and a large alpha grid is thinned to evenly
+spaced alphas."""
 
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ from pemn_datagen.cli import app
 from pemn_datagen.data.manifest import read_manifest
 from pemn_datagen.pipeline.outdir import own_files, remove_dataset
 from pemn_datagen.pipeline.report import render_report, report_files
+from pemn_datagen.pipeline.report.scenes import choose_scene_pairs
 from pemn_datagen.pipeline.report.viewer import choose_viewer_episodes
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,11 +47,19 @@ def _agents(root: Path) -> pl.DataFrame:
     return agents.join(levels, on="episode_id", how="left")
 
 
-def _data(page: Path) -> dict:
-    """The episode data inline in a viewer page."""
-    m = re.search(r'<script type="application/json" id="episode">(.*?)</script>', page.read_text())
+def page_data(page: Path) -> dict:
+    """The data inline in a viewer page: ``scene`` (None on an episode page) and
+    ``episodes``, each episode's view."""
+    m = re.search(r'<script type="application/json" id="views">(.*?)</script>', page.read_text())
     assert m, page
     return json.loads(m.group(1))
+
+
+def _data(page: Path) -> dict:
+    """The episode data inline in an episode page."""
+    data = page_data(page)
+    assert data["scene"] is None and len(data["episodes"]) == 1, page
+    return data["episodes"][0]
 
 
 class _Root(HTMLParser):
@@ -251,3 +263,137 @@ def test_pages_are_the_reports_own(built: Path, tmp_path: Path) -> None:
     remove_dataset(root)  # what --overwrite does
     assert all(not p.exists() for p in linked)
     assert all(p.read_text() == "the user's" for p in mine)
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def _scene_pages(root: Path) -> dict[str, Path]:
+    """The report's scene pages, by the scene id its index links."""
+    index = (root / "report" / "index.html").read_text()
+    ids = re.findall(r'<a href="scenes/([^"]+)\.html">', index)
+    return {sid: root / "report" / "scenes" / f"{sid}.html" for sid in ids}
+
+
+def _scene_ids(root: Path) -> pl.DataFrame:
+    eps = pl.read_parquet(
+        root / "episodes" / "**" / "*.parquet", columns=["episode_id", "level", "scene_id"]
+    )
+    return eps.filter(pl.col("scene_id").is_not_null())
+
+
+def test_report_links_one_scene_page_per_level(rule_only: Path) -> None:
+    scenes = _scene_ids(rule_only)
+    pages = _scene_pages(rule_only)
+    assert sorted(pages) == sorted(scenes["scene_id"].unique())  # smoke: one scene a level
+    assert len(pages) == scenes["level"].n_unique() == 2
+    assert set(pages.values()) <= set(report_files(rule_only / "report"))
+    for sid, page in pages.items():
+        data = page_data(page)
+        assert data["scene"]["scene_id"] == sid and data["scene"]["columns"] == 2
+        views = data["episodes"]
+        want = scenes.filter(pl.col("scene_id") == sid)["episode_id"].sort().to_list()
+        assert sorted(v["episode_id"] for v in views) == want and len(want) == 4  # 2 x 2 rule
+        assert len({v["map_seed"] for v in views}) == 1  # one map, every pair
+        alphas = [tuple(c["alpha"] for c in v["cars"]) for v in views]
+        assert alphas == [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)]  # rows: left alpha
+        assert not re.search(r"https?://|<link\b|\bsrc=|url\(|@import", page.read_text())
+
+
+# run in the page after it has loaded: how much each canvas has drawn, then the slider moved
+# to T1 as a user moves it (an input event), and the same again
+PROBE = """<script>
+(function () {
+  function ink() {
+    return Array.prototype.map.call(document.querySelectorAll("figure.panel canvas"), function (c) {
+      var px = c.getContext("2d").getImageData(0, 0, c.width, c.height).data, n = 0, sum = 0;
+      for (var i = 3; i < px.length; i += 4) {
+        if (px[i] > 0) { n++; sum += px[i - 1] + 3 * px[i - 2] + 7 * px[i - 3]; }
+      }
+      return [n, sum];
+    });
+  }
+  var root = document.documentElement;
+  root.setAttribute("data-ink0", JSON.stringify(ink()));
+  root.setAttribute("data-panels0", root.getAttribute("data-panels"));
+  var s = document.getElementById("slider");
+  s.value = "T1";
+  s.dispatchEvent(new Event("input"));
+  root.setAttribute("data-ink1", JSON.stringify(ink()));
+  root.setAttribute("data-hash", location.hash);
+  root.setAttribute("data-captions", JSON.stringify(Array.prototype.map.call(
+    document.querySelectorAll("figure.panel figcaption"), function (f) { return f.textContent; })));
+})();
+</script></body>"""
+
+
+def _at(view: dict, t: int) -> list:
+    """Each car's pose at step t as the page reports it (None: not on the road)."""
+    return [
+        None if t >= len(c["x"]) or c["x"][t] is None else [c["x"][t], c["y"][t], c["yaw"][t]]
+        for c in view["cars"]
+    ]
+
+
+def test_scene_page_moves_every_panel_on_one_slider(
+    rule_only: Path, tmp_path: Path, chromium: list[str]
+) -> None:
+    page = next(iter(_scene_pages(rule_only).values()))
+    views = page_data(page)["episodes"]
+    first = min(v["first_step"] for v in views)
+    t0, t1 = first + 40, first + 80  # both cars of every pair on the road, moving
+    assert all(p is not None for v in views for t in (t0, t1) for p in _at(v, t))
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.read_text().replace("</body>", PROBE.replace("T1", str(t1)), 1))
+
+    attrs = _dom(chromium, f"{probe.as_uri()}#t={t0}")
+    assert attrs.get("data-ready") == "1", attrs
+    assert json.loads(attrs["data-errors"] or "null") == [], attrs["data-errors"]
+    # the fragment opened every panel at t0, the slider moved every panel to t1
+    assert json.loads(attrs["data-panels0"] or "null") == [_at(v, t0) for v in views]
+    assert attrs["data-step"] == str(t1) and attrs["data-hash"] == f"#t={t1}"
+    assert json.loads(attrs["data-panels"] or "null") == [_at(v, t1) for v in views]
+    ink0, ink1 = (json.loads(attrs[k] or "null") for k in ("data-ink0", "data-ink1"))
+    assert len(ink0) == len(ink1) == 2 * len(views)  # a whole-road view and a close-up each
+    assert all(n > 1000 for n, _ in ink0), ink0  # every canvas drew its road and cars
+    assert all(a != b for a, b in zip(ink0, ink1, strict=True)), "a panel did not change"
+    captions = json.loads(attrs["data-captions"] or "null")
+    for view, text in zip(views, captions, strict=True):
+        assert view["episode_id"] in text and "Outcome: " in text and "Gave way: " in text
+        assert all(c["label"] in text for c in view["cars"])
+
+    # playing: 1.5 s of (virtual) time later every panel has moved on together
+    attrs = _dom(chromium, f"{page.as_uri()}#t={t0}&play", "--virtual-time-budget=1500")
+    assert json.loads(attrs["data-errors"] or "null") == []
+    t = int(attrs["data-step"] or 0)
+    assert t0 + 5 <= t and json.loads(attrs["data-panels"] or "null") == [_at(v, t) for v in views]
+
+
+def _grid(policies: dict[str, list[float] | None]) -> pl.DataFrame:
+    """A scene's pairs: a left x right alpha grid per policy, one pair for a baseline (None)."""
+    rows = []
+    for p, grid in policies.items():
+        for a, b in [(a, b) for a in grid for b in grid] if grid else [(None, None)]:
+            rows.append({"episode_id": f"{p}-{a}-{b}", "policy": p, "policy_left": p,
+                         "policy_right": p, "alpha_left": a, "alpha_right": b})  # fmt: skip
+    return pl.DataFrame(
+        rows, schema_overrides={"alpha_left": pl.Float64, "alpha_right": pl.Float64}
+    )
+
+
+def test_choice_thins_a_grid_to_evenly_spaced_alphas() -> None:
+    six = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    pairs = _grid({"ippo": None, "mappo": None, "pemn": six, "rule": six})
+    c = choose_scene_pairs(pairs)  # pemn's, 3 x 3 of alphas 0, the middle and 1
+    assert c.episode_ids == [f"pemn-{a}-{b}" for a in (0.0, 0.4, 1.0) for b in (0.0, 0.4, 1.0)]
+    assert c.columns == 3 and c.note == "9 of 74 pairs: pemn, α left and right in {0, 0.4, 1}"
+    assert len(choose_scene_pairs(pairs, ["rule"], 36).episode_ids) == 36
+    assert choose_scene_pairs(pairs, ["rule"], 36).columns == 6
+    c = choose_scene_pairs(pairs, ["all"], 10)  # 2 baselines, then 2 x 2 of each grid
+    assert sorted(c.episode_ids) == sorted(
+        ["ippo-None-None", "mappo-None-None"]
+        + [f"{p}-{a}-{b}" for p in ("pemn", "rule") for a in (0.0, 1.0) for b in (0.0, 1.0)]
+    )
+    assert c.columns is None
+    assert choose_scene_pairs(pairs, ["mappo"]).episode_ids == ["mappo-None-None"]
+    assert choose_scene_pairs(_grid({"ippo": None}), None).episode_ids == ["ippo-None-None"]

@@ -1,16 +1,19 @@
-"""A page that replays one episode of a dataset in any browser, with nothing installed: the
-road, its obstacles, the cars as oriented boxes labelled with their policy and alpha, their
-trails, a time slider, play/pause, the time, the outcome and who yielded.
+"""Pages that replay a dataset's driving in any browser, with nothing installed: the road,
+its obstacles, the cars as oriented boxes labelled with their policy and alpha, their
+trails, a time slider, play/pause, the time, the outcome and who yielded. An episode page
+shows one episode; a scene page shows one counterfactual scene (one map and start state)
+as driven by several policy pairs, a panel per pair, all on the one time slider.
 
-The page is one self-contained HTML file (the template ``viewer.html`` beside this module,
-with the episode's data inline as JSON: no network, no external script or style). Its URL
+A page is one self-contained HTML file (the template ``viewer.html`` beside this module,
+with the episodes' data inline as JSON: no network, no external script or style). Its URL
 fragment picks the moment shown, ``#t=<step>`` (``#t=<step>&play`` starts playing); the
 page keeps the fragment up to date, so a link points at a moment.
 
-``pemn-datagen show DIR EPISODE_ID`` writes one (:func:`write_episode_page`); the report
-writes one per level and outcome into ``report/episodes/`` (:func:`viewer_section`).
-Episodes are read from the dataset's tables as the report reads them (only the needed
-columns, filtered to the episodes' rows).
+``pemn-datagen show DIR EPISODE_ID`` writes an episode page (:func:`write_episode_page`),
+``pemn-datagen show DIR --scene SCENE_ID`` a scene page (:func:`write_scene_page`); the
+report writes one per level and outcome into ``report/episodes/`` and one scene per level
+into ``report/scenes/`` (:func:`viewer_section`). Episodes are read from the dataset's
+tables as the report reads them (only the needed columns, filtered to the episodes' rows).
 """
 
 from __future__ import annotations
@@ -29,6 +32,13 @@ import polars as pl
 from ...io import atomic_write_text
 from ...sim.codes import OUTCOMES
 from .figures import _fmt_alpha
+from .scenes import (
+    DEFAULT_MAX_PANELS,
+    PanelChoice,
+    choose_report_scene,
+    choose_scene_pairs,
+    scene_pairs,
+)
 from .tables import CAR_SIZE, MAP_COLUMNS, STEP_COLUMNS, _project, _scan
 
 __all__ = [
@@ -38,11 +48,14 @@ __all__ = [
     "episode_index",
     "episode_page",
     "load_views",
+    "scene_page",
     "viewer_section",
     "write_episode_page",
+    "write_scene_page",
 ]
 
 PAGES_DIR = "episodes"  # the report's viewer pages: report/episodes/<episode id>.html
+SCENES_DIR = "scenes"  # the report's scene pages: report/scenes/<scene id>.html
 PAGE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*\.html$")
 TEMPLATE = Path(__file__).with_name("viewer.html")
 DEFAULT_DT_S = 0.1  # step length [s] when the episodes table has no dt column
@@ -268,13 +281,45 @@ def car_text(policy: str, alpha: float) -> str:
 # ----------------------------------------------------------------------------- pages
 
 
+def _page(title: str, views: list[dict], scene: dict | None = None) -> str:
+    """The template filled in: ``views`` (:func:`load_views`) drawn as one episode (one
+    view, ``scene`` None) or as the panels of a scene page (``scene``: scene_id, columns,
+    note)."""
+    payload = {"scene": scene, "episodes": views}
+    data = json.dumps(payload, ensure_ascii=False, separators=(",", ":"), allow_nan=False)
+    data = data.replace("<", "\\u003c")  # no "</script>" inside the data block
+    page = TEMPLATE.read_text(encoding="utf-8")
+    return page.replace("{{TITLE}}", html.escape(title)).replace("{{VIEWS_JSON}}", data)
+
+
 def episode_page(view: dict) -> str:
     """The self-contained HTML page of one episode's :func:`load_views` data."""
-    data = json.dumps(view, ensure_ascii=False, separators=(",", ":"), allow_nan=False)
-    data = data.replace("<", "\\u003c")  # no "</script>" inside the data block
     title = f"Episode {view['episode_id']} (level {view['level']}, {view['split']})"
-    page = TEMPLATE.read_text(encoding="utf-8")
-    return page.replace("{{TITLE}}", html.escape(title)).replace("{{EPISODE_JSON}}", data)
+    return _page(title, [view])
+
+
+def scene_page(
+    root: Path,
+    scene_id: str,
+    policies: Sequence[str] | None = None,
+    max_panels: int = DEFAULT_MAX_PANELS,
+) -> str:
+    """The self-contained HTML page of one counterfactual scene: a panel for each of the
+    pairs :func:`~.scenes.choose_scene_pairs` picks (``policies``, ``max_panels``), each
+    titled with its cars' policy and alpha, its outcome and who gave way."""
+    return _scene_page(root, scene_id, policies, max_panels)[0]
+
+
+def _scene_page(
+    root: Path, scene_id: str, policies: Sequence[str] | None, max_panels: int
+) -> tuple[str, PanelChoice]:
+    pairs = scene_pairs(root, scene_id)
+    choice = choose_scene_pairs(pairs, policies, max_panels)
+    views = load_views(root, choice.episode_ids)
+    first = pairs.row(0, named=True)
+    title = f"Scene {scene_id} (level {first['level']}, {first['split']})"
+    scene = {"scene_id": scene_id, "columns": choice.columns, "note": choice.note}
+    return _page(title, [views[e] for e in choice.episode_ids], scene), choice
 
 
 def default_page_name(episode_id: str) -> str:
@@ -283,18 +328,35 @@ def default_page_name(episode_id: str) -> str:
     return f"{name}.html"
 
 
-def write_episode_page(root: Path, episode_id: str, out: Path | None = None) -> Path:
-    """Write the viewer page of one episode to ``out`` (default
-    ``datasets/pages/<episode id>.html`` under the current directory, beside the datasets
-    that ``build`` writes there); returns its path."""
-    view = load_views(root, [episode_id])[episode_id]
-    default = Path.cwd() / "datasets" / "pages" / default_page_name(episode_id)
-    path = Path(out) if out is not None else default
+def _write_page(page: str, out: Path | None, default_name: str) -> Path:
+    """``page`` written to ``out``, default ``datasets/pages/<default_name>`` under the
+    current directory (beside the datasets that ``build`` writes there)."""
+    path = Path(out) if out is not None else Path.cwd() / "datasets" / "pages" / default_name
     if path.is_dir():
         raise ViewerError(f"--out: {path} is a directory; give a file path")
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, episode_page(view), durable=False)
+    atomic_write_text(path, page, durable=False)
     return path
+
+
+def write_episode_page(root: Path, episode_id: str, out: Path | None = None) -> Path:
+    """Write the viewer page of one episode to ``out`` (default
+    ``datasets/pages/<episode id>.html`` under the current directory); returns its path."""
+    view = load_views(root, [episode_id])[episode_id]
+    return _write_page(episode_page(view), out, default_page_name(episode_id))
+
+
+def write_scene_page(
+    root: Path,
+    scene_id: str,
+    out: Path | None = None,
+    policies: Sequence[str] | None = None,
+    max_panels: int = DEFAULT_MAX_PANELS,
+) -> Path:
+    """Write the page of one counterfactual scene (:func:`scene_page`) to ``out`` (default
+    ``datasets/pages/<scene id>.html`` under the current directory); returns its path."""
+    page = scene_page(root, scene_id, policies, max_panels)
+    return _write_page(page, out, default_page_name(scene_id))
 
 
 # ----------------------------------------------------------------------------- report
@@ -322,9 +384,18 @@ def choose_viewer_episodes(agents: pl.DataFrame) -> list[tuple[str, str]]:
 
 
 def viewer_section(root: Path, out: Path, agents: pl.DataFrame) -> tuple[str, list[str]]:
-    """The "Watch an episode" part of a level's section: writes a viewer page into
-    ``out/episodes/`` for each of :func:`choose_viewer_episodes` of the level's ``agents``,
-    returns the HTML that links them and the pages' paths relative to ``out``."""
+    """The "Watch an episode" and "Watch a scene" parts of a level's section: writes a viewer
+    page into ``out/episodes/`` for each of :func:`choose_viewer_episodes` of the level's
+    ``agents`` and one scene page (:func:`~.scenes.choose_report_scene`) into
+    ``out/scenes/``; returns the HTML that links them and the pages' paths relative to
+    ``out``. ``agents`` needs level, episode_id, split and outcome."""
+    html_e, names_e = _watch_episodes(root, out, agents)
+    levels = agents["level"].drop_nulls().unique().to_list() if "level" in agents.columns else []
+    html_s, names_s = _watch_scene(root, out, levels[0]) if len(levels) == 1 else ("", [])
+    return html_e + html_s, names_e + names_s
+
+
+def _watch_episodes(root: Path, out: Path, agents: pl.DataFrame) -> tuple[str, list[str]]:
     chosen = [(o, e) for o, e in choose_viewer_episodes(agents) if PAGE_NAME.match(f"{e}.html")]
     if not chosen:
         return "", []
@@ -351,4 +422,22 @@ def viewer_section(root: Path, out: Path, agents: pl.DataFrame) -> tuple[str, li
         "and one of the test split, the first by id.</p>"
         f'<ul class="watch">{"".join(items)}</ul>',
         names,
+    )
+
+
+def _watch_scene(root: Path, out: Path, level: int) -> tuple[str, list[str]]:
+    sid = choose_report_scene(root, level)
+    if sid is None or not PAGE_NAME.match(f"{sid}.html"):
+        return "", []
+    name = f"{SCENES_DIR}/{sid}.html"
+    page, choice = _scene_page(root, sid, None, DEFAULT_MAX_PANELS)
+    (out / SCENES_DIR).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / name, page, durable=False)
+    return (
+        "<h3>Watch a scene</h3><p>One map and start state driven by several policy pairs, a "
+        "panel per pair on one time slider: the counterfactual scene of this level whose "
+        f'pairs\' outcomes differ most, <a href="{html.escape(name)}">{html.escape(sid)}</a> '
+        f"({html.escape(choice.note)}). Any scene, with other pairs: "
+        "<code>pemn-datagen show DIR --scene SCENE_ID [--policy P] [--max-panels N]</code>.</p>",
+        [name],
     )
