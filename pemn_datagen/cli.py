@@ -667,28 +667,72 @@ def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
 def show(
     root: Annotated[Path, typer.Argument(help="A dataset directory")],
     episode_id: Annotated[str | None, typer.Argument(help="The episode to show")] = None,
+    scene: Annotated[
+        str | None,
+        typer.Option(
+            metavar="SCENE_ID",
+            help="Show this counterfactual scene instead of an episode: a panel per policy "
+            "pair, all on one time slider",
+        ),  # fmt: skip
+    ] = None,
+    policy: Annotated[
+        list[str] | None,
+        typer.Option(
+            metavar="NAME",
+            help="With --scene: the pairs of this policy (rule, pemn, mappo, ...; repeat "
+            "for several; all: every pair). Default: pemn's pairs where the scene has "
+            "them, else rule's",
+        ),  # fmt: skip
+    ] = None,
+    max_panels: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="With --scene: at most this many panels; a larger alpha grid is thinned to "
+            "evenly spaced alphas, ends included (default 9: of alphas 0 to 1, the pairs of 0, "
+            "the middle one and 1)",
+        ),  # fmt: skip
+    ] = None,
     out: Annotated[
         Path | None,
         typer.Option(
             help="HTML file to write, replaced if it exists (default: "
-            "datasets/pages/EPISODE_ID.html, under the current directory)"
+            "datasets/pages/EPISODE_ID.html or SCENE_ID.html, under the current directory)"
         ),  # fmt: skip
     ] = None,
     list_: Annotated[
         bool, typer.Option("--list", help="List the dataset's episode ids and outcomes")
     ] = False,
+    list_scenes: Annotated[
+        bool,
+        typer.Option(
+            "--list-scenes", help="List the dataset's counterfactual scenes and their pairs"
+        ),
+    ] = False,
 ) -> None:
-    """Replay one episode in the browser: a self-contained HTML page.
+    """Replay one episode, or one scene under several policy pairs, in the browser: a
+    self-contained HTML page.
 
     The page shows the road, obstacles, both cars (policy and alpha), trails, a time slider,
-    play/pause, the outcome and who yielded. It needs no network; open it, or send it. The
-    report's own pages, one per level and outcome, are in DIR/report/episodes/.
+    play/pause, the outcome and who yielded. With --scene it shows one counterfactual scene
+    (a map and start state that every policy pair of the build drove) as small multiples: a
+    panel per pair, titled with its policy, alphas, outcome and who gave way, all moved by
+    one slider. It needs no network; open it, or send it. The report's own pages, one per
+    level and outcome, are in DIR/report/episodes/, a scene per level in DIR/report/scenes/.
 
     Example:
 
     [bold]pemn-datagen show datasets/smoke L1-test-pemn-0.0-1.0-000001[/bold]
+
+    [bold]pemn-datagen show datasets/quick --scene L1-test-s000003 --max-panels 36[/bold]
     """
-    from .pipeline.report.viewer import ViewerError, episode_index, write_episode_page
+    from .pipeline.report.scenes import DEFAULT_MAX_PANELS, SceneError, scene_index
+    from .pipeline.report.viewer import (
+        ViewerError,
+        episode_index,
+        write_episode_page,
+        write_scene_page,
+    )
 
     try:
         if list_:
@@ -696,11 +740,31 @@ def show(
                 typer.echo(f"{r['episode_id']}  level {r['level']}  {r['split']}  "
                            f"left {r['outcome_left']}  right {r['outcome_right']}")  # fmt: skip
             return
-        if episode_id is None:
-            _fail(f"give an EPISODE_ID (list them with: pemn-datagen show {root} --list)")
+        if list_scenes:
+            scenes = scene_index(root)
+            if scenes.is_empty():
+                typer.echo(f"{root}: no counterfactual scenes (build with "
+                           "generation.counterfactual.scenes > 0)", err=True)  # fmt: skip
+            for r in scenes.iter_rows(named=True):
+                typer.echo(f"{r['scene_id']}  level {r['level']}  {r['split']}  "
+                           f"{r['pairs']} pairs")  # fmt: skip
+            return
+        if episode_id is not None and scene is not None:
+            _fail(f"give an EPISODE_ID or --scene {scene}, not both")
+        if scene is None and (policy or max_panels is not None):
+            _fail("--policy and --max-panels choose a scene's panels: give --scene SCENE_ID")
+        if episode_id is None and scene is None:
+            _fail(f"give an EPISODE_ID or --scene SCENE_ID (list them with: pemn-datagen show "
+                  f"{root} --list, or --list-scenes)")  # fmt: skip
         _user_file("--out", out)
-        typer.echo(f"wrote {write_episode_page(root, episode_id, out)}")
-    except ViewerError as err:
+        if scene is not None:
+            path = write_scene_page(
+                root, scene, out, policy or None, max_panels or DEFAULT_MAX_PANELS
+            )
+        else:
+            path = write_episode_page(root, episode_id, out)
+        typer.echo(f"wrote {path}")
+    except (ViewerError, SceneError) as err:
         _fail(str(err))
 
 

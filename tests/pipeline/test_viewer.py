@@ -4,8 +4,8 @@ console stays clean), ``pemn-datagen show`` writes one and names an unknown id, 
 report's pages are its own files (re-rendering and ``--overwrite`` remove them, nothing
 else). Scene pages (a counterfactual scene as small multiples, a panel per policy pair on
 one time slider): the report links one per level, the page draws every panel and one slider
-(or the ``#t=`` fragment, or play) moves them all, and a large alpha grid is thinned to evenly
-spaced alphas."""
+(or the ``#t=`` fragment, or play) moves them all, ``pemn-datagen show --scene`` writes one,
+thins a large alpha grid and names bad input in one line."""
 
 from __future__ import annotations
 
@@ -367,6 +367,50 @@ def test_scene_page_moves_every_panel_on_one_slider(
     assert json.loads(attrs["data-errors"] or "null") == []
     t = int(attrs["data-step"] or 0)
     assert t0 + 5 <= t and json.loads(attrs["data-panels"] or "null") == [_at(v, t) for v in views]
+
+
+def test_show_writes_a_scene_page(rule_only: Path, tmp_path: Path) -> None:
+    sid = sorted(_scene_ids(rule_only)["scene_id"].unique())[-1]
+    out = tmp_path / "scene.html"
+    run = CliRunner().invoke
+    r = run(app, ["show", str(rule_only), "--scene", sid, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    data = page_data(out)
+    assert data["scene"]["scene_id"] == sid and len(data["episodes"]) == 4
+    r = run(app, ["show", str(rule_only), "--scene", sid, "--out", str(out), "--max-panels", "1"])
+    assert r.exit_code == 0, r.output
+    assert (
+        len(page_data(out)["episodes"]) == 1 and "1 of 4 pairs" in page_data(out)["scene"]["note"]
+    )
+    r = run(app, ["show", str(rule_only), "--list-scenes"])
+    assert r.exit_code == 0 and f"{sid}  level 3  test  4 pairs" in r.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--scene", "L1-test-s00000"], "no scene 'L1-test-s00000' in the dataset (did you mean "
+                                        "'L1-test-s000000'? list the ids with: pemn-datagen show"),
+        (["L1-test-x", "--scene", "L1-test-s000000"], "not both"),
+        ([], "give an EPISODE_ID or --scene SCENE_ID"),
+        (["--scene", "L1-test-s000000", "--policy", "pemn"], "its policies: rule; or all"),
+        (["L1-test-x", "--max-panels", "4"], "give --scene SCENE_ID"),
+    ],
+)  # fmt: skip
+def test_show_names_bad_scene_input(rule_only: Path, args: list[str], says: str) -> None:
+    r = CliRunner().invoke(app, ["show", str(rule_only), *args])
+    assert r.exit_code == 2 and isinstance(r.exception, SystemExit), r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and says in lines[0], r.output
+
+
+def test_bad_scene_is_one_line_without_traceback(rule_only: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "pemn_datagen.cli", "show", str(rule_only), "--scene", "L3-s1"],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "--list-scenes" in r.stderr
 
 
 def _grid(policies: dict[str, list[float] | None]) -> pl.DataFrame:
