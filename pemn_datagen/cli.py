@@ -1203,7 +1203,9 @@ def predict(
     minFDE, miss rate (FDE > 2 m) and brier-minFDE at K = 1 and 6, each with a 95 % interval
     clustered by episode, overall and per slice (level, interacting or free, alpha). The
     paired rows "mlp+alpha - mlp" give the effect of the cars' personality as an input and
-    the smallest effect the run could detect (mde).
+    the smallest effect the run could detect (mde). With counterfactual scenes, each model is
+    probed on them: does its forecast move with the other car's alpha as the driving does
+    (slope 1: as far; 0: not at all)?
 
     Example:
 
@@ -1226,6 +1228,11 @@ def predict(
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)
     typer.echo(table_markdown(rows))
+    if record.get("probe"):
+        from .predict.bench import PROBE_TITLE
+        from .predict.probe import probe_markdown
+
+        typer.echo(PROBE_TITLE + "\n\n" + probe_markdown(record["probe"]))
     typer.echo(f"wrote {', '.join(map(str, paths))}")
 
 

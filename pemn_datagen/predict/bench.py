@@ -2,6 +2,9 @@
 score them on its held-out test maps (:mod:`.metrics`), per slice, with the paired effect
 of giving the MLP the cars' personality.
 
+With counterfactual scenes in the dataset, every trained model is also probed on them
+(:mod:`.probe`): does its forecast move with the other car's alpha as the driving does?
+
 The paired effect compares ``mlp+alpha`` (every car's true alpha among its inputs, an
 oracle) with ``mlp`` (the same network, seed and batches, the alpha inputs zero) on the
 same test windows: the per-window difference of each metric, its mean with an interval
@@ -25,6 +28,7 @@ import torch
 from ..io import atomic_write_text
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
+from .probe import probe_markdown, scene_probe
 from .task import Task, load_windows, slices, where_of
 
 __all__ = ["PredictError", "benchmark", "write_table"]
@@ -33,6 +37,13 @@ KS = (1, 6)
 MDE_SE = 2.8  # standard errors: the smallest effect found with 80 % power at the 5 % level
 COLUMNS = ("model", "seed", "slice", "k", "metric", "mean", "lo", "hi", "mde", "windows",
            "episodes", "parameters", "train_windows_per_s")  # fmt: skip
+
+
+PROBE_TITLE = (
+    "Counterfactual probe (test scenes, all levels): slope and correlation of the forecast "
+    "progress on the recorded one as the other car's alpha changes, and the share of runs "
+    "ordered alike; mean [95 % t interval over scenes]"
+)
 
 
 class PredictError(ValueError):
@@ -68,6 +79,7 @@ def benchmark(
     cuts = slices(test, within_m)
     rows: list[dict[str, Any]] = []
     scored: dict[tuple[str, int], dict[int, dict[str, np.ndarray]]] = {}
+    fitted: dict[tuple[str, int], Any] = {}
     for name in models:
         for seed in seeds if name.startswith("mlp") else seeds[:1]:
             model = MODELS[name](max(KS))
@@ -79,6 +91,7 @@ def benchmark(
             per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
                      if k <= pred.shape[1]}  # fmt: skip
             scored[(name, seed)] = per_k
+            fitted[(name, seed)] = model
             wps = getattr(model, "windows_per_s", float("nan"))
             say(f"{name} seed {seed}: {model.parameters:,} parameters, "
                 f"{time.perf_counter() - t1:.1f} s" + (f", {wps:,.0f} train windows/s"
@@ -98,7 +111,14 @@ def benchmark(
                     diff = a[k][metric][keep] - b[k][metric][keep]
                     iv = clustered_mean(diff, test.episode[keep])
                     rows.append(_row("mlp+alpha - mlp", seed, cut, k, metric, iv, 0, float("nan")))
-    record = {"train_windows": len(train), "test_windows": len(test),
+    t2 = time.perf_counter()
+    scene_where = {k: v for k, v in where_of("test", levels, policy).items()
+                   if k not in ("split", "counterfactual")}  # fmt: skip
+    probe = scene_probe(root, task, scene_where, fitted)
+    if probe:
+        say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
+            f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
+    record = {"probe": probe, "train_windows": len(train), "test_windows": len(test),
               "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy,
@@ -149,7 +169,10 @@ def write_table(rows: list[dict[str, Any]], record: dict[str, Any], csv_path: Pa
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     md, js = csv_path.with_suffix(".md"), csv_path.with_suffix(".json")
     atomic_write_text(csv_path, buf.getvalue())
-    atomic_write_text(md, table_markdown(rows))
+    text = table_markdown(rows)
+    if record.get("probe"):
+        text += "\n" + PROBE_TITLE + "\n\n" + probe_markdown(record["probe"])
+    atomic_write_text(md, text)
     doc = {"record": record, "rows": rows}
     atomic_write_text(js, json.dumps(doc, indent=1, allow_nan=True) + "\n")
     return [csv_path, md, js]

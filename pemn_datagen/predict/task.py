@@ -40,19 +40,22 @@ class Task:
 def load_windows(
     root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
     max_windows: int | None = None, seed: int = 0, chunk: int = 4096,
+    index: np.ndarray | None = None,
 ) -> Windows:  # fmt: skip
     """The windows of the dataset at ``root`` that ``where`` keeps (see
     :class:`~pemn_datagen.data.Filter`), as arrays; at most ``max_windows`` of them, drawn
-    without replacement by ``seed`` (the same draw for the same dataset and arguments)."""
+    without replacement by ``seed`` (the same draw for the same dataset and arguments), or
+    those at ``index`` (sorted) of the loader's order."""
     ds = TrajectoryWindows(
         root, history=task.history, future=task.future, frame="agent", where=dict(where),
         neighbours=task.neighbours, features=FEATURES, stride=task.stride, full_future=True,
         map_polylines=task.map_polylines, map_points=task.map_points, obstacles=task.obstacles,
     )  # fmt: skip
     n = len(ds)
-    index = np.arange(n)
-    if max_windows is not None and n > max_windows:
-        index = np.sort(np.random.default_rng(seed).choice(n, max_windows, replace=False))
+    if index is None:
+        index = np.arange(n)
+        if max_windows is not None and n > max_windows:
+            index = np.sort(np.random.default_rng(seed).choice(n, max_windows, replace=False))
     keys = ("history", "history_valid", "future", "neighbours", "neighbours_valid",
             "map_polylines", "map_polylines_valid", "obstacles", "obstacles_valid", "alpha",
             "neighbours_alpha", "level", "episode", "step", "outcome")  # fmt: skip

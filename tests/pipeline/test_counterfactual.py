@@ -208,3 +208,36 @@ def test_diversity_reads_ordinary_episodes_and_prints_the_paired_table(scenes):
     res = CliRunner().invoke(app, ["diversity", str(scenes), "--level", "1"])
     assert res.exit_code == 0, res.output
     assert "flips who gives way" in res.output and "0 → 1" in res.output
+
+
+class _Oracle:
+    """Forecasts the recorded future (slope 1) or, ``still``, the car standing still."""
+
+    def __init__(self, still: bool = False):
+        self.still = still
+
+    def predict(self, w):
+        fut = np.zeros_like(w.future) if self.still else w.future
+        return fut[:, None].astype(np.float64), np.ones((len(w), 1))
+
+
+def test_the_probe_measures_how_far_a_forecast_moves_with_the_other_cars_alpha(scenes):
+    from pemn_datagen.predict import Task
+    from pemn_datagen.predict.probe import scene_probe, scene_windows
+
+    task = Task()
+    w, scene, agent = scene_windows(scenes, task, {})
+    # one window per scene run and car, every run of a scene at the same step
+    ids = [w.episode_ids[e] for e in w.episode]
+    assert len(set(zip(ids, agent, strict=True))) == len(w)
+    for s in np.unique(scene):
+        for a in np.unique(agent[scene == s]):  # every run of the scene at one step per car
+            assert len(set(w.step[(scene == s) & (agent == a)].tolist())) == 1
+    rows = scene_probe(scenes, task, {}, {("oracle", 0): _Oracle(), ("still", 0): _Oracle(True)})
+    got = {(r["model"], r["metric"]): r for r in rows if r["level"] == "all"}
+    assert got[("oracle", "slope")]["scenes"] >= 1  # the other car's alpha changed something
+    assert got[("oracle", "slope")]["mean"] == pytest.approx(1.0)
+    assert got[("oracle", "corr")]["mean"] == pytest.approx(1.0)
+    assert got[("still", "slope")]["mean"] == pytest.approx(0.0)
+    ordered = got[("oracle", "ordered")]["mean"]
+    assert ordered == 1.0 or math.isnan(ordered)  # nan: no two runs 2 m apart
