@@ -848,23 +848,36 @@ def diversity(
         _fail(f"{root}: no cars with a personality (policies pemn, rule) to measure")
     typer.echo(
         f"{'level':>5} {'policy':<6} {'cars tr/te':>11} {'alpha acc [95% CI]':>22} "
-        f"{'chance':>6} {'MAE':>5} {'JSD ext':>7} {'JSD nbr':>7} {'floor':>6} {'coll lo>hi':>11}"
+        f"{'chance':>6} {'MAE':>5} {'inter acc':>9} {'JSD ext':>7} {'JSD nbr':>7} {'floor':>6} "
+        f"{'coll lo>hi':>11}"
     )
     for r in rows:
         typer.echo(
             f"{r['level']:>5} {r['policy']:<6} {r['cars_train']:>5}/{r['cars_test']:<5} "
             f"{r['accuracy']:>7.3f} [{r['accuracy_lo']:.3f}, {r['accuracy_hi']:.3f}] "
-            f"{r['chance']:>6.3f} {r['mae_alpha']:>5.3f} {r['jsd_extremes']:>7.3f} "
+            f"{r['chance']:>6.3f} {r['mae_alpha']:>5.3f} {r['accuracy_interaction']:>9.3f} "
+            f"{r['jsd_extremes']:>7.3f} "
             f"{r['jsd_neighbours']:>7.3f} {r['jsd_noise_floor']:>6.3f} "
             f"{r['collision_low']:>5.3f}>{r['collision_high']:.3f}"
         )
     typer.echo(
         "alpha acc: a test car's alpha told from its driving (chance: 1/number of alphas); "
-        "MAE: mean absolute error in alpha; JSD ext / JSD nbr: Jensen-Shannon divergence (0-1) "
+        "MAE: mean absolute error in alpha; inter acc: the same accuracy from the interaction "
+        "features alone (no speed, acceleration, jerk or time to finish); JSD ext / JSD nbr: "
+        "Jensen-Shannon divergence (0-1) "
         "of the per-step styles between the lowest and the highest alpha / neighbouring "
         "alphas; floor: the same between two halves of one alpha's episodes (noise); "
         "coll lo>hi: collision rate of the lowest alpha > of the highest"
     )
+    for lv, d in (report.get("learned_vs_rule") or {}).items():
+        if "all" in d:
+            a, i = d["all"], d["interaction"]
+            typer.echo(
+                f"level {lv}: a learned car told from a rule driver of the same alpha with "
+                f"balanced accuracy {a['balanced_accuracy']:.3f} [{a['lo']:.3f}, {a['hi']:.3f}], "
+                f"{i['balanced_accuracy']:.3f} [{i['lo']:.3f}, {i['hi']:.3f}] from interaction "
+                "features alone (chance 0.5)"
+            )
     _paired_table(report.get("paired") or {})
     if json_out is not None:
         atomic_write_text(json_out, json.dumps(report, indent=1, sort_keys=True) + "\n")

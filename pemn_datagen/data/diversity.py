@@ -8,7 +8,13 @@ For every level and every policy whose cars carry an alpha (``pemn``, ``rule``):
   and time-to-collision to the other car, whether and where it gave way, when the cars
   passed) is fitted on the train split's cars and scored on the test split's: accuracy over
   the grid's alphas against chance (one over their number) with its Wilson interval, the
-  mean absolute error of the predicted alpha, and the confusion matrix.
+  mean absolute error of the predicted alpha, and the confusion matrix. The same again from
+  the interaction features alone (:data:`INTERACTION_FEATURES`: without the speed,
+  acceleration and jerk features and the time to finish, which the personality prior's
+  cruise speed sets), so that a report says how much of alpha shows in the interaction.
+- **Learned versus rule** (:func:`learned_vs_rule`), where a level has both: can a learned
+  car be told from a rule-driver car of the same alpha (balanced accuracy, all features and
+  interaction features alone)?
 - **Style distributions per alpha** (in the manner of the Waymo Sim Agents metrics): test
   split histograms of per-step speed, acceleration, yaw rate, distance to the nearest
   object, time-to-collision and clearance to the road edge (:data:`STEP_FEATURES`), and the
@@ -55,10 +61,13 @@ from .schema import naming_unreadable
 
 __all__ = [
     "CAR_FEATURES",
+    "INTERACTION_FEATURES",
+    "SPEED_FEATURES",
     "STEP_FEATURES",
     "car_features",
     "data_key",
     "diversity",
+    "learned_vs_rule",
     "recoverability",
 ]
 
@@ -86,6 +95,13 @@ CAR_FEATURES: tuple[str, ...] = (
     "gave_way", "other_gave_way", "give_way_at", "passed", "time_to_pass_s",
     "time_to_finish_s",
 )  # fmt: skip
+#: the features that speed alone sets (the personality prior sets a car's cruise speed by its
+#: alpha, so these recover alpha without any interaction); the rest are the interaction
+#: features: where the car drives, how close it comes, who gives way and when they pass
+SPEED_FEATURES: tuple[str, ...] = tuple(
+    f for f in CAR_FEATURES if f.startswith(("speed_", "accel_", "jerk_"))
+) + ("time_to_finish_s",)
+INTERACTION_FEATURES: tuple[str, ...] = tuple(f for f in CAR_FEATURES if f not in SPEED_FEATURES)
 LABELLED_POLICIES = ("pemn", "rule")
 STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx", "vy", "accel",
                 "yaw_rate", "length", "width", "s", "d", "valid")  # fmt: skip
@@ -406,16 +422,18 @@ def _fit_softmax(x: np.ndarray, y: np.ndarray, k: int, l2: float = 1e-3) -> np.n
     return w.detach().numpy()
 
 
-def recoverability(train: pl.DataFrame, test: pl.DataFrame) -> dict:
-    """Predict each test car's alpha from its :data:`CAR_FEATURES` with a classifier fitted
-    on the train cars: accuracy (Wilson 95 % interval) against chance, mean absolute error
-    in alpha (and its standard error), the share within one grid step, the confusion matrix
-    (rows: true alpha, columns: predicted)."""
+def recoverability(
+    train: pl.DataFrame, test: pl.DataFrame, features: Sequence[str] = CAR_FEATURES
+) -> dict:
+    """Predict each test car's alpha from its ``features`` (default :data:`CAR_FEATURES`)
+    with a classifier fitted on the train cars: accuracy (Wilson 95 % interval) against
+    chance, mean absolute error in alpha (and its standard error), the share within one grid
+    step, the confusion matrix (rows: true alpha, columns: predicted)."""
     classes = sorted(set(train["alpha"].to_list()))
     if len(classes) < 2 or test.is_empty():
         return {"classes": classes, "cars_train": len(train), "cars_test": len(test)}
-    xtr = train.select(CAR_FEATURES).to_numpy()
-    xte = test.select(CAR_FEATURES).to_numpy()
+    xtr = train.select(features).to_numpy()
+    xte = test.select(features).to_numpy()
     mu, sd = xtr.mean(0), xtr.std(0)
     sd[sd < 1e-9] = 1.0
     index = {a: i for i, a in enumerate(classes)}
@@ -515,9 +533,47 @@ def diversity(
         classes = sorted(set(group["alpha"].to_list()))
         out["levels"].setdefault(str(level), {})[policy] = {
             "recoverability": recoverability(train, test),
+            "recoverability_interaction": recoverability(train, test, INTERACTION_FEATURES),
             "styles": styles.report(level, policy, classes),
             "rates": rates(test, classes),
         }
+    out["learned_vs_rule"] = {
+        str(level): learned_vs_rule(group)
+        for (level,), group in cars.sort("level").group_by(["level"], maintain_order=True)
+        if (not levels or level in levels) and set(group["policy"]) >= {"pemn", "rule"}
+    }
+    return out
+
+
+def learned_vs_rule(cars: pl.DataFrame) -> dict:
+    """Can a learned (``pemn``) car be told from a rule-driver car of the same alpha? A
+    logistic regression on the car's features and its alpha, fitted on the train split's
+    cars of both policies and scored on the test split's: balanced accuracy (the mean of the
+    two policies' recalls; chance 0.5) with a normal 95 % interval, from all the features and
+    from the interaction features alone."""
+    train = cars.filter(pl.col("split") == "train")
+    test = cars.filter(pl.col("split") == "test")
+    out: dict = {"cars_train": len(train), "cars_test": len(test)}
+    if train["policy"].n_unique() < 2 or test["policy"].n_unique() < 2:
+        return out
+    ytr = (train["policy"] == "pemn").cast(pl.Int64).to_numpy()
+    yte = (test["policy"] == "pemn").cast(pl.Int64).to_numpy()
+    for name, feats in (("all", CAR_FEATURES), ("interaction", INTERACTION_FEATURES)):
+        xtr = train.select(*feats, "alpha").to_numpy().astype(np.float64)
+        xte = test.select(*feats, "alpha").to_numpy().astype(np.float64)
+        mu, sd = xtr.mean(0), xtr.std(0)
+        sd[sd < 1e-9] = 1.0
+        w = _fit_softmax((xtr - mu) / sd, ytr, 2)
+        pred = (np.column_stack([(xte - mu) / sd, np.ones(len(xte))]) @ w).argmax(1)
+        recalls, var = [], 0.0
+        for c in (0, 1):
+            m = yte == c
+            r = float((pred[m] == c).mean())
+            recalls.append(r)
+            var += r * (1 - r) / max(int(m.sum()), 1) / 4
+        ba, half = float(np.mean(recalls)), 1.959963984540054 * math.sqrt(var)
+        out[name] = {"balanced_accuracy": ba, "lo": max(0.0, ba - half),
+                     "hi": min(1.0, ba + half)}  # fmt: skip
     return out
 
 

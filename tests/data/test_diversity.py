@@ -13,10 +13,13 @@ import pytest
 
 from pemn_datagen.data.diversity import (
     CAR_FEATURES,
+    INTERACTION_FEATURES,
+    SPEED_FEATURES,
     STEP_FEATURES,
     car_features,
     diversity,
     js_divergence,
+    learned_vs_rule,
     recoverability,
 )
 from tests.conftest import build_rule_only
@@ -96,6 +99,46 @@ def test_rule_drivers_are_told_apart(rule_built):
         hist = np.asarray(speed["histograms"]["0"])
         assert hist.sum() > 0 and len(speed["edges"]) == len(hist) + 1
         assert d["rates"]["0"]["cars"] == d["rates"]["1"]["cars"] == 4 * 6  # half the cars
+        # without the speed features: the rule's give-way margin still shows alpha
+        ri = d["recoverability_interaction"]
+        assert ri["cars_test"] == rc["cars_test"] and 0.0 <= ri["accuracy"] <= 1.0
+    assert rep["learned_vs_rule"] == {}  # no learned cars in this dataset
+
+
+def test_interaction_features_leave_out_what_speed_sets():
+    assert set(SPEED_FEATURES) | set(INTERACTION_FEATURES) == set(CAR_FEATURES)
+    assert not set(SPEED_FEATURES) & set(INTERACTION_FEATURES)
+    assert "speed_mean" in SPEED_FEATURES and "time_to_finish_s" in SPEED_FEATURES
+    assert "gave_way" in INTERACTION_FEATURES and "ttc_min" in INTERACTION_FEATURES
+
+
+def _cars(rng, n: int, shift: dict[str, float], policy: str, split: str) -> pl.DataFrame:
+    cols = {f: rng.normal(shift.get(f, 0.0), 1.0, n) for f in CAR_FEATURES}
+    return pl.DataFrame({**cols, "alpha": rng.choice([0.0, 1.0], n), "policy": [policy] * n,
+                         "split": [split] * n})  # fmt: skip
+
+
+@pytest.mark.parametrize(("shift", "told"), [
+    ({}, False),  # the same driving: chance
+    ({"speed_mean": 3.0}, "all"),  # only speed differs: told apart by all features only
+    ({"ttc_min": 3.0}, "both"),  # an interaction feature differs: told apart either way
+])  # fmt: skip
+def test_learned_vs_rule_tells_apart_what_differs(shift, told):
+    rng = np.random.default_rng(0)
+    cars = pl.concat([
+        _cars(rng, 400, shift, "pemn", "train"), _cars(rng, 400, {}, "rule", "train"),
+        _cars(rng, 400, shift, "pemn", "test"), _cars(rng, 400, {}, "rule", "test"),
+    ])  # fmt: skip
+    got = learned_vs_rule(cars)
+    assert got["cars_test"] == 800
+    a, i = got["all"]["balanced_accuracy"], got["interaction"]["balanced_accuracy"]
+    assert got["all"]["lo"] <= a <= got["all"]["hi"]
+    if not told:
+        assert abs(a - 0.5) < 0.07 and abs(i - 0.5) < 0.07
+    elif told == "all":
+        assert a > 0.9 and abs(i - 0.5) < 0.07
+    else:
+        assert a > 0.9 and i > 0.9
 
 
 def test_report_and_cli(rule_built, tmp_path):

@@ -32,6 +32,7 @@ def summary_rows(report: dict) -> list[dict]:
     for level, policies in report.get("levels", {}).items():
         for policy, d in policies.items():
             rc, st = d["recoverability"], d["styles"]
+            ri = d.get("recoverability_interaction") or {}
             jsd = [f["jsd_extremes"] for f in st.values()]
             floor = [f["jsd_noise_floor"] for f in st.values()]
             neighbours = [x for f in st.values() for x in f["jsd_neighbours"]]
@@ -49,6 +50,9 @@ def summary_rows(report: dict) -> list[dict]:
                     "accuracy_hi": rc.get("accuracy_hi", math.nan),
                     "chance": rc.get("chance", math.nan),
                     "mae_alpha": rc.get("mae_alpha", math.nan),
+                    "accuracy_interaction": ri.get("accuracy", math.nan),
+                    "accuracy_interaction_lo": ri.get("accuracy_lo", math.nan),
+                    "accuracy_interaction_hi": ri.get("accuracy_hi", math.nan),
                     "jsd_extremes": float(np.nanmean(jsd)) if jsd else math.nan,
                     "jsd_neighbours": float(np.nanmean(neighbours)) if neighbours else math.nan,
                     "jsd_noise_floor": float(np.nanmean(floor)) if floor else math.nan,
@@ -126,7 +130,9 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
         "JSD: Jensen-Shannon divergence (base 2, 0 … 1) of per-step speed, acceleration, yaw "
         "rate, nearest-object distance, time-to-collision and road-edge clearance, between "
         "the extreme alphas and between neighbouring ones, averaged over the features; the "
-        "noise floor is the divergence between two halves of one α's episodes. "
+        "noise floor is the divergence between two halves of one α's episodes. The "
+        "interaction-only accuracy leaves out the speed, acceleration and jerk features and "
+        "the time to finish, which the personality prior's cruise speed sets. "
         f"All numbers: <code>{DIVERSITY_JSON}</code>.</p>"
     )
     table = [
@@ -137,6 +143,11 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
             (f"{_num(r['accuracy'])} [{_num(r['accuracy_lo'])}, {_num(r['accuracy_hi'])}]", True),
             (_num(r["chance"]), True),
             (_num(r["mae_alpha"]), True),
+            (
+                f"{_num(r['accuracy_interaction'])} [{_num(r['accuracy_interaction_lo'])}, "
+                f"{_num(r['accuracy_interaction_hi'])}]",
+                True,
+            ),
             (_num(r["jsd_extremes"]), True),
             (_num(r["jsd_neighbours"]), True),
             (_num(r["jsd_noise_floor"]), True),
@@ -153,6 +164,7 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
                 "α accuracy [95% CI]",
                 "chance",
                 "α mean abs. error",
+                "α accuracy, interaction only",
                 "JSD α min–max",
                 "JSD neighbours",
                 "JSD noise floor",
@@ -163,6 +175,7 @@ def diversity_section(out: Path, report: dict, written: set[str]) -> str:
             "Personality recoverability and style divergence per level and policy (test split).",
         )
     )
+    parts.append(learned_vs_rule_section(report.get("learned_vs_rule") or {}))
     parts.append(paired_section(report.get("paired") or {}))
     for level, policies in report["levels"].items():
         for policy, d in policies.items():
@@ -203,3 +216,28 @@ def paired_section(effects: dict) -> str:
     cells = [[(c, i >= 3) for i, c in enumerate(r)] for r in rows]
     caption = "The paired effect of one car's α (counterfactual scenes)."
     return head + lead + _table(list(TEXT_HEADERS), cells, "paired", caption)
+
+
+def learned_vs_rule_section(lvr: dict) -> str:
+    """HTML: can a learned car be told from a rule-driver car of the same alpha? ('' when no
+    level has both.)"""
+    rows = []
+    for level, d in lvr.items():
+        if "all" not in d:
+            continue
+        cells = [(str(level), False), (f"{d['cars_train']} / {d['cars_test']}", True)]
+        for k in ("all", "interaction"):
+            x = d[k]
+            cells.append((f"{_num(x['balanced_accuracy'])} [{_num(x['lo'])}, {_num(x['hi'])}]",
+                          True))  # fmt: skip
+        rows.append(cells)
+    if not rows:
+        return ""
+    lead = ('<p class="lead">Can a learned (PeMN) car be told from a rule-driver car of the '
+            "same α? A logistic regression on its features and its α, fitted on the train "
+            "split's cars of both, scored on the test split's: balanced accuracy (chance "
+            "0.5) with a 95% interval.</p>")  # fmt: skip
+    table = _table(["level", "cars train / test", "balanced accuracy, all features",
+                    "interaction features only"], rows, "learned-vs-rule",
+                   "Learned versus rule-driver cars of the same α (test split).")  # fmt: skip
+    return '<h3 id="learned-vs-rule">Learned or rule driver?</h3>' + lead + table
