@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from av2.datasets.motion_forecasting.eval import metrics as av2
 
-from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics
+from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics, write_table
 from pemn_datagen.predict.models import ConstantVelocity, Windows
 from tests.conftest import build_rule_only
 
@@ -98,8 +98,10 @@ def test_constant_velocity_is_exact_on_constant_velocity_motion():
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory) -> Path:
-    """Rule drivers of both alphas, enough episodes for a forecaster to learn from."""
-    return build_rule_only(tmp_path_factory, "{train: 24, val: 0, test: 6}", report=False)
+    """Rule drivers of both alphas, enough episodes for a forecaster to learn from, and 3
+    counterfactual scenes a level for the probe."""
+    return build_rule_only(tmp_path_factory, "{train: 24, val: 0, test: 6}", report=False,
+                           overrides=["generation.counterfactual.scenes=3"])  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +140,29 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
     fork, away = (_cell(rows, "cv", "min_fde", 1, c) for c in ("give-way fork (+-2 s)",
                                                                "away from a fork"))  # fmt: skip
     assert fork["windows"] + away["windows"] == record["test_windows"] and fork["windows"] > 0
+
+
+def test_the_probe_and_the_report_section(bench, tmp_path):
+    from pemn_datagen.pipeline.report.predict import predict_section
+
+    rows, record = bench
+    probe = record["probe"]
+    assert {r["model"] for r in probe} == {"cv", "mlp", "mlp+alpha"}
+    assert {r["metric"] for r in probe} == {"slope", "corr", "ordered"}
+    assert {r["level"] for r in probe} == {"all", "1", "3"}
+    slope = next(r for r in probe if (r["model"], r["metric"], r["level"]) == ("mlp", "slope",
+                                                                                "all"))  # fmt: skip
+    assert slope["scenes"] >= 1 and slope["windows"] > 0
+    # the test windows are the ordinary episodes': no scene's run among them
+    assert record["test_episodes"] == 2 * 4 * 6  # 2 levels x 4 pairs x 6 test episodes
+    write_table(rows, record, tmp_path / "predict" / "table.csv")
+    html = predict_section(tmp_path)
+    assert 'id="predict-all"' in html and 'id="predict-probe-table"' in html
+    assert 'id="predict-alpha"' in html and "mlp+alpha - mlp" in html
+    assert "Counterfactual probe" in (tmp_path / "predict" / "table.md").read_text()
+    (tmp_path / "predict" / "table.json").write_text("{not json")
+    assert "unreadable" in predict_section(tmp_path)
+    assert predict_section(tmp_path / "none") == ""
 
 
 def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):

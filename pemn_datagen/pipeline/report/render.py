@@ -27,6 +27,7 @@ from .figures import (  # noqa: E402
     heatmap_figure,
 )
 from .html import CSS, _e, _img, _manifest_html, _outcome_html, _table, fmt_rate  # noqa: E402
+from .predict import predict_section  # noqa: E402
 from .table1 import _ego_section  # noqa: E402
 from .tables import (  # noqa: E402
     EPISODE_COLUMNS,
@@ -292,6 +293,9 @@ def _render_report(root: Path, on_progress: Progress | None) -> Path:
     nav += ' <a href="#diversity">Diversity</a>'
     if ego:
         nav += ' <a href="#ego">Table 1</a>'
+    forecast = predict_section(root)
+    if forecast:
+        nav += ' <a href="#predict">Prediction</a>'
     body = [
         f"<h1>Dataset report: {_e(root.resolve().name)}</h1>",
         '<p class="lead">Two cars meet on a narrow road with obstacles; α is each car\'s '
@@ -305,6 +309,7 @@ def _render_report(root: Path, on_progress: Progress | None) -> Path:
         *sections,
         spread,
         ego,
+        forecast,
     ]
     page = (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
