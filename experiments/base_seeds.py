@@ -44,7 +44,8 @@ def grid_scores(spec, level, policy, episodes) -> tuple[list[float], float, str]
     by = by_alpha(g.collision)
     up = sum(b > a for a, b in zip(by, by[1:], strict=False))
     trend = (
-        f"slope {slope:+.3f} +- {slope_se:.3f} ({slope / max(slope_se, 1e-9):.1f} SE), {up}/5 up"
+        f"slope {slope:+.3f} +- {slope_se:.3f} ({slope / max(slope_se, 1e-9):.1f} SE), "
+        f"{up}/{len(by) - 1} up"
     )
     return by, float(g.success.mean()), trend
 
