@@ -1200,6 +1200,15 @@ def predict(
             help="Train on this policy's windows instead (cross-traffic); default --policy"
         ),
     ] = None,
+    train_traffic: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--train-traffic",
+            help="Training traffics (repeatable), each on the same number of windows: all "
+            "(the whole grid, default), inner (both extreme alphas left out: the extremes' "
+            "windows are unseen personalities), pair (one pair, (0.4, 0.4))",
+        ),
+    ] = None,
     future: Annotated[int, typer.Option(min=1, help="Future steps to forecast: 30 (3 s), 60")] = 30,
     epochs: Annotated[int, typer.Option(min=1, help="MLP training epochs")] = 20,
     max_train: Annotated[
@@ -1236,7 +1245,8 @@ def predict(
         rows, record = benchmark(dataset, model or list(_predict_models()),
                                  list(range(seeds)), level or None, policy,
                                  Task(future=future), max_train, max_test, epochs=epochs,
-                                 progress=progress, train_policy=train_policy)  # fmt: skip
+                                 progress=progress, train_policy=train_policy,
+                                 traffics=train_traffic or ["all"])  # fmt: skip
     except PredictError as err:
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)

@@ -29,14 +29,19 @@ from ..io import atomic_write_text
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
-from .task import Task, load_windows, slices, where_of
+from .task import Task, count_windows, load_windows, slices, where_of
 
 __all__ = ["PredictError", "benchmark", "write_table"]
 
 KS = (1, 6)
 MDE_SE = 2.8  # standard errors: the smallest effect found with 80 % power at the 5 % level
-COLUMNS = ("model", "seed", "slice", "k", "metric", "mean", "lo", "hi", "mde", "windows",
-           "episodes", "parameters", "train_windows_per_s")  # fmt: skip
+COLUMNS = ("model", "train", "seed", "slice", "k", "metric", "mean", "lo", "hi", "mde",
+           "windows", "episodes", "parameters", "train_windows_per_s")  # fmt: skip
+#: training traffics: the whole grid; its inner alphas only (both extremes left out: the
+#: windows of cars with an extreme alpha, or beside one, are then unseen personalities);
+#: one personality pair, (0.4, 0.4) on the default grid
+TRAFFICS = ("all", "inner", "pair")
+UNTRAINED = ("cv",)  # models whose forecast does not depend on the training windows
 
 
 PROBE_TITLE = (
@@ -50,67 +55,118 @@ class PredictError(ValueError):
     """A benchmark request that cannot run: the message names what and how to fix it."""
 
 
+def traffic_filter(traffic: str, grid: Sequence[float]) -> dict[str, Any]:
+    """The loader filter of a training traffic (:data:`TRAFFICS`) on the alpha ``grid``."""
+    g = sorted(grid)
+    if traffic == "all":
+        return {}
+    if len(g) < 3:
+        raise PredictError(
+            f"--train-traffic {traffic}: needs a personality grid of 3 alphas or more, this "
+            f"dataset has {g}"
+        )
+    if traffic == "inner":
+        return {"alpha": (g[1], g[-2])}
+    if traffic == "pair":
+        a = min(g[1:-1], key=lambda x: abs(x - 0.4))
+        return {"alpha_left": (a, a), "alpha_right": (a, a)}
+    raise PredictError(f"--train-traffic: unknown {traffic!r}; use {', '.join(TRAFFICS)}")
+
+
+def _grid(root: str | os.PathLike[str]) -> list[float]:
+    from ..data.manifest import read_manifest
+
+    return list(read_manifest(root)["spec"]["personality"]["alphas"])
+
+
 def benchmark(
     root: str | os.PathLike[str], models: Sequence[str] = tuple(MODELS),
     seeds: Sequence[int] = (0,), levels: Sequence[int] | None = None,
     policy: str | None = None, task: Task | None = None,
     max_train: int = 50_000, max_test: int = 20_000, within_m: float = 20.0,
     epochs: int = 20, progress: Callable[[str], None] | None = None,
-    train_policy: str | None = None,
+    train_policy: str | None = None, traffics: Sequence[str] = ("all",),
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
     ``policy``: the cars whose windows are used (None: every car of the dataset);
     ``train_policy``: other cars to train on (cross-traffic: trained on the rule drivers,
-    scored on the learned population, say), else ``policy``'s."""
+    scored on the learned population, say), else ``policy``'s. ``traffics``: the training
+    traffics (:data:`TRAFFICS`), each trained on the same number of windows (the fewest any
+    of them has, at most ``max_train``) and scored on the same test windows."""
     unknown = [m for m in models if m not in MODELS]
     if unknown:
         raise PredictError(f"--model: unknown {unknown}; use {', '.join(MODELS)}")
+    bad = [t for t in traffics if t not in TRAFFICS]
+    if bad or not traffics:
+        raise PredictError(f"--train-traffic: unknown {bad}; use {', '.join(TRAFFICS)}")
     say = progress or (lambda _t: None)
     task = task or Task()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    grid = _grid(root)
+    wheres = {t: where_of("train", levels, train_policy or policy) | traffic_filter(t, grid)
+              for t in traffics}  # fmt: skip
     try:
-        train_where = where_of("train", levels, train_policy or policy)
-        train = load_windows(root, task, train_where, max_train, 0)
+        counts = {t: count_windows(root, task, w) for t, w in wheres.items()}
+        empty = [t for t, n in counts.items() if n == 0]
+        if empty:
+            raise ValueError(f"{root}: no windows where {wheres[empty[0]]} (train traffic "
+                             f"{empty[0]})")  # fmt: skip
+        n_train = min(max_train, *counts.values())
+        trains = {t: load_windows(root, task, w, n_train, 0) for t, w in wheres.items()}
         test = load_windows(root, task, where_of("test", levels, policy), max_test, 1)
     except ValueError as err:
         raise PredictError(f"{err}; build a dataset with train and test episodes there") from None
-    say(f"{len(train):,} train and {len(test):,} test windows ({time.perf_counter() - t0:.0f} s)")
-    cuts = slices(test, within_m)
+    say(f"{n_train:,} train windows per traffic ({', '.join(traffics)}) and {len(test):,} test "
+        f"windows ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    cuts = slices(test, within_m, grid)
     rows: list[dict[str, Any]] = []
-    scored: dict[tuple[str, int], dict[int, dict[str, np.ndarray]]] = {}
+    scored: dict[tuple[str, int, str], dict[int, dict[str, np.ndarray]]] = {}
     fitted: dict[tuple[str, int], Any] = {}
-    for name in models:
-        for seed in seeds if name.startswith("mlp") else seeds[:1]:
-            model = MODELS[name](max(KS))
-            if hasattr(model, "epochs"):
-                model.epochs = epochs
-            t1 = time.perf_counter()
-            model.fit(train, seed)
-            pred, prob = model.predict(test)
-            per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
-                     if k <= pred.shape[1]}  # fmt: skip
-            scored[(name, seed)] = per_k
-            fitted[(name, seed)] = model
-            wps = getattr(model, "windows_per_s", float("nan"))
-            say(f"{name} seed {seed}: {model.parameters:,} parameters, "
-                f"{time.perf_counter() - t1:.1f} s" + (f", {wps:,.0f} train windows/s"
-                                                       if wps == wps else ""))  # fmt: skip
-            for k, mets in per_k.items():
+    for traffic, train in trains.items():
+        for name in models:
+            if traffic != traffics[0] and name in UNTRAINED:
+                continue  # the same forecast whatever it is trained on
+            for seed in seeds if name.startswith("mlp") else seeds[:1]:
+                model = MODELS[name](max(KS))
+                if hasattr(model, "epochs"):
+                    model.epochs = epochs
+                t1 = time.perf_counter()
+                model.fit(train, seed)
+                pred, prob = model.predict(test)
+                per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
+                         if k <= pred.shape[1]}  # fmt: skip
+                scored[(name, seed, traffic)] = per_k
+                if traffic == traffics[0]:
+                    fitted[(name, seed)] = model
+                wps = getattr(model, "windows_per_s", float("nan"))
+                say(f"{name} seed {seed} (train traffic {traffic}): {model.parameters:,} "
+                    f"parameters, {time.perf_counter() - t1:.1f} s"
+                    + (f", {wps:,.0f} train windows/s" if wps == wps else ""))  # fmt: skip
+                for k, mets in per_k.items():
+                    for cut, keep in cuts.items():
+                        for metric in METRICS:
+                            iv = clustered_mean(mets[metric][keep], test.episode[keep])
+                            rows.append(_row(name, seed, cut, k, metric, iv, model.parameters,
+                                             wps, traffic))  # fmt: skip
+    # paired by seed on the same test windows: the alpha input, and every two training
+    # traffics (the later listed minus the earlier)
+    pairs = [(("mlp+alpha", t), ("mlp", t), "mlp+alpha - mlp", t) for t in traffics]
+    pairs += [((name, tb), (name, ta), f"{name} - {name}", f"{tb} - {ta}")
+              for i, ta in enumerate(traffics) for tb in traffics[i + 1:]
+              for name in models if name not in UNTRAINED]  # fmt: skip
+    for (ma, ta), (mb, tb), label, traffic in pairs:
+        for seed in seeds:
+            a, b = scored.get((ma, seed, ta)), scored.get((mb, seed, tb))
+            if a is None or b is None:
+                continue
+            for k in a:
                 for cut, keep in cuts.items():
                     for metric in METRICS:
-                        iv = clustered_mean(mets[metric][keep], test.episode[keep])
-                        rows.append(_row(name, seed, cut, k, metric, iv, model.parameters, wps))
-    for seed in seeds:
-        a, b = scored.get(("mlp+alpha", seed)), scored.get(("mlp", seed))
-        if a is None or b is None:
-            continue
-        for k in a:
-            for cut, keep in cuts.items():
-                for metric in METRICS:
-                    diff = a[k][metric][keep] - b[k][metric][keep]
-                    iv = clustered_mean(diff, test.episode[keep])
-                    rows.append(_row("mlp+alpha - mlp", seed, cut, k, metric, iv, 0, float("nan")))
+                        diff = a[k][metric][keep] - b[k][metric][keep]
+                        iv = clustered_mean(diff, test.episode[keep])
+                        rows.append(_row(label, seed, cut, k, metric, iv, 0, float("nan"),
+                                         traffic))  # fmt: skip
     t2 = time.perf_counter()
     scene_where = {k: v for k, v in where_of("test", levels, policy).items()
                    if k not in ("split", "counterfactual")}  # fmt: skip
@@ -118,17 +174,20 @@ def benchmark(
     if probe:
         say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
-    record = {"probe": probe, "train_windows": len(train), "test_windows": len(test),
+    record = {"probe": probe, "train_windows": n_train, "test_windows": len(test),
               "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
-              "train_policy": train_policy or policy,
+              "train_policy": train_policy or policy, "traffics": list(traffics),
+              "train_filters": {t: {k: list(v) if isinstance(v, tuple) else v
+                                    for k, v in w.items()} for t, w in wheres.items()},
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
 
 
-def _row(model: str, seed: int, cut: str, k: int, metric: str, iv, params: int, wps: float):
-    return {"model": model, "seed": seed, "slice": cut, "k": k, "metric": metric,
-            "mean": iv.mean, "lo": iv.lo, "hi": iv.hi, "mde": MDE_SE * iv.se,
+def _row(model: str, seed: int, cut: str, k: int, metric: str, iv, params: int, wps: float,
+         traffic: str = "all"):  # fmt: skip
+    return {"model": model, "train": traffic, "seed": seed, "slice": cut, "k": k,
+            "metric": metric, "mean": iv.mean, "lo": iv.lo, "hi": iv.hi, "mde": MDE_SE * iv.se,
             "windows": iv.n, "episodes": iv.clusters, "parameters": params,
             "train_windows_per_s": wps}  # fmt: skip
 
@@ -139,10 +198,11 @@ def table_markdown(rows: list[dict[str, Any]], cut: str = "all") -> str:
     keyed: dict[tuple, dict[str, dict]] = {}
     for r in rows:
         if r["slice"] == cut:
-            keyed.setdefault((r["model"], r["seed"], r["k"]), {})[r["metric"]] = r
-    head = "| model | seed | K | " + " | ".join(METRICS) + " | windows (episodes) |"
-    out = [head, "|" + "---|" * (len(METRICS) + 4)]
-    for (model, seed, k), m in keyed.items():
+            key = (r["model"], r.get("train", "all"), r["seed"], r["k"])
+            keyed.setdefault(key, {})[r["metric"]] = r
+    head = "| model | train | seed | K | " + " | ".join(METRICS) + " | windows (episodes) |"
+    out = [head, "|" + "---|" * (len(METRICS) + 5)]
+    for (model, train, seed, k), m in keyed.items():
         cells = []
         for metric in METRICS:
             r = m[metric]
@@ -151,7 +211,7 @@ def table_markdown(rows: list[dict[str, Any]], cut: str = "all") -> str:
                 cell += f" (mde {r['mde']:.3f})"
             cells.append(cell)
         any_r = next(iter(m.values()))
-        out.append(f"| {model} | {seed} | {k} | " + " | ".join(cells)
+        out.append(f"| {model} | {train} | {seed} | {k} | " + " | ".join(cells)
                    + f" | {any_r['windows']:,} ({any_r['episodes']:,}) |")  # fmt: skip
     return "\n".join(out) + "\n"
 

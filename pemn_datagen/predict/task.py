@@ -37,6 +37,19 @@ class Task:
     obstacles: int = 4
 
 
+def count_windows(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any]) -> int:
+    """How many windows of ``task`` the episodes that ``where`` keeps hold."""
+    return len(_dataset(root, task, where))
+
+
+def _dataset(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any]):
+    return TrajectoryWindows(
+        root, history=task.history, future=task.future, frame="agent", where=dict(where),
+        neighbours=task.neighbours, features=FEATURES, stride=task.stride, full_future=True,
+        map_polylines=task.map_polylines, map_points=task.map_points, obstacles=task.obstacles,
+    )  # fmt: skip
+
+
 def load_windows(
     root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
     max_windows: int | None = None, seed: int = 0, chunk: int = 4096,
@@ -46,11 +59,7 @@ def load_windows(
     :class:`~pemn_datagen.data.Filter`), as arrays; at most ``max_windows`` of them, drawn
     without replacement by ``seed`` (the same draw for the same dataset and arguments), or
     those at ``index`` (sorted) of the loader's order."""
-    ds = TrajectoryWindows(
-        root, history=task.history, future=task.future, frame="agent", where=dict(where),
-        neighbours=task.neighbours, features=FEATURES, stride=task.stride, full_future=True,
-        map_polylines=task.map_polylines, map_points=task.map_points, obstacles=task.obstacles,
-    )  # fmt: skip
+    ds = _dataset(root, task, where)
     n = len(ds)
     if index is None:
         index = np.arange(n)
@@ -104,11 +113,15 @@ def interacting(w: Windows, within_m: float) -> np.ndarray:
 GIVE_WAY_S = 2.0  # [s] a window is at the give-way fork within this of the episode's yield
 
 
-def slices(w: Windows, within_m: float) -> dict[str, np.ndarray]:
+def slices(
+    w: Windows, within_m: float, grid: Sequence[float] | None = None
+) -> dict[str, np.ndarray]:
     """The windows of each slice the table reports, by name: all; each level; interacting
     (:func:`interacting`) or free; at the give-way fork (the current step within
     :data:`GIVE_WAY_S` of the episode's yield step) or not; the focal car's outcome; the
-    focal car's alpha and the nearest other car's."""
+    focal car's alpha and the nearest other car's; and, with the personality ``grid`` of 3
+    alphas or more, the windows with an extreme alpha (the focal car's or the nearest other
+    car's: the personalities the ``inner`` training traffic never saw) and the rest."""
     from ..data.schema import OUTCOMES
 
     out = {"all": np.ones(len(w), bool)}
@@ -127,7 +140,16 @@ def slices(w: Windows, within_m: float) -> dict[str, np.ndarray]:
     other = w.neighbours_alpha[:, 0]
     for a in np.unique(other[~np.isnan(other)]):
         out[f"other alpha {a:g}"] = other == a
+    if grid is not None and len(grid) >= 3:
+        ends = np.array([min(grid), max(grid)], np.float32)
+        extreme = np.isin(w.alpha, ends) | np.isin(other, ends)
+        out[EXTREME] = extreme
+        out[INNER] = ~extreme & ~np.isnan(w.alpha)
     return out
+
+
+EXTREME = "an extreme alpha (unseen by inner)"
+INNER = "inner alphas only"
 
 
 def where_of(split: str, levels: Sequence[int] | None, policy: str | None) -> dict[str, Any]:

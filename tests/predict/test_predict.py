@@ -181,10 +181,47 @@ def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):
     assert out.with_suffix(".md").is_file()
     assert json.loads(out.with_suffix(".json").read_text())["record"]["levels"] == [1]
     for args, what in ((["-m", "gru"], "--model: unknown ['gru']"),
-                       (["--level", "9"], "no windows")):  # fmt: skip
+                       (["--level", "9"], "no windows"),
+                       (["--train-traffic", "inner"], "grid of 3 alphas")):  # fmt: skip
         r = subprocess.run([*cmd[:5], *args, "--out", str(tmp_path / "x.csv")],
                            capture_output=True, text=True, cwd=ROOT, timeout=300)  # fmt: skip
         assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_training_traffics_leave_out_what_they_say():
+    from pemn_datagen.predict.bench import PredictError, traffic_filter
+
+    grid = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    assert traffic_filter("all", grid) == {}
+    assert traffic_filter("inner", grid) == {"alpha": (0.2, 0.8)}
+    assert traffic_filter("pair", grid) == {"alpha_left": (0.4, 0.4), "alpha_right": (0.4, 0.4)}
+    assert traffic_filter("pair", [0.0, 0.5, 1.0])["alpha_left"] == (0.5, 0.5)
+    with pytest.raises(PredictError, match="needs a personality grid of 3 alphas"):
+        traffic_filter("inner", [0.0, 1.0])
+    with pytest.raises(PredictError, match="unknown 'grid'"):
+        traffic_filter("grid", grid)
+
+
+def test_the_extreme_alpha_slices_split_the_windows(bench):
+    from pemn_datagen.predict.task import EXTREME, INNER
+
+    rows, _ = bench
+    assert not {r["slice"] for r in rows} & {EXTREME, INNER}  # a grid of two has no inner
+    # with a grid of three, 0 and 1 are the extremes: every alpha-0 or alpha-1 window is one
+    w = np.array([0.0, 0.5, 1.0, 0.5], np.float32)
+    other = np.array([[0.5], [0.5], [0.5], [1.0]], np.float32)
+    fake = type("W", (), {"__len__": lambda self: 4})()
+    fake.alpha, fake.neighbours_alpha = w, other
+    from pemn_datagen.predict.task import slices as cut
+
+    fake.level = np.ones(4, np.int64)
+    fake.neighbours = np.zeros((4, 1, 20, 6), np.float32)
+    fake.neighbours_valid = np.zeros((4, 1, 20), bool)
+    fake.step, fake.yield_step, fake.dt = np.zeros(4), np.full(4, np.nan), 0.1
+    fake.outcome = np.zeros(4, np.int64)
+    got = cut(fake, 20.0, [0.0, 0.5, 1.0])
+    assert got[EXTREME].tolist() == [True, False, True, True]
+    assert got[INNER].tolist() == [False, True, False, False]
 
 
 def test_task_defaults_are_argoverse_like():

@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from ...predict.task import EXTREME, INNER
 from .html import _e, _table
 
 TABLE = Path("predict") / "table.json"
@@ -54,6 +55,9 @@ def predict_section(root: Path) -> str:
             "predict.</p></section>"
         )
     rows, record = got
+    traffics = record.get("traffics") or ["all"]
+    every = rows
+    rows = [r for r in rows if r.get("train", "all") == traffics[0]]
     models = list(dict.fromkeys((r["model"], r["seed"]) for r in rows if " - " not in r["model"]))
     lead = (
         f'<p class="lead">From <code>{_e(str(TABLE))}</code> (<code>pemn-datagen predict'
@@ -141,6 +145,43 @@ def predict_section(root: Path) -> str:
                 "predict-paired",
                 "The alpha input's paired effect: the same network, seed and test "
                 "windows with and without every car's true alpha.",
+            )
+        )
+    versus = [
+        r
+        for r in every
+        if " - " in r.get("train", "")
+        and r["metric"] == "min_fde"
+        and r["slice"] in ("all", EXTREME, INNER)
+    ]
+    if versus:
+        parts.append(
+            _table(
+                [
+                    "model",
+                    "train traffics",
+                    "seed",
+                    "K",
+                    "slice",
+                    "minFDE difference [95 %]",
+                    "smallest detectable",
+                ],
+                [
+                    [
+                        (r["model"].split(" - ")[0], False),
+                        (r["train"], False),
+                        (str(r["seed"]), True),
+                        (str(r["k"]), True),
+                        (r["slice"], False),
+                        (_ci(r), True),
+                        (f"{r['mde']:.3f}", True),
+                    ]
+                    for r in versus
+                ],
+                "predict-traffic",
+                "Training traffic: the same network and seed trained on as many windows of "
+                "each traffic, on the same test windows (positive: the first named is worse). "
+                "inner leaves out both extreme alphas; pair is one personality pair.",
             )
         )
     probe = [
