@@ -231,8 +231,9 @@ class EgoTrainer(Trainer):
 
 
 def train_episodes(root: str | os.PathLike[str], level: int):
-    """The train-split rows of the dataset's episodes table of ``level`` (a polars lazy
-    frame); :class:`EgoError` if the level has no table."""
+    """The train-split rows of the dataset's ordinary episodes of ``level`` (a polars lazy
+    frame; counterfactual scenes, many runs of a few maps, are left out); :class:`EgoError`
+    if the level has no table."""
     import polars as pl
 
     folder = Path(root) / "episodes" / level_dir(level)
@@ -240,7 +241,7 @@ def train_episodes(root: str | os.PathLike[str], level: int):
     if not files:
         raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
     return pl.scan_parquet([str(f) for f in files], hive_partitioning=False).filter(
-        pl.col("split") == "train"
+        (pl.col("split") == "train") & pl.col("scene_id").is_null()
     )
 
 
