@@ -648,6 +648,36 @@ class CounterfactualSpec(_Strict):
         return v
 
 
+_SPLITS: tuple[Split, ...] = ("train", "val", "test")
+
+
+def _mcap_choice(v: object) -> object:
+    """``generation.mcap``: a split, a list of distinct splits, ``all`` or ``none``; a list
+    becomes a tuple."""
+    words = "a split (train, val, test), a list of splits, all or none"
+    if isinstance(v, str):
+        if v in (*_SPLITS, "all", "none"):
+            return v
+        raise ValueError(f"expected {words}; got {v!r}")
+    if isinstance(v, list | tuple):
+        bad = [s for s in v if s not in _SPLITS]
+        if bad:
+            raise ValueError(f"expected {words}; {bad[0]!r} in the list is no split")
+        if len(set(v)) < len(v):
+            raise ValueError(f"each split once, got {list(v)}")
+        return tuple(v)
+    raise ValueError(f"expected {words}; got {v!r}")
+
+
+def _as_splits(v: str | tuple[Split, ...]) -> tuple[Split, ...]:
+    return (v,) if isinstance(v, str) else v  # type: ignore[return-value]
+
+
+McapSplits = Annotated[
+    Literal["all", "none"] | Split | tuple[Split, ...], BeforeValidator(_mcap_choice)
+]
+
+
 class GenerationSpec(_Strict):
     """Rollouts written to the dataset."""
 
@@ -670,6 +700,18 @@ class GenerationSpec(_Strict):
     ``training.algorithms: []`` a dataset of rule drivers alone builds in minutes."""
     counterfactual: CounterfactualSpec = CounterfactualSpec()
     """Counterfactual scenes (off with ``scenes: 0``): their episodes carry a ``scene_id``."""
+    mcap: McapSplits = "test"
+    """The splits whose shards also get an MCAP file (Foxglove): a split, a list of splits,
+    ``all`` or ``none``; each one of ``episodes_per_pair``'s. An MCAP file takes about 3
+    times the bytes of its shard's steps table, so by default only ``test`` (the split one
+    views) has them; ``all`` writes one per shard. Counterfactual scenes follow their split."""
+
+    def mcap_splits(self) -> tuple[Split, ...]:
+        """The splits written to MCAP, in ``episodes_per_pair`` order."""
+        if self.mcap == "all":
+            return tuple(self.episodes_per_pair)
+        chosen = () if self.mcap == "none" else _as_splits(self.mcap)
+        return tuple(s for s in self.episodes_per_pair if s in chosen)
 
     @model_validator(mode="after")
     def _writes_something(self) -> GenerationSpec:
@@ -685,6 +727,14 @@ class GenerationSpec(_Strict):
                 f"@counterfactual.split: {cf.split!r} is not one of this spec's splits "
                 f"(generation.episodes_per_pair has {have})"
             )
+        if self.mcap not in ("all", "none"):
+            have = ", ".join(self.episodes_per_pair)
+            for s in _as_splits(self.mcap):
+                if s not in self.episodes_per_pair:
+                    raise ValueError(
+                        f"@mcap: {s!r} is not one of this spec's splits "
+                        f"(generation.episodes_per_pair has {have})"
+                    )
         return self
 
 

@@ -3,12 +3,13 @@ manifest last, render the report.
 
 Stages: (1) population: every job of ``rl.jobs.plan`` (finished jobs are reused);
 (2) rollouts: one shard per (level, split, policy pair, chunk of at most
-``SHARD_EPISODES`` episodes) -> four Parquet tables and one MCAP file, each written to a
-temp name and renamed, then the shard's record ``shards/level=<L>/<stem>.json`` (each
-file's size, sha256 and rows); a rerun reuses a shard only when its files still match its
-record, and rebuilds it otherwise; (3) ``manifest.json`` with every file's sha256 (the
-shards' from their records), written last and replaced atomically; (4) the dataset card
-``README.md`` (``card``), from the manifest; (5) ``report/``.
+``SHARD_EPISODES`` episodes) -> four Parquet tables, and one MCAP file for the splits of
+``generation.mcap``, each written to a temp name and renamed, then the shard's record
+``shards/level=<L>/<stem>.json`` (each file's size, sha256 and rows); a rerun reuses a
+shard only when its files still match its record, and rebuilds it otherwise; (3)
+``manifest.json`` with every file's sha256 (the shards' from their records), written last
+and replaced atomically; (4) the dataset card ``README.md`` (``card``), from the manifest;
+(5) ``report/``.
 
 The memory the spec needs is estimated first and a build this machine cannot hold is
 refused (``resources``); then the output directory is checked and locked (``outdir``): a
@@ -87,6 +88,7 @@ class Shard:
     count: int
     chunk: int = 0
     scenes: bool = False  # counterfactual scenes first ... first + count - 1
+    mcap: bool = True  # also an MCAP file: its split is one of generation.mcap's
 
     @property
     def tag(self) -> str:
@@ -102,7 +104,8 @@ class Shard:
     def files(self, root: Path) -> dict[str, Path]:
         lv = level_dir(self.level)  # level-<L>: not a hive folder (see data.schema)
         out = {t: root / t / lv / f"{self.stem}.parquet" for t in TABLES}
-        out["mcap"] = root / "mcap" / lv / f"{self.stem}.mcap"
+        if self.mcap:
+            out["mcap"] = root / "mcap" / lv / f"{self.stem}.mcap"
         return out
 
     def record(self, root: Path) -> Path:
@@ -156,9 +159,10 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
     generation.seed, i)``: the splits' map streams are disjoint. Then, per level, the
     counterfactual scenes: every pair drives scenes 0 ... N - 1 of the scenes' split, scene
     k on map ``map_seed(split, generation.seed, SCENE_SEEDS + k)``, which no ordinary
-    episode draws."""
+    episode draws. A shard has an MCAP file when its split is one of ``generation.mcap``'s."""
     gen = spec.generation
     pairs = policy_pairs(spec)
+    mcap = gen.mcap_splits()
     n_scenes, cf_split = gen.counterfactual.scenes, gen.counterfactual.split
     shards = []
     for lv in levels or [x.level for x in spec.levels]:
@@ -169,19 +173,22 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
                 for c in range(math.ceil(n / SHARD_EPISODES)):
                     count = min(SHARD_EPISODES, n - c * SHARD_EPISODES)
                     first = p * n + c * SHARD_EPISODES
-                    shards.append(Shard(lv, split, algo, alphas, first, count, c))
+                    shards.append(
+                        Shard(lv, split, algo, alphas, first, count, c, mcap=split in mcap)
+                    )
         for algo, alphas in pairs:
             for c in range(math.ceil(n_scenes / SHARD_EPISODES)):
                 count = min(SHARD_EPISODES, n_scenes - c * SHARD_EPISODES)
                 first = c * SHARD_EPISODES
-                shards.append(Shard(lv, cf_split, algo, alphas, first, count, c, scenes=True))
+                shards.append(Shard(lv, cf_split, algo, alphas, first, count, c, scenes=True,
+                                    mcap=cf_split in mcap))  # fmt: skip
     return shards
 
 
 @dataclass
 class ShardResult:
     shard: Shard
-    entries: list[dict]  # the manifest entries of its five files (data.manifest.file_entry)
+    entries: list[dict]  # the manifest entries of its files (data.manifest.file_entry)
     episodes: int
     agent_steps: int
     outcomes: dict[str, int]
@@ -189,7 +196,8 @@ class ShardResult:
 
 
 def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> ShardResult:
-    """Roll one shard out and write its five files (each atomically). Pure in (spec, shard)."""
+    """Roll one shard out and write its four tables and, if ``shard.mcap``, its MCAP file
+    (each atomically). Pure in (spec, shard)."""
     from ..data.mcap_writer import write_mcap
     from ..data.record import record
     from ..data.tables import batch_tables, write_parquet
@@ -230,8 +238,9 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         files[t].parent.mkdir(parents=True, exist_ok=True)
         write_parquet(table, files[t])
     t3 = time.perf_counter()
-    files["mcap"].parent.mkdir(parents=True, exist_ok=True)
-    write_mcap(batch, files["mcap"])
+    if shard.mcap:
+        files["mcap"].parent.mkdir(parents=True, exist_ok=True)
+        write_mcap(batch, files["mcap"])
     entries = [file_entry(rootp, p) for p in files.values()]
     _write_record(shard.record(rootp), entries, complete=True)
     t4 = time.perf_counter()
@@ -254,10 +263,10 @@ def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
 
 
 def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[dict] | None, str]:
-    """The entries of a finished shard whose five files match what was recorded when they
-    were written (its record, or else the entries ``known`` from the previous manifest of
-    the same spec), re-hashed now; else (None, why it must be rebuilt: "" when it was never
-    finished)."""
+    """The entries of a finished shard whose files (``Shard.files``) match what was recorded
+    when they were written (its record, or else the entries ``known`` from the previous
+    manifest of the same spec), re-hashed now; else (None, why it must be rebuilt: "" when
+    it was never finished)."""
     want = [p.relative_to(root).as_posix() for p in shard.files(root).values()]
     rec = shard.record(root)
     doc = None

@@ -601,7 +601,8 @@ def _layout_md(trained: bool) -> list[str]:
         f"episodes/{_LV}/part-<split>-<policy>[-<alpha_left>-<alpha_right>]-<chunk>.parquet",
         f"episodes/{_LV}/part-<split>-scene-<policy>[-...]-<chunk>.parquet   counterfactual scenes",
         f"agents/{_LV}/...   steps/{_LV}/...   maps/{_LV}/...   (the same file names)",
-        f"mcap/{_LV}/part-....mcap        the same episodes for Foxglove (3D panel)",
+        f"mcap/{_LV}/part-....mcap        the same episodes for Foxglove (3D panel), for "
+        "the splits of generation.mcap",
         *population,
         "report/index.html                   figures and tables of the outcomes",
         "```",
@@ -612,6 +613,46 @@ def _layout_md(trained: bool) -> list[str]:
         "episode boundaries). Join `steps`, `agents` and `maps` to `episodes` on `episode_id`, "
         "and `steps` to `agents` on (`episode_id`, `agent_id`).",
     ]
+
+
+def _mcap_md(f: _Facts) -> list[str]:
+    """Which shards have an MCAP file, what it costs an agent-step, and what ``all`` would."""
+    entries = [e for e in f.doc.get("files") or [] if isinstance(e, dict)]
+    steps = {e["path"][len("steps/"):-len(".parquet")]: e for e in entries
+             if str(e.get("path", "")).startswith("steps/")}  # fmt: skip
+    mcap = {e["path"][len("mcap/"):-len(".mcap")]: e for e in entries
+            if str(e.get("path", "")).startswith("mcap/")}  # fmt: skip
+    setting = f.section("generation").get("mcap", "test")
+    shown = ", ".join(setting) if isinstance(setting, list) else setting
+    # rates per row of ``steps`` (a present car's step): the rows of each shard are known
+    rows_all = sum(int(e.get("rows") or 0) for e in steps.values())
+    steps_bytes = sum(int(e.get("bytes") or 0) for e in steps.values())
+    per_row = f"{steps_bytes / rows_all:.1f}" if rows_all else "-"
+    how = (
+        "The MCAP files are for viewing, and hold nothing the tables lack. A spec with "
+        "`generation.mcap: all` writes one for every shard (or name the splits: `[val, test]`; "
+        "`none`: no MCAP at all)."
+    )
+    if not mcap:
+        return [f"No MCAP files (`generation.mcap: {shown}`). {how}"]
+    rows = sum(int((steps.get(k) or {}).get("rows") or 0) for k in mcap)
+    size = sum(int(e.get("bytes") or 0) for e in mcap.values())
+    rate = size / rows if rows else 0.0
+    rest = rows_all - rows
+    out = [
+        f"`mcap/` holds an MCAP file per shard of `generation.mcap: {shown}` ({len(mcap):,} of "
+        f"{len(steps):,} shards, the counterfactual scenes by their split): "
+        f"{size / 2**20:,.1f} MiB, {rate:.0f} bytes per row of `steps` (a present car's step) "
+        f"of those shards, against {per_row} for the steps table itself. Open one in Foxglove "
+        "with the layout `pemn_datagen/data/foxglove_layout.json` (3D panel: road, obstacles, "
+        "labelled cars).",
+    ]
+    if rest:
+        out[0] += (
+            f" The other shards have none: MCAP for them too would take about "
+            f"{rate * rest / 2**30:,.2f} GiB more ({rest:,} rows of `steps`)."
+        )
+    return [*out, "", how]
 
 
 def _scenes_md(f: _Facts) -> list[str]:
@@ -736,6 +777,7 @@ def card_text(root: str | Path) -> str:
         ("Counts", _counts_section(f)),
         ("Counterfactual scenes", _scenes_md(f)),
         ("Layout", _layout_md(bool(f.algorithms))),
+        ("MCAP for Foxglove", _mcap_md(f)),
         ("Schema", [schema_markdown(3).rstrip()]),
         ("Outcomes", _outcomes_md(f.spec)),
         ("Limitations", _limitations_md(f)),

@@ -96,3 +96,6 @@ generation:
   # counterfactual scenes: 32 test maps per level, each driven by all 75 pairs (the 36 PeMN
   # pairs, 3 baselines, 36 rule pairs): 2,400 episodes a level beside 18,000 (+13 %)
   counterfactual: {scenes: 32, split: test}
+  # MCAP (Foxglove) for the test shards only: an MCAP file takes ~3x the bytes of its
+  # steps table; `all` writes one for every shard, `none` for no shard
+  mcap: test

@@ -23,3 +23,4 @@ training:
 generation:
   episodes_per_pair: {train: 2, val: 1, test: 1}
   counterfactual: {scenes: 1, split: test}
+  mcap: test             # the test shards (ordinary and scenes) have MCAP, the others not

@@ -58,6 +58,12 @@ def test_build_writes_a_verified_dataset(built: Path):
     for s in shards:
         for p in s.files(built).values():
             assert p.is_file(), p
+    # MCAP for the test shards alone (smoke's generation.mcap: test), scenes included
+    assert {s.split for s in shards if s.mcap} == {"test"} and any(s.scenes for s in shards)
+    mcap = {p.relative_to(built).as_posix() for p in (built / "mcap").rglob("*.mcap")}
+    assert mcap == {s.files(built)["mcap"].relative_to(built).as_posix()
+                    for s in shards if s.split == "test"}  # fmt: skip
+    assert mcap == {e["path"] for e in manifest["files"] if e["path"].startswith("mcap/")}
     agents = pl.read_parquet(built / "agents", hive_partitioning=True)
     pemn = agents.filter(pl.col("policy") == "pemn")
     assert pemn["alpha"].null_count() == 0

@@ -132,7 +132,7 @@ def test_a_damaged_shard_is_rebuilt_not_re_blessed(copy: Path, built: Path):
     data = bytearray(parquet.read_bytes())
     data[len(data) // 2] ^= 0xFF
     parquet.write_bytes(bytes(data))
-    mcap = shards[7].files(copy)["mcap"]
+    mcap = next(s for s in shards if s.mcap).files(copy)["mcap"]  # a test shard
     mcap.write_bytes(mcap.read_bytes()[:-64])
     assert len(verify(copy)) == 2
     summary = build(load_spec(SMOKE), copy, workers=1, report=False)
@@ -229,7 +229,7 @@ def test_a_checkpoint_that_cannot_be_loaded_names_the_file(copy: Path):
     import torch
 
     spec = load_spec(SMOKE)
-    shard = next(s for s in plan_shards(spec) if s.algo == "mappo")
+    shard = next(s for s in plan_shards(spec) if s.algo == "mappo" and s.mcap)
     job = next(p for p in (copy / "population" / f"level={shard.level}").iterdir()
                if p.name.startswith("mappo"))  # fmt: skip
     torch.save([1, 2, 3], job / "policy.pt")

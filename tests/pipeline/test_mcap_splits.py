@@ -1,0 +1,102 @@
+"""``generation.mcap``: which splits' shards get an MCAP file, and a dataset whose other
+shards have none (build, rerun, manifest, verify, card)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pemn_datagen.config import SpecError, load_spec
+from pemn_datagen.data.manifest import verify
+from pemn_datagen.pipeline.build import build, plan_shards
+from tests.conftest import ROOT, build_rule_only
+
+SMOKE = ROOT / "specs" / "smoke.yaml"
+RULE_ONLY = ["training.algorithms=[]", "generation.rule=true"]
+
+
+def _mcap_splits(value: str, *more: str) -> set[str]:
+    spec = load_spec(SMOKE, [*RULE_ONLY, f"generation.mcap={value}", *more])
+    shards = plan_shards(spec)
+    assert all(("mcap" in s.files(Path("/d"))) == s.mcap for s in shards)
+    return {s.split for s in shards if s.mcap}
+
+
+def test_the_setting_picks_the_splits_scenes_by_theirs():
+    assert load_spec(ROOT / "specs" / "level1-6.yaml").generation.mcap == "test"
+    assert _mcap_splits("test") == {"test"}
+    assert _mcap_splits("all") == {"train", "val", "test"}
+    assert _mcap_splits("none") == set()
+    assert _mcap_splits("[train, val]") == {"train", "val"}
+    # the scenes (split test) follow the test split, whichever way it is named
+    spec = load_spec(SMOKE, [*RULE_ONLY, "generation.mcap=[test]"])
+    assert {s.scenes for s in plan_shards(spec) if s.mcap} == {False, True}
+    assert _mcap_splits("[]") == set()
+
+
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("holdout", "expected a split (train, val, test), a list of splits, all or none; got"),
+        ("[test, everything]", "'everything' in the list is no split"),
+        ("[test, test]", "each split once"),
+        ("true", "expected a split"),
+        ("val", "'val' is not one of this spec's splits (generation.episodes_per_pair has "
+                "train, test)"),
+    ],
+)  # fmt: skip
+def test_a_bad_value_names_its_dotted_path(value: str, words: str):
+    with pytest.raises(SpecError) as err:
+        load_spec(SMOKE, ["generation.episodes_per_pair={train: 2, test: 1}",
+                          f"generation.mcap={value}"])  # fmt: skip
+    assert err.value.problems[0][0] == "generation.mcap"
+    assert words in err.value.problems[0][1]
+
+
+@pytest.fixture(scope="module")
+def no_mcap(tmp_path_factory) -> Path:
+    return build_rule_only(tmp_path_factory, "{train: 2, val: 1, test: 1}", False,
+                           ["generation.mcap=none"])  # fmt: skip
+
+
+def test_a_dataset_without_mcap_verifies_and_a_rerun_reuses_it(no_mcap: Path, tmp_path: Path):
+    assert not (no_mcap / "mcap").exists()
+    doc = json.loads((no_mcap / "manifest.json").read_text())
+    assert not any(e["path"].startswith("mcap/") for e in doc["files"])
+    assert "mcap" not in doc["totals"]["by_kind"]
+    assert verify(no_mcap) == []
+    for rec in (no_mcap / "shards").rglob("*.json"):
+        assert len(json.loads(rec.read_text())["files"]) == 4  # the four tables
+    card = (no_mcap / "README.md").read_text()
+    assert "No MCAP files (`generation.mcap: none`)" in card
+    copy = tmp_path / "ds"
+    shutil.copytree(no_mcap, copy)
+    spec = load_spec(SMOKE, [*RULE_ONLY, "generation.episodes_per_pair={train: 2, val: 1, "
+                             "test: 1}", "generation.mcap=none"])  # fmt: skip
+    summary = build(spec, copy, workers=1, report=False)
+    assert summary.shards_run == 0 and summary.shards_skipped == len(plan_shards(spec))
+    # an MCAP file nobody asked for is a stray to verify
+    stray = copy / "mcap" / "level-1" / "part-train-rule-0.0-0.0-000.mcap"
+    stray.parent.mkdir(parents=True)
+    stray.write_bytes(b"\x89MCAP0\r\n")
+    assert verify(copy) == ["mcap/level-1/part-train-rule-0.0-0.0-000.mcap: not listed in "
+                            "manifest.json"]  # fmt: skip
+
+
+def test_test_shards_alone_have_mcap_and_the_card_prices_the_rest(rule_only: Path):
+    doc = json.loads((rule_only / "manifest.json").read_text())
+    spec = load_spec(SMOKE, [*RULE_ONLY, "generation.episodes_per_pair={train: 4, val: 1, "
+                             "test: 2}"])  # fmt: skip
+    want = {s.files(rule_only)["mcap"].relative_to(rule_only).as_posix()
+            for s in plan_shards(spec) if s.split == "test"}  # fmt: skip
+    listed = {e["path"] for e in doc["files"] if e["path"].startswith("mcap/")}
+    on_disk = {p.relative_to(rule_only).as_posix() for p in (rule_only / "mcap").rglob("*")
+               if p.is_file()}  # fmt: skip
+    assert listed == on_disk == want and len(want) == 2 * 4 * 2  # levels x pairs x (test, scene)
+    assert verify(rule_only) == []
+    card = (rule_only / "README.md").read_text()
+    assert f"an MCAP file per shard of `generation.mcap: test` ({len(want)} of " in card
+    assert "GiB more" in card and "`generation.mcap: all`" in card
