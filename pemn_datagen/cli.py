@@ -724,6 +724,43 @@ def card(root: Annotated[Path, typer.Argument(help="A dataset directory")]) -> N
         _fail(f"error: {err}", 1)
 
 
+@app.command()
+def mcap(
+    root: Annotated[Path, typer.Argument(help="A dataset directory")],
+    part: Annotated[
+        str,
+        typer.Argument(
+            help="The shard: one of its files (steps/level-1/part-....parquet) or "
+            "level-<L>/<name> (level-1/part-train-rule-0.0-0.0-000)"
+        ),
+    ],  # fmt: skip
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="The MCAP file to write (default: <name>.mcap here)"),
+    ] = None,
+) -> None:
+    """Write the MCAP file of one shard that has none, for Foxglove.
+
+    A build writes MCAP only for the splits of generation.mcap (default test). This rolls
+    one shard of another split out again from the dataset's spec and population (the same
+    episodes: its steps table is checked against the dataset's first) and writes its MCAP
+    file outside the dataset, which stays as its manifest lists it. For every shard, build
+    with --set generation.mcap=all.
+
+    Example:
+
+    [bold]pemn-datagen mcap datasets/quick level-1/part-train-rule-0.0-0.0-000[/bold]
+    """
+    from .pipeline.build import BuildError, shard_mcap, shard_stem
+
+    target = _user_file("--out", out) or Path(f"{shard_stem(part)}.mcap")
+    try:
+        path, shard = shard_mcap(root, part, target)
+    except BuildError as err:
+        _fail(f"error: {err}", 1)
+    typer.echo(f"wrote {path} ({shard.count} episodes of level {shard.level}, {shard.split})")
+
+
 def _paired_table(effects: dict) -> None:
     """The paired effect of personality (``data.paired``) as a text table."""
     from .data.paired import TEXT_HEADERS, TEXT_LEGEND, text_rows

@@ -71,6 +71,8 @@ __all__ = [
     "plan_shards",
     "policy_pairs",
     "scene_id",
+    "shard_mcap",
+    "shard_stem",
 ]
 
 log = logging.getLogger(__name__)
@@ -195,21 +197,13 @@ class ShardResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> ShardResult:
-    """Roll one shard out and write its four tables and, if ``shard.mcap``, its MCAP file
-    (each atomically). Pure in (spec, shard)."""
-    from ..data.mcap_writer import write_mcap
-    from ..data.record import record
-    from ..data.tables import batch_tables, write_parquet
+def _driver(spec: Spec, rootp: Path, shard: Shard) -> tuple[list, Callable, np.ndarray, str]:
+    """What a shard's rollout needs: its maps, the cars' actor, each car's alpha (NaN for a
+    baseline) and the checkpoint it came from ("" for the rule driver)."""
     from ..rl.evaluate import policy_fn, population_policy
     from ..scenario import sample_map
-    from ..sim import kernels as K
     from ..sim.rule import prior_config
 
-    limit_threads(threads)
-    spec = Spec.model_validate(spec_dict)
-    rootp = Path(root)
-    t0 = time.perf_counter()
     lv = spec.level(shard.level)
     maps = [sample_map(lv, spec.engine, m) for m in shard.map_seeds(spec.generation.seed)]
     n_end = lv.spawn.agents_per_end
@@ -224,15 +218,39 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         alphas = np.full(n_agents, np.nan, np.float32)
     else:
         alphas = np.array([shard.alphas[0]] * n_end + [shard.alphas[1]] * n_end, np.float32)
+    return maps, actor, alphas, ckpt
+
+
+def _record_shard(spec: Spec, shard: Shard, driver: tuple, threads: int):
+    """The shard's episodes (an ``EpisodeBatch``), rolled out by ``driver`` (:func:`_driver`)."""
+    from ..data.record import record
+
+    maps, actor, alphas, ckpt = driver
+    n = len(alphas)
+    return record(
+        spec, shard.level, shard.split, maps, actor, alphas[None], [shard.algo] * n,
+        [ckpt] * n, shard.episode_ids(), threads=threads, lidar=spec.generation.lidar,
+        scene_ids=shard.scene_ids(),
+    )  # fmt: skip
+
+
+def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> ShardResult:
+    """Roll one shard out and write its four tables and, if ``shard.mcap``, its MCAP file
+    (each atomically). Pure in (spec, shard)."""
+    from ..data.mcap_writer import write_mcap
+    from ..data.tables import batch_tables, write_parquet
+    from ..sim import kernels as K
+
+    limit_threads(threads)
+    spec = Spec.model_validate(spec_dict)
+    rootp = Path(root)
+    t0 = time.perf_counter()
+    driver = _driver(spec, rootp, shard)
     files = shard.files(rootp)
     rels = [p.relative_to(rootp).as_posix() for p in files.values()]
     _write_record(shard.record(rootp), [{"path": r} for r in rels], complete=False)
     t1 = time.perf_counter()
-    batch = record(
-        spec, shard.level, shard.split, maps, actor, alphas[None],
-        [shard.algo] * n_agents, [ckpt] * n_agents, shard.episode_ids(), threads=threads,
-        lidar=spec.generation.lidar, scene_ids=shard.scene_ids(),
-    )  # fmt: skip
+    batch = _record_shard(spec, shard, driver, threads)
     t2 = time.perf_counter()
     for t, table in batch_tables(batch).items():
         files[t].parent.mkdir(parents=True, exist_ok=True)
@@ -254,6 +272,64 @@ def run_shard(spec_dict: dict, root: str, shard: Shard, threads: int = 1) -> Sha
         outcomes=outcomes,
         seconds={"setup": t1 - t0, "rollout": t2 - t1, "parquet": t3 - t2, "mcap": t4 - t3},
     )
+
+
+def shard_stem(part: str) -> str:
+    """The stem of a shard's file name (``part-train-rule-0.0-0.2-000``), without its
+    ``.parquet``, ``.mcap`` or ``.json``."""
+    name = Path(part).name
+    for suffix in (".parquet", ".mcap", ".json"):
+        name = name.removesuffix(suffix)
+    return name
+
+
+def shard_mcap(root: Path, part: str, out: Path, threads: int = 1) -> tuple[Path, Shard]:
+    """Write the MCAP file of one shard of the finished dataset at ``root`` to ``out``, for a
+    shard the build wrote none for (``generation.mcap``). ``part`` names the shard by any of
+    its files (``steps/level-1/part-train-rule-0.0-0.0-000.parquet``) or as
+    ``level-1/part-train-rule-0.0-0.0-000``. The shard is rolled out again from the spec in
+    the manifest (and the population's checkpoints): a pure function of (spec, shard), its
+    steps table is checked to equal the dataset's before the MCAP file is written. Raises
+    :class:`BuildError` naming what is wrong."""
+    from ..data.manifest import read_manifest
+    from ..data.mcap_writer import write_mcap
+    from ..data.schema import dir_level
+    from ..data.tables import read_table, steps_table
+
+    root = Path(root)
+    try:
+        doc = read_manifest(root)
+        spec = Spec.model_validate(doc["spec"])
+    except (DatasetError, KeyError, ValueError) as err:
+        raise BuildError(f"{root}: not a finished dataset ({err})") from None
+    parts = Path(part).parts
+    level = dir_level(parts[-2]) if len(parts) >= 2 else None
+    stem = shard_stem(part)
+    if level is None:
+        raise BuildError(
+            f"{part}: name a shard as level-<L>/<file stem> or by one of its files "
+            "(steps/level-1/part-train-rule-0.0-0.0-000.parquet)"
+        )
+    levels = [lv.level for lv in spec.levels]
+    found = [s for s in plan_shards(spec, [level]) if s.stem == stem] if level in levels else []
+    if not found:
+        raise BuildError(f"{part}: no shard {stem!r} of level {level} in the dataset's spec")
+    shard = found[0]
+    steps = shard.files(root)["steps"]
+    limit_threads(threads)
+    batch = _record_shard(spec, shard, _driver(spec, root, shard), threads)
+    try:
+        same = read_table(steps, table="steps").equals(steps_table(batch))
+    except DatasetError as err:
+        raise BuildError(str(err)) from None
+    if not same:
+        raise BuildError(
+            f"{steps}: the shard rolled out again differs from this file (built by another "
+            "pemn-datagen?); no MCAP file written"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_mcap(batch, out)
+    return out, shard
 
 
 def _write_record(path: Path, entries: list[dict], complete: bool) -> None:

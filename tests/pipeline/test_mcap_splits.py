@@ -100,3 +100,28 @@ def test_test_shards_alone_have_mcap_and_the_card_prices_the_rest(rule_only: Pat
     card = (rule_only / "README.md").read_text()
     assert f"an MCAP file per shard of `generation.mcap: test` ({len(want)} of " in card
     assert "GiB more" in card and "`generation.mcap: all`" in card
+
+
+def test_one_shard_without_mcap_gets_its_file_afterwards(rule_only: Path, tmp_path: Path):
+    """``pemn-datagen mcap``: a shard rolled out again is the shard the build wrote (a test
+    shard's MCAP file comes out byte for byte the build's), and a train shard, which has none,
+    gets one with its episodes."""
+    from typer.testing import CliRunner
+
+    from pemn_datagen.cli import app
+    from pemn_datagen.data.mcap_writer import read_mcap_summary
+    from pemn_datagen.io import sha256_file
+    from pemn_datagen.pipeline.build import shard_mcap
+
+    built = rule_only / "mcap" / "level-3" / "part-test-rule-1.0-0.0-000.mcap"
+    again, shard = shard_mcap(rule_only, "level-3/part-test-rule-1.0-0.0-000", tmp_path / "t.mcap")
+    assert shard.split == "test" and sha256_file(again) == sha256_file(built)
+    train = "steps/level-1/part-train-rule-0.0-1.0-000.parquet"
+    assert not (rule_only / "mcap" / "level-1" / "part-train-rule-0.0-1.0-000.mcap").exists()
+    r = CliRunner().invoke(app, ["mcap", str(rule_only), train, "--out", str(tmp_path / "x.mcap")])
+    assert r.exit_code == 0, r.output
+    ids = read_mcap_summary(tmp_path / "x.mcap")["episode_ids"]
+    assert ids == [f"L1-train-rule-0.0-1.0-{i:06d}" for i in range(4, 8)]
+    assert verify(rule_only) == []  # the dataset is as its manifest lists it
+    r = CliRunner().invoke(app, ["mcap", str(rule_only), "level-2/part-train-rule-0.0-1.0-000"])
+    assert r.exit_code == 1 and "no shard 'part-train-rule-0.0-1.0-000' of level 2" in r.output
