@@ -281,7 +281,8 @@ PARTITION_COLUMNS: dict[str, tuple[str, ...]] = {
 """The columns of each table that hold the partition keys (level, split, the cars' policy),
 constant within a file or nearly so."""
 
-#: string columns (and small-range ints) whose Parquet pages are dictionary-encoded
+#: string columns (and small-range ints) whose Parquet pages are dictionary-encoded (the
+#: ints only where the layout does not delta-pack them: ``tables.ParquetLayout``)
 DICTIONARY_COLUMNS: dict[str, list[str]] = {
     name: [f.name for f in sch if f.type == S or f.name in ("level", "step", "agent_id")]
     for name, sch in TABLES.items()

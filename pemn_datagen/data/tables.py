@@ -9,6 +9,7 @@ reads one back after checking its schema version.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,57 @@ from .schema import (
 
 ROW_GROUP_ROWS = 128 * 1024
 ZSTD_LEVEL = 3
+
+
+@dataclass(frozen=True)
+class ParquetLayout:
+    """How :func:`write_parquet` lays a table out in its file (``benchmarks/parquet_layout.py``
+    measures the choices)."""
+
+    compression: str = "zstd"
+    level: int = ZSTD_LEVEL
+    """The codec's level (zstd: 1 fastest ... 22 smallest)."""
+    row_group_rows: int = ROW_GROUP_ROWS
+    """Rows of a row group: the unit that column statistics let a filtered read skip."""
+    dictionary: bool = True
+    """Dictionary-encode :data:`~.schema.DICTIONARY_COLUMNS` (the strings, level, step,
+    agent_id); every other column is PLAIN unless one of the next two applies."""
+    byte_stream_split: bool = False
+    """BYTE_STREAM_SPLIT for the float32 columns: each value's four bytes in four streams,
+    the exponent bytes of neighbouring rows then compress together."""
+    delta_ints: bool = False
+    """DELTA_BINARY_PACKED for the int32 columns (level, step, agent_id among them: then not
+    dictionary-encoded)."""
+
+    def options(self, schema: pa.Schema, name: str) -> dict:
+        """The keyword arguments of ``pq.write_table`` for a table ``name`` of ``schema``."""
+        dictionary = DICTIONARY_COLUMNS[name] if self.dictionary else []
+        if self.delta_ints:
+            ints = {f.name for f in schema if f.type in (pa.int32(), pa.int64())}
+            dictionary = [c for c in dictionary if c not in ints]
+        encoding = {}
+        for f in schema:
+            if f.name in dictionary:
+                continue
+            if self.byte_stream_split and f.type == pa.float32():
+                encoding[f.name] = "BYTE_STREAM_SPLIT"
+            elif self.delta_ints and f.type in (pa.int32(), pa.int64()):
+                encoding[f.name] = "DELTA_BINARY_PACKED"
+        return {
+            "row_group_size": self.row_group_rows,
+            "compression": self.compression,
+            "compression_level": self.level,
+            "use_dictionary": dictionary,
+            "column_encoding": encoding or None,
+            "write_statistics": True,
+        }
+
+
+LAYOUT = ParquetLayout(byte_stream_split=True, delta_ints=True)
+"""The layout of every dataset file: zstd 3, BYTE_STREAM_SPLIT floats, DELTA_BINARY_PACKED
+ints, dictionary-encoded strings, 128 Ki rows a row group. The quick spec's steps table is
+10.7 % smaller than with plain floats and dictionary ints, read and written as fast
+(``benchmarks/parquet_layout.py``; docs/results.md "Disk")."""
 
 # engine status code -> outcome string (None: still in play, absent, pending)
 _OUTCOME_OF_CODE = np.full(len(K.OUTCOME_NAMES), None, dtype=object)
@@ -308,25 +360,21 @@ def _table_name(table: pa.Table) -> str:
 def write_parquet(
     table: pa.Table,
     path: str | os.PathLike[str],
-    row_group_rows: int = ROW_GROUP_ROWS,
+    row_group_rows: int | None = None,
     durable: bool = True,
+    layout: ParquetLayout = LAYOUT,
 ) -> Path:
-    """Write a dataset table to ``path``: zstd, dictionary-encoded strings, row groups of
-    ``row_group_rows``, column statistics. Atomic (temp file, then rename) and
-    deterministic (the same table gives the same bytes). Returns the path."""
+    """Write a dataset table to ``path`` in ``layout`` (:data:`LAYOUT`), with column
+    statistics and row groups of ``row_group_rows``
+    when given. Atomic (temp file, then rename) and deterministic (the same table gives the
+    same bytes). Returns the path."""
     name = _table_name(table)
     table = table.replace_schema_metadata(TABLES[name].metadata)
+    if row_group_rows is not None:
+        layout = replace(layout, row_group_rows=row_group_rows)
     path = Path(path)
     with atomic_output(path, durable=durable) as tmp:
-        pq.write_table(
-            table,
-            tmp,
-            row_group_size=row_group_rows,
-            compression="zstd",
-            compression_level=ZSTD_LEVEL,
-            use_dictionary=DICTIONARY_COLUMNS[name],
-            write_statistics=True,
-        )
+        pq.write_table(table, tmp, **layout.options(table.schema, name))
     return path
 
 

@@ -114,8 +114,10 @@ def schema_markdown(depth: int = 2) -> str:
         "column's `unit` and `description` in the Parquet field metadata, and "
         "`pemn_datagen.schema_version` and `pemn_datagen.table` in the file metadata. Units: "
         "m, s, rad (counter-clockwise from +x), m/s, m/s^2, rad/s; `step` counts steps of "
-        "`dt` from the start of the episode; `count` is a number of things. Strings are "
-        "dictionary-encoded in the pages. The partition keys are columns of every file (no "
+        "`dt` from the start of the episode; `count` is a number of things. In the pages, "
+        "strings are dictionary-encoded, float32 columns BYTE_STREAM_SPLIT and int32 columns "
+        "DELTA_BINARY_PACKED, zstd-compressed (pyarrow, polars, DuckDB and Hugging Face "
+        "datasets read them). The partition keys are columns of every file (no "
         "reader has to parse a path): "
         + "; ".join(
             f"`{t}`: " + ", ".join(f"`{c}`" for c in PARTITION_COLUMNS[t]) for t in TABLE_ORDER

@@ -7,6 +7,7 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -262,6 +263,11 @@ def test_parquet_layout(tabs, tmp_path):
     assert x.compression == "ZSTD" and x.statistics is not None and x.statistics.has_min_max
     eid = md.row_group(0).column(cols["episode_id"])
     assert any("DICTIONARY" in enc for enc in eid.encodings)
+    # T.LAYOUT: float32 columns byte-stream-split, int32 columns delta-packed
+    assert "BYTE_STREAM_SPLIT" in x.encodings
+    assert "DELTA_BINARY_PACKED" in md.row_group(0).column(cols["step"]).encodings
+    assert not any("DICTIONARY" in e for e in md.row_group(0).column(cols["step"]).encodings)
+    assert pl.read_parquet(p).equals(pl.from_arrow(tabs["steps"]))  # polars decodes them
 
 
 def test_deterministic_bytes(batch, tabs, tmp_path):
