@@ -18,6 +18,7 @@ most workers x that). Two shard counts show whether memory grows with the datase
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -37,7 +38,10 @@ def _generate(root: str, spec_path: str, level: int, n_shards: int, workers: int
     from pemn_datagen.pipeline.build import plan_shards, run_local
 
     spec = load_spec(spec_path)
-    shards = [s for s in plan_shards(spec, [level]) if s.split == "train"][:n_shards]
+    # both formats, as the docstring says: train shards get MCAP here whatever
+    # generation.mcap says (the default spec writes it for test only)
+    train = [s for s in plan_shards(spec, [level]) if s.split == "train"][:n_shards]
+    shards = [dataclasses.replace(s, mcap=True) for s in train]
     results = []
     with tempfile.TemporaryDirectory(dir=Path(root).parent) as tmp:
         os.symlink(Path(root).resolve() / "population", Path(tmp) / "population")
