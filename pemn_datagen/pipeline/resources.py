@@ -37,7 +37,9 @@ ENGINE_BYTES_PER_ENV = 72 * 2**10  # the engine's state and maps, per environmen
 PPO_COPIES = 5.0  # a PPO iteration's peak, in rollout observations, with one car ...
 PPO_COPIES_PER_OTHER_CAR = 2.0  # ... and this many more per other car (7.1 with 2 cars)
 CLONE_COPIES = 1.25  # behaviour cloning's peak, in its samples (1.08 measured)
-RECORD_COPIES = 4.0  # a recorded shard, its four tables and its MCAP messages
+# a recorded shard, its four tables and its MCAP messages (a shard of a split without MCAP,
+# generation.mcap, holds less: the estimate stays an upper bound for it)
+RECORD_COPIES = 4.0
 CLONE_ENVS_MAX = 256  # the clone's environments at most (rl.clone.fit_clone)
 
 
