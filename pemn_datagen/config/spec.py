@@ -702,9 +702,21 @@ class GenerationSpec(_Strict):
     """Counterfactual scenes (off with ``scenes: 0``): their episodes carry a ``scene_id``."""
     mcap: McapSplits = "test"
     """The splits whose shards also get an MCAP file (Foxglove): a split, a list of splits,
-    ``all`` or ``none``; each one of ``episodes_per_pair``'s. An MCAP file takes about 3
+    ``all`` or ``none``; each one of ``episodes_per_pair``'s (left out: test, or none in a
+    spec without a test split). An MCAP file takes about 3
     times the bytes of its shard's steps table, so by default only ``test`` (the split one
     views) has them; ``all`` writes one per shard. Counterfactual scenes follow their split."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_mcap(cls, data: object) -> object:
+        """``mcap`` left out: test, or none in a spec without a test split (resolved here,
+        so that the dumped spec validates again as it is)."""
+        if isinstance(data, dict) and "mcap" not in data:
+            splits = data.get("episodes_per_pair", cls.model_fields["episodes_per_pair"].default)
+            if isinstance(splits, dict) and "test" not in splits:
+                return {**data, "mcap": "none"}
+        return data
 
     def mcap_splits(self) -> tuple[Split, ...]:
         """The splits written to MCAP, in ``episodes_per_pair`` order."""

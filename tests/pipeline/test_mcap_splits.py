@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from pemn_datagen.config import SpecError, load_spec
+from pemn_datagen.config.spec import parse_spec
 from pemn_datagen.data.manifest import verify
 from pemn_datagen.pipeline.build import build, plan_shards
 from tests.conftest import ROOT, build_rule_only
@@ -35,6 +36,12 @@ def test_the_setting_picks_the_splits_scenes_by_theirs():
     spec = load_spec(SMOKE, [*RULE_ONLY, "generation.mcap=[test]"])
     assert {s.scenes for s in plan_shards(spec) if s.mcap} == {False, True}
     assert _mcap_splits("[]") == set()
+    # left out in a spec without a test split: none, and the dumped spec validates again
+    spec = parse_spec({"levels": [{"level": 1}],
+                       "generation": {"episodes_per_pair": {"train": 2, "val": 1}}})  # fmt: skip
+    assert spec.generation.mcap == "none"
+    assert parse_spec({"levels": [{"level": 1}]}).generation.mcap == "test"
+    assert type(spec).model_validate(spec.model_dump(mode="json")) == spec
 
 
 @pytest.mark.parametrize(
