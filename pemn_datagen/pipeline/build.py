@@ -99,9 +99,13 @@ class Shard:
         return f"{self.algo}-{self.alphas[0]:.1f}-{self.alphas[1]:.1f}"
 
     @property
+    def kind(self) -> str:
+        """What the file names and episode ids put before the tag: "scene-" for scenes."""
+        return "scene-" if self.scenes else ""
+
+    @property
     def stem(self) -> str:
-        kind = "scene-" if self.scenes else ""
-        return f"part-{self.split}-{kind}{self.tag}-{self.chunk:03d}"
+        return f"part-{self.split}-{self.kind}{self.tag}-{self.chunk:03d}"
 
     def files(self, root: Path) -> dict[str, Path]:
         lv = level_dir(self.level)  # level-<L>: not a hive folder (see data.schema)
@@ -125,8 +129,7 @@ class Shard:
         return [map_seed(self.split, seed, base + i) for i in self.indices()]
 
     def episode_ids(self) -> list[str]:
-        kind = "scene-" if self.scenes else ""
-        return [f"L{self.level}-{self.split}-{kind}{self.tag}-{i:06d}" for i in self.indices()]
+        return [f"L{self.level}-{self.split}-{self.kind}{self.tag}-{i:06d}" for i in self.indices()]
 
     def scene_ids(self) -> list[str | None]:
         """The scene of each episode (None for ordinary episodes): :func:`scene_id`."""
