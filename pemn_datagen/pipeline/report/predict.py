@@ -42,6 +42,18 @@ def _by(rows: list[dict], **want: Any) -> dict[tuple, dict]:
     }
 
 
+def _differences(rows: list[dict], names: list[tuple[str, Any]], table_id: str,
+                 caption: str) -> str:  # fmt: skip
+    """A table of paired-difference rows: the ``names`` columns (header, value of a row),
+    then seed, K, slice, the difference with its interval and the smallest detectable."""
+    headers = [h for h, _ in names] + ["seed", "K", "slice", "difference [95 %]",
+                                       "smallest detectable"]  # fmt: skip
+    cells = [[(get(r), False) for _, get in names]
+             + [(str(r["seed"]), True), (str(r["k"]), True), (r["slice"], False),
+                (_ci(r), True), (f"{r['mde']:.3f}", True)] for r in rows]  # fmt: skip
+    return _table(headers, cells, table_id, caption)
+
+
 def predict_section(root: Path) -> str:
     """HTML of the prediction section ('' without ``predict/table.json``; a note when the
     file cannot be read)."""
@@ -119,71 +131,21 @@ def predict_section(root: Path) -> str:
         and r["slice"] in ("all", "give-way fork (+-2 s)", "away from a fork")
     ]
     if diff:
-        parts.append(
-            _table(
-                [
-                    "paired",
-                    "seed",
-                    "K",
-                    "slice",
-                    "metric",
-                    "difference [95 %]",
-                    "smallest detectable",
-                ],
-                [
-                    [
-                        (r["model"], False),
-                        (str(r["seed"]), True),
-                        (str(r["k"]), True),
-                        (r["slice"], False),
-                        (r["metric"], False),
-                        (_ci(r), True),
-                        (f"{r['mde']:.3f}", True),
-                    ]
-                    for r in diff
-                ],
-                "predict-paired",
-                "The alpha input's paired effect: the same network, seed and test "
-                "windows with and without every car's true alpha.",
-            )
-        )
-    versus = [
-        r
-        for r in every
-        if " - " in r.get("train", "")
-        and r["metric"] == "min_fde"
-        and r["slice"] in ("all", EXTREME, INNER)
-    ]
+        parts.append(_differences(
+            diff, [("paired", lambda r: r["model"]), ("metric", lambda r: r["metric"])],
+            "predict-paired", "The alpha input's paired effect: the same network, seed and "
+            "test windows with and without every car's true alpha.",
+        ))  # fmt: skip
+    versus = [r for r in every if " - " in r.get("train", "") and r["metric"] == "min_fde"
+              and r["slice"] in ("all", EXTREME, INNER)]  # fmt: skip
     if versus:
-        parts.append(
-            _table(
-                [
-                    "model",
-                    "train traffics",
-                    "seed",
-                    "K",
-                    "slice",
-                    "minFDE difference [95 %]",
-                    "smallest detectable",
-                ],
-                [
-                    [
-                        (r["model"].split(" - ")[0], False),
-                        (r["train"], False),
-                        (str(r["seed"]), True),
-                        (str(r["k"]), True),
-                        (r["slice"], False),
-                        (_ci(r), True),
-                        (f"{r['mde']:.3f}", True),
-                    ]
-                    for r in versus
-                ],
-                "predict-traffic",
-                "Training traffic: the same network and seed trained on as many windows of "
-                "each traffic, on the same test windows (positive: the first named is worse). "
-                "inner leaves out both extreme alphas; pair is one personality pair.",
-            )
-        )
+        parts.append(_differences(
+            versus, [("model", lambda r: r["model"].split(" - ")[0]),
+                     ("train traffics", lambda r: r["train"])],
+            "predict-traffic", "Training traffic, minFDE: the same network and seed trained on "
+            "as many windows of each traffic, on the same test windows (positive: the first "
+            "named is worse). inner leaves out both extreme alphas; pair is one personality pair.",
+        ))  # fmt: skip
     probe = [
         r for r in record.get("probe") or [] if isinstance(r, dict) and r.get("level") == "all"
     ]
