@@ -57,7 +57,7 @@ from .manifest import (
 )
 from .paired import paired_effects
 from .record import time_to_collision
-from .schema import naming_unreadable
+from .schema import dir_level, naming_unreadable
 
 __all__ = [
     "CAR_FEATURES",
@@ -367,20 +367,26 @@ def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
     on_progress: Callable[[int, int, str], None] | None = None,
+    levels: Sequence[int] | None = None,
 ) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
-    """One row per labelled car and episode of ``splits`` with its :data:`CAR_FEATURES`,
-    level, split, policy and alpha; and the per-step histograms of the cars of
-    ``styles_of``. Reads one steps file at a time (memory: one shard), and calls
-    ``on_progress(done, total, file name)`` after each."""
+    """One row per labelled car and episode of ``splits`` (and of ``levels``, all when None)
+    with its :data:`CAR_FEATURES`, level, split, policy and alpha; and the per-step
+    histograms of the cars of ``styles_of``. Reads one steps file at a time (memory: one
+    shard), only those of ``levels``, and calls ``on_progress(done, total, file name)``
+    after each."""
     root = Path(root)
     entries = read_manifest(root)["files"]
     cars = _cars(root, entries, splits)
+    if levels:
+        cars = cars.filter(pl.col("level").is_in(list(levels)))
     styles = _Styles()
     if cars.is_empty():
         return cars, styles
     split_of = dict(zip(cars["episode_id"], cars["split"], strict=True))
     parts = []
     files = checked_table_files(root, entries, "steps")
+    if levels:
+        files = [f for f in files if dir_level(f.parent.name) in set(levels)]
     listed_maps = set(checked_table_files(root, entries, "maps"))
     for done, path in enumerate(files, 1):
         if on_progress:
@@ -513,7 +519,7 @@ def diversity(
     with naming_unreadable(
         lambda: [f for t in tables for f in table_files(Path(root), entries, t)]
     ):
-        cars, styles = car_features(root, on_progress=on_progress)
+        cars, styles = car_features(root, on_progress=on_progress, levels=levels)
         effects = paired_effects(root, levels)
     out: dict = {
         "car_features": list(CAR_FEATURES),

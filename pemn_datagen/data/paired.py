@@ -183,10 +183,12 @@ def _unpaired(ordinary: pl.DataFrame, a: float, b: float) -> dict:
     for name, (q, _) in DIFFERENCES.items():
         diffs, variances = [], []
         g = ordinary.filter(pl.col("a").is_in([a, b]) & pl.col(q).is_not_null())
-        stats = g.group_by("car", "c", "a").agg(
-            pl.col(q).mean().alias("m"), pl.col(q).var().alias("v"), pl.len().alias("n")
+        stats = (
+            g.group_by("car", "c", "a")
+            .agg(pl.col(q).mean().alias("m"), pl.col(q).var().alias("v"), pl.len().alias("n"))
+            .sort("car", "c", "a")
         )
-        for (_car, _c), s in stats.group_by("car", "c"):
+        for (_car, _c), s in stats.group_by("car", "c", maintain_order=True):
             at = {r["a"]: r for r in s.iter_rows(named=True)}
             if a not in at or b not in at or min(at[a]["n"], at[b]["n"]) < 2:
                 continue
