@@ -173,7 +173,11 @@ def record(
     E = len(maps)
     alphas = np.broadcast_to(np.asarray(alphas, np.float32), (E, maps[0].num_agents)).copy()
     eng_alpha = np.where(np.isnan(alphas), 1.0, alphas)
-    eng = NarrowRoadEngine(spec, level, E, autoreset=False, alphas=eng_alpha, threads=threads)
+    # an actor that reads no observation (``actor.needs_obs`` False: the rule driver) lets
+    # the engine skip them, unless the lidar is recorded: the same rows, faster
+    observe = lidar or getattr(actor, "needs_obs", True)
+    eng = NarrowRoadEngine(spec, level, E, autoreset=False, alphas=eng_alpha, threads=threads,
+                           observe=observe)  # fmt: skip
     eng.reset(maps=list(maps))
     A = eng.num_agents
     T1 = spec.level(level).horizon_steps + 1

@@ -47,6 +47,7 @@ def policy_fn(drivers: Sequence[Driver], rule_config=None):
             out[:, cars] = sub
         return out
 
+    act.needs_obs = bool(groups)  # the rule driver reads the engine's state, not its obs
     return act
 
 

@@ -163,6 +163,7 @@ class NarrowRoadEngine:
         alphas: object = 0.5,
         autoreset: bool = True,
         threads: int | None = None,
+        observe: bool = True,
     ):
         if (
             isinstance(num_envs, bool)
@@ -177,6 +178,10 @@ class NarrowRoadEngine:
         map_seed(split, self.seed, 0)  # validates split and seed range
         self.split = split
         self.autoreset = autoreset
+        # observe=False: the kernels skip the observations (``obs`` stays as it was), for an
+        # actor that reads none (the rule driver) when no lidar is recorded; the motion, the
+        # outcomes and the rewards are the same
+        self.observe = bool(observe)
         es = spec.engine
         self.num_envs = E = int(num_envs)
         self.num_agents = A = 2 * self.level_spec.spawn.agents_per_end
@@ -234,6 +239,7 @@ class NarrowRoadEngine:
             coop_radius=rw.coop_radius_m,
             car_range=es.car_sensing_range_m,
             zones=es.route_zones,
+            observe=1.0 if self.observe else 0.0,
         ).vector()
 
     def load_map(self, env: int, road: RoadMap) -> None:

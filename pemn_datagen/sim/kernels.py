@@ -58,6 +58,7 @@ from .state import (
     P_HORIZON,
     P_K1,
     P_K2,
+    P_OBSERVE,
     P_R_COLL,
     P_R_DEAD,
     P_R_GOAL,
@@ -894,6 +895,8 @@ def _advance(stepping, mask, actions, road, cars, logs, any_replay, cfg, out):
             env_done[e] = done
         # --- observations: the cars in play, and those whose episode ended at this very
         # step (their last observation, for bootstrapping); zeros for the rest ---
+        if prm[P_OBSERVE] < 0.5:
+            continue  # nobody reads them (Params.observe)
         car_c = np.empty((n_agents, 4, 2))
         _fill_car_corners(e, pose, status, car_l, car_w, car_c)
         horizon = prm[P_HORIZON]

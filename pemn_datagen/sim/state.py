@@ -196,6 +196,7 @@ class Params(NamedTuple):
     coop_radius: float  # others within it mix into the reward [m]
     car_range: float  # cars farther than this are not observed [m]
     zones: float  # obstacle zones in an observation
+    observe: float  # 1: write every car's observation after a step; 0: skip (nobody reads it)
 
     def vector(self) -> np.ndarray:
         return np.array(self, np.float64)
@@ -226,3 +227,4 @@ P_R_DEAD = INDEX.r_deadlock
 P_RADIUS = INDEX.coop_radius
 P_CAR_RANGE = INDEX.car_range
 P_ZONES = INDEX.zones
+P_OBSERVE = INDEX.observe
