@@ -5,7 +5,9 @@ stepping the same scenario in the same run.
     python benchmarks/generate.py [--root datasets/level1-6] [--level 1] [--shards 4 16]
                                   [--workers 2] [--json PATH]
 
-Needs a trained population under ``--root`` (``pemn-datagen build`` or ``train`` writes it).
+Needs a trained population under ``--root`` (``pemn-datagen build`` or ``train`` writes it);
+``--rule`` records the rule driver's shards instead (the spec with ``training.algorithms: []``
+and ``generation.rule: true``), which needs none.
 Each row runs in a fresh process: the first shards of the level's train split (all policy
 pairs in plan order, ``generation.episodes_per_pair.train`` episodes each), written to a
 temporary directory on the local executor. agent-steps = rows on which a car was driving
@@ -33,18 +35,23 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
-def _generate(root: str, spec_path: str, level: int, n_shards: int, workers: int) -> dict:
+RULE_ONLY = ["training.algorithms=[]", "generation.rule=true"]
+
+
+def _generate(root: str, spec_path: str, level: int, n_shards: int, workers: int,
+              rule: bool = False) -> dict:  # fmt: skip
     from pemn_datagen.config import load_spec
     from pemn_datagen.pipeline.build import plan_shards, run_local
 
-    spec = load_spec(spec_path)
+    spec = load_spec(spec_path, RULE_ONLY if rule else None)
     # both formats, as the docstring says: train shards get MCAP here whatever
     # generation.mcap says (the default spec writes it for test only)
     train = [s for s in plan_shards(spec, [level]) if s.split == "train"][:n_shards]
     shards = [dataclasses.replace(s, mcap=True) for s in train]
     results = []
-    with tempfile.TemporaryDirectory(dir=Path(root).parent) as tmp:
-        os.symlink(Path(root).resolve() / "population", Path(tmp) / "population")
+    with tempfile.TemporaryDirectory(dir=Path(root).parent if not rule else None) as tmp:
+        if not rule:
+            os.symlink(Path(root).resolve() / "population", Path(tmp) / "population")
         # warm-up outside the clock: numba's cache, torch, the checkpoints
         run_local(spec, Path(tmp), shards[:1], 1, lambda r: None)
         for p in shards[0].files(Path(tmp)).values():
@@ -63,7 +70,7 @@ def _generate(root: str, spec_path: str, level: int, n_shards: int, workers: int
         resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
     )
     return {
-        "config": f"generate x{workers}",
+        "config": f"generate{' rule' if rule else ''} x{workers}",
         "shards": len(results),
         "episodes": sum(r.episodes for r in results),
         "agent_steps": steps,
@@ -101,13 +108,18 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--highway-seconds", type=float, default=10.0)
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--rule",
+        action="store_true",
+        help="the rule driver's shards (its personality grid), no population needed",
+    )
     a = ap.parse_args()
-    if not (Path(a.root) / "population" / f"level={a.level}").is_dir():
+    if not a.rule and not (Path(a.root) / "population" / f"level={a.level}").is_dir():
         sys.exit(f"{a.root}: no trained population for level {a.level}; run "
                  f"`pemn-datagen build {a.spec}` (or `train --level {a.level}`) first")  # fmt: skip
     rows = [_in_fresh_process(_highway, a.highway_seconds)]
     for n in a.shards:
-        rows.append(_in_fresh_process(_generate, a.root, a.spec, a.level, n, a.workers))
+        rows.append(_in_fresh_process(_generate, a.root, a.spec, a.level, n, a.workers, a.rule))
     ref = rows[0]["agent_steps_per_s"]
     print(f"level {a.level}, {a.workers} workers, load average {os.getloadavg()[0]:.2f}")
     print(f"{'config':24} {'shards':>6} {'episodes':>8} {'agent-steps':>11} {'agent-steps/s':>13}"
