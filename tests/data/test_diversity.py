@@ -155,8 +155,9 @@ def test_report_and_cli(rule_built, tmp_path):
     res = CliRunner().invoke(app, ["diversity", str(rule_built), "--json", str(out), "-l", "3"])
     assert res.exit_code == 0, res.output
     assert "rule" in res.output and json.loads(out.read_text())["levels"].keys() == {"3"}
-    # progress as it reads the steps files, up to the last of them
-    n = len(list((rule_built / "steps").rglob("*.parquet")))
+    # progress as it reads the steps files of level 3 (only those), up to the last of them
+    n = len(list((rule_built / "steps" / "level-3").glob("*.parquet")))
+    assert n < len(list((rule_built / "steps").rglob("*.parquet")))
     assert f"diversity {n}/{n} part-" in res.output, res.output
     assert "JSD ext / JSD nbr: Jensen-Shannon divergence" in res.output  # the headers explained
     res = CliRunner().invoke(app, ["diversity", str(tmp_path)])
