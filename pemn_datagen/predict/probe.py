@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..stats import t_interval, t_quantile
-from .task import Task, load_windows
+from .task import Task, _dataset, load_windows
 
 __all__ = ["LEAD_S", "ORDER_M", "probe_markdown", "scene_probe"]
 
@@ -70,16 +70,11 @@ def scene_windows(
     """The probe's windows (one per scene run and car, at the scene's probe step), each
     window's scene index and focal car's slot; None when the dataset has no scene with a
     give-way there."""
-    from ..data.loaders import TrajectoryWindows
-
     steps = _probe_steps(root, where)
     if not steps:
         return None
     cf_where = {**where, "counterfactual": True}
-    ds = TrajectoryWindows(
-        root, history=task.history, future=task.future, frame="agent", where=cf_where,
-        neighbours=task.neighbours, features=("x",), stride=task.stride, full_future=True,
-    )  # fmt: skip
+    ds = _dataset(root, task, cf_where)  # the windows load_windows indexes
     if not len(ds):
         return None
     sh, e, agent, t = ds.locate(np.arange(len(ds)))
