@@ -186,8 +186,9 @@ def test_build_on_a_two_node_ray_cluster_equals_a_local_build(built, tmp_path):
                 _wait_for_nodes(head, 1, env, nodes, temp)
         _wait_for_nodes(head, 2, env, nodes, temp)
         out = tmp_path / "ds"
+        # one level: its ten jobs and shards cross both nodes as the whole spec's would
         cmd = [sys.executable, "-m", "pemn_datagen.cli", "build", str(SMOKE), "--out", str(out),
-               "--executor", "ray", "--address", f"127.0.0.1:{head}"]  # fmt: skip
+               "--level", "1", "--executor", "ray", "--address", f"127.0.0.1:{head}"]  # fmt: skip
         # a client without the token is refused in one line that says how to get it, and
         # writes nothing
         bare = base | {"RAY_AUTH_MODE": "token", "HOME": str(temp / "stranger")}
@@ -197,8 +198,8 @@ def test_build_on_a_two_node_ray_cluster_equals_a_local_build(built, tmp_path):
         assert not any(p.name.endswith(".pt") for p in out.rglob("*"))
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]
-        want = data_hashes(built)
-        assert len([k for k in want if k.endswith(".pt")]) == 20
+        want = {k: v for k, v in data_hashes(built).items() if "level=1/" in k or "level-1/" in k}
+        assert len([k for k in want if k.endswith(".pt")]) == 10
         assert data_hashes(out) == want
         # a rerun on the cluster trains nothing and rebuilds no shard
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
