@@ -17,6 +17,7 @@ import typer
 from typer.core import TyperGroup
 
 from .config import OVERRIDE_HELP, Spec, SpecError, load_spec
+from .layout import Layout
 from .pipeline.verdict import RuleThresholds, verdict
 
 if TYPE_CHECKING:
@@ -1205,12 +1206,12 @@ def ego_eval(
                                  progress)  # fmt: skip
     except EgoError as err:
         _fail(f"error: {err}", 1)
-    csv_path = out or dataset / "ego" / "table.csv"
+    csv_path = out or Layout(dataset).ego_table
     csv_path, md_path = write_table(rows, csv_path, record)
     typer.echo(table_markdown(rows, record))
     typer.echo(f"wrote {csv_path} and {md_path} ({len(rows)} rows, "
                f"{record['seconds']['total']:.0f} s)", err=True)  # fmt: skip
-    if csv_path.resolve() == (dataset / "ego" / "table.csv").resolve():
+    if csv_path.resolve() == Layout(dataset).ego_table.resolve():
         from .pipeline.report import render_report
 
         typer.echo(f"wrote {render_report(dataset)} (with the Table 1 section)", err=True)
@@ -1273,7 +1274,7 @@ def predict(
     from .predict import PredictError, Task, benchmark, write_table
     from .predict.bench import table_markdown
 
-    csv_path = _user_file("--out", out, ".md", ".json") or dataset / "predict" / "table.csv"
+    csv_path = _user_file("--out", out, ".md", ".json") or Layout(dataset).predict_table
 
     def progress(text: str) -> None:
         print(f"predict: {text}", file=sys.stderr, flush=True)

@@ -11,8 +11,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "pemn_datagen"
 
 # lowest first; each entry is a top-level module or subpackage of pemn_datagen
 LAYERS: list[tuple[str, ...]] = [
-    ("io", "jit", "stats"),
-    ("config",),
+    ("io", "jit", "layout", "stats"),
+    ("config", "resumable"),
     ("scenario",),
     ("sim",),
     ("rl", "data"),

@@ -45,19 +45,14 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from ..layout import TABLES
 from ..scenario import box_corners
 from ..stats import wilson
-from .manifest import (
-    MANIFEST,
-    DatasetError,
-    checked_table_files,
-    package_version,
-    read_manifest,
-    table_files,
-)
+from .dataset import Dataset
+from .manifest import MANIFEST, DatasetError, package_version
 from .paired import paired_effects
 from .record import time_to_collision
-from .schema import dir_level, naming_unreadable
+from .schema import naming_unreadable
 
 __all__ = [
     "CAR_FEATURES",
@@ -108,22 +103,21 @@ STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx"
 
 
 # ============================================================================ reading
-def _scan(root: Path, entries: list, table: str, columns: Sequence[str]) -> pl.LazyFrame:
-    files = checked_table_files(root, entries, table)
-    if not files:
-        raise ValueError(f"{root}: the manifest lists no {table} files")
-    return pl.scan_parquet(files, hive_partitioning=False).select(columns)
+def _scan(ds: Dataset, table: str, columns: Sequence[str]) -> pl.LazyFrame:
+    lf = ds.scan(table)
+    if lf is None:
+        raise ValueError(f"{ds.root}: the manifest lists no {table} files")
+    return lf.select(columns)
 
 
-def _cars(root: Path, entries: list, splits: Sequence[str]) -> pl.DataFrame:
-    """The present cars with an alpha, with their episode's level and interaction labels
-    (``entries``: the manifest's files)."""
+def _cars(ds: Dataset, splits: Sequence[str]) -> pl.DataFrame:
+    """The present cars with an alpha, with their episode's level and interaction labels."""
     agents = _scan(
-        root, entries, "agents",
+        ds, "agents",
         ["episode_id", "agent_id", "role", "alpha", "policy", "outcome", "outcome_step", "present"],
     )  # fmt: skip
     episodes = _scan(
-        root, entries, "episodes",
+        ds, "episodes",
         ["episode_id", "level", "split", "scene_id", "dt", "num_steps", "road_length_m",
          "yielder", "yield_s", "time_to_pass_s"],
     )  # fmt: skip
@@ -375,8 +369,8 @@ def car_features(
     shard), only those of ``levels``, and calls ``on_progress(done, total, file name)``
     after each."""
     root = Path(root)
-    entries = read_manifest(root)["files"]
-    cars = _cars(root, entries, splits)
+    ds = Dataset(root, schema=False)
+    cars = _cars(ds, splits)
     if levels:
         cars = cars.filter(pl.col("level").is_in(list(levels)))
     styles = _Styles()
@@ -384,10 +378,8 @@ def car_features(
         return cars, styles
     split_of = dict(zip(cars["episode_id"], cars["split"], strict=True))
     parts = []
-    files = checked_table_files(root, entries, "steps")
-    if levels:
-        files = [f for f in files if dir_level(f.parent.name) in set(levels)]
-    listed_maps = set(checked_table_files(root, entries, "maps"))
+    files = ds.checked_files("steps", levels or None)
+    listed_maps = set(ds.checked_files("maps"))
     for done, path in enumerate(files, 1):
         if on_progress:
             on_progress(done, len(files), path.name)
@@ -514,11 +506,8 @@ def diversity(
     "paired": paired.paired_effects(...)}``;
     ``on_progress(done, total, file name)`` as it reads the steps files. A table file that
     cannot be read is :class:`DatasetError` naming it."""
-    entries = read_manifest(root)["files"]
-    tables = ("steps", "agents", "episodes", "maps")
-    with naming_unreadable(
-        lambda: [f for t in tables for f in table_files(Path(root), entries, t)]
-    ):
+    ds = Dataset(root, schema=False)
+    with naming_unreadable(lambda: [f for t in TABLES for f in ds.files(t)]):
         cars, styles = car_features(root, on_progress=on_progress, levels=levels)
         effects = paired_effects(root, levels)
     out: dict = {
@@ -588,12 +577,11 @@ def data_key(root: str | PathLike[str], levels: Sequence[int] | None = None) -> 
     sha256) of the tables it reads, of ``levels`` (all when none) and of the package
     version. A report whose ``data_key`` matches is the same measurement, so the HTML
     report reuses it."""
-    entries = read_manifest(root)["files"]
+    entries = Dataset(root, schema=False).entries
     read = sorted(
         (str(e.get("path")), str(e.get("sha256")))
         for e in entries
-        if isinstance(e, dict)
-        and str(e.get("path", "")).startswith(("agents/", "episodes/", "steps/", "maps/"))
+        if isinstance(e, dict) and str(e.get("path", "")).startswith(tuple(f"{t}/" for t in TABLES))
     )
     what = {"version": package_version(), "levels": sorted(levels or []), "files": read}
     blob = json.dumps(what, separators=(",", ":"))

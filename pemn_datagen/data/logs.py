@@ -20,8 +20,9 @@ from ..config import Spec, spec_dict_hash
 from ..scenario import RoadMap, sample_map
 from ..sim import codes
 from ..sim.replay import Policy, ReplayDriver, ReplayError, ReplayLog
+from .dataset import Dataset
+from .manifest import DatasetError
 from .record import EpisodeBatch
-from .schema import LEVEL_DIR_GLOB, level_dir
 
 #: outcome string of the agents table -> engine status code
 OUTCOME_CODES = {codes.OUTCOME_NAMES[c]: c for c in codes.ENDED}
@@ -58,18 +59,20 @@ def logs_from_batch(batch: EpisodeBatch) -> list[ReplayLog]:
     return logs
 
 
-def dataset_spec(root: str | PathLike[str]) -> Spec:
+def _open(root: str | PathLike[str]) -> Dataset:
+    try:
+        return Dataset(root, schema=False)
+    except DatasetError as exc:
+        raise ReplayError(f"{exc}: cannot read the dataset's episodes") from None
+
+
+def dataset_spec(root: str | PathLike[str] | Dataset) -> Spec:
     """The spec a finished dataset was built from (its ``manifest.json``), checked against
     the manifest's spec hash (an edited spec is refused)."""
     from pydantic import ValidationError
 
-    from .manifest import DatasetError, read_manifest
-
-    path = Path(root) / "manifest.json"
-    try:
-        doc = read_manifest(root)
-    except DatasetError as exc:
-        raise ReplayError(f"{exc}: cannot read the dataset's spec; pass spec=") from None
+    ds = root if isinstance(root, Dataset) else _open(root)
+    path, doc = ds.paths.manifest, ds.manifest
     if spec_dict_hash(doc.get("spec")) != doc.get("spec_hash"):
         raise ReplayError(
             f"{path}: edited: its spec does not match its spec_hash (pemn-datagen verify)"
@@ -92,8 +95,9 @@ def load_episodes(
 ) -> list[ReplayLog]:
     """Episodes of the dataset at ``root`` as logs, in the order of ``episode_ids``.
 
-    Reads only their rows (polars filter pushdown: row groups whose episode_id statistics
-    exclude them are skipped; only the episodes' level folders are opened). The map is
+    Reads only their rows from the files the manifest lists (polars filter pushdown: row
+    groups whose episode_id statistics exclude them are skipped; only the files of the
+    episodes' levels are opened). The map is
     re-drawn from the episode's map seed and level with ``spec`` (default: the dataset's own,
     from its manifest) and checked against the recorded ``maps`` table, feature by feature,
     in float32; a map that does not match raises :class:`ReplayError`.
@@ -104,15 +108,15 @@ def load_episodes(
     ids = [str(i) for i in episode_ids]
     if not ids:
         return []
-    spec = spec if spec is not None else dataset_spec(root)
+    ds = _open(root)
+    spec = spec if spec is not None else dataset_spec(ds)
     want = pl.col("episode_id").is_in(ids)
 
     def scan(table: str, levels: Sequence[int] | None = None) -> pl.LazyFrame:
-        # finished files only (a temp file of a running build is "<name>.parquet.pemn-tmp-..."),
-        # of the given levels' folders only
-        parts = [LEVEL_DIR_GLOB] if levels is None else [level_dir(lv) for lv in levels]
-        files = [str(root / table / p / "*.parquet") for p in parts]
-        return pl.scan_parquet(files, hive_partitioning=False).filter(want)
+        files = ds.files(table, levels)
+        if not files:
+            raise ReplayError(f"{root}: the manifest lists no {table} files")
+        return pl.scan_parquet([str(p) for p in files], hive_partitioning=False).filter(want)
 
     try:
         eps = (

@@ -17,6 +17,17 @@ import pyarrow as pa
 
 from ..config import spec_dict_hash
 from ..io import atomic_write_text, is_temp, sha256_file
+from ..layout import (
+    CARD,
+    DATA_DIRS,
+    DERIVED_DIRS,
+    DERIVED_FILES,
+    MANIFEST,
+    OWN_DIRS,
+    POPULATION,
+    ROOT_FILES,
+    level_of_state_folder,
+)
 from .schema import SCHEMA_VERSION, DatasetError, check_parquet
 
 __all__ = [
@@ -36,16 +47,6 @@ __all__ = [
     "write_manifest",
 ]
 
-MANIFEST = "manifest.json"
-DATA_DIRS = ("steps", "agents", "episodes", "maps", "mcap")
-# bookkeeping files at a dataset's root besides the manifest: the build marker (which spec
-# the directory is being built for), the build lock
-ROOT_FILES = ("build.json", "build.lock")
-# written after the manifest by other commands, and not vouched for by it
-DERIVED_DIRS = ("report", "ego", "predict")
-CARD = "README.md"  # the dataset card (pipeline.card), made from the manifest
-DERIVED_FILES = (CARD,)
-
 
 def package_version() -> str:
     try:
@@ -54,11 +55,6 @@ def package_version() -> str:
         return version("pemn-datagen")
     except Exception:  # not installed (a source checkout on sys.path)
         return "0+unknown"
-
-
-# a dataset's own files that no command writes over at a user's request: the tables, the
-# records, the population, the manifest, the card and the build's bookkeeping
-OWN_DIRS = (*DATA_DIRS, "shards", "population")
 
 
 def dataset_file_at(path: str | os.PathLike[str]) -> Path | None:
@@ -271,10 +267,17 @@ def write_manifest(
 
 def read_manifest(root: str | os.PathLike[str]) -> dict:
     """The manifest of a dataset directory as a dict with a ``files`` list; raises
-    :class:`DatasetError` naming ``manifest.json`` when it is missing or malformed."""
-    mpath = Path(root) / MANIFEST
+    :class:`DatasetError` naming the directory when there is none, or ``manifest.json``
+    when it is missing (an unfinished build) or malformed. The one parser of a manifest:
+    open a dataset as :class:`.dataset.Dataset`, which also checks its schema version."""
+    root = Path(root)
+    if not root.is_dir():
+        what = "not a directory" if root.exists() else "no such dataset directory"
+        raise DatasetError(root, what)
+    mpath = root / MANIFEST
     if not mpath.is_file():
-        raise DatasetError(mpath, "missing")
+        why = "missing: not a finished dataset (build it, or let the build finish)"
+        raise DatasetError(mpath, why)
     try:
         doc = json.loads(mpath.read_text(encoding="utf-8"))
     except (OSError, ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
@@ -386,7 +389,7 @@ def _unused_job(rel: str, listed_dirs: set[str]) -> str | None:
     when no file of that directory is listed: a job of another spec or recipe, which may
     share the directory (jobs are keyed by what produced them). None otherwise."""
     parts = rel.split("/")
-    if len(parts) >= 4 and parts[0] == "population" and parts[1].startswith("level="):
+    if len(parts) >= 4 and parts[0] == POPULATION and level_of_state_folder(parts[1]) is not None:
         job = "/".join(parts[:3])
         if job not in listed_dirs:
             return job

@@ -39,7 +39,7 @@ import numpy as np
 import polars as pl
 
 from ..stats import Z95, t_interval
-from .manifest import checked_table_files, read_manifest
+from .dataset import Dataset
 
 __all__ = ["DIFFERENCES", "FLIPS", "TTC_CAP_S", "paired_effects", "summary_rows"]
 
@@ -63,9 +63,9 @@ def _episodes(root: Path) -> pl.DataFrame:
     """The two-ended episodes of the personality policies: level, split, scene, the pair's
     alphas and the outcome quantities, with ``yield_role`` (who gave way: left, right, or
     null for neither)."""
-    entries = read_manifest(root)["files"]
+    ds = Dataset(root, schema=False)
     scan = lambda t, cols: pl.scan_parquet(  # noqa: E731
-        checked_table_files(root, entries, t), hive_partitioning=False
+        ds.checked_files(t), hive_partitioning=False
     ).select(cols)
     roles = scan("agents", ["episode_id", "agent_id", "role"]).rename(
         {"agent_id": "yielder", "role": "yield_role"}

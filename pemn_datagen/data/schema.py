@@ -12,7 +12,7 @@ pages (:data:`DICTIONARY_COLUMNS`).
 The partition keys live in the files: every table stores ``level`` (int32) and ``split``
 (string) on every row, ``steps`` and ``agents`` the ``policy`` of the row's car, and
 ``episodes`` the policy of each role (``policy_left``, ``policy_right``). The files of a
-level sit in a folder ``level-<L>`` (:func:`level_dir`), deliberately not a hive
+level sit in a folder ``level-<L>`` (:func:`..layout.data_level`), deliberately not a hive
 ``level=<L>`` folder: readers that parse ``key=value`` folders (pandas, pyarrow with
 ``partitioning="hive"``, DuckDB with ``hive_partitioning``) would add a second ``level``
 from the path, of their own type, that clashes with the stored one (pandas refuses to
@@ -24,7 +24,6 @@ columns of the same types.
 from __future__ import annotations
 
 import contextlib
-import re
 from collections.abc import Callable, Iterable, Iterator
 from os import PathLike
 from pathlib import Path
@@ -36,21 +35,6 @@ from ..sim.codes import OUTCOMES as OUTCOMES  # the tables' outcome values, by c
 SCHEMA_VERSION = 3  # 2: partition keys in every table, level-<L> folders; 3: scene_id
 VERSION_KEY = b"pemn_datagen.schema_version"
 TABLE_KEY = b"pemn_datagen.table"
-LEVEL_DIR_GLOB = "level-*"
-"""Glob of the level folders of a table (or of ``mcap``); :func:`dir_level` tells which
-names are level folders."""
-_LEVEL_DIR = re.compile(r"^level-(?P<level>\d+)$")
-
-
-def level_dir(level: int) -> str:
-    """The folder of a level's files in each table (and in ``mcap``): ``level-<L>``."""
-    return f"level-{int(level)}"
-
-
-def dir_level(name: str) -> int | None:
-    """The level of a folder named :func:`level_dir` (None for any other name)."""
-    m = _LEVEL_DIR.match(name)
-    return None if m is None else int(m["level"])
 
 
 def _list(item: pa.DataType) -> pa.ListType:

@@ -16,8 +16,8 @@ import torch
 
 from ..config import Spec
 from ..data.logs import load_episodes
-from ..data.schema import level_dir
 from ..io import content_key, is_temp
+from ..layout import Layout
 from ..rl.nets import Critic, other_cars, valid_rows
 from ..rl.ppo import IterStats, Policy, Trainer
 from ..sim import kernels as K
@@ -236,9 +236,15 @@ def train_episodes(root: str | os.PathLike[str], level: int):
     if the level has no table."""
     import polars as pl
 
-    folder = Path(root) / "episodes" / level_dir(level)
-    files = sorted(folder.glob("*.parquet"))
+    from ..data.dataset import Dataset
+    from ..data.manifest import DatasetError
+
+    try:
+        files = Dataset(root, schema=False).checked_files("episodes", [level])
+    except DatasetError as err:
+        raise EgoError(str(err)) from None
     if not files:
+        folder = Layout(root).table("episodes", level)
         raise EgoError(f"{folder}: no episodes tables; run `pemn-datagen build` for this dataset")
     return pl.scan_parquet([str(f) for f in files], hive_partitioning=False).filter(
         (pl.col("split") == "train") & pl.col("scene_id").is_null()
@@ -356,7 +362,7 @@ def ego_dir(
     check_train_traffic(pop, traffic)
     budget = budget or default_budget(spec)
     key = ego_key(spec, pop, level, mode, budget, seed, max_logs, traffic)
-    return Path(root) / "ego" / f"level={level}" / f"{ego_name(traffic, mode)}-{key}"
+    return Layout(root).ego(level) / f"{ego_name(traffic, mode)}-{key}"
 
 
 def ego_name(traffic: str, mode: str) -> str:

@@ -3,22 +3,20 @@ per-shard records that let a rerun skip finished work, and temp leftovers.
 
 The marker is written before any scenario; a rerun into the same directory must ask for
 the same export (format, options, filter, source dataset) and resumes it. A shard's record
-(``shards/level-<L>/<stem>.json``) lists the scenarios written from it, their files' sizes,
-their sidecar rows and index summaries; it is written once all of them are in place.
+(``shards/level=<L>/<stem>.json``) lists the scenarios written from it, their files' sizes,
+their sidecar rows and index summaries; it is written once all of them are in place. The
+directory is a :class:`..resumable.ResumableDir`, as a build's is.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
-from ..io import atomic_write_text, is_temp
+from ..resumable import ResumableDir, read_json
 from .base import ExportError
 
 MARKER = "export.json"
-RECORDS = "shards"
 #: the marker's fields that a resumed export must match, and what they are
 KEY_FIELDS = {"format": "format", "options": "window or options", "where": "--where filter",
               "source": "dataset (other contents)"}  # fmt: skip
@@ -38,12 +36,9 @@ def claim(out: Path, marker: dict) -> dict | None:
                               "give a new or empty directory")  # fmt: skip
     old = None
     if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-            if not isinstance(old, dict):
-                raise TypeError("not an object")
-        except (OSError, ValueError, RecursionError, TypeError) as exc:
-            raise ExportError(f"{path}: unreadable ({exc}); remove the directory") from None
+        old = read_json(path)
+        if not isinstance(old, dict):
+            raise ExportError(f"{path}: unreadable (not a JSON object); remove the directory")
         for k, label in KEY_FIELDS.items():
             if old.get(k) != marker[k]:
                 raise ExportError(
@@ -55,43 +50,34 @@ def claim(out: Path, marker: dict) -> dict | None:
     return old
 
 
+def export_dir(out: Path) -> ResumableDir:
+    """The export's resumable directory: marker ``export.json``, records under ``shards/``."""
+    return ResumableDir(out, MARKER)
+
+
 def write_marker(out: Path, doc: dict) -> None:
-    atomic_write_text(out / MARKER, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    export_dir(out).write_marker(doc, indent=2)
 
 
 def remove_temps(out: Path) -> int:
     """Remove what interrupted atomic writes left under ``out``; returns how many."""
-    n = 0
-    for dirpath, dirnames, filenames in os.walk(out):
-        d = Path(dirpath)
-        for name in [*filenames, *dirnames]:
-            if is_temp(Path(name)):
-                p = d / name
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
-                n += 1
-        dirnames[:] = [x for x in dirnames if not is_temp(Path(x))]
-    return n
+    return export_dir(out).remove_temps()
 
 
 def record_path(out: Path, level: int, stem: str) -> Path:
-    return out / RECORDS / f"level-{level}" / f"{stem}.json"
+    return export_dir(out).record(level, stem)
 
 
 def read_record(path: Path) -> list[dict] | None:
     """The scenario entries of a shard record (None: no record, or an unreadable one,
     which the shard's rerun replaces)."""
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        entries = doc["scenarios"]
-        return entries if isinstance(entries, list) else None
-    except (OSError, ValueError, RecursionError, KeyError, TypeError):
-        return None
+    doc = read_json(path)
+    entries = doc.get("scenarios") if isinstance(doc, dict) else None
+    return entries if isinstance(entries, list) else None
 
 
 def write_record(path: Path, entries: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps({"scenarios": entries}, separators=(",", ":")),
-                      durable=False)  # fmt: skip
+    ResumableDir.write_record(path, json.dumps({"scenarios": entries}, separators=(",", ":")))
 
 
 def files_of(dest: Path, out: Path) -> dict[str, int]:

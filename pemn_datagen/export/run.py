@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..data.dataset import Dataset
 from ..data.loaders import Filter, select_episodes
-from ..data.manifest import read_manifest
 from ..io import atomic_dir, atomic_output, content_key
 from .av2 import Av2Format, Window
 from .base import ExportError, Format, Item
@@ -81,7 +81,7 @@ def _jsonable(value: Any) -> Any:
 
 
 def _source(root: Path) -> dict:
-    doc = read_manifest(root)
+    doc = Dataset(root, schema=False).manifest
     files = sorted((str(e.get("path")), str(e.get("sha256"))) for e in doc["files"]
                    if isinstance(e, dict))  # fmt: skip
     return {"spec_hash": doc.get("spec_hash"), "content": content_key(files)}

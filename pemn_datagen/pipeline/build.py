@@ -39,8 +39,9 @@ import numpy as np
 from ..config import Spec
 from ..config.spec import SCENE_SEEDS
 from ..data.manifest import CARD, MANIFEST, DatasetError, entry_mismatch, file_entry, stage_label
-from ..data.schema import level_dir
-from ..io import atomic_write_text, is_temp
+from ..io import is_temp
+from ..layout import MCAP, TABLES, Layout, level_of_data_folder
+from ..resumable import ResumableDir, read_json
 from ..rl.workers import (
     RayUnavailable,
     limit_threads,
@@ -54,7 +55,6 @@ from ..sim.codes import OUTCOMES
 from ..sim.engine import map_seed
 from .outdir import (
     BUILD_FILE,
-    RECORDS,
     BuildError,
     claim,
     locked,
@@ -76,7 +76,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-TABLES = ("steps", "agents", "episodes", "maps")
 SHARD_EPISODES = 256  # episodes per shard at most: one recorded batch
 
 
@@ -108,16 +107,14 @@ class Shard:
         return f"part-{self.split}-{self.kind}{self.tag}-{self.chunk:03d}"
 
     def files(self, root: Path) -> dict[str, Path]:
-        lv = level_dir(self.level)  # level-<L>: not a hive folder (see data.schema)
-        out = {t: root / t / lv / f"{self.stem}.parquet" for t in TABLES}
-        if self.mcap:
-            out["mcap"] = root / "mcap" / lv / f"{self.stem}.mcap"
-        return out
+        at = Layout(root)
+        tables = (*TABLES, MCAP) if self.mcap else TABLES
+        return {t: at.shard_file(t, self.level, self.stem) for t in tables}
 
     def record(self, root: Path) -> Path:
         """The shard's record: its files' entries, written after them (before them, the
         same file lists their paths with ``"complete": false``)."""
-        return root / RECORDS / f"level={self.level}" / f"{self.stem}.json"
+        return Layout(root).record(self.level, self.stem)
 
     def indices(self) -> range:
         return range(self.first, self.first + self.count)
@@ -294,19 +291,17 @@ def shard_mcap(root: Path, part: str, out: Path, threads: int = 1) -> tuple[Path
     the manifest (and the population's checkpoints): a pure function of (spec, shard), its
     steps table is checked to equal the dataset's before the MCAP file is written. Raises
     :class:`BuildError` naming what is wrong."""
-    from ..data.manifest import read_manifest
+    from ..data.dataset import Dataset
     from ..data.mcap_writer import write_mcap
-    from ..data.schema import dir_level
     from ..data.tables import read_table, steps_table
 
     root = Path(root)
     try:
-        doc = read_manifest(root)
-        spec = Spec.model_validate(doc["spec"])
+        spec = Spec.model_validate(Dataset(root, schema=False).spec_dict)
     except (DatasetError, KeyError, ValueError) as err:
         raise BuildError(f"{root}: not a finished dataset ({err})") from None
     parts = Path(part).parts
-    level = dir_level(parts[-2]) if len(parts) >= 2 else None
+    level = level_of_data_folder(parts[-2]) if len(parts) >= 2 else None
     stem = shard_stem(part)
     if level is None:
         raise BuildError(
@@ -336,9 +331,8 @@ def shard_mcap(root: Path, part: str, out: Path, threads: int = 1) -> tuple[Path
 
 
 def _write_record(path: Path, entries: list[dict], complete: bool) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"complete": complete, "files": entries}
-    atomic_write_text(path, json.dumps(doc, sort_keys=True, indent=1) + "\n")
+    ResumableDir.write_record(path, json.dumps(doc, sort_keys=True, indent=1) + "\n", durable=True)
 
 
 def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[dict] | None, str]:
@@ -350,9 +344,8 @@ def check_shard(root: Path, shard: Shard, known: dict[str, dict]) -> tuple[list[
     rec = shard.record(root)
     doc = None
     if rec.is_file():
-        try:
-            doc = json.loads(rec.read_text(encoding="utf-8"))
-        except (OSError, ValueError, RecursionError):
+        doc = read_json(rec)
+        if doc is None:
             return None, f"{rec.relative_to(root).as_posix()}: unreadable shard record"
     if isinstance(doc, dict) and doc.get("complete") is True:
         recorded = {e.get("path"): e for e in doc.get("files", []) if isinstance(e, dict)}
@@ -435,8 +428,8 @@ def _remove_temp_files(root: Path) -> None:
     of the exact form ``io.temp_path`` makes, and nothing else)."""
     for p in temp_files(root):
         p.unlink()
-    for d in (root / "population").glob("level=*/*"):
-        if is_temp(d) and d.is_dir():
+    for d in Layout(root).jobs():
+        if is_temp(d):
             shutil.rmtree(d, ignore_errors=True)
 
 

@@ -29,15 +29,16 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..data.manifest import CARD, MANIFEST, DatasetError, checked_table_files, read_manifest
+from ..data.dataset import Dataset
+from ..data.manifest import CARD, MANIFEST, DatasetError
 from ..data.schema import (
-    LEVEL_DIR_GLOB,
     OPTIONAL_COLUMNS,
     PARTITION_COLUMNS,
     SCHEMA_VERSION,
     TABLES,
 )
 from ..io import atomic_write_text
+from ..layout import DATA_LEVEL_GLOB
 from ..sim.codes import OUTCOMES
 
 __all__ = ["CARD", "MARKER", "card_files", "card_text", "schema_markdown", "write_card"]
@@ -67,7 +68,7 @@ PAPER_ARXIV = "2402.13481"
 TABLE_ORDER = ("episodes", "agents", "steps", "maps")
 TAGS = ("autonomous-driving", "multi-agent", "trajectory-prediction", "reinforcement-learning",
         "synthetic", "simulation")  # fmt: skip
-_LV = LEVEL_DIR_GLOB.replace("*", "<L>")  # level-<L>, as the text writes a level folder
+_LV = DATA_LEVEL_GLOB.replace("*", "<L>")  # level-<L>, as the text writes a level folder
 
 
 # ---------------------------------------------------------------------------- schema
@@ -154,21 +155,18 @@ def _order(value: str | None, order: tuple[str, ...]) -> tuple[int, str]:
     return (order.index(v) if v in order else len(order), v)
 
 
-def table_counts(root: Path, doc: Mapping[str, Any]) -> list[dict[str, Any]]:
+def group_counts(ds: Dataset) -> list[dict[str, Any]]:
     """Per (level, split, policy), from the tables the manifest lists: episodes with a car of
     that policy, cars, agent-steps (valid step rows) and each outcome's count of cars."""
     import polars as pl
 
-    agents, steps = (
-        checked_table_files(root, doc["files"], "agents"),
-        checked_table_files(root, doc["files"], "steps"),
-    )
+    agents, steps = ds.checked_files("agents"), ds.checked_files("steps")
     if not agents:
         return []
     try:
-        return _table_counts(agents, steps)
+        return _group_counts(agents, steps)
     except (OSError, pl.exceptions.PolarsError) as exc:
-        raise DatasetError(root, f"cannot read the agents and steps tables ({exc})") from exc
+        raise DatasetError(ds.root, f"cannot read the agents and steps tables ({exc})") from exc
 
 
 def _check_spec(root: Path, doc: Mapping[str, Any]) -> None:
@@ -189,22 +187,19 @@ def _check_spec(root: Path, doc: Mapping[str, Any]) -> None:
         raise DatasetError(root / MANIFEST, f"package_version {version!r} is not a version")
 
 
-def _check_counts(root: Path, doc: Mapping[str, Any]) -> None:
+def _check_counts(ds: Dataset) -> None:
     """The manifest's totals (``counts``), which the card states, against the tables it
     lists; a manifest that says otherwise was edited or damaged: :class:`DatasetError`."""
-    from ..data.manifest import table_counts as totals
-
-    counts = doc.get("counts")
-    real = totals(checked_table_files(root, doc["files"], "agents"),
-                  checked_table_files(root, doc["files"], "steps"))  # fmt: skip
+    counts = ds.manifest.get("counts")
+    real = ds.counts()
     for k in ("episodes", "agent_steps"):
         have = counts.get(k) if isinstance(counts, dict) else None
         if have != real[k]:
             why = f"counts.{k} is {have!r}, the tables it lists hold {real[k]!r}"
-            raise DatasetError(root / MANIFEST, f"{why}: edited or damaged; rebuild the dataset")
+            raise DatasetError(ds.paths.manifest, f"{why}: edited or damaged; rebuild the dataset")
 
 
-def _table_counts(agents: list[Path], steps: list[Path]) -> list[dict[str, Any]]:
+def _group_counts(agents: list[Path], steps: list[Path]) -> list[dict[str, Any]]:
     import polars as pl
 
     keys = ["level", "split", "policy"]
@@ -320,7 +315,7 @@ def _yaml_header(name: str, tables: Mapping[str, list[str]]) -> list[str]:
             out.append("  default: true")
         out.append("  data_files:")
         for split in splits:
-            pattern = f"{table}/{LEVEL_DIR_GLOB}/part-{split}-*.parquet"
+            pattern = f"{table}/{DATA_LEVEL_GLOB}/part-{split}-*.parquet"
             out += [f"  - split: {split}", f'    path: "{pattern}"']
     out.append("---")
     return out
@@ -466,7 +461,7 @@ class _Facts:
 
     root: Path
     doc: Mapping[str, Any]  # manifest.json
-    rows: list[dict[str, Any]]  # table_counts
+    rows: list[dict[str, Any]]  # group_counts
 
     @property
     def spec(self) -> Mapping[str, Any]:
@@ -761,17 +756,11 @@ def card_text(root: str | Path) -> str:
     """The dataset card of the finished dataset at ``root`` (Markdown with a YAML header).
     Raises :class:`DatasetError` naming the manifest when it is missing, unreadable or of
     another schema version, or the directory when its tables cannot be read."""
-    root = Path(root)
-    doc = read_manifest(root)
-    if doc.get("schema_version") != SCHEMA_VERSION:
-        raise DatasetError(
-            root / MANIFEST,
-            f"schema version {doc.get('schema_version')!r} is not supported (this pemn-datagen "
-            f"reads version {SCHEMA_VERSION}); rebuild the dataset",
-        )
+    ds = Dataset(root)
+    root, doc = ds.root, ds.manifest
     _check_spec(root, doc)
-    _check_counts(root, doc)
-    f = _Facts(root, doc, table_counts(root, doc))
+    _check_counts(ds)
+    f = _Facts(root, doc, group_counts(ds))
     sections = [
         ("Purpose", [PURPOSE + (DRIVEN_LEARNED if f.algorithms else DRIVEN_RULE) + USES]),
         ("Generation", _generation_md(f)),

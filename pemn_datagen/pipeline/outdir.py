@@ -11,21 +11,27 @@ files, the report's own files, its card and its temp files; a user's file anywhe
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..data.manifest import CARD, DATA_DIRS, MANIFEST, ROOT_FILES, safe_relpath
-from ..io import TEMP_MARK, atomic_write_text, is_temp
+from ..data.manifest import safe_relpath
+from ..layout import (
+    BUILD_FILE,
+    DATA_DIRS,
+    LOCK_FILE,
+    MANIFEST,
+    POPULATION,
+    RECORDS,
+    REPORT,
+    Layout,
+    level_of_state_folder,
+)
+from ..resumable import ResumableDir, read_json
 
-BUILD_FILE, LOCK_FILE = ROOT_FILES
 TOOL = "pemn-datagen"
-RECORDS = "shards"  # shards/level=<L>/<stem>.json: a shard's record (see build.py)
-POPULATION = "population"
-REPORT = "report"
 _RECORD_NAME = re.compile(r"^part-[A-Za-z0-9_.-]+\.json$")
 
 
@@ -42,11 +48,9 @@ class Owner:
     source: str
 
 
-def _json(path: Path) -> object:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):
-        return None
+def build_dir(root: Path) -> ResumableDir:
+    """The build's resumable directory: marker ``build.json``, records under ``shards/``."""
+    return ResumableDir(root, BUILD_FILE)
 
 
 def _marker_hash(doc: object) -> tuple[bool, str | None]:
@@ -75,10 +79,10 @@ def _manifest_hash(doc: object) -> tuple[bool, str | None]:
 
 def _only_population(root: Path, entries: list[str]) -> bool:
     """A directory ``train`` wrote before it left a marker: ``population/level=<L>/...``."""
-    if entries != [POPULATION] or not (root / POPULATION).is_dir():
+    top = Layout(root).population()
+    if entries != [POPULATION] or not top.is_dir():
         return False
-    levels = list((root / POPULATION).iterdir())
-    return all(p.is_dir() and re.fullmatch(r"level=\d+", p.name) for p in levels)
+    return all(p.is_dir() and level_of_state_folder(p.name) is not None for p in top.iterdir())
 
 
 def owner(root: Path) -> Owner | None:
@@ -91,10 +95,10 @@ def owner(root: Path) -> Owner | None:
     entries = sorted(p.name for p in root.iterdir() if p.name != LOCK_FILE)
     if not entries:
         return None
-    ours, h = _marker_hash(_json(root / BUILD_FILE))
+    ours, h = _marker_hash(build_dir(root).read_marker())
     if ours:
         return Owner(h, BUILD_FILE)
-    ours, h = _manifest_hash(_json(root / MANIFEST))
+    ours, h = _manifest_hash(read_json(Layout(root).manifest))
     if ours:
         return Owner(h, MANIFEST)
     if _only_population(root, entries):
@@ -115,8 +119,8 @@ def write_marker(root: Path, spec_hash: str | None) -> None:
     """Say in ``root`` that it is ours, being built for ``spec_hash`` (None: ``train``)."""
     from ..data.manifest import package_version
 
-    doc = {"tool": TOOL, "version": package_version(), "spec_hash": spec_hash}
-    atomic_write_text(root / BUILD_FILE, json.dumps(doc) + "\n")
+    build_dir(root).write_marker({"tool": TOOL, "version": package_version(),
+                                  "spec_hash": spec_hash})  # fmt: skip
 
 
 @contextlib.contextmanager
@@ -128,7 +132,7 @@ def locked(root: Path) -> Iterator[None]:
     except ImportError:  # not POSIX: no advisory locks
         yield
         return
-    path = root / LOCK_FILE
+    path = Layout(root).lock
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
@@ -173,15 +177,15 @@ def own_files(root: Path) -> list[Path]:
     from .report import report_files
 
     rels: set[str] = set()
-    doc = _json(root / MANIFEST)
+    out = Layout(root)
+    doc = read_json(out.manifest)
     if _manifest_hash(doc)[0]:
         rels |= {e.get("path") for e in doc["files"] if isinstance(e, dict)}  # type: ignore[index]
-    records = root / RECORDS
-    for rec in sorted(records.glob("level=*/*.json")) if records.is_dir() else []:
+    for rec in build_dir(root).records():
         if not _RECORD_NAME.match(rec.name):
             continue
         rels.add(rec.relative_to(root).as_posix())
-        doc = _json(rec)
+        doc = read_json(rec)
         if isinstance(doc, dict) and isinstance(doc.get("files"), list):
             rels |= {e.get("path") for e in doc["files"] if isinstance(e, dict)}
     files = []
@@ -190,7 +194,7 @@ def own_files(root: Path) -> list[Path]:
         if rel is None or rel.split("/")[0] not in (*DATA_DIRS, RECORDS):
             continue  # never a path outside the data folders, whatever a file says
         files.append(root / rel)
-    files += report_files(root / REPORT) + card_files(root) + temp_files(root)
+    files += report_files(out.report) + card_files(root) + temp_files(root)
     return sorted(set(files))
 
 
@@ -198,13 +202,8 @@ def temp_files(root: Path) -> list[Path]:
     """The files that interrupted atomic writes left in the dataset's folders and beside the
     files it writes at its root (the exact names ``io.temp_path`` makes); the population's
     temp job directories are apart."""
-    out = []
-    for d in (*DATA_DIRS, RECORDS, REPORT):
-        if (root / d).is_dir():
-            out += [p for p in (root / d).rglob("*") if is_temp(p) and p.is_file()]
-    for name in (MANIFEST, BUILD_FILE, CARD):
-        out += [p for p in root.glob(f"{name}{TEMP_MARK}*") if is_temp(p) and p.is_file()]
-    return out
+    found = build_dir(root).temp_files((*DATA_DIRS, RECORDS, REPORT))
+    return [p for p in found if p.is_file()]
 
 
 def remove_dataset(root: Path) -> None:
@@ -213,8 +212,8 @@ def remove_dataset(root: Path) -> None:
     for p in own_files(root):
         if p.is_file() and not p.is_symlink():
             p.unlink()
-    (root / MANIFEST).unlink(missing_ok=True)
-    (root / BUILD_FILE).unlink(missing_ok=True)
+    Layout(root).manifest.unlink(missing_ok=True)
+    Layout(root).marker.unlink(missing_ok=True)
     for d in (*DATA_DIRS, RECORDS, REPORT):
         top = root / d
         if not top.is_dir():

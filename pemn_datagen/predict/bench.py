@@ -74,9 +74,9 @@ def traffic_filter(traffic: str, grid: Sequence[float]) -> dict[str, Any]:
 
 
 def _grid(root: str | os.PathLike[str]) -> list[float]:
-    from ..data.manifest import read_manifest
+    from ..data.dataset import Dataset
 
-    return list(read_manifest(root)["spec"]["personality"]["alphas"])
+    return list(Dataset(root, schema=False).spec_dict["personality"]["alphas"])
 
 
 def benchmark(

@@ -47,9 +47,9 @@ def _probe_steps(root: str | os.PathLike[str], where: Mapping[str, Any]) -> dict
     """Each scene's probe step (scene id -> step), from its runs' earliest give-way."""
     import polars as pl
 
-    from ..data.manifest import checked_table_files, read_manifest
+    from ..data.dataset import Dataset
 
-    files = checked_table_files(os.fspath(root), read_manifest(root)["files"], "episodes")
+    files = Dataset(root, schema=False).checked_files("episodes")
     eps = pl.scan_parquet(files, hive_partitioning=False).select(
         "scene_id", "level", "dt", "yield_step"
     )

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -87,9 +86,9 @@ def _yield_steps(root: str | os.PathLike[str], episode_ids: list[str]) -> np.nda
     gave way; from the manifest's checked files."""
     import polars as pl
 
-    from ..data.manifest import checked_table_files, read_manifest
+    from ..data.dataset import Dataset
 
-    files = checked_table_files(Path(root), read_manifest(root)["files"], "episodes")
+    files = Dataset(root, schema=False).checked_files("episodes")
     eps = (pl.scan_parquet(files, hive_partitioning=False).select("episode_id", "yield_step")
            .filter(pl.col("episode_id").is_in(episode_ids)).collect())  # fmt: skip
     step = dict(zip(eps["episode_id"], eps["yield_step"], strict=True))
@@ -97,9 +96,9 @@ def _yield_steps(root: str | os.PathLike[str], episode_ids: list[str]) -> np.nda
 
 
 def _dt(root: str | os.PathLike[str]) -> float:
-    from ..data.manifest import read_manifest
+    from ..data.dataset import Dataset
 
-    return float(read_manifest(root)["spec"]["engine"]["dt_s"])
+    return float(Dataset(root, schema=False).spec_dict["engine"]["dt_s"])
 
 
 def interacting(w: Windows, within_m: float) -> np.ndarray:

@@ -13,6 +13,7 @@ import torch
 
 from ..config import ONCOMING_MIN_MPS, Spec
 from ..io import atomic_dir, atomic_write_text, content_key
+from ..layout import Layout
 from .checkpoints import RECORD_KEY, check_recorded, file_record, load_state, save_state
 from .jobs import _ONCOMING
 from .ppo import Policy, behaviour_clone
@@ -43,7 +44,7 @@ def clone_dir(spec: Spec, level: int, policy: Policy, root: Path) -> Path:
     if tr.bc_lr_schedule != "constant":  # in the key only when set, as the weight above
         payload["lr_schedule"] = tr.bc_lr_schedule
     key = content_key(payload)
-    return root / "population" / f"level={level}" / f"bc-{kind}-{key}"
+    return Layout(root).job(level, f"bc-{kind}-{key}")
 
 
 def warm_start(

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from ..config import ONCOMING_MIN_MPS, Spec
 from ..io import content_key
+from ..layout import Layout
 
 
 @dataclass(frozen=True)
@@ -120,4 +121,4 @@ def _key_exclude(algo: str) -> dict:
 
 
 def job_dir(root: Path, job: Job, key: str) -> Path:
-    return root / "population" / f"level={job.level}" / f"{job.name}-{key}"
+    return Layout(root).job(job.level, f"{job.name}-{key}")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from pemn_datagen.data import logs as L
+from pemn_datagen.data.manifest import file_entry
 from pemn_datagen.data.record import EpisodeBatch, record
 from pemn_datagen.data.tables import batch_tables, write_parquet
 from pemn_datagen.sim import codes
@@ -205,14 +206,19 @@ def test_ego_observes_replayed_cars(smoke, rule1):
 
 # ------------------------------------------------------------------ from a dataset
 def _write_dataset(root, batches, spec=None):
+    """The batches' tables and a manifest that lists them; its spec is ``spec``'s (none: a
+    manifest whose spec is missing, which a reader must be given one for)."""
+    files = []
     for b in batches:
         for name, table in batch_tables(b).items():
             p = root / name / f"level-{b.level}" / "part-train-rule-000.parquet"
             p.parent.mkdir(parents=True, exist_ok=True)
             write_parquet(table, p, durable=False)
+            files.append(file_entry(root, p))
+    doc = {"spec": None, "spec_hash": None, "files": files}
     if spec is not None:
-        doc = {"spec": spec.model_dump(mode="json"), "spec_hash": spec.spec_hash(), "files": []}
-        (root / "manifest.json").write_text(json.dumps(doc))
+        doc |= {"spec": spec.model_dump(mode="json"), "spec_hash": spec.spec_hash()}
+    (root / "manifest.json").write_text(json.dumps(doc))
 
 
 def test_load_episode_from_parquet_and_replay(smoke, rule1, rule3, tmp_path):

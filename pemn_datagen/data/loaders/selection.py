@@ -4,7 +4,6 @@ files it reads (:class:`Selection`: manifest sha256, schema version)."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -18,8 +17,10 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 
 from ...io import sha256_file
+from ...layout import level_of_data_folder
+from ..dataset import Dataset
 from ..manifest import MANIFEST, entry_problem
-from ..schema import OUTCOMES, SCHEMA_VERSION, STEPS, DatasetError, check_parquet, dir_level
+from ..schema import OUTCOMES, STEPS, DatasetError, check_parquet
 
 #: the float32 columns of the ``steps`` table that a view can return as channels
 STEP_FEATURES: tuple[str, ...] = tuple(
@@ -286,30 +287,6 @@ def _np(table: pa.Table, name: str) -> np.ndarray:
     return table[name].to_numpy(zero_copy_only=False)
 
 
-def _load_manifest(root: Path) -> dict:
-    if not root.is_dir():
-        what = "not a directory" if root.exists() else "no such dataset directory"
-        raise DatasetError(root, what)
-    mpath = root / MANIFEST
-    if not mpath.is_file():
-        raise DatasetError(
-            mpath, "missing: not a finished dataset (build it, or let the build finish)"
-        )
-    try:
-        doc = json.loads(mpath.read_text(encoding="utf-8"))
-        if not isinstance(doc.get("files"), list):
-            raise TypeError("'files' is not a list")
-    except (OSError, ValueError, RecursionError, TypeError, AttributeError) as exc:
-        raise DatasetError(mpath, f"unreadable ({exc})") from exc
-    if doc.get("schema_version") != SCHEMA_VERSION:
-        raise DatasetError(
-            mpath,
-            f"schema version {doc.get('schema_version')!r} is not supported "
-            f"(this pemn-datagen reads version {SCHEMA_VERSION})",
-        )
-    return doc
-
-
 def _shards_of(root: Path, doc: dict) -> tuple[list[ShardInfo], dict[Path, dict]]:
     """The shards listed in the manifest (sorted by level, stem) and each file's entry."""
     groups: dict[tuple[int, str], dict[str, Path]] = {}
@@ -321,7 +298,7 @@ def _shards_of(root: Path, doc: dict) -> tuple[list[ShardInfo], dict[Path, dict]
         parts = rel.split("/")
         if len(parts) != 3 or parts[0] not in TABLES or not parts[2].endswith(".parquet"):
             continue
-        level = dir_level(parts[1])
+        level = level_of_data_folder(parts[1])
         if level is None:
             continue
         path = root / rel
@@ -365,7 +342,7 @@ class Selection:
         self.root = Path(root)
         self.where = Filter.of(where)
         self.verify = verify
-        doc = _load_manifest(self.root)
+        doc = Dataset(self.root).manifest
         all_shards, entries = _shards_of(self.root, doc)
         self._stamps: dict[Path, tuple[int, int]] = {}
         pred = self.where.episodes_predicate()

@@ -10,10 +10,11 @@ import math
 from pathlib import Path
 from typing import Any
 
+from ... import layout
 from ...predict.task import EXTREME, INNER
 from .html import _e, _table
 
-TABLE = Path("predict") / "table.json"
+TABLE = Path(layout.PREDICT_TABLE).with_suffix(".json")
 METRICS = ("min_ade", "min_fde", "miss_rate", "brier_min_fde")
 
 

@@ -14,6 +14,7 @@ matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
 
 from ...data.schema import naming_unreadable  # noqa: E402
+from ...layout import Layout  # noqa: E402
 from .diversity import DIVERSITY_JSON, diversity_section  # noqa: E402
 from .figures import (  # noqa: E402
     _fmt_alpha,
@@ -227,7 +228,7 @@ def render_report(root: Path, on_progress: Progress | None = None) -> Path:
 
 
 def _render_report(root: Path, on_progress: Progress | None) -> Path:
-    out = root / "report"
+    out = Layout(root).report
     out.mkdir(parents=True, exist_ok=True)
     agents_lf = _scan(root, "agents")
     cols = _agent_columns(agents_lf)

@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from ... import layout  # noqa: E402
 from ...ego.table import (  # noqa: E402
     PAPER_TABLE1,
     TextTable,
@@ -26,7 +27,7 @@ from .html import _img, _table  # noqa: E402
 from .tables import DPI  # noqa: E402
 
 # ---------------------------------------------------------------------- ego: Table 1
-EGO_TABLE = Path("ego") / "table.csv"  # where ``pemn-datagen ego eval`` writes by default
+EGO_TABLE = Path(layout.EGO_TABLE)  # where ``pemn-datagen ego eval`` writes by default
 EGO_FIGURE = "ego_table1.png"
 EGO_METRICS = ("success", "safety", "efficiency")
 #: the columns of ``ego/table.csv`` the section reads

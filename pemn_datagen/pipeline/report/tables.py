@@ -75,9 +75,9 @@ SIZE_COLUMNS = (("length", "width"), ("length_m", "width_m"))
 def _part_files(root: Path, table: str) -> list[Path]:
     """The files of one table that the manifest lists, each checked against it: a file it
     does not list is not read, one that changed is named in a :class:`DatasetError`."""
-    from ...data.manifest import checked_table_files, read_manifest
+    from ...data.dataset import Dataset
 
-    return checked_table_files(root, read_manifest(root)["files"], table)
+    return Dataset(root, schema=False).checked_files(table)
 
 
 def _scan(root: Path, table: str) -> pl.LazyFrame | None:
