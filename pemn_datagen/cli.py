@@ -657,7 +657,7 @@ def report(root: Annotated[Path, typer.Argument(help="A dataset directory")]) ->
     """
     from .pipeline.report import render_report
 
-    if not (root / "agents").is_dir():
+    if not Layout(root).table("agents").is_dir():
         _fail(f"{root}: no agents tables; not a dataset directory (run build first)")
     with _progress(every=20) as progress:
         page = render_report(root, lambda d, n, what: progress("report", d, n, what))

@@ -124,9 +124,10 @@ class Layout:
     def card(self) -> Path:
         return self.root / CARD
 
-    def table(self, table: str, level: int) -> Path:
-        """The folder of ``table``'s (or ``mcap``'s) files of ``level``."""
-        return self.root / table / data_level(level)
+    def table(self, table: str, level: int | None = None) -> Path:
+        """The folder of ``table``'s (or ``mcap``'s) files (of ``level``, if given)."""
+        top = self.root / table
+        return top if level is None else top / data_level(level)
 
     def shard_file(self, table: str, level: int, stem: str) -> Path:
         """One shard's file of ``table`` (``.parquet``; ``.mcap`` in ``mcap``)."""

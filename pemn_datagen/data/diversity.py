@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from ..layout import TABLES
+from ..layout import TABLES, level_of_data_folder
 from ..scenario import box_corners
 from ..stats import wilson
 from .dataset import Dataset
@@ -388,7 +388,8 @@ def car_features(
         if split is None:
             continue  # a shard without labelled cars (a baseline's, or another split's)
         mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
-        maps = root / "maps" / path.relative_to(root / "steps")  # the shard's maps file
+        level = level_of_data_folder(path.parent.name)
+        maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
         if maps not in listed_maps:
             raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
         st = _steps(path, maps, mine, obstacles=split in styles_of)

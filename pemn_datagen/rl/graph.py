@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import Spec
+from ..layout import state_level
 from .jobs import Job, job_dir, job_key
 
 CONDITIONED, PLAIN = "bc-conditioned", "bc-plain"
@@ -50,7 +51,7 @@ def population_graph(spec: Spec, jobs: list[Job]) -> list[Node]:
         parent_key = parent = None
         deps: tuple[str, ...] = ()
         if job.parent:
-            base = nodes.get(f"level={job.level}/{job.parent}")
+            base = nodes.get(f"{state_level(job.level)}/{job.parent}")
             if base is None:
                 raise RuntimeError(f"{job.name}: plan its base {job.parent} before it")
             parent_key, deps = base.key, (base.name,)
@@ -58,7 +59,7 @@ def population_graph(spec: Spec, jobs: list[Job]) -> list[Node]:
         elif tr.warm_start == "rule_bc":
             deps = _clone_nodes(spec, job, nodes)
         key = job_key(spec, job, parent_key)
-        name = f"level={job.level}/{job.name}"
+        name = f"{state_level(job.level)}/{job.name}"
         nodes[name] = Node(name, job.level, job.algo, job, key, parent, deps=deps,
                            weight=float(job.budget))  # fmt: skip
     return list(nodes.values())
@@ -71,7 +72,7 @@ def _clone_nodes(spec: Spec, job: Job, nodes: dict[str, Node]) -> tuple[str, ...
     conditioned = job.algo == "pemn"
     weight = float(tr.clone_samples(conditioned, job.level) * max(tr.bc_rounds, 1))
     k = tr.clone_candidates(job.level) if conditioned else 1
-    stem = f"level={job.level}/{CONDITIONED if conditioned else PLAIN}"
+    stem = f"{state_level(job.level)}/{CONDITIONED if conditioned else PLAIN}"
     names = []
     for i in range(k) if k > 1 else [None]:
         name = stem if i is None else f"{stem}-{i}"

@@ -351,7 +351,8 @@ def report_files(out: Path) -> list[Path]:
 def report_main(root: str | Path) -> int:
     """CLI entry: render the report of a dataset directory; returns an exit status."""
     root = Path(root)
-    if not (root / "agents").is_dir() and not (root / "episodes").is_dir():
+    at = Layout(root)
+    if not at.table("agents").is_dir() and not at.table("episodes").is_dir():
         print(f"{root}: no agents or episodes tables; not a dataset directory", file=sys.stderr)
         return 2
     print(f"wrote {render_report(root)}")
