@@ -55,10 +55,10 @@ RECIPES = {
     "reward-anchor": ["training.bc_prior.strength=0"],
 }
 PRIOR = {"recipe": "prior", "reward": "blind", "reward-anchor": "blind"}
-GRID_EPISODES = 50  # held-out test maps a pair, for success and the collision trend
 
 
-def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int) -> dict:
+def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int,
+          grid_episodes: int = 50) -> dict:  # fmt: skip
     """Build the arm (or reuse its build) and measure it; returns the diversity report."""
     d = out / f"L{level}-seed{seed}-{PRIOR[recipe]}"
     report = out / f"L{level}-seed{seed}-{recipe}@{budget}.json"
@@ -84,7 +84,7 @@ def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int
         raise SystemExit(f"{' '.join(cmd)} failed: see {log}")
     doc = json.loads(tmp.read_text())
     cmd = [sys.executable, "-m", "pemn_datagen.cli", "grid", str(spec), "--out", str(d),
-           "--level", str(level), "--episodes", str(GRID_EPISODES), "--json", str(tmp),
+           "--level", str(level), "--episodes", str(grid_episodes), "--json", str(tmp),
            *[a for s in sets for a in ("--set", s)]]  # fmt: skip
     with open(log, "a") as f:
         r = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
@@ -153,6 +153,8 @@ def main() -> None:
                                                   "reward@16000000"])  # fmt: skip
     ap.add_argument("--out", type=Path, default=ROOT / "datasets" / "reward-study")
     ap.add_argument("--parallel", type=int, default=2, help="builds side by side (a core each)")
+    ap.add_argument("--grid-episodes", type=int, default=50,
+                    help="held-out test maps a pair, for success and the trend")  # fmt: skip
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     arms = []
@@ -170,7 +172,10 @@ def main() -> None:
 
     def run(key):
         lv, s, _ = key
-        return [(lv, s, r, b, build(args.spec, args.out, lv, s, r, b)) for r, b in chains[key]]
+        return [
+            (lv, s, r, b, build(args.spec, args.out, lv, s, r, b, args.grid_episodes))
+            for r, b in chains[key]
+        ]
 
     results = []
     with ThreadPoolExecutor(args.parallel) as pool:

@@ -3,6 +3,7 @@ budgets (a couple of validation episodes a pair): they run, and print what they 
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -91,3 +92,18 @@ def test_base_seeds_scores_the_clone_and_its_base(tmp_path):
     steps = int(re.search(r"(\d+) steps; training collision", base).group(1))
     assert steps >= load_spec(SMOKE).training.budget_agent_steps
     assert list((tmp_path / "population").glob("level=3/bc-conditioned-*/bc.json"))
+
+
+def test_reward_study_builds_an_arm_and_tabulates_it(tmp_path):
+    args = ["--levels", "1", "--seeds", "0", "--arms", "reward@2000", "--out", tmp_path]
+    out = _experiment("reward_study.py", *args, "--grid-episodes", "2", "--parallel", "1")
+    rows = [ln.split(" | ") for ln in out.splitlines() if ln.startswith("| 1 |")]
+    assert [r[1] for r in rows] == ["reward@2000"]
+    assert len(_rates("collision by alpha " + rows[0][4])) == 2  # the smoke grid: alphas 0, 1
+    assert all(0.0 <= float(v) <= 1.0 for v in (rows[0][3], rows[0][6], rows[0][7])), rows
+    assert [p.name for p in tmp_path.iterdir() if p.is_dir()] == ["L1-seed0-blind"]
+    spec = json.loads((tmp_path / "L1-seed0-blind" / "manifest.json").read_text())["spec"]
+    assert spec["training"]["bc_prior"]["strength"] == 0 and spec["training"]["bc_anchor"] == 0
+    # a rerun reads the measured arm back and builds nothing
+    again = _experiment("reward_study.py", *args)
+    assert [ln.split(" | ") for ln in again.splitlines() if ln.startswith("| 1 |")] == rows
