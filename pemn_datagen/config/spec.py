@@ -636,6 +636,10 @@ class CounterfactualSpec(_Strict):
     split: Split = "test"
     """The split whose map stream the scenes draw from and whose ``split`` value their rows
     carry; one of the splits of ``generation.episodes_per_pair``."""
+    mcap: bool = True
+    """Whether the scenes' shards get MCAP files when their split is one of
+    ``generation.mcap``'s (false: never; ``pemn-datagen show DIR --scene`` views a scene's
+    runs side by side from the tables, and ``pemn-datagen mcap`` writes one shard's file)."""
 
     @field_validator("scenes")
     @classmethod

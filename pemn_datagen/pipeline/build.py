@@ -161,7 +161,8 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
     generation.seed, i)``: the splits' map streams are disjoint. Then, per level, the
     counterfactual scenes: every pair drives scenes 0 ... N - 1 of the scenes' split, scene
     k on map ``map_seed(split, generation.seed, SCENE_SEEDS + k)``, which no ordinary
-    episode draws. A shard has an MCAP file when its split is one of ``generation.mcap``'s."""
+    episode draws. A shard has an MCAP file when its split is one of ``generation.mcap``'s
+    (a scenes' shard only with ``generation.counterfactual.mcap``)."""
     gen = spec.generation
     pairs = policy_pairs(spec)
     mcap = gen.mcap_splits()
@@ -183,7 +184,7 @@ def plan_shards(spec: Spec, levels: list[int] | None = None) -> list[Shard]:
                 count = min(SHARD_EPISODES, n_scenes - c * SHARD_EPISODES)
                 first = c * SHARD_EPISODES
                 shards.append(Shard(lv, cf_split, algo, alphas, first, count, c, scenes=True,
-                                    mcap=cf_split in mcap))  # fmt: skip
+                                    mcap=cf_split in mcap and gen.counterfactual.mcap))  # fmt: skip
     return shards
 
 

@@ -621,6 +621,7 @@ def _mcap_md(f: _Facts) -> list[str]:
             if str(e.get("path", "")).startswith("mcap/")}  # fmt: skip
     setting = f.section("generation").get("mcap", "test")
     shown = ", ".join(setting) if isinstance(setting, list) else setting
+    scenes_too = (f.section("generation").get("counterfactual") or {}).get("mcap", True)
     # rates per row of ``steps`` (a present car's step): the rows of each shard are known
     rows_all = sum(int(e.get("rows") or 0) for e in steps.values())
     steps_bytes = sum(int(e.get("bytes") or 0) for e in steps.values())
@@ -638,7 +639,13 @@ def _mcap_md(f: _Facts) -> list[str]:
     rest = rows_all - rows
     out = [
         f"`mcap/` holds an MCAP file per shard of `generation.mcap: {shown}` ({len(mcap):,} of "
-        f"{len(steps):,} shards, the counterfactual scenes by their split): "
+        f"{len(steps):,} shards, "
+        + (
+            "the counterfactual scenes by their split"
+            if scenes_too
+            else "not the counterfactual scenes: `generation.counterfactual.mcap: false`"
+        )
+        + "): "
         f"{size / 2**20:,.1f} MiB, {rate:.0f} bytes per row of `steps` (a present car's step) "
         f"of those shards, against {per_row} for the steps table itself. Open one in Foxglove "
         "with the layout `pemn_datagen/data/foxglove_layout.json` (3D panel: road, obstacles, "

@@ -94,8 +94,9 @@ generation:
   seed: 0
   rule: true             # also the rule driver over the personality grid (policy "rule")
   # counterfactual scenes: 32 test maps per level, each driven by all 75 pairs (the 36 PeMN
-  # pairs, 3 baselines, 36 rule pairs): 2,400 episodes a level beside 18,000 (+13 %)
-  counterfactual: {scenes: 32, split: test}
-  # MCAP (Foxglove) for the test shards only: an MCAP file takes ~3x the bytes of its
-  # steps table; `all` writes one for every shard, `none` for no shard
+  # pairs, 3 baselines, 36 rule pairs): 2,400 episodes a level beside 18,000 (+13 %); no
+  # MCAP for them (about 1.2 GB; `pemn-datagen show DIR --scene ID` views a scene's runs)
+  counterfactual: {scenes: 32, split: test, mcap: false}
+  # MCAP (Foxglove) for the ordinary test shards only: an MCAP file takes ~3x the bytes of
+  # its steps table; `all` writes one for every shard, `none` for no shard
   mcap: test

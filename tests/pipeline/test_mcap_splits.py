@@ -35,6 +35,11 @@ def test_the_setting_picks_the_splits_scenes_by_theirs():
     # the scenes (split test) follow the test split, whichever way it is named
     spec = load_spec(SMOKE, [*RULE_ONLY, "generation.mcap=[test]"])
     assert {s.scenes for s in plan_shards(spec) if s.mcap} == {False, True}
+    # ... unless the scenes say none: then only the ordinary test shards (the default spec's)
+    spec = load_spec(SMOKE, [*RULE_ONLY, "generation.counterfactual.mcap=false"])
+    assert {(s.split, s.scenes) for s in plan_shards(spec) if s.mcap} == {("test", False)}
+    assert any(s.scenes and s.split == "test" for s in plan_shards(spec))
+    assert load_spec(ROOT / "specs" / "level1-6.yaml").generation.counterfactual.mcap is False
     assert _mcap_splits("[]") == set()
     # left out in a spec without a test split: none, and the dumped spec validates again
     spec = parse_spec({"levels": [{"level": 1}],
