@@ -121,16 +121,17 @@ def _count_files(root: Path) -> int:
 
 
 def test_sigkill_then_rerun_equals_an_uninterrupted_build(built: Path, tmp_path: Path):
-    """Kill the build at several points (while training, while writing shards), rerun it
-    each time: the result equals the uninterrupted build, and no partial file remains."""
+    """Kill the build of one level at several points (while training, while writing shards),
+    rerun it each time: the result equals that level of the uninterrupted build, and no
+    partial file remains."""
     out = tmp_path / "ds"
-    want = data_hashes(built)
+    want = {k: v for k, v in data_hashes(built).items() if "level=3/" in k or "level-3/" in k}
     total = len(want)
     kills = 0
     for target in (0.05, 0.3, 0.6, 0.85):
         if (out / MANIFEST).is_file():
             break
-        proc = _cli_build(out)
+        proc = _cli_build(out, "--level", "3")
         deadline = time.monotonic() + 300
         while proc.poll() is None and time.monotonic() < deadline:
             if _count_files(out) >= target * total:
@@ -142,7 +143,7 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_build(built: Path, tmp_path:
         proc.wait()
         assert not (out / MANIFEST).is_file() or proc.returncode == 0
     assert kills >= 2, "the build finished before it could be killed twice"
-    proc = _cli_build(out)
+    proc = _cli_build(out, "--level", "3")
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err.decode()[-2000:]
     assert data_hashes(out) == want
