@@ -178,6 +178,11 @@ class Layout:
         return self.root / PREDICT
 
     @property
+    def predict_models(self) -> Path:
+        """The forecasting benchmark's trained networks, one folder per model and key."""
+        return self.root / PREDICT / "models"
+
+    @property
     def predict_table(self) -> Path:
         """The forecasting benchmark as ``predict`` writes it by default (``.md``, ``.json``
         beside it)."""

@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..io import atomic_write_text
+from ..io import atomic_dir, atomic_write_text, content_key, is_temp
+from ..layout import Layout
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
@@ -86,8 +87,13 @@ def benchmark(
     max_train: int = 50_000, max_test: int = 20_000, within_m: float = 20.0,
     epochs: int = 20, progress: Callable[[str], None] | None = None,
     train_policy: str | None = None, traffics: Sequence[str] = ("all",),
+    cache: str | os.PathLike[str] | None = "default",
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
+    Every trained network is kept in ``cache`` (default ``DIR/predict/models``; None: not
+    kept), one folder per model, keyed by what it was trained on (the model, its seed and
+    epochs, the task, the training filter and window count, the dataset's files and the
+    package version): a rerun loads it instead of training, and gives the same rows.
     ``policy``: the cars whose windows are used (None: every car of the dataset);
     ``train_policy``: other cars to train on (cross-traffic: trained on the rule drivers,
     scored on the learned population, say), else ``policy``'s. ``traffics``: the training
@@ -120,6 +126,9 @@ def benchmark(
     say(f"{n_train:,} train windows per traffic ({', '.join(traffics)}) and {len(test):,} test "
         f"windows ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
     cuts = slices(test, within_m, grid)
+    folder = None if cache is None else (Layout(root).predict_models if cache == "default"
+                                         else Path(cache))  # fmt: skip
+    data = _data_key(root)
     rows: list[dict[str, Any]] = []
     scored: dict[tuple[str, int, str], dict[int, dict[str, np.ndarray]]] = {}
     fitted: dict[tuple[str, int], Any] = {}
@@ -132,7 +141,11 @@ def benchmark(
                 if hasattr(model, "epochs"):
                     model.epochs = epochs
                 t1 = time.perf_counter()
-                model.fit(train, seed)
+                key = content_key({"model": name, "seed": seed, "epochs": epochs,
+                                   "task": vars(task), "train": _jsonable(wheres[traffic]),
+                                   "windows": n_train, "data": data})  # fmt: skip
+                job = None if folder is None else folder / f"{name}-s{seed}-{traffic}-{key}"
+                loaded = _fit(model, train, seed, job)
                 pred, prob = model.predict(test)
                 per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
                          if k <= pred.shape[1]}  # fmt: skip
@@ -142,6 +155,7 @@ def benchmark(
                 wps = getattr(model, "windows_per_s", float("nan"))
                 say(f"{name} seed {seed} (train traffic {traffic}): {model.parameters:,} "
                     f"parameters, {time.perf_counter() - t1:.1f} s"
+                    + (" (trained before: loaded)" if loaded else "")
                     + (f", {wps:,.0f} train windows/s" if wps == wps else ""))  # fmt: skip
                 for k, mets in per_k.items():
                     for cut, keep in cuts.items():
@@ -178,10 +192,45 @@ def benchmark(
               "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy, "traffics": list(traffics),
-              "train_filters": {t: {k: list(v) if isinstance(v, tuple) else v
-                                    for k, v in w.items()} for t, w in wheres.items()},
+              "train_filters": {t: _jsonable(w) for t, w in wheres.items()},
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
+
+
+def _data_key(root: str | os.PathLike[str]) -> str:
+    """The dataset's files (path and sha256 of every manifest entry) and the package
+    version, as a content key: a model trained on other data or code is not reused."""
+    from ..data.dataset import Dataset
+    from ..data.manifest import package_version
+
+    files = sorted((str(e.get("path")), str(e.get("sha256")))
+                   for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
+    return content_key({"files": files, "version": package_version()})
+
+
+def _jsonable(where: dict[str, Any]) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in where.items()}
+
+
+def _fit(model: Any, train: Any, seed: int, job: Path | None) -> bool:
+    """Fit ``model``, or load it from ``job`` (its cache folder) when a run trained it
+    before; a newly trained network is saved there whole or not at all. Models without a
+    network (constant velocity, nearest neighbour) fit in no time and are not kept. True
+    when it was loaded."""
+    if job is None or not hasattr(model, "save"):
+        model.fit(train, seed)
+        return False
+    if (job / "model.json").is_file() and not is_temp(job):
+        try:
+            model.load(job)
+            return True
+        except (OSError, ValueError, KeyError, RuntimeError):
+            pass  # damaged: trained again and replaced
+    model.fit(train, seed)
+    job.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(job) as tmp:
+        model.save(tmp)
+    return False
 
 
 def _row(model: str, seed: int, cut: str, k: int, metric: str, iv, params: int, wps: float,

@@ -8,9 +8,11 @@ probabilities, the most probable first where K is more than asked for.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -176,12 +178,7 @@ class MultiModalMLP:
         y = torch.from_numpy(train.future.astype(np.float32) / POS_SCALE)  # (B, F, 2)
         F = y.shape[1]
         torch.manual_seed(seed)
-        self.net = nn.Sequential(
-            nn.Linear(x.shape[1], self.hidden), nn.ReLU(),
-            nn.Linear(self.hidden, self.hidden), nn.ReLU(),
-            nn.Linear(self.hidden, self.modes * (F * 2 + 1)),
-        )  # fmt: skip
-        self.parameters = sum(p.numel() for p in self.net.parameters())
+        self._make_net(x.shape[1], F)
         opt = torch.optim.Adam(self.net.parameters(), lr=self.lr)
         gen = torch.Generator().manual_seed(seed)
         t0 = time.perf_counter()
@@ -198,6 +195,29 @@ class MultiModalMLP:
                 loss.backward()
                 opt.step()
         self.windows_per_s = self.epochs * len(x) / (time.perf_counter() - t0)
+
+    def _make_net(self, inputs: int, F: int) -> None:
+        self.shape = {"inputs": int(inputs), "future": int(F)}
+        self.net = nn.Sequential(
+            nn.Linear(inputs, self.hidden), nn.ReLU(),
+            nn.Linear(self.hidden, self.hidden), nn.ReLU(),
+            nn.Linear(self.hidden, self.modes * (F * 2 + 1)),
+        )  # fmt: skip
+        self.parameters = sum(p.numel() for p in self.net.parameters())
+
+    def save(self, folder: Path) -> None:
+        """The fitted network (``model.pt``, a state dict) and what rebuilds it
+        (``model.json``: its input and output sizes, its training rate) into ``folder``."""
+        torch.save(self.net.state_dict(), folder / "model.pt")
+        meta = {**self.shape, "windows_per_s": self.windows_per_s, "name": self.name}
+        (folder / "model.json").write_text(json.dumps(meta) + "\n")
+
+    def load(self, folder: Path) -> None:
+        """The network :meth:`save` wrote (loaded with ``weights_only``)."""
+        meta = json.loads((folder / "model.json").read_text())
+        self._make_net(meta["inputs"], meta["future"])
+        self.net.load_state_dict(torch.load(folder / "model.pt", weights_only=True))
+        self.windows_per_s = float(meta["windows_per_s"])
 
     def _heads(self, out: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor]:
         out = out.view(len(out), self.modes, F * 2 + 1)

@@ -142,6 +142,22 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
     assert fork["windows"] + away["windows"] == record["test_windows"] and fork["windows"] > 0
 
 
+def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench):
+    said: list[str] = []
+    rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10,
+                             progress=said.append)  # fmt: skip
+    same = lambda a, b: json.dumps(a) == json.dumps(b)  # noqa: E731 (NaN rows compare equal)
+    assert same(rows, bench[0]) and same(record["probe"], bench[1]["probe"])
+    trained = [t for t in said if t.startswith("mlp")]
+    assert len(trained) == 2 and all("(trained before: loaded)" in t for t in trained), said
+    jobs = sorted(p.name for p in (drives / "predict" / "models").iterdir())
+    assert sorted(j.split("-s0-")[0] for j in jobs) == ["mlp", "mlp+alpha"], jobs
+    # another budget is another model: trained, beside the first
+    benchmark(drives, ["mlp"], seeds=(0,), epochs=1, max_train=2_000, max_test=500,
+              progress=said.append)  # fmt: skip
+    assert "loaded" not in said[-1] and len(list((drives / "predict" / "models").iterdir())) == 3
+
+
 def test_the_probe_and_the_report_section(bench, tmp_path):
     from pemn_datagen.pipeline.report.predict import predict_section
 
