@@ -1,7 +1,10 @@
 """Rates and their uncertainty: the Wilson interval of a proportion, an agent-level rate's
 standard error with episodes as the unit, and summaries of an (n, n) personality-pair table
-(the mean by alpha, its standard errors, the trend in the pair's mean alpha), and the t
-interval of a mean over a few runs (training seeds)."""
+(the mean by alpha, its standard errors, the trend in the pair's mean alpha); over a few
+runs (training seeds): the t interval of a mean, the paired t test with Holm's correction,
+the seeds a paired comparison needs (its power), and the robust aggregates of Agarwal et al.
+2021 ("Deep RL at the edge of the statistical precipice", the ``rliable`` package): the
+interquartile mean, stratified bootstrap intervals and the probability of improvement."""
 
 from __future__ import annotations
 
@@ -64,26 +67,35 @@ def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float
     return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
 
 
+def t_sf(x: float, df: int) -> float:
+    """Student's t upper tail P(T > x) for T with ``df`` degrees of freedom, by the density
+    integrated numerically (t = |x| / u maps [|x|, inf) onto (0, 1]; dt = |x| / u^2 du)."""
+    if df < 1:
+        raise ValueError(f"t_sf: need df >= 1, got {df}")
+    if math.isnan(x):
+        return math.nan
+    ax = abs(x)
+    if ax == 0:
+        return 0.5
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    u = np.linspace(0.0, 1.0, 20001)[1:]  # the integrand is 0 at u = 0
+    t = ax / u
+    dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * ax / (u * u)
+    tail = float(np.trapezoid(np.concatenate([[0.0], dens]), np.linspace(0.0, 1.0, 20001)))
+    return tail if x > 0 else 1.0 - tail
+
+
 def t_quantile(p: float, df: int) -> float:
     """Student's t quantile: the x with P(T <= x) = p for T with ``df`` degrees of freedom
-    (0.5 < p < 1), by bisection on the density integrated numerically."""
+    (0.5 < p < 1), by bisection on :func:`t_sf`."""
     if not 0.5 < p < 1 or df < 1:
         raise ValueError(f"t_quantile: need 0.5 < p < 1 and df >= 1, got p={p}, df={df}")
-    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-
-    u = np.linspace(0.0, 1.0, 20001)  # t = x / u maps [x, inf) onto (0, 1]; dt = x / u^2 du
-
-    def upper_tail(x: float) -> float:  # P(T > x), x >= 0; the integrand is 0 at u = 0
-        t = x / u[1:]
-        dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * x / (u[1:] * u[1:])
-        return float(np.trapezoid(np.concatenate([[0.0], dens]), u))
-
     lo, hi = 0.0, 1.0
-    while upper_tail(hi) > 1 - p:
+    while t_sf(hi, df) > 1 - p:
         hi *= 2
     for _ in range(60):
         mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if upper_tail(mid) > 1 - p else (lo, mid)
+        lo, hi = (mid, hi) if t_sf(mid, df) > 1 - p else (lo, mid)
     return (lo + hi) / 2
 
 
@@ -98,3 +110,141 @@ def t_interval(
         return math.nan, math.nan
     half = t_quantile(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))
     return max(bounds[0], float(v.mean() - half)), min(bounds[1], float(v.mean() + half))
+
+
+# ---------------------------------------------------------------------------- comparisons
+def paired_t_pvalue(differences) -> float:
+    """Two-sided p-value of the paired t test that the mean of ``differences`` (one per
+    pair, e.g. per training seed: method A's rate minus B's on the same seed and maps) is 0;
+    nan for fewer than 2, 1.0 when every difference is 0, 0.0 when they all equal one
+    non-zero value."""
+    d = np.asarray(differences, float)
+    if len(d) < 2:
+        return math.nan
+    sd = d.std(ddof=1)
+    if sd == 0:
+        return 1.0 if d.mean() == 0 else 0.0
+    return min(1.0, 2.0 * t_sf(abs(d.mean()) / (sd / math.sqrt(len(d))), len(d) - 1))
+
+
+def holm(pvalues) -> list[float]:
+    """Holm's step-down adjustment of ``pvalues`` for the family of their comparisons: the
+    i-th smallest p (i = 1..m) becomes max over j <= i of min(1, (m - j + 1) p_(j)); reject
+    where the adjusted p is below the level (the family-wise error rate is then at most
+    that level). nan p-values are left out of the family and stay nan."""
+    p = np.asarray(pvalues, float)
+    out = np.full(len(p), math.nan)
+    ok = np.flatnonzero(~np.isnan(p))
+    m = len(ok)
+    running = 0.0
+    for rank, i in enumerate(ok[np.argsort(p[ok], kind="stable")]):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out.tolist()
+
+
+def detectable_difference(sd: float, n: int, alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest mean difference that a paired two-sided t test over ``n`` pairs (seeds)
+    detects with probability ``power`` at level ``alpha`` when the paired differences have
+    standard deviation ``sd``: delta = (t_{1-alpha/2, n-1} + t_{power, n-1}) sd / sqrt(n)
+    (the usual approximation of the noncentral t by a shifted central t)."""
+    if n < 2:
+        return math.nan
+    q = t_quantile(1 - alpha / 2, n - 1) + t_quantile(power, n - 1)
+    return q * sd / math.sqrt(n)
+
+
+def seeds_needed(
+    sd: float, delta: float = 0.05, alpha: float = 0.05, power: float = 0.8, most: int = 10000
+) -> int:
+    """Seeds (pairs) a paired two-sided t test needs to detect a mean difference ``delta``
+    at level ``alpha`` with probability ``power``, the per-seed differences having standard
+    deviation ``sd`` (measured; for two independent rows of spread s each, sd = sqrt(2) s):
+    the smallest n >= 2 with
+
+        n >= ((t_{1-alpha/2, n-1} + t_{power, n-1}) sd / delta)^2,
+
+    i.e. :func:`detectable_difference` (sd, n) <= delta. The normal version
+    n = ((z_{1-alpha/2} + z_{power}) sd / delta)^2 is the lower bound the search starts
+    from (t quantiles exceed z's). ``sd`` 0: 2 seeds; ``most``: the search's cap (returned
+    when even that many would not do)."""
+    if not sd >= 0 or not delta > 0:
+        raise ValueError(f"seeds_needed: need sd >= 0 and delta > 0, got sd={sd}, delta={delta}")
+    if sd == 0:
+        return 2
+    z = _z(1 - alpha / 2) + _z(power)
+    n = max(2, math.ceil((z * sd / delta) ** 2))
+    while n < most and detectable_difference(sd, n, alpha, power) > delta:
+        n += 1
+    return n
+
+
+def _z(p: float) -> float:
+    """The standard normal's p quantile (0.5 < p < 1), by bisection on erfc."""
+    lo, hi = 0.0, 10.0
+    for _ in range(80):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if 0.5 * math.erfc(mid / math.sqrt(2)) > 1 - p else (lo, mid)
+    return (lo + hi) / 2
+
+
+# ---------------------------------------------------------------------------- robust aggregates
+def iqm(scores) -> float:
+    """The interquartile mean of ``scores`` (any shape, all values pooled): the mean of the
+    middle 50 %, floor(n / 4) values cut at each end of the sorted values (as
+    ``scipy.stats.trim_mean(x, 0.25)`` and ``rliable.metrics.aggregate_iqm``); robust to a
+    run that failed outright, less noisy than the median."""
+    x = np.sort(np.asarray(scores, float).ravel())
+    if len(x) == 0:
+        return math.nan
+    cut = int(0.25 * len(x))
+    return float(x[cut : len(x) - cut].mean())
+
+
+def probability_of_improvement(x, y) -> float:
+    """P(X > Y) of Agarwal et al. 2021: for score arrays ``x`` and ``y`` (runs, tasks), the
+    mean over tasks of the Mann-Whitney statistic P(x_i > y_j) + 0.5 P(x_i = y_j) over
+    every pair of their runs on that task; 0.5: neither is better."""
+    x, y = np.atleast_2d(np.asarray(x, float)), np.atleast_2d(np.asarray(y, float))
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(f"probability_of_improvement: tasks differ, {x.shape} vs {y.shape}")
+    gt = (x[:, None, :] > y[None, :, :]).mean((0, 1))
+    eq = (x[:, None, :] == y[None, :, :]).mean((0, 1))
+    return float((gt + 0.5 * eq).mean())
+
+
+def stratified_bootstrap(
+    stat,
+    *scores,
+    reps: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+    paired: bool = True,
+) -> tuple[float, float, float]:
+    """``stat(*scores)`` and its percentile bootstrap interval, each array (runs, tasks)
+    resampled by the stratified bootstrap of Agarwal et al. 2021: runs drawn with
+    replacement within each task (column) separately. ``paired``: every array draws the
+    same run indices (their runs are paired, e.g. by training seed and evaluation maps),
+    else each its own. Returns (value, lo, hi); lo = hi = value for a single run."""
+    arrs = [np.atleast_2d(np.asarray(s, float)) for s in scores]
+    value = float(stat(*arrs))
+    runs = {a.shape[0] for a in arrs}
+    if max(runs) < 2:
+        return value, value, value
+    if paired and len(runs) > 1:
+        raise ValueError(f"stratified_bootstrap: paired arrays need as many runs, got {runs}")
+    rng = np.random.default_rng(seed)
+    out = np.empty(reps)
+    for b in range(reps):
+        drawn = []
+        shared = None
+        for a in arrs:
+            n, t = a.shape
+            if not paired or shared is None:
+                idx = rng.integers(n, size=(n, t))
+                shared = idx
+            drawn.append(np.take_along_axis(a, shared, 0))
+        out[b] = stat(*drawn)
+    tail = (1 - level) / 2 * 100
+    lo, hi = np.percentile(out, [tail, 100 - tail])
+    return value, float(lo), float(hi)

@@ -12,9 +12,17 @@ from pemn_datagen.stats import (
     alpha_trend,
     by_alpha,
     by_alpha_se,
+    detectable_difference,
+    holm,
+    iqm,
+    paired_t_pvalue,
+    probability_of_improvement,
     ratio_rate,
+    seeds_needed,
+    stratified_bootstrap,
     t_interval,
     t_quantile,
+    t_sf,
     wilson,
 )
 
@@ -111,3 +119,61 @@ def test_t_interval_over_seeds():
     assert (lo, hi) == pytest.approx((-0.05 - half, -0.05 + half), abs=1e-4)
     with pytest.raises(ValueError, match="t_quantile"):
         t_quantile(0.4, 3)
+
+
+# ------------------------------------------------------------------ comparisons over seeds
+def test_seeds_needed_for_a_hand_worked_case():
+    # per-seed differences of sd 0.05, a difference of 0.05 sought (alpha 0.05, power 0.8):
+    # n >= ((t_{0.975, n-1} + t_{0.8, n-1}) * 0.05 / 0.05)^2, from tables of Student's t:
+    #   n = 8 (the normal start: (1.960 + 0.842)^2 = 7.85): (2.365 + 0.896)^2 = 10.63 > 8
+    #   n = 9:  (2.306 + 0.889)^2 = 10.21 > 9
+    #   n = 10: (2.262 + 0.883)^2 = 9.89 <= 10, so 10 seeds
+    assert seeds_needed(0.05, 0.05) == 10
+    assert detectable_difference(0.05, 10) == pytest.approx(3.145 * 0.05 / np.sqrt(10), abs=2e-4)
+    assert detectable_difference(0.05, 9) > 0.05 >= detectable_difference(0.05, 10)
+    # twice the spread: four times the normal start ((2.802 * 2)^2 = 31.4, so 32); t adds two
+    assert seeds_needed(0.10, 0.05) == 34
+    assert seeds_needed(0.0, 0.05) == 2
+    with pytest.raises(ValueError, match="delta > 0"):
+        seeds_needed(0.05, 0.0)
+
+
+def test_paired_t_pvalue_and_t_sf():
+    # d = (0.1, 0.2, 0.15): mean 0.15, sd 0.05, t = 0.15 / (0.05 / sqrt 3) = 5.196 on 2 df;
+    # P(|T| > 5.196) for 2 df = 1 - t / sqrt(2 + t^2) = 0.0351
+    t = 0.15 / (0.05 / np.sqrt(3))
+    assert paired_t_pvalue([0.1, 0.2, 0.15]) == pytest.approx(1 - t / np.sqrt(2 + t * t), rel=1e-5)
+    assert t_sf(t_quantile(0.975, 4), 4) == pytest.approx(0.025, abs=1e-9)
+    assert t_sf(-1.0, 3) == pytest.approx(1 - t_sf(1.0, 3))
+    assert paired_t_pvalue([0.0, 0.0]) == 1.0 and paired_t_pvalue([0.1, 0.1]) == 0.0
+    assert math.isnan(paired_t_pvalue([0.1]))
+
+
+def test_holm_adjusts_step_down():
+    # sorted 0.01, 0.03, 0.04 of m = 3: 3 x 0.01 = 0.03, 2 x 0.03 = 0.06, max(0.06, 1 x 0.04)
+    got = holm([0.04, 0.01, math.nan, 0.03])
+    assert got[:2] == pytest.approx([0.06, 0.03]) and got[3] == pytest.approx(0.06)
+    assert math.isnan(got[2])
+    assert holm([0.5, 0.9]) == [1.0, 1.0]
+
+
+def test_iqm_and_probability_of_improvement():
+    assert iqm([1, 2, 3, 4, 5, 6, 7, 100]) == 4.5  # 2 cut at each end of 8
+    assert iqm(np.arange(10.0)) == pytest.approx(np.mean(np.arange(2, 8)))
+    x = np.array([[0.9, 0.5], [0.8, 0.5]])  # (runs, tasks)
+    y = np.array([[0.7, 0.5], [0.85, 0.4]])
+    # task 0: x > y in 3 of 4 run pairs; task 1: x = y twice, x > y twice: (1 + 1) / 4 + 2 / 4
+    assert probability_of_improvement(x, y) == pytest.approx((0.75 + 0.75) / 2)
+    assert probability_of_improvement(x, x) == 0.5
+
+
+def test_stratified_bootstrap_resamples_runs_within_tasks():
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.6, 0.05, (20, 4))
+    v, lo, hi = stratified_bootstrap(iqm, x, reps=500)
+    assert v == iqm(x) and lo < v < hi and hi - lo < 0.1
+    # paired: the same runs drawn for both, so a constant shift stays exactly that
+    d, dlo, dhi = stratified_bootstrap(lambda a, b: float((a - b).mean()), x + 0.1, x, reps=200)
+    assert d == pytest.approx(0.1) and dlo == pytest.approx(0.1) and dhi == pytest.approx(0.1)
+    one = stratified_bootstrap(iqm, x[:1])
+    assert one[0] == one[1] == one[2]
