@@ -1168,25 +1168,50 @@ def ego_eval(
     ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the held-out maps")] = 0,
     jobs: Annotated[int, typer.Option(min=1, help="Worker processes, one thread each")] = 2,
+    held_out: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Held-out partner groups (default all: off-grid, mixed, rule-perturbed, "
+            "erratic; none: Table 1's partners only)"
+        ),
+    ] = None,
     out: Annotated[Path | None, _table_out("DATASET/ego/table.csv")] = None,
     set_: SetOpt = None,
 ) -> None:
-    """The paper's Table 1 at equal budgets, over training seeds, with the traffic ablation.
+    """The paper's Table 1 at equal budgets, over training seeds, with the traffic ablation
+    and the cross-play view on held-out partners.
 
     Trains what is missing (the self-play baselines of every seed, and an ego per mode,
     training traffic and seed; finished jobs are reused), then drives each, and each
     seed's warm start untrained (the control), against every personality and baseline
     traffic on held-out maps: success (Wilson interval of the
-    pooled episodes, t interval over seeds), safety, efficiency. Written as CSV, Markdown
-    and JSON, and into the report when written to DATASET/ego/table.csv.
+    pooled episodes, t interval over seeds), safety, efficiency. Then the cross-play view:
+    every row against partners that no row trained against (the PeMN base off the grid,
+    mixed personalities, perturbed and erratic rule drivers), with ours minus each row
+    paired by seed (Holm-corrected p, probability of improvement, the seeds needed for a
+    0.05 difference). Written as CSV, Markdown and JSON, and into the report when written
+    to DATASET/ego/table.csv.
 
     Example:
 
     [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --train-seed 0 --episodes 50[/bold]
     """
-    from .ego import MODES, PAPER_LEVELS, SEEDS, EgoError, ego_study, table_markdown, write_table
+    from .ego import (
+        HELD_OUT,
+        MODES,
+        PAPER_LEVELS,
+        SEEDS,
+        EgoError,
+        ego_study,
+        table_markdown,
+        write_table,
+    )
 
     s = _ego_spec(dataset, set_)
+    groups = list(HELD_OUT) if not held_out else [g for g in held_out if g != "none"]
+    for g in groups:
+        if g not in HELD_OUT:
+            _fail(f"--held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)} or none")
     _user_file("--out", out, ".md", ".json")  # checked before the study, not after it
     modes = [_mode(m) for m in mode] if mode else list(MODES)
     if level:
@@ -1202,7 +1227,7 @@ def ego_eval(
     try:
         rows, record = ego_study(dataset, s, levels, modes, traffic or None,
                                  train_seed or SEEDS, budget, episodes, max_logs, seed, jobs,
-                                 progress)  # fmt: skip
+                                 progress, groups)  # fmt: skip
     except EgoError as err:
         _fail(f"error: {err}", 1)
     csv_path = out or dataset / "ego" / "table.csv"

@@ -45,13 +45,26 @@ evaluated).
 
 from __future__ import annotations
 
-from .study import SEEDS, SELF_PLAY, Run, ego_study, seed_spec, study_runs
+from .study import (
+    SEEDS,
+    SELF_PLAY,
+    Run,
+    check_held_out,
+    ego_study,
+    eval_partners,
+    seed_spec,
+    study_runs,
+    training_partner_ids,
+)
 from .table import (
     CSV_COLUMNS,
     METRICS,
     PAPER_TABLE1,
     CellResult,
     ablation_markdown,
+    comparison_tables,
+    comparisons,
+    cross_play_tables,
     markdown,
     run_cell,
     table_markdown,
@@ -59,16 +72,26 @@ from .table import (
 )
 from .traffic import (
     BASELINES,
+    EVAL_GROUPS,
     GRID,
+    HELD_OUT,
     MODES,
     PAPER_LEVELS,
     RULE,
+    RULE_VARIANTS,
     EgoError,
+    ErraticDriver,
     MixedDriver,
     Traffic,
+    held_out_traffic,
     load_traffic,
+    off_grid_alphas,
+    partner_id,
     population_spec,
+    prior_range,
     reactive_traffic,
+    recorded_partner_ids,
+    rule_behaviour,
     traffic_filter,
     traffic_name,
     train_traffic_names,
@@ -89,11 +112,14 @@ from .train import (
 )
 
 __all__ = [
-    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "GRID", "METRICS", "MODES", "PAPER_LEVELS",
-    "PAPER_TABLE1", "RULE", "SEEDS", "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv",
-    "EgoError", "EgoPolicy", "EgoTrainer", "MixedDriver", "Run", "Traffic",
-    "ablation_markdown", "default_budget", "ego_dir", "ego_key", "ego_name", "ego_study",
-    "load_ego", "load_traffic", "markdown", "population_spec", "reactive_traffic", "run_cell",
-    "seed_spec", "study_runs", "table_markdown", "traffic_filter", "traffic_name", "train_ego",
-    "train_logs", "train_traffic_names", "write_table",
+    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "EVAL_GROUPS", "GRID", "HELD_OUT",
+    "METRICS", "MODES", "PAPER_LEVELS", "PAPER_TABLE1", "RULE", "RULE_VARIANTS", "SEEDS",
+    "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv", "EgoError", "EgoPolicy", "EgoTrainer",
+    "ErraticDriver", "MixedDriver", "Run", "Traffic", "ablation_markdown", "check_held_out",
+    "comparison_tables", "comparisons", "cross_play_tables", "default_budget", "ego_dir",
+    "ego_key", "ego_name", "ego_study", "eval_partners", "held_out_traffic", "load_ego",
+    "load_traffic", "markdown", "off_grid_alphas", "partner_id", "population_spec",
+    "prior_range", "reactive_traffic", "recorded_partner_ids", "rule_behaviour", "run_cell",
+    "seed_spec", "study_runs", "table_markdown", "traffic_filter", "traffic_name",
+    "train_ego", "train_logs", "train_traffic_names", "training_partner_ids", "write_table",
 ]  # fmt: skip

@@ -23,13 +23,17 @@ The self-play baselines keep the population's recipe, its anchor to the rule dri
 included (``training.bc_anchor``); the egos have no anchor: they are there to adapt to
 their traffic.
 
-Evaluation: every run drives the ego against every evaluation traffic (each personality
-of the grid and each baseline: the dataset's own checkpoints, as in :func:`.table.run_cell`),
-``episodes`` held-out test maps per cell and training seed, seed i on its own maps (the
-same maps for every run of seed i). A row of the table pools a cell's seeds: its success
-is the mean over seeds (the pooled rate), ``success_lo`` / ``success_hi`` the Wilson
-interval of the pooled episodes, ``success_seed_lo`` / ``success_seed_hi`` the t interval
-over the seeds' success rates (the training noise included).
+Evaluation: every run drives the ego against every evaluation partner, in groups
+(``traffic.EVAL_GROUPS``): the training traffic ``grid`` (each personality of the grid) and
+``baselines`` (each baseline: the dataset's own checkpoints, as in :func:`.table.run_cell`),
+and the held-out partners that no run trained against (``traffic.HELD_OUT``: the base off
+the grid, mixed personalities, perturbed rule drivers, an erratic driver; the study checks
+that none is among any run's training partners, :func:`check_held_out`). ``episodes``
+held-out test maps per cell and training seed, seed i on its own maps (the same maps for
+every run of seed i). A row of the table pools a cell's seeds: its success is the mean over
+seeds (the pooled rate), ``success_lo`` / ``success_hi`` the Wilson interval of the pooled
+episodes, ``success_seed_lo`` / ``success_seed_hi`` the t interval over the seeds' success
+rates (the training noise included).
 
 Training and evaluation run as tasks on ``jobs`` worker processes, one thread each; every
 trained job is cached by its key, so a rerun only evaluates.
@@ -50,24 +54,29 @@ import numpy as np
 from ..config import Spec
 from ..rl.workers import map_calls, process_pool
 from ..stats import t_interval, wilson
-from .table import WARM_START, CellResult, run_cell
+from .table import SELF_PLAY, WARM_START, CellResult, comparisons, run_cell
 from .traffic import (
     BASELINES,
     GRID,
+    HELD_OUT,
     MODES,
     PAPER_LEVELS,
     EgoError,
     _check_compatible,
     _check_root,
+    _rule_id,
     check_train_traffic,
+    held_out_traffic,
     load_traffic,
+    partner_id,
     population_spec,
+    reactive_traffic,
+    recorded_partner_ids,
     traffic_filter,
     train_traffic_names,
 )
 from .train import train_ego, train_episodes, warm_start_policy
 
-SELF_PLAY = "self-play"
 SEEDS = (0, 1, 2)
 EPISODES = 100  # held-out episodes per cell and training seed
 MIDDLE = "0.4"  # the single personality of the ablation: the grid's middle pair
@@ -160,23 +169,82 @@ def _evaluate(
     episodes: int,
     seed: int,
     index: int,
-) -> list[tuple[str, str, dict[str, int], float]]:
+    held_out: Sequence[str] = HELD_OUT,
+) -> list[tuple[str, str, str, dict[str, int], float]]:
     """One run (its job directory; None: the warm start of ``spec``'s seed) against every
-    evaluation traffic on the maps of its seed's index: (traffic, traffic checkpoint,
-    outcome counts, ego seconds) per traffic."""
+    evaluation partner on the maps of its seed's index: (group, traffic, traffic checkpoint,
+    outcome counts, ego seconds) per partner."""
     from ..rl.checkpoints import load_policy
     from ..sim.rollout import held_out_maps
 
     spec, root = Spec.model_validate(spec_dict), Path(root)
-    pop = population_spec(root)
-    kinds = [*pop.personality.alphas, *(b for b in BASELINES if b in pop.training.algorithms)]
     maps = held_out_maps(spec, level, episodes * (index + 1), seed=seed, split="test")
     maps = maps[episodes * index :]
     policy = load_policy(run_dir) if run_dir else warm_start_policy(root, spec, level)[0]
     out = []
-    for tr in load_traffic(root, pop, level, kinds):
+    for group, tr in eval_partners(root, level, held_out):
         res = run_cell(spec, level, maps, policy, tr, 1)
-        out.append((tr.name, tr.checkpoint, res.counts, res.ego_seconds))
+        out.append((group, tr.name, tr.checkpoint, res.counts, res.ego_seconds))
+    return out
+
+
+def eval_partners(
+    root: str | os.PathLike[str], level: int, held_out: Sequence[str] = HELD_OUT
+) -> list[tuple[str, object]]:
+    """Every evaluation partner of ``level`` as (group, :class:`~.traffic.Traffic`): the
+    grid's personalities (``grid``), the baselines (``baselines``), then the held-out
+    groups asked for."""
+    pop = population_spec(root)
+    base = [b for b in BASELINES if b in pop.training.algorithms]
+    out = [("grid" if tr.name not in BASELINES else "baselines", tr)
+           for tr in load_traffic(root, pop, level, [*pop.personality.alphas, *base])]  # fmt: skip
+    return out + held_out_traffic(root, pop, level, held_out)
+
+
+def training_partner_ids(
+    root: str | os.PathLike[str], pop: Spec, run: Run, run_dir: str | os.PathLike[str]
+) -> set[str]:
+    """The :func:`~.traffic.partner_id` of every partner that ``run`` (its job directory
+    ``run_dir``) met in training: the plain rule driver its warm start imitated (every run
+    starts from that clone), and then a self-play baseline itself (its own checkpoint), a
+    reactive ego the policies of its traffic, a replay ego every car of its traffic's
+    recorded train-split episodes."""
+    from ..sim.rule import RuleDriver
+
+    ids = {_rule_id(RuleDriver(), "")}  # the plain clone's teacher (personality 0: no alpha)
+    if run.mode == SELF_PLAY:
+        ids.add(Path(run_dir).name)
+    elif run.mode == "reactive":
+        ids |= {partner_id(t) for t in reactive_traffic(root, pop, run.level, run.traffic)}
+    elif run.mode == "replay":
+        ids |= recorded_partner_ids(root, pop, run.level, run.traffic)
+    return ids
+
+
+def check_held_out(
+    root: str | os.PathLike[str],
+    pop: Spec,
+    runs: Sequence[Run],
+    dirs: dict[Run, str],
+    held_out: Sequence[str] = HELD_OUT,
+) -> dict[int, dict[str, list[str]]]:
+    """:class:`EgoError` if a held-out partner is among the training partners of any run
+    (:func:`training_partner_ids`); else, per level, each held-out group's partner ids."""
+    out: dict[int, dict[str, list[str]]] = {}
+    for lv in sorted({r.level for r in runs}):
+        seen: dict[str, str] = {}
+        for r in runs:
+            if r.level == lv:
+                for pid in training_partner_ids(root, pop, r, dirs[r]):
+                    seen.setdefault(pid, f"{r.method} ({r.mode}) seed {r.seed}")
+        groups: dict[str, list[str]] = {}
+        for group, tr in held_out_traffic(root, pop, lv, held_out):
+            pid = partner_id(tr)
+            if pid in seen:
+                raise EgoError(f"held-out partner {tr.name!r} ({group}) of level {lv} is a "
+                               f"training partner of {seen[pid]}: {pid}")  # fmt: skip
+            groups.setdefault(group, []).append(pid)
+        out[lv] = groups
     return out
 
 
@@ -194,6 +262,7 @@ def ego_study(
     eval_seed: int = 0,
     jobs: int = 2,
     progress: Callable[[str], None] | None = None,
+    held_out: Sequence[str] = HELD_OUT,
 ) -> tuple[list[dict], dict]:
     """Train every run of the study that is not trained yet (see the module docstring),
     evaluate them all, and return the table rows (one per level, method, mode and
@@ -202,7 +271,9 @@ def ego_study(
 
     ``budget``: agent-steps of every run (default: the population's baseline budget, so that
     the seed-0 baselines are the dataset's own); ``max_logs``: recorded episodes an ego
-    replays (default: the fewest that any training traffic has, so that each has as many)."""
+    replays (default: the fewest that any training traffic has, so that each has as many);
+    ``held_out``: the held-out partner groups to evaluate against besides the training
+    traffic (``traffic.HELD_OUT``; none: Table 1's partners only)."""
     if episodes < 1:
         raise EgoError(f"episodes: need at least 1, got {episodes}")
     if not seeds:
@@ -263,17 +334,18 @@ def ego_study(
             if r.mode == WARM_START:
                 dirs[r] = str(warm_start_policy(root, seed_spec(spec, r.seed, budget), r.level)[1])
         t_ego = time.perf_counter() - t0 - t_self
-        # 3. every run against every evaluation traffic
+        # 3. every run against every evaluation partner, none held out a training partner
+        held_ids = check_held_out(root, pop, runs, dirs, held_out)
         index = {s: i for i, s in enumerate(seeds)}
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r.level,
                   None if r.mode == WARM_START else dirs[r], episodes, eval_seed,
-                  index[r.seed]) for r in runs]  # fmt: skip
+                  index[r.seed], list(held_out)) for r in runs]  # fmt: skip
         got = map_calls(pool, _evaluate, calls, report([name(r) for r in runs], "evaluated"))
     t_eval = time.perf_counter() - t0 - t_self - t_ego
     cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}
     for r, res in zip(runs, got, strict=True):
-        for name, ckpt, counts, seconds in res:
-            cells.setdefault((r.level, r.method, r.mode, name), []).append(
+        for group, name, ckpt, counts, seconds in res:
+            cells.setdefault((r.level, r.method, r.mode, group, name), []).append(
                 (r, CellResult(episodes, counts, seconds), ckpt)
             )
     rows = [_row(key, parts, budget, dirs, eval_seed) for key, parts in cells.items()]
@@ -286,7 +358,10 @@ def ego_study(
         "anchor": {"self-play": spec.training.bc_anchor, "ego": 0.0},
         "seconds": {"self_play": t_self, "egos": t_ego, "eval": t_eval,
                     "total": time.perf_counter() - t0},
+        "held_out": {str(lv): g for lv, g in held_ids.items()},
+        "comparisons": comparisons(rows),
         "runs": [{"level": r.level, "method": r.method, "mode": r.mode, "seed": r.seed,
+                  "traffic": r.traffic,
                   "dir": str(Path(dirs[r]).relative_to(root))} for r in runs],
     }  # fmt: skip
     return rows, record
@@ -308,7 +383,7 @@ def _fewest_logs(root: Path, levels: Sequence[int], traffics: list[str]) -> int:
 
 
 def _row(key: tuple, parts: list, budget: int, dirs: dict, eval_seed: int) -> dict:
-    level, method, mode, traffic = key
+    level, method, mode, group, traffic = key
     n = sum(c.episodes for _, c, _ in parts)
     counts = {k: sum(c.counts[k] for _, c, _ in parts) for k in parts[0][1].counts}
     pooled = CellResult(n, counts, sum(c.ego_seconds for _, c, _ in parts)).row()
@@ -317,7 +392,7 @@ def _row(key: tuple, parts: list, budget: int, dirs: dict, eval_seed: int) -> di
     slo, shi = t_interval(per_seed)
     run = parts[0][0]
     return {
-        "level": level, "traffic": traffic, "method": method, **pooled,
+        "level": level, "traffic": traffic, "method": method, **pooled, "group": group,
         "success": float(np.mean(per_seed)), "success_lo": lo, "success_hi": hi,
         "seeds": len(parts), "budget_agent_steps": budget, "train_traffic": run.traffic,
         "mode": mode, "success_seed_lo": slo, "success_seed_hi": shi,

@@ -19,17 +19,19 @@ from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
+from ..sim.rule import RuleDriver
 from ..stats import wilson
-from .traffic import BASELINES, MODES, EgoError, MixedDriver, Traffic, _first_of_end
+from .traffic import BASELINES, HELD_OUT, MODES, EgoError, MixedDriver, Traffic, _first_of_end
 
 WARM_START = "warm-start"  # the study's control row: the warm start, not trained
+SELF_PLAY = "self-play"  # the mode of the baselines' rows: trained by self-play
 
 CSV_COLUMNS = (
     "level", "traffic", "method", "episodes", "success", "success_lo", "success_hi", "safety",
     "efficiency", "seeds", "budget_agent_steps", "train_traffic", "mode", "success_seed_lo",
     "success_seed_hi", "success_seed_sd", "success_by_seed", "collision", "offroad",
     "deadlock", "timeout", "ego_minutes", "seed", "train_seeds", "method_checkpoint",
-    "traffic_checkpoint",
+    "traffic_checkpoint", "group",
 )  # fmt: skip
 """A row per (level, method, mode, evaluation traffic), the training seeds pooled: see
 :mod:`.study` for each column's meaning."""
@@ -99,15 +101,24 @@ def run_cell(
     ego = np.zeros((E, eng.num_agents), np.bool_)
     ego[envs, ego_car] = True
     eng.alpha[...] = traffic.alpha
+    if traffic.alpha_range is not None:  # drawn from the maps' seeds: alike for every ego
+        rng = np.random.default_rng([0xA1FA, *(int(m.seed) for m in maps)])
+        eng.alpha[...] = rng.uniform(*traffic.alpha_range, size=eng.alpha.shape)
     eng.alpha[ego] = 1.0  # unused: no method's ego takes a personality input
     who = np.where(ego, 0, 1)
-    driver = MixedDriver([ego_policy, traffic.policy], who)
+    rule = isinstance(traffic.policy, RuleDriver)
+    driver = MixedDriver([ego_policy] if rule else [ego_policy, traffic.policy], who)
     while True:
         st = eng.status[envs, ego_car]
         if not ((st == codes.IN_PLAY) | (st == codes.PENDING)).any():
             break
-        driver.who = np.where(eng.status == codes.IN_PLAY, who, -1)  # only moving cars act
-        eng.step(driver(eng))
+        moving = eng.status == codes.IN_PLAY  # only moving cars act
+        driver.who = np.where(moving, who, -1)
+        acts = driver(eng)
+        if rule:
+            bg = moving & ~ego
+            acts[bg] = traffic.actions(eng, bg)
+        eng.step(acts)
     st = eng.status[envs, ego_car]
     counts = {codes.OUTCOME_NAMES[c]: int((st == c).sum()) for c in codes.ENDED}
     on_road = eng.outcome_step[envs, ego_car] - eng.start_step[envs, ego_car]
@@ -125,8 +136,13 @@ METRICS = {
 
 
 def is_personality(traffic: str) -> bool:
-    """An evaluation traffic of the personality grid ("0.2"), not a baseline's."""
-    return traffic not in BASELINES
+    """An evaluation traffic of the personality grid ("0.2"), not a baseline's nor a
+    held-out partner's ("base 0.5", "rule timid", ...)."""
+    try:
+        float(traffic)
+    except ValueError:
+        return False
+    return True
 
 
 def label(method: str, mode: str) -> str:
@@ -210,7 +226,7 @@ def table1_tables(rows: Sequence[dict], metric: str = "success") -> list[TextTab
         sub = [r for r in rows if int(r["level"]) == lv]
         traffic = list(dict.fromkeys(str(r["traffic"]) for r in sub))
         pers = [t for t in traffic if is_personality(t)]
-        base = [t for t in traffic if not is_personality(t)]
+        base = [t for t in traffic if t in BASELINES]
         eps = sorted({int(r["episodes"]) for r in sub})
         seeds = sorted({int(r["seeds"]) for r in sub})
         caption = (f"Level {lv}: {METRICS[metric]}; {'/'.join(map(str, eps))} held-out "
@@ -247,7 +263,7 @@ def ablation_tables(rows: Sequence[dict]) -> list[TextTable]:
         for mode in MODES:
             learners = [rs for (_, m), rs in groups.items() if m == mode]
             for rs in learners + ([warm] if learners and warm else []):
-                base = [float(r["success"]) for r in rs if not is_personality(str(r["traffic"]))]
+                base = [float(r["success"]) for r in rs if str(r["traffic"]) in BASELINES]
                 lines.append((
                     "nothing: the warm start" if rs is warm else str(rs[0]["train_traffic"]),
                     mode, _mean_cell(seed_means(rs)), _paired(groups.get(("ours", mode)), rs),
@@ -262,6 +278,160 @@ def ablation_tables(rows: Sequence[dict]) -> list[TextTable]:
                    "efficiency", "seeds")  # fmt: skip
         out.append(TextTable(lv, f"Level {lv}", headers, tuple(lines), names=2))
     return out
+
+
+# ---------------------------------------------------------------------------- cross-play
+def _by_seed(r: dict) -> list[float]:
+    return [float(x) for x in str(r["success_by_seed"]).split()]
+
+
+def group_scores(rs: Sequence[dict], groups: Sequence[str]) -> tuple[list[str], np.ndarray]:
+    """The partners of ``groups`` that one row (a method and mode of a level: ``rs``, one
+    dict per partner) met, sorted by name, and their success per training seed, (seeds,
+    partners)."""
+    got = sorted((str(r["traffic"]), _by_seed(r)) for r in rs if r.get("group") in groups)
+    if not got:
+        return [], np.zeros((0, 0))
+    return [n for n, _ in got], np.array([v for _, v in got]).T
+
+
+def held_out_seed_means(rs: Sequence[dict]) -> np.ndarray:
+    """Per training seed, the held-out success of one row: the mean over the held-out
+    groups it met of each group's mean over its partners (each group weighs the same,
+    however many partners it has); empty if it met none."""
+    per_group = [group_scores(rs, [g])[1].mean(1) for g in HELD_OUT
+                 if any(r.get("group") == g for r in rs)]  # fmt: skip
+    return np.mean(per_group, 0) if per_group else np.zeros(0)
+
+
+def comparisons(rows: Sequence[dict], delta: float = 0.05) -> list[dict]:
+    """Ours (each mode) against every other row of its level on the held-out partners (the
+    egos of its mode, the self-play baselines and the untrained warm start),
+    paired by training seed (the same warm start and maps): the mean difference of
+    :func:`held_out_seed_means` with its t interval, the paired t test's p, Holm's p over
+    the level's comparisons (both modes), the probability of improvement P(ours > it) over
+    the held-out cells (seeds x partners) with its paired stratified bootstrap interval,
+    the differences' standard deviation, the seeds needed to detect ``delta`` at 80 %
+    power (:func:`~pemn_datagen.stats.seeds_needed`) and the smallest difference the study's
+    seeds detect at 80 % power."""
+    from ..stats import (
+        detectable_difference,
+        holm,
+        paired_t_pvalue,
+        probability_of_improvement,
+        seeds_needed,
+        stratified_bootstrap,
+        t_interval,
+    )
+
+    out: list[dict] = []
+    for lv in sorted({int(r["level"]) for r in rows}):
+        groups = _groups([r for r in rows if int(r["level"]) == lv])
+        level_rows: list[dict] = []
+        for mode in MODES:
+            ours = groups.get(("ours", mode))
+            if not ours or not len(held_out_seed_means(ours)):
+                continue
+            names, xo = group_scores(ours, HELD_OUT)
+            for (m, md), rs in groups.items():
+                if rs is ours or md not in (mode, SELF_PLAY, WARM_START):
+                    continue  # the other mode's rows are compared with the other mode's ours
+                if rs[0]["train_seeds"] != ours[0]["train_seeds"]:
+                    continue
+                names_r, xr = group_scores(rs, HELD_OUT)
+                if names_r != names:
+                    continue
+                d = held_out_seed_means(ours) - held_out_seed_means(rs)
+                n = len(d)
+                sd = float(np.std(d, ddof=1)) if n > 1 else math.nan
+                lo, hi = t_interval(d, bounds=(-1.0, 1.0))
+                poi, plo, phi = stratified_bootstrap(probability_of_improvement, xo, xr)
+                level_rows.append({
+                    "level": lv, "ours": label("ours", mode), "other": label(m, md),
+                    "seeds": n, "difference": float(d.mean()), "difference_lo": lo,
+                    "difference_hi": hi, "p": paired_t_pvalue(d),
+                    "poi": poi, "poi_lo": plo, "poi_hi": phi, "sd_difference": sd,
+                    "seeds_for_delta": seeds_needed(sd, delta) if n > 1 else None,
+                    "delta": delta,
+                    "detectable": detectable_difference(sd, n) if n > 1 else math.nan,
+                })  # fmt: skip
+        for row, p_holm in zip(level_rows, holm([r["p"] for r in level_rows]), strict=True):
+            row["p_holm"] = p_holm
+        out += level_rows
+    return out
+
+
+def cross_play_tables(rows: Sequence[dict]) -> list[TextTable]:
+    """Per level, every row (what it trained against, its mode) against every evaluation
+    partner group: the held-out mean first (the headline: mean over seeds of
+    :func:`held_out_seed_means`, with the t interval over seeds), the interquartile mean of
+    the held-out cells (seeds x partners) with its stratified bootstrap interval, then each
+    group's success (mean over its partners and seeds)."""
+    from ..stats import iqm, stratified_bootstrap
+
+    out = []
+    for lv in sorted({int(r["level"]) for r in rows}):
+        sub = [r for r in rows if int(r["level"]) == lv]
+        present = [g for g in ("grid", "baselines", *HELD_OUT)
+                   if any(r.get("group") == g for r in sub)]  # fmt: skip
+        if not any(g in HELD_OUT for g in present):
+            continue
+        lines = []
+        for (m, mode), rs in _groups(sub).items():
+            held = held_out_seed_means(rs)
+            _, x = group_scores(rs, HELD_OUT)
+            v, lo, hi = stratified_bootstrap(iqm, x)
+            iq = _fmt(v) if lo == hi else f"{v:.2f} [{lo:.2f}, {hi:.2f}]"
+            cells = [_fmt(float(group_scores(rs, [g])[1].mean())) for g in present]
+            lines.append((label(m, mode), str(rs[0]["train_traffic"]),
+                          _mean_cell(held.tolist()), iq, *cells, str(rs[0]["seeds"])))  # fmt: skip
+        seeds = sorted({int(r["seeds"]) for r in sub})
+        caption = (f"Level {lv}: success against each evaluation partner group (rows: what the "
+                   f"ego trained against; held out: {', '.join(HELD_OUT)}, never a training "
+                   "partner of any row). Held-out mean: the mean of the held-out groups' "
+                   "means, over seeds, with the 95 % t interval over "
+                   f"{'/'.join(map(str, seeds))} seeds; IQM: the interquartile mean of the "
+                   "held-out cells (seeds x partners) with its 95 % stratified bootstrap "
+                   "interval")  # fmt: skip
+        headers = ("method", "trained against", "held-out mean", "held-out IQM", *present,
+                   "seeds")  # fmt: skip
+        out.append(TextTable(lv, caption, headers, tuple(lines), names=2))
+    return out
+
+
+def comparison_tables(rows: Sequence[dict], comps: Sequence[dict] | None = None) -> list[TextTable]:
+    """:func:`comparisons` as a table per level."""
+    comps = comparisons(rows) if comps is None else comps
+    out = []
+    for lv in sorted({int(c["level"]) for c in comps}):
+        lines = []
+        for c in (c for c in comps if int(c["level"]) == lv):
+            diff = "{:+.2f}".format(c["difference"])
+            if not math.isnan(c["difference_lo"]):
+                diff += " [{:+.2f}, {:+.2f}]".format(c["difference_lo"], c["difference_hi"])
+            poi = _fmt(c["poi"]) if c["poi_lo"] == c["poi_hi"] else (
+                f"{c['poi']:.2f} [{c['poi_lo']:.2f}, {c['poi_hi']:.2f}]")  # fmt: skip
+            need = "–" if c["seeds_for_delta"] is None else str(c["seeds_for_delta"])
+            lines.append((c["ours"], c["other"], diff, _p(c["p"]), _p(c["p_holm"]), poi,
+                          _fmt(c["sd_difference"]), need, _fmt(c["detectable"]),
+                          str(c["seeds"])))  # fmt: skip
+        delta = comps[0]["delta"]
+        caption = (f"Level {lv}: ours minus each row on the held-out partners, paired by seed "
+                   "and maps (mean difference with its 95 % t interval; p: paired t test, "
+                   "two-sided; Holm: adjusted over this level's comparisons); P(ours > it): "
+                   "probability of improvement over the held-out cells with its 95 % paired "
+                   "stratified bootstrap interval; sd: of the per-seed differences; seeds "
+                   f"needed to detect {delta:.2f} at 80 % power (paired t, alpha 0.05), and "
+                   "the smallest difference these seeds detect so")  # fmt: skip
+        headers = ("ours", "against", "ours minus it (held-out)", "p", "p (Holm)",
+                   "P(ours > it)", "sd", f"seeds for {delta:.2f}", "detectable",
+                   "seeds")  # fmt: skip
+        out.append(TextTable(lv, caption, headers, tuple(lines), names=2))
+    return out
+
+
+def _p(p: float) -> str:
+    return "–" if p is None or math.isnan(p) else (f"{p:.3f}" if p >= 0.001 else "<0.001")
 
 
 def markdown(rows: Sequence[dict], metric: str = "success") -> str:
@@ -304,6 +474,11 @@ def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
         parts.append(markdown(rows, metric))
     parts.append("## Ablation: what the ego trained against\n")
     parts.append(ablation_markdown(rows))
+    cross = cross_play_tables(rows)
+    if cross:
+        parts.append("## Cross-play: training traffic against held-out partners\n")
+        parts += [t.markdown() for t in cross]
+        parts += [t.markdown() for t in comparison_tables(rows)]
     return "\n".join(parts)
 
 

@@ -1,8 +1,26 @@
-"""The background traffic an ego drives against (a population policy, or recorded episodes
-replayed), and the checks of the dataset it comes from."""
+"""The background traffic an ego drives against (a population policy, the rule driver, or
+recorded episodes replayed), the held-out partners of its evaluation, and the checks of the
+dataset it comes from.
+
+The evaluation's partners come in groups (:data:`EVAL_GROUPS`). Two are traffic that some
+row of the study trains against: ``grid`` (each personality's PeMN policy) and ``baselines``
+(each baseline's checkpoint). The others are held out, never a training traffic of any row
+(:func:`check_held_out` proves it partner by partner, see :func:`partner_id`):
+
+- ``off-grid``: the conditioned PeMN base driven at the alphas halfway between the grid's
+  (0.1, 0.3, ..., 0.9 on the default grid), personalities no pair was trained or recorded at;
+- ``mixed``: the conditioned base with each background car's alpha drawn uniformly in
+  [0, 1] per episode (off the grid almost surely; on a level with several cars per end,
+  mixed pairs among the background cars);
+- ``rule-perturbed``: the rule driver with parameters outside the range that the
+  personality prior spans over alpha in [0, 1] (:data:`RULE_VARIANTS`);
+- ``erratic``: a stress partner, the prior's rule driver (alpha 0.5) that brakes late and
+  hesitates at random (:class:`ErraticDriver`).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -14,9 +32,10 @@ from ..config import Spec
 from ..data.logs import dataset_spec
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
+from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.replay import ReplayError
-from ..sim.rule import RuleDriver, prior_config
+from ..sim.rule import RuleConfig, RuleDriver, prior_config
 
 MODES = ("replay", "reactive")
 BASELINES = ("ippo", "mappo", "mfpo")
@@ -82,10 +101,12 @@ class Traffic:
     """One kind of background traffic: a population policy (or the rule driver) and the
     personality it is given."""
 
-    name: str  # "0.2" (a personality of the grid), "ippo", "mappo", "mfpo" or "rule 0.2"
+    name: str  # "0.2" (a personality of the grid), "ippo", "mappo", "mfpo", "rule 0.2", ...
     policy: Policy | RuleDriver
     alpha: float  # the background cars' personality input and mixing (1.0: baselines)
     checkpoint: str  # the population job directory the policy comes from ("rule": none)
+    alpha_range: tuple[float, float] | None = None  # if set: each background car's alpha
+    # drawn uniformly in it per episode instead of ``alpha``
 
     def actions(self, eng: NarrowRoadEngine, cars: np.ndarray) -> np.ndarray:
         """The actions of the (E, A) mask ``cars`` of the engine, (n, 2)."""
@@ -211,3 +232,186 @@ def _restart(eng: NarrowRoadEngine, envs: np.ndarray, maps: Sequence[RoadMap] | 
     mask = np.zeros(eng.num_envs, np.bool_)
     mask[envs] = True
     eng._reset_kernel(mask)
+
+
+# ---------------------------------------------------------------------------- held-out partners
+TRAIN_GROUPS = ("grid", "baselines")  # evaluation partners that some row trains against
+HELD_OUT = ("off-grid", "mixed", "rule-perturbed", "erratic")  # partners no row trains against
+EVAL_GROUPS = (*TRAIN_GROUPS, *HELD_OUT)
+
+
+def _rule_timid(prior: RuleConfig) -> RuleConfig:
+    """Gives way with 5 s to spare (the prior: at most 2 s), cruises at 5.5 m/s (the prior:
+    7 - 9 m/s on its 8 m/s base) and keeps a 14 m gap; alpha plays no part."""
+    return dataclasses.replace(prior, personality=0.0, time_margin_s=5.0, cruise_mps=5.5,
+                               follow_gap_m=14.0)  # fmt: skip
+
+
+def _rule_pushy(prior: RuleConfig) -> RuleConfig:
+    """Driven at alpha 1: gives way only if the oncoming car is 7 s behind its own exit
+    (margin 2 - 9 = -7 s; the prior: -4 s at its most selfish), holds its right of way until
+    an oncoming car is 35 m in (the prior: 20 m) and cruises at 10.4 m/s (the prior: 9)."""
+    return dataclasses.replace(prior, personality=1.0, margin_span_s=9.0, commit_span_m=35.0,
+                               cruise_span=0.6)  # fmt: skip
+
+
+RULE_VARIANTS = {"rule timid": (_rule_timid, 0.0), "rule pushy": (_rule_pushy, 1.0)}
+"""The ``rule-perturbed`` partners: name -> (the prior's config -> the variant's, alpha)."""
+
+
+def rule_behaviour(cfg: RuleConfig, alpha: float) -> dict[str, float]:
+    """What a rule driver of personality ``alpha`` does (see ``RuleConfig.personality``): its
+    give-way margin [s], its hold on its right of way [m] and its cruise speed [m/s]."""
+    p = cfg.personality
+    return {
+        "margin_s": cfg.time_margin_s - p * cfg.margin_span_s * alpha,
+        "commit_m": p * cfg.commit_span_m * alpha,
+        "cruise_mps": cfg.cruise_mps * (1.0 + p * cfg.cruise_span * (alpha - 0.5)),
+    }
+
+
+def prior_range(prior: RuleConfig) -> dict[str, tuple[float, float]]:
+    """The range of each of :func:`rule_behaviour`'s quantities that the personality prior
+    spans over alpha in [0, 1] (each is linear in alpha: its ends)."""
+    ends = [rule_behaviour(prior, a) for a in (0.0, 1.0)]
+    return {k: (min(e[k] for e in ends), max(e[k] for e in ends)) for k in ends[0]}
+
+
+class ErraticDriver(RuleDriver):
+    """The rule driver, erratic: it brakes late (it plans its stops at ``late_brake`` times
+    the config's comfortable deceleration, so it starts braking later and harder) and
+    hesitates at random (a moving car in play starts, with probability ``p_hesitate`` a step,
+    a hesitation of ``hesitate_steps`` steps, drawn uniformly, in which it brakes fully).
+    Its draws come from ``seed`` (the same stream for every ego it meets)."""
+
+    def __init__(
+        self,
+        config: RuleConfig,
+        late_brake: float = 2.0,
+        p_hesitate: float = 0.02,
+        hesitate_steps: tuple[int, int] = (10, 30),
+        seed: int = 0,
+    ):
+        super().__init__(dataclasses.replace(config, decel=config.decel * late_brake))
+        self.late_brake, self.p_hesitate = late_brake, p_hesitate
+        self.hesitate_steps = hesitate_steps
+        self.seed = seed
+        self._rng = np.random.default_rng([seed, 0xE77])
+        self._left: np.ndarray | None = None  # (E, A) steps of hesitation left
+
+    def __call__(self, eng: NarrowRoadEngine) -> np.ndarray:
+        out = super().__call__(eng).copy()
+        shape = (eng.num_envs, eng.num_agents)
+        if self._left is None or self._left.shape != shape:
+            self._left = np.zeros(shape, np.int64)
+        moving = (eng.status == codes.IN_PLAY) & (np.abs(eng.kin[..., 3]) > 0.5)
+        lo, hi = self.hesitate_steps
+        start = (self._rng.random(shape) < self.p_hesitate) & moving & (self._left == 0)
+        self._left[start] = self._rng.integers(lo, hi + 1, size=int(start.sum()))
+        held = self._left > 0
+        out[held, 0] = -1.0  # full brake; steering as the rule driver's
+        self._left[held] -= 1
+        return out
+
+    def describe(self) -> str:
+        """Its parameters, for its :func:`partner_id`."""
+        lo, hi = self.hesitate_steps
+        return (f"late_brake={self.late_brake:g},p_hesitate={self.p_hesitate:g},"
+                f"hesitate={lo}-{hi},seed={self.seed}")  # fmt: skip
+
+
+def off_grid_alphas(alphas: Sequence[float]) -> list[float]:
+    """The alphas halfway between neighbours of the grid ``alphas`` (sorted)."""
+    a = sorted(float(x) for x in alphas)
+    return [round((x + y) / 2, 6) for x, y in zip(a, a[1:], strict=False)]
+
+
+def base_policy(root: str | os.PathLike[str], spec: Spec, level: int) -> tuple[Policy, str]:
+    """The level's personality-conditioned PeMN base (never a pair's fine-tune) and its job
+    directory's name."""
+    from ..rl.checkpoints import load_policy
+    from ..rl.jobs import Job, job_dir, job_key
+
+    base = Job(level, "pemn", None, spec.training.budget_agent_steps)
+    d = job_dir(Path(root), base, job_key(spec, base, None))
+    if not (d / "job.json").is_file():
+        raise EgoError(f"{d}: level {level} has no trained PeMN base; run `pemn-datagen build` "
+                       "for this dataset")  # fmt: skip
+    return load_policy(d), d.name
+
+
+def held_out_traffic(
+    root: str | os.PathLike[str], spec: Spec, level: int, groups: Sequence[str] = HELD_OUT
+) -> list[tuple[str, Traffic]]:
+    """The held-out partners of ``groups`` (see the module docstring) as (group, traffic)."""
+    for g in groups:
+        if g not in HELD_OUT:
+            raise EgoError(f"held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)}")
+    prior = prior_config(spec.training.bc_prior, level)
+    out: list[tuple[str, Traffic]] = []
+    if "off-grid" in groups or "mixed" in groups:
+        base, ckpt = base_policy(root, spec, level)
+        if "off-grid" in groups:
+            out += [("off-grid", Traffic(f"base {a:g}", base, a, ckpt))
+                    for a in off_grid_alphas(spec.personality.alphas)]  # fmt: skip
+        if "mixed" in groups:
+            out.append(("mixed", Traffic("base mixed", base, 0.5, ckpt, (0.0, 1.0))))
+    if "rule-perturbed" in groups:
+        for name, (make, alpha) in RULE_VARIANTS.items():
+            out.append(("rule-perturbed", Traffic(name, RuleDriver(make(prior)), alpha, RULE)))
+    if "erratic" in groups:
+        out.append(("erratic", Traffic("erratic", ErraticDriver(prior), 0.5, RULE)))
+    return out
+
+
+def partner_id(tr: Traffic) -> str:
+    """What makes a partner the partner it is: a policy's checkpoint (and, if conditioned,
+    the alpha it is given), a rule driver's parameters (and its alpha, if it has a
+    personality); two traffics drive alike if and only if their ids are equal."""
+    if tr.alpha_range is not None:
+        at = f"@U[{tr.alpha_range[0]:g},{tr.alpha_range[1]:g}]"
+    else:
+        at = f"@{tr.alpha:.4f}"
+    if isinstance(tr.policy, RuleDriver):
+        return _rule_id(tr.policy, at)
+    return tr.checkpoint + (at if tr.policy.conditioned else "")
+
+
+def _rule_id(driver: RuleDriver, at: str) -> str:
+    cfg = driver.config
+    out = "rule[" + ",".join(f"{v:.6g}" for v in cfg.vector()) + "]"
+    if isinstance(driver, ErraticDriver):
+        out = f"erratic[{driver.describe()}]" + out
+    return out + (at if cfg.personality > 0 else "")
+
+
+def recorded_partner_ids(
+    root: str | os.PathLike[str], spec: Spec, level: int, name: str
+) -> set[str]:
+    """The :func:`partner_id` of every car in the recorded train-split episodes of training
+    traffic ``name`` (what a replay ego of that traffic may replay): the checkpoint (and
+    alpha) of a policy's car, the prior's rule driver (and alpha) of a rule car."""
+    import polars as pl
+
+    from ..data.schema import level_dir
+
+    check_train_traffic(spec, name)
+    folder = Path(root) / "episodes" / level_dir(level)
+    eps = (
+        pl.scan_parquet(str(folder / "*.parquet"), hive_partitioning=False)
+        .filter((pl.col("split") == "train") & pl.col("scene_id").is_null() & traffic_filter(name))
+        .select("episode_id")
+    )
+    agents = pl.scan_parquet(str(Path(root) / "agents" / level_dir(level) / "*.parquet"),
+                             hive_partitioning=False)  # fmt: skip
+    cars = (agents.join(eps, on="episode_id").filter(pl.col("present"))
+            .select("policy", "checkpoint", "alpha").unique().collect())  # fmt: skip
+    rule = RuleDriver(prior_config(spec.training.bc_prior, level))
+    out = set()
+    for policy, ckpt, alpha in cars.iter_rows():
+        at = f"@{float(alpha):.4f}" if alpha is not None else ""
+        if policy == RULE:
+            out.add(_rule_id(rule, at))
+        else:
+            out.add(str(ckpt) + (at if policy == "pemn" else ""))
+    return out

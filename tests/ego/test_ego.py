@@ -204,9 +204,12 @@ def study(dataset):
     return G.ego_study(dataset, None, **STUDY)
 
 
+HELD_OUT_NAMES = {"base 0.5", "base mixed", "rule timid", "rule pushy", "erratic"}
+
+
 def test_study_has_every_row_at_one_budget(dataset, study):
     rows, record = study
-    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"}
+    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"} | HELD_OUT_NAMES
     methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play"),
                ("clone", "warm-start")}  # fmt: skip
     methods |= {(m, mode) for mode in ("replay", "reactive")
@@ -243,8 +246,12 @@ def test_study_has_every_row_at_one_budget(dataset, study):
 
 def test_study_reuses_its_jobs_and_is_deterministic(dataset, study):
     rows, record = study
+    jobs = [dataset / r["dir"] / ("bc.json" if r["mode"] == "warm-start" else "job.json")
+            for r in record["runs"]]  # fmt: skip
+    mtimes = [p.stat().st_mtime_ns for p in jobs]
     again, record2 = G.ego_study(dataset, None, **STUDY)
     assert again == rows and record2["runs"] == record["runs"]
+    assert [p.stat().st_mtime_ns for p in jobs] == mtimes  # every job reused, none retrained
     assert record2["seconds"]["egos"] < record["seconds"]["egos"]
 
 
@@ -273,6 +280,119 @@ def test_study_tables(study, tmp_path):
     want = float(np.mean(per_seed("ours", "replay") - per_seed("ego-rule", "replay")))
     assert line.split(" | ")[3].split(" ")[0] == f"{want:+.2f}"
     assert "| grid | replay |" in text and "ours minus it, paired by seed" in text
+
+
+# ------------------------------------------------------------------ held-out partners
+def _runs(record: dict) -> list:
+    """The study's runs, from its record."""
+    return [G.Run(r["level"], r["mode"], r["traffic"], r["seed"],
+                  r["method"] if r["mode"] == "self-play" else "mappo")
+            for r in record["runs"]]  # fmt: skip
+
+
+def test_held_out_partners_drive_and_no_run_trained_against_them(dataset, study, smoke):
+    """Every held-out group drives every run of the study, and none of its partners is a
+    training partner of any run (the check has teeth: the grid's partners are)."""
+    rows, record = study
+    pop = G.population_spec(dataset)
+    for group in G.HELD_OUT:
+        got = [r for r in rows if r["group"] == group]
+        assert got and {(r["method"], r["mode"]) for r in got} == {
+            (r["method"], r["mode"]) for r in rows
+        }, group
+        for r in got:
+            outcomes = ("collision", "offroad", "deadlock", "timeout")
+            assert r["success"] + sum(r[k] for k in outcomes) == pytest.approx(1.0)
+            assert r["ego_minutes"] > 0  # the ego drove
+    held = {pid for group in record["held_out"]["1"].values() for pid in group}
+    assert len(held) == len(HELD_OUT_NAMES)  # five partners, five ids
+    trained: set[str] = set()
+    for run, meta in zip(_runs(record), record["runs"], strict=True):
+        trained |= G.training_partner_ids(dataset, pop, run, dataset / meta["dir"])
+    assert not held & trained, held & trained
+    grid = {G.partner_id(t) for g, t in G.eval_partners(dataset, 1, ()) if g == "grid"}
+    assert grid and grid <= trained
+    # the driver moved off the grid is not on it
+    assert G.off_grid_alphas(smoke.personality.alphas) == [0.5]
+    assert G.off_grid_alphas([0.0, 0.2, 0.4, 0.6, 0.8, 1.0]) == [0.1, 0.3, 0.5, 0.7, 0.9]
+
+
+def test_a_held_out_partner_that_a_run_trained_against_is_an_error(dataset, study, monkeypatch):
+    _, record = study
+    runs = _runs(record)
+    dirs = {r: str(dataset / m["dir"]) for r, m in zip(runs, record["runs"], strict=True)}
+    pop = G.population_spec(dataset)
+    [(_, base)] = [(g, t) for g, t in G.held_out_traffic(dataset, pop, 1, ["off-grid"])]
+    from pemn_datagen.ego import study as S
+
+    real = S.training_partner_ids
+    monkeypatch.setattr(S, "training_partner_ids",
+                        lambda *a: real(*a) | {G.partner_id(base)})  # fmt: skip
+    with pytest.raises(G.EgoError, match=r"held-out partner 'base 0.5' \(off-grid\)"):
+        S.check_held_out(dataset, pop, runs, dirs)
+
+
+def test_rule_variants_lie_beyond_the_prior(smoke):
+    from pemn_datagen.sim.rule import prior_config
+
+    prior = prior_config(smoke.training.bc_prior, 1)
+    span = G.prior_range(prior)
+    assert span["margin_s"] == (-4.0, 2.0) and span["commit_m"] == (0.0, 20.0)
+    for name, (make, alpha) in G.RULE_VARIANTS.items():
+        did = G.rule_behaviour(make(prior), alpha)
+        outside = [k for k, (lo, hi) in span.items() if not lo <= did[k] <= hi]
+        assert len(outside) >= 2, (name, did)
+
+
+def test_erratic_driver_brakes_late_and_hesitates(dataset, smoke):
+    from pemn_datagen.sim.engine import NarrowRoadEngine
+    from pemn_datagen.sim.rule import RuleDriver, prior_config
+
+    prior = prior_config(smoke.training.bc_prior, 1)
+    erratic = G.ErraticDriver(prior, p_hesitate=0.2, seed=1)
+    assert erratic.config.decel == 2 * prior.decel
+    plain = RuleDriver(erratic.config)  # the same late braking, no hesitation
+    from pemn_datagen.sim.rollout import held_out_maps
+
+    eng = NarrowRoadEngine(smoke, 1, 4, threads=1)
+    eng.reset(maps=held_out_maps(smoke, 1, 4))
+    held = 0
+    for _ in range(60):
+        a, b = erratic(eng), plain(eng)
+        moving = eng.status == codes.IN_PLAY
+        differ = moving & (a != b).any(-1)
+        assert (a[differ, 0] == -1.0).all() and (a[..., 1] == b[..., 1]).all()
+        held += int(differ.sum())
+        eng.step(a)
+    assert held > 10
+
+
+def test_cross_play_table(study):
+    """Rows: every (method, mode) of the level; columns: the held-out mean (the headline),
+    its IQM, then each partner group; and ours against each row of its mode, the self-play
+    baselines and the warm start."""
+    rows, record = study
+    [table] = G.cross_play_tables(rows)
+    groups = ["grid", "baselines", *G.HELD_OUT]
+    assert table.headers == ("method", "trained against", "held-out mean", "held-out IQM",
+                             *groups, "seeds")  # fmt: skip
+    assert len(table.rows) == len({(r["method"], r["mode"]) for r in rows}) == 12
+    ours = next(t for t in table.rows if t[0] == "ours (replay)")
+    held = [r for r in rows if r["method"] == "ours" and r["mode"] == "replay"
+            and r["group"] in G.HELD_OUT]  # fmt: skip
+    per_group = [np.mean([np.mean([float(x) for x in r["success_by_seed"].split()])
+                          for r in held if r["group"] == g]) for g in G.HELD_OUT]  # fmt: skip
+    assert ours[2].split(" ")[0] == f"{np.mean(per_group):.2f}"
+    comps = record["comparisons"]
+    # per mode: the 3 other egos of that mode, 3 self-play baselines, the warm start
+    assert len(comps) == 2 * 7
+    assert {c["other"] for c in comps if c["ours"] == "ours (replay)"} == {
+        "ego-0.0 (replay)", "ego-rule (replay)", "ego-mfpo (replay)", "ippo (self-play)",
+        "mappo (self-play)", "mfpo (self-play)", "clone (warm-start)"}  # fmt: skip
+    for c in comps:
+        assert c["p_holm"] >= c["p"] and c["seeds"] == 2 and 0 <= c["poi"] <= 1
+    [ctable] = G.comparison_tables(rows, comps)
+    assert len(ctable.rows) == len(comps)
 
 
 def test_missing_inputs_are_clear_errors(dataset, tmp_path):
@@ -317,8 +437,11 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     assert "| ours (replay) |" in r.stdout and out.with_suffix(".md").is_file()
     with out.open() as f:
         rows = list(csv.DictReader(f))
-    # the three baselines, the warm start and ours, against 5 traffics
-    assert len(rows) == 5 * 5 and {r["level"] for r in rows} == {"1"}
+    # the three baselines, the warm start and ours, against 5 traffics and 5 held-out partners
+    assert len(rows) == 5 * 10 and {r["level"] for r in rows} == {"1"}
+    assert "## Cross-play: training traffic against held-out partners" in r.stdout
+    r = run("eval", dataset.name, "--level", "1", "--held-out", "chaos")
+    assert r.exit_code != 0 and "unknown partner group 'chaos'" in r.output
     assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
 
 
