@@ -1171,8 +1171,9 @@ def ego_eval(
     held_out: Annotated[
         list[str] | None,
         typer.Option(
-            help="Held-out partner groups (default all: off-grid, mixed, rule-perturbed, "
-            "erratic; none: Table 1's partners only)"
+            help="Held-out partner groups (default: off-grid, mixed, rule-perturbed, "
+            "erratic; other-seed also trains a population of another seed; none: Table 1's "
+            "partners only)"
         ),
     ] = None,
     out: Annotated[Path | None, _table_out("DATASET/ego/table.csv")] = None,
@@ -1197,6 +1198,7 @@ def ego_eval(
     [bold]pemn-datagen ego eval datasets/level1-6 --level 1 --train-seed 0 --episodes 50[/bold]
     """
     from .ego import (
+        DEFAULT_HELD_OUT,
         HELD_OUT,
         MODES,
         PAPER_LEVELS,
@@ -1208,7 +1210,7 @@ def ego_eval(
     )
 
     s = _ego_spec(dataset, set_)
-    groups = list(HELD_OUT) if not held_out else [g for g in held_out if g != "none"]
+    groups = list(DEFAULT_HELD_OUT) if not held_out else [g for g in held_out if g != "none"]
     for g in groups:
         if g not in HELD_OUT:
             _fail(f"--held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)} or none")

@@ -8,6 +8,7 @@ interquartile mean, stratified bootstrap intervals and the probability of improv
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -85,9 +86,11 @@ def t_sf(x: float, df: int) -> float:
     return tail if x > 0 else 1.0 - tail
 
 
+@functools.cache
 def t_quantile(p: float, df: int) -> float:
     """Student's t quantile: the x with P(T <= x) = p for T with ``df`` degrees of freedom
-    (0.5 < p < 1), by bisection on :func:`t_sf`."""
+    (0.5 < p < 1), by bisection on :func:`t_sf` (kept per (p, df): a table asks for the
+    same few many times)."""
     if not 0.5 < p < 1 or df < 1:
         raise ValueError(f"t_quantile: need 0.5 < p < 1 and df >= 1, got p={p}, df={df}")
     lo, hi = 0.0, 1.0
@@ -194,11 +197,15 @@ def iqm(scores) -> float:
     middle 50 %, floor(n / 4) values cut at each end of the sorted values (as
     ``scipy.stats.trim_mean(x, 0.25)`` and ``rliable.metrics.aggregate_iqm``); robust to a
     run that failed outright, less noisy than the median."""
-    x = np.sort(np.asarray(scores, float).ravel())
-    if len(x) == 0:
-        return math.nan
-    cut = int(0.25 * len(x))
-    return float(x[cut : len(x) - cut].mean())
+    x = np.asarray(scores, float).ravel()
+    return float(iqm_batch(x[None])[0]) if len(x) else math.nan
+
+
+def iqm_batch(scores: np.ndarray) -> np.ndarray:
+    """:func:`iqm` of each ``scores[b]``, (B, ...) -> (B,)."""
+    x = np.sort(scores.reshape(len(scores), -1), axis=1)
+    cut = int(0.25 * x.shape[1])
+    return x[:, cut : x.shape[1] - cut].mean(1)
 
 
 def probability_of_improvement(x, y) -> float:
@@ -208,9 +215,13 @@ def probability_of_improvement(x, y) -> float:
     x, y = np.atleast_2d(np.asarray(x, float)), np.atleast_2d(np.asarray(y, float))
     if x.shape[1] != y.shape[1]:
         raise ValueError(f"probability_of_improvement: tasks differ, {x.shape} vs {y.shape}")
-    gt = (x[:, None, :] > y[None, :, :]).mean((0, 1))
-    eq = (x[:, None, :] == y[None, :, :]).mean((0, 1))
-    return float((gt + 0.5 * eq).mean())
+    return float(probability_of_improvement_batch(x[None], y[None])[0])
+
+
+def probability_of_improvement_batch(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`probability_of_improvement` of each (``x[b]``, ``y[b]``), (B, runs, tasks)."""
+    a, b = x[:, :, None, :], y[:, None, :, :]
+    return ((a > b).mean((1, 2)) + 0.5 * (a == b).mean((1, 2))).mean(1)
 
 
 def stratified_bootstrap(
@@ -221,30 +232,28 @@ def stratified_bootstrap(
     seed: int = 0,
     paired: bool = True,
 ) -> tuple[float, float, float]:
-    """``stat(*scores)`` and its percentile bootstrap interval, each array (runs, tasks)
+    """``stat`` of ``scores`` and its percentile bootstrap interval, each array (runs, tasks)
     resampled by the stratified bootstrap of Agarwal et al. 2021: runs drawn with
-    replacement within each task (column) separately. ``paired``: every array draws the
-    same run indices (their runs are paired, e.g. by training seed and evaluation maps),
-    else each its own. Returns (value, lo, hi); lo = hi = value for a single run."""
+    replacement within each task (column) separately. ``stat`` takes the arrays with a
+    leading axis of B resamples, (B, runs, tasks), and returns (B,) values
+    (:func:`iqm_batch`, :func:`probability_of_improvement_batch`). ``paired``: every array
+    draws the same run indices (their runs are paired, e.g. by training seed and evaluation
+    maps), else each its own. Returns (value, lo, hi); lo = hi = value for a single run."""
     arrs = [np.atleast_2d(np.asarray(s, float)) for s in scores]
-    value = float(stat(*arrs))
+    value = float(stat(*(a[None] for a in arrs))[0])
     runs = {a.shape[0] for a in arrs}
     if max(runs) < 2:
         return value, value, value
     if paired and len(runs) > 1:
         raise ValueError(f"stratified_bootstrap: paired arrays need as many runs, got {runs}")
     rng = np.random.default_rng(seed)
-    out = np.empty(reps)
-    for b in range(reps):
-        drawn = []
-        shared = None
-        for a in arrs:
-            n, t = a.shape
-            if not paired or shared is None:
-                idx = rng.integers(n, size=(n, t))
-                shared = idx
-            drawn.append(np.take_along_axis(a, shared, 0))
-        out[b] = stat(*drawn)
+    drawn, idx = [], None
+    for a in arrs:
+        n, t = a.shape
+        if not paired or idx is None:
+            idx = rng.integers(n, size=(reps, n, t))
+        drawn.append(np.take_along_axis(np.broadcast_to(a, (reps, n, t)), idx, 1))
+    out = stat(*drawn)
     tail = (1 - level) / 2 * 100
     lo, hi = np.percentile(out, [tail, 100 - tail])
     return value, float(lo), float(hi)

@@ -15,8 +15,10 @@ from pemn_datagen.stats import (
     detectable_difference,
     holm,
     iqm,
+    iqm_batch,
     paired_t_pvalue,
     probability_of_improvement,
+    probability_of_improvement_batch,
     ratio_rate,
     seeds_needed,
     stratified_bootstrap,
@@ -170,10 +172,18 @@ def test_iqm_and_probability_of_improvement():
 def test_stratified_bootstrap_resamples_runs_within_tasks():
     rng = np.random.default_rng(3)
     x = rng.normal(0.6, 0.05, (20, 4))
-    v, lo, hi = stratified_bootstrap(iqm, x, reps=500)
-    assert v == iqm(x) and lo < v < hi and hi - lo < 0.1
+    v, lo, hi = stratified_bootstrap(iqm_batch, x, reps=500)
+    assert v == pytest.approx(iqm(x)) and lo < v < hi and hi - lo < 0.1
+    # the spread of the resampled IQMs is the IQM's sampling spread (20 runs of 4 tasks)
+    draws = [iqm(rng.normal(0.6, 0.05, (20, 4))) for _ in range(300)]
+    assert hi - lo == pytest.approx(2 * 1.96 * np.std(draws), rel=0.35)
     # paired: the same runs drawn for both, so a constant shift stays exactly that
-    d, dlo, dhi = stratified_bootstrap(lambda a, b: float((a - b).mean()), x + 0.1, x, reps=200)
+    diff = lambda a, b: (a - b).mean((1, 2))  # noqa: E731
+    d, dlo, dhi = stratified_bootstrap(diff, x + 0.1, x, reps=200)
     assert d == pytest.approx(0.1) and dlo == pytest.approx(0.1) and dhi == pytest.approx(0.1)
-    one = stratified_bootstrap(iqm, x[:1])
+    _, ulo, uhi = stratified_bootstrap(diff, x + 0.1, x, reps=200, paired=False)
+    assert ulo < 0.1 - 1e-3 and uhi > 0.1 + 1e-3
+    p, plo, phi = stratified_bootstrap(probability_of_improvement_batch, x + 0.01, x, reps=200)
+    assert p == pytest.approx(probability_of_improvement(x + 0.01, x)) and plo < phi
+    one = stratified_bootstrap(iqm_batch, x[:1])
     assert one[0] == one[1] == one[2]

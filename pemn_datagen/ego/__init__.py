@@ -27,9 +27,13 @@ even episodes and from the right in odd ones; one batched engine per cell runs a
 episodes at once, on the same maps for every method. The methods: the baselines trained
 by self-play, ours, and the ablation (the same ego learner trained against one
 personality, the rule driver, or a baseline's traffic), all at the same budget and warm
-start, each over several training seeds. Metrics, of the ego car only: success (reached
-its goal) with a 95 % Wilson interval of the pooled episodes and a t interval over seeds,
-safety (1 - collision rate) and efficiency (N_success - N_failure) / T, with every
+start, each over several training seeds; then the cross-play view, every run against
+partners that no run trained against (``traffic.HELD_OUT``: the conditioned base off the
+grid, mixed personalities, perturbed and erratic rule drivers, optionally a population of
+another seed), with ours against each row paired by seed (Holm-corrected p, probability of
+improvement, the seeds a 0.05 difference needs). Metrics, of the ego car only: success
+(reached its goal) with a 95 % Wilson interval of the pooled episodes and a t interval over
+seeds, safety (1 - collision rate) and efficiency (N_success - N_failure) / T, with every
 non-goal outcome a failure and T the ego's summed driving time in minutes (from its entry
 to its outcome).
 
@@ -72,9 +76,11 @@ from .table import (
 )
 from .traffic import (
     BASELINES,
+    DEFAULT_HELD_OUT,
     EVAL_GROUPS,
     GRID,
     HELD_OUT,
+    HELD_OUT_SEED,
     MODES,
     PAPER_LEVELS,
     RULE,
@@ -83,6 +89,7 @@ from .traffic import (
     ErraticDriver,
     MixedDriver,
     Traffic,
+    held_out_population_spec,
     held_out_traffic,
     load_traffic,
     off_grid_alphas,
@@ -112,12 +119,13 @@ from .train import (
 )
 
 __all__ = [
-    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "EVAL_GROUPS", "GRID", "HELD_OUT",
-    "METRICS", "MODES", "PAPER_LEVELS", "PAPER_TABLE1", "RULE", "RULE_VARIANTS", "SEEDS",
-    "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv", "EgoError", "EgoPolicy", "EgoTrainer",
-    "ErraticDriver", "MixedDriver", "Run", "Traffic", "ablation_markdown", "check_held_out",
-    "comparison_tables", "comparisons", "cross_play_tables", "default_budget", "ego_dir",
-    "ego_key", "ego_name", "ego_study", "eval_partners", "held_out_traffic", "load_ego",
+    "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "DEFAULT_HELD_OUT", "EVAL_GROUPS", "GRID",
+    "HELD_OUT", "HELD_OUT_SEED", "METRICS", "MODES", "PAPER_LEVELS", "PAPER_TABLE1", "RULE",
+    "RULE_VARIANTS", "SEEDS", "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv", "EgoError",
+    "EgoPolicy", "EgoTrainer", "ErraticDriver", "MixedDriver", "Run", "Traffic",
+    "ablation_markdown", "check_held_out", "comparison_tables", "comparisons",
+    "cross_play_tables", "default_budget", "ego_dir", "ego_key", "ego_name", "ego_study",
+    "eval_partners", "held_out_population_spec", "held_out_traffic", "load_ego",
     "load_traffic", "markdown", "off_grid_alphas", "partner_id", "population_spec",
     "prior_range", "reactive_traffic", "recorded_partner_ids", "rule_behaviour", "run_cell",
     "seed_spec", "study_runs", "table_markdown", "traffic_filter", "traffic_name",

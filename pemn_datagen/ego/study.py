@@ -57,15 +57,20 @@ from ..stats import t_interval, wilson
 from .table import SELF_PLAY, WARM_START, CellResult, comparisons, run_cell
 from .traffic import (
     BASELINES,
+    DEFAULT_HELD_OUT,
     GRID,
     HELD_OUT,
+    HELD_OUT_SEED,
     MODES,
     PAPER_LEVELS,
     EgoError,
+    Traffic,
     _check_compatible,
     _check_root,
     _rule_id,
     check_train_traffic,
+    held_out_population_jobs,
+    held_out_population_spec,
     held_out_traffic,
     load_traffic,
     partner_id,
@@ -154,6 +159,15 @@ def _train_self_play(spec_dict: dict, root: str, level: int, algos: list[str]) -
     return {j.algo: str(dirs[f"level{level}/{j.name}"]) for j in jobs}
 
 
+def _train_held_out_population(spec_dict: dict, root: str, level: int) -> list[str]:
+    """The ``other-seed`` population of a level (``spec_dict``: its spec): its job dirs."""
+    from ..rl.population import train_population
+
+    spec = Spec.model_validate(spec_dict)
+    dirs = train_population(spec, Path(root), held_out_population_jobs(spec, level))
+    return [str(d) for d in dirs.values()]
+
+
 def _train_ego(spec_dict: dict, root: str, run: Run, budget: int, max_logs: int) -> str:
     spec = Spec.model_validate(spec_dict)
     d = train_ego(root, spec, run.level, run.mode, budget, run.seed, None, max_logs,
@@ -169,7 +183,7 @@ def _evaluate(
     episodes: int,
     seed: int,
     index: int,
-    held_out: Sequence[str] = HELD_OUT,
+    held_out: Sequence[str] = DEFAULT_HELD_OUT,
 ) -> list[tuple[str, str, str, dict[str, int], float]]:
     """One run (its job directory; None: the warm start of ``spec``'s seed) against every
     evaluation partner on the maps of its seed's index: (group, traffic, traffic checkpoint,
@@ -189,8 +203,8 @@ def _evaluate(
 
 
 def eval_partners(
-    root: str | os.PathLike[str], level: int, held_out: Sequence[str] = HELD_OUT
-) -> list[tuple[str, object]]:
+    root: str | os.PathLike[str], level: int, held_out: Sequence[str] = DEFAULT_HELD_OUT
+) -> list[tuple[str, Traffic]]:
     """Every evaluation partner of ``level`` as (group, :class:`~.traffic.Traffic`): the
     grid's personalities (``grid``), the baselines (``baselines``), then the held-out
     groups asked for."""
@@ -226,7 +240,7 @@ def check_held_out(
     pop: Spec,
     runs: Sequence[Run],
     dirs: dict[Run, str],
-    held_out: Sequence[str] = HELD_OUT,
+    held_out: Sequence[str] = DEFAULT_HELD_OUT,
 ) -> dict[int, dict[str, list[str]]]:
     """:class:`EgoError` if a held-out partner is among the training partners of any run
     (:func:`training_partner_ids`); else, per level, each held-out group's partner ids."""
@@ -262,7 +276,7 @@ def ego_study(
     eval_seed: int = 0,
     jobs: int = 2,
     progress: Callable[[str], None] | None = None,
-    held_out: Sequence[str] = HELD_OUT,
+    held_out: Sequence[str] = DEFAULT_HELD_OUT,
 ) -> tuple[list[dict], dict]:
     """Train every run of the study that is not trained yet (see the module docstring),
     evaluate them all, and return the table rows (one per level, method, mode and
@@ -273,11 +287,15 @@ def ego_study(
     the seed-0 baselines are the dataset's own); ``max_logs``: recorded episodes an ego
     replays (default: the fewest that any training traffic has, so that each has as many);
     ``held_out``: the held-out partner groups to evaluate against besides the training
-    traffic (``traffic.HELD_OUT``; none: Table 1's partners only)."""
+    traffic (``traffic.HELD_OUT``; none: Table 1's partners only; ``other-seed`` trains a
+    population of seed ``traffic.HELD_OUT_SEED`` first, reused when finished)."""
     if episodes < 1:
         raise EgoError(f"episodes: need at least 1, got {episodes}")
     if not seeds:
         raise EgoError("seeds: need at least one training seed")
+    for g in held_out:
+        if g not in HELD_OUT:
+            raise EgoError(f"held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)}")
     root = _check_root(Path(root))
     pop = population_spec(root, spec)
     spec = spec or pop
@@ -288,6 +306,9 @@ def ego_study(
     from ..rl.jobs import baseline_job
 
     budget = budget or baseline_job(pop, levels[0], "ippo").budget
+    if "other-seed" in held_out and HELD_OUT_SEED in {*seeds, pop.training.seed}:
+        raise EgoError(f"seeds: {HELD_OUT_SEED} is the held-out population's training seed; "
+                       "train the study on others")  # fmt: skip
     runs = study_runs(pop, levels, modes, traffics, seeds)
     if max_logs is None:
         replayed = sorted({r.traffic for r in runs if r.mode == "replay"})
@@ -324,6 +345,15 @@ def ego_study(
             for r in groups[key]:
                 dirs[r] = res[r.algo]
         t_self = time.perf_counter() - t0
+        pop_dirs: list[list[str]] = []
+        # the held-out population of another seed, one task per level (nothing else needs it)
+        if "other-seed" in held_out:
+            calls = [(held_out_population_spec(pop).model_dump(mode="json"), str(root), lv)
+                     for lv in levels]  # fmt: skip
+            names = [f"held-out population level {lv} seed {HELD_OUT_SEED}" for lv in levels]
+            pop_dirs = map_calls(pool, _train_held_out_population, calls,
+                                 report(names, "trained"))  # fmt: skip
+        t_pop = time.perf_counter() - t0 - t_self
         # 2. the egos (their warm start, the same clone of the seed, is fitted by now)
         egos = [r for r in runs if r.mode in MODES]
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r,
@@ -333,7 +363,7 @@ def ego_study(
         for r in runs:  # the warm start: its clone (fitted with the self-play baselines)
             if r.mode == WARM_START:
                 dirs[r] = str(warm_start_policy(root, seed_spec(spec, r.seed, budget), r.level)[1])
-        t_ego = time.perf_counter() - t0 - t_self
+        t_ego = time.perf_counter() - t0 - t_self - t_pop
         # 3. every run against every evaluation partner, none held out a training partner
         held_ids = check_held_out(root, pop, runs, dirs, held_out)
         index = {s: i for i, s in enumerate(seeds)}
@@ -341,7 +371,7 @@ def ego_study(
                   None if r.mode == WARM_START else dirs[r], episodes, eval_seed,
                   index[r.seed], list(held_out)) for r in runs]  # fmt: skip
         got = map_calls(pool, _evaluate, calls, report([name(r) for r in runs], "evaluated"))
-    t_eval = time.perf_counter() - t0 - t_self - t_ego
+    t_eval = time.perf_counter() - t0 - t_self - t_pop - t_ego
     cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}
     for r, res in zip(runs, got, strict=True):
         for group, name, ckpt, counts, seconds in res:
@@ -356,9 +386,11 @@ def ego_study(
         "warm_start": f"the level's plain rule-driver clone of training.seed s "
                       f"(warm_start: {spec.training.warm_start})",
         "anchor": {"self-play": spec.training.bc_anchor, "ego": 0.0},
-        "seconds": {"self_play": t_self, "egos": t_ego, "eval": t_eval,
+        "seconds": {"self_play": t_self, "held_out_population": t_pop, "egos": t_ego,
+                    "eval": t_eval,
                     "total": time.perf_counter() - t0},
         "held_out": {str(lv): g for lv, g in held_ids.items()},
+        "held_out_population": [str(Path(d).relative_to(root)) for ds in pop_dirs for d in ds],
         "comparisons": comparisons(rows),
         "runs": [{"level": r.level, "method": r.method, "mode": r.mode, "seed": r.seed,
                   "traffic": r.traffic,

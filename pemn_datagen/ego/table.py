@@ -92,7 +92,9 @@ def run_cell(
 ) -> CellResult:
     """One episode per map, all in one engine: the ego car (the first car of the left end in
     even episodes, of the right end in odd ones) driven by ``ego_policy``, every other car
-    by the traffic. Steps until every ego's episode has ended."""
+    by the traffic (a policy or a rule driver, each background car given the traffic's
+    alpha, or an alpha drawn in its ``alpha_range`` from the maps' seeds, the same draw for
+    every ego). Steps until every ego's episode has ended."""
     E = len(maps)
     eng = NarrowRoadEngine(spec, level, E, autoreset=False, threads=threads)
     eng.reset(maps=list(maps))
@@ -318,7 +320,7 @@ def comparisons(rows: Sequence[dict], delta: float = 0.05) -> list[dict]:
         detectable_difference,
         holm,
         paired_t_pvalue,
-        probability_of_improvement,
+        probability_of_improvement_batch,
         seeds_needed,
         stratified_bootstrap,
         t_interval,
@@ -345,7 +347,7 @@ def comparisons(rows: Sequence[dict], delta: float = 0.05) -> list[dict]:
                 n = len(d)
                 sd = float(np.std(d, ddof=1)) if n > 1 else math.nan
                 lo, hi = t_interval(d, bounds=(-1.0, 1.0))
-                poi, plo, phi = stratified_bootstrap(probability_of_improvement, xo, xr)
+                poi, plo, phi = stratified_bootstrap(probability_of_improvement_batch, xo, xr)
                 level_rows.append({
                     "level": lv, "ours": label("ours", mode), "other": label(m, md),
                     "seeds": n, "difference": float(d.mean()), "difference_lo": lo,
@@ -367,7 +369,7 @@ def cross_play_tables(rows: Sequence[dict]) -> list[TextTable]:
     :func:`held_out_seed_means`, with the t interval over seeds), the interquartile mean of
     the held-out cells (seeds x partners) with its stratified bootstrap interval, then each
     group's success (mean over its partners and seeds)."""
-    from ..stats import iqm, stratified_bootstrap
+    from ..stats import iqm_batch, stratified_bootstrap
 
     out = []
     for lv in sorted({int(r["level"]) for r in rows}):
@@ -380,7 +382,7 @@ def cross_play_tables(rows: Sequence[dict]) -> list[TextTable]:
         for (m, mode), rs in _groups(sub).items():
             held = held_out_seed_means(rs)
             _, x = group_scores(rs, HELD_OUT)
-            v, lo, hi = stratified_bootstrap(iqm, x)
+            v, lo, hi = stratified_bootstrap(iqm_batch, x)
             iq = _fmt(v) if lo == hi else f"{v:.2f} [{lo:.2f}, {hi:.2f}]"
             cells = [_fmt(float(group_scores(rs, [g])[1].mean())) for g in present]
             lines.append((label(m, mode), str(rs[0]["train_traffic"]),
@@ -478,7 +480,8 @@ def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
     if cross:
         parts.append("## Cross-play: training traffic against held-out partners\n")
         parts += [t.markdown() for t in cross]
-        parts += [t.markdown() for t in comparison_tables(rows)]
+        comps = (record or {}).get("comparisons")
+        parts += [t.markdown() for t in comparison_tables(rows, comps)]
     return "\n".join(parts)
 
 

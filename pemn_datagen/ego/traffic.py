@@ -15,7 +15,11 @@ row of the study trains against: ``grid`` (each personality's PeMN policy) and `
 - ``rule-perturbed``: the rule driver with parameters outside the range that the
   personality prior spans over alpha in [0, 1] (:data:`RULE_VARIANTS`);
 - ``erratic``: a stress partner, the prior's rule driver (alpha 0.5) that brakes late and
-  hesitates at random (:class:`ErraticDriver`).
+  hesitates at random (:class:`ErraticDriver`);
+- ``other-seed`` (asked for by name: it trains a population): the population of another
+  training seed (:data:`HELD_OUT_SEED`), trained for the evaluation only with the
+  dataset's spec (its PeMN base and the grid's pairs (alpha, alpha), and its baselines),
+  cached by key like every population job.
 """
 
 from __future__ import annotations
@@ -236,8 +240,28 @@ def _restart(eng: NarrowRoadEngine, envs: np.ndarray, maps: Sequence[RoadMap] | 
 
 # ---------------------------------------------------------------------------- held-out partners
 TRAIN_GROUPS = ("grid", "baselines")  # evaluation partners that some row trains against
-HELD_OUT = ("off-grid", "mixed", "rule-perturbed", "erratic")  # partners no row trains against
+DEFAULT_HELD_OUT = ("off-grid", "mixed", "rule-perturbed", "erratic")  # cheap: nothing trains
+HELD_OUT = (*DEFAULT_HELD_OUT, "other-seed")  # partners no row trains against
 EVAL_GROUPS = (*TRAIN_GROUPS, *HELD_OUT)
+HELD_OUT_SEED = 1000
+"""The training seed of the ``other-seed`` population (never a study seed)."""
+
+
+def held_out_population_spec(spec: Spec) -> Spec:
+    """The dataset's spec with ``training.seed`` :data:`HELD_OUT_SEED`: the ``other-seed``
+    population's."""
+    tr = spec.training.model_copy(update={"seed": HELD_OUT_SEED})
+    return spec.model_copy(update={"training": tr})
+
+
+def held_out_population_jobs(spec: Spec, level: int) -> list:
+    """The jobs of the ``other-seed`` population of ``level`` (of
+    :func:`held_out_population_spec`): the PeMN base, the grid's pairs (alpha, alpha), the
+    baselines."""
+    from ..rl.jobs import plan
+
+    seed_pop = held_out_population_spec(spec)
+    return plan(seed_pop, [level], pairs=[(a, a) for a in seed_pop.personality.alphas])
 
 
 def _rule_timid(prior: RuleConfig) -> RuleConfig:
@@ -341,9 +365,11 @@ def base_policy(root: str | os.PathLike[str], spec: Spec, level: int) -> tuple[P
 
 
 def held_out_traffic(
-    root: str | os.PathLike[str], spec: Spec, level: int, groups: Sequence[str] = HELD_OUT
+    root: str | os.PathLike[str], spec: Spec, level: int, groups: Sequence[str] = DEFAULT_HELD_OUT
 ) -> list[tuple[str, Traffic]]:
-    """The held-out partners of ``groups`` (see the module docstring) as (group, traffic)."""
+    """The held-out partners of ``groups`` (see the module docstring) as (group, traffic);
+    ``other-seed`` needs its population trained (``ego eval --held-out other-seed`` trains
+    it)."""
     for g in groups:
         if g not in HELD_OUT:
             raise EgoError(f"held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)}")
@@ -361,6 +387,17 @@ def held_out_traffic(
             out.append(("rule-perturbed", Traffic(name, RuleDriver(make(prior)), alpha, RULE)))
     if "erratic" in groups:
         out.append(("erratic", Traffic("erratic", ErraticDriver(prior), 0.5, RULE)))
+    if "other-seed" in groups:
+        seed_pop = held_out_population_spec(spec)
+        kinds = [*seed_pop.personality.alphas,
+                 *(b for b in BASELINES if b in seed_pop.training.algorithms)]  # fmt: skip
+        try:
+            got = load_traffic(root, seed_pop, level, kinds)
+        except EgoError as err:
+            how = f"`pemn-datagen ego eval {root} --held-out other-seed`"
+            raise EgoError(f"{err}; the other-seed population is trained by {how}") from err
+        out += [("other-seed", dataclasses.replace(t, name=f"s{HELD_OUT_SEED} {t.name}"))
+                for t in got]  # fmt: skip
     return out
 
 

@@ -196,7 +196,7 @@ def test_an_ego_per_training_traffic(dataset):
 # ------------------------------------------------------------------ the study
 STUDY = {"levels": [1], "modes": ("replay", "reactive"),
          "traffics": ["grid", "0.0", "rule", "mfpo"], "seeds": (0, 1), "budget": BUDGET,
-         "episodes": 3, "jobs": 1}  # fmt: skip
+         "episodes": 3, "jobs": 1, "held_out": G.HELD_OUT}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -205,11 +205,12 @@ def study(dataset):
 
 
 HELD_OUT_NAMES = {"base 0.5", "base mixed", "rule timid", "rule pushy", "erratic"}
+OTHER_SEED = {f"s{G.HELD_OUT_SEED} {t}" for t in ("0.0", "1.0", "ippo", "mappo", "mfpo")}
 
 
 def test_study_has_every_row_at_one_budget(dataset, study):
     rows, record = study
-    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"} | HELD_OUT_NAMES
+    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"} | HELD_OUT_NAMES | OTHER_SEED
     methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play"),
                ("clone", "warm-start")}  # fmt: skip
     methods |= {(m, mode) for mode in ("replay", "reactive")
@@ -248,6 +249,8 @@ def test_study_reuses_its_jobs_and_is_deterministic(dataset, study):
     rows, record = study
     jobs = [dataset / r["dir"] / ("bc.json" if r["mode"] == "warm-start" else "job.json")
             for r in record["runs"]]  # fmt: skip
+    jobs += [dataset / d / "job.json" for d in record["held_out_population"]]
+    assert len(record["held_out_population"]) == 6  # its base, 2 pairs, 3 baselines
     mtimes = [p.stat().st_mtime_ns for p in jobs]
     again, record2 = G.ego_study(dataset, None, **STUDY)
     assert again == rows and record2["runs"] == record["runs"]
@@ -305,7 +308,7 @@ def test_held_out_partners_drive_and_no_run_trained_against_them(dataset, study,
             assert r["success"] + sum(r[k] for k in outcomes) == pytest.approx(1.0)
             assert r["ego_minutes"] > 0  # the ego drove
     held = {pid for group in record["held_out"]["1"].values() for pid in group}
-    assert len(held) == len(HELD_OUT_NAMES)  # five partners, five ids
+    assert len(held) == len(HELD_OUT_NAMES | OTHER_SEED)  # a partner, an id
     trained: set[str] = set()
     for run, meta in zip(_runs(record), record["runs"], strict=True):
         trained |= G.training_partner_ids(dataset, pop, run, dataset / meta["dir"])
@@ -373,7 +376,7 @@ def test_cross_play_table(study):
     baselines and the warm start."""
     rows, record = study
     [table] = G.cross_play_tables(rows)
-    groups = ["grid", "baselines", *G.HELD_OUT]
+    groups = ["grid", "baselines", *G.HELD_OUT]  # other-seed included
     assert table.headers == ("method", "trained against", "held-out mean", "held-out IQM",
                              *groups, "seeds")  # fmt: skip
     assert len(table.rows) == len({(r["method"], r["mode"]) for r in rows}) == 12
@@ -466,6 +469,9 @@ def test_default_table_goes_into_the_report(dataset, study):
     assert "<td>paper: ours</td>" in section  # the paper's rows beside ours
     ablation = page[page.index('<table id="ego-ablation-level-1"') :]
     assert "<td>grid</td><td>replay</td>" in ablation[: ablation.index("</table>")]
+    cross = page[page.index('<table id="ego-crossplay-level-1"') :]
+    assert "<th>held-out mean</th>" in cross[: cross.index("</table>")]
+    assert '<table id="ego-comparisons-level-1"' in page
 
 
 def test_ego_outcomes_are_the_ego_cars(dataset, smoke):

@@ -17,6 +17,8 @@ from ...ego.table import (  # noqa: E402
     TextTable,
     _groups,
     ablation_tables,
+    comparison_tables,
+    cross_play_tables,
     is_personality,
     label,
     table1_tables,
@@ -127,5 +129,16 @@ def _ego_section(root: Path, out: Path, written: set[str]) -> str:
                      "training traffic differs. Success over the personalities: mean over "
                      "seeds with the 95 % t interval over seeds.</p>")  # fmt: skip
         parts += [_html_table(t, f"ego-ablation-level-{t.level}") for t in ablation]
+    cross = cross_play_tables(rows)
+    if cross:
+        parts.append("<h3>Cross-play: every row against partners no row trained against</h3>"
+                     '<p class="lead">Columns: the evaluation partner groups, the held-out '
+                     "ones (off the grid, mixed personalities, perturbed and erratic rule "
+                     "drivers, another seed's population) after the training traffic; the "
+                     "held-out mean is the headline. Then ours minus each row on them, "
+                     "paired by seed.</p>")  # fmt: skip
+        parts += [_html_table(t, f"ego-crossplay-level-{t.level}") for t in cross]
+        parts += [_html_table(t, f"ego-comparisons-level-{t.level}")
+                  for t in comparison_tables(rows)]  # fmt: skip
     parts.append("</section>")
     return "\n".join(parts)
