@@ -21,7 +21,16 @@ from ..sim import codes
 from ..sim.engine import NarrowRoadEngine
 from ..sim.rule import RuleDriver
 from ..stats import wilson
-from .traffic import BASELINES, HELD_OUT, MODES, EgoError, MixedDriver, Traffic, _first_of_end
+from .traffic import (
+    BASELINES,
+    HELD_OUT,
+    MODES,
+    EgoError,
+    ErraticDriver,
+    MixedDriver,
+    Traffic,
+    _first_of_end,
+)
 
 WARM_START = "warm-start"  # the study's control row: the warm start, not trained
 SELF_PLAY = "self-play"  # the mode of the baselines' rows: trained by self-play
@@ -109,6 +118,8 @@ def run_cell(
     eng.alpha[ego] = 1.0  # unused: no method's ego takes a personality input
     who = np.where(ego, 0, 1)
     rule = isinstance(traffic.policy, RuleDriver)
+    if isinstance(traffic.policy, ErraticDriver):
+        traffic.policy.reset()
     driver = MixedDriver([ego_policy] if rule else [ego_policy, traffic.policy], who)
     while True:
         st = eng.status[envs, ego_car]

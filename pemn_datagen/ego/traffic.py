@@ -306,7 +306,8 @@ class ErraticDriver(RuleDriver):
     the config's comfortable deceleration, so it starts braking later and harder) and
     hesitates at random (a moving car in play starts, with probability ``p_hesitate`` a step,
     a hesitation of ``hesitate_steps`` steps, drawn uniformly, in which it brakes fully).
-    Its draws come from ``seed`` (the same stream for every ego it meets)."""
+    Its draws come from ``seed``, from the start in every cell (the same stream for every
+    ego it meets)."""
 
     def __init__(
         self,
@@ -320,7 +321,11 @@ class ErraticDriver(RuleDriver):
         self.late_brake, self.p_hesitate = late_brake, p_hesitate
         self.hesitate_steps = hesitate_steps
         self.seed = seed
-        self._rng = np.random.default_rng([seed, 0xE77])
+        self.reset()
+
+    def reset(self) -> None:
+        """Start its draws again (:func:`~.table.run_cell` does, for every cell)."""
+        self._rng = np.random.default_rng([self.seed, 0xE77])
         self._left: np.ndarray | None = None  # (E, A) steps of hesitation left
 
     def __call__(self, eng: NarrowRoadEngine) -> np.ndarray:

@@ -347,7 +347,7 @@ def test_rule_variants_lie_beyond_the_prior(smoke):
         assert len(outside) >= 2, (name, did)
 
 
-def test_erratic_driver_brakes_late_and_hesitates(dataset, smoke):
+def test_erratic_driver_brakes_late_and_hesitates(smoke):
     from pemn_datagen.sim.engine import NarrowRoadEngine
     from pemn_datagen.sim.rule import RuleDriver, prior_config
 
@@ -357,17 +357,25 @@ def test_erratic_driver_brakes_late_and_hesitates(dataset, smoke):
     plain = RuleDriver(erratic.config)  # the same late braking, no hesitation
     from pemn_datagen.sim.rollout import held_out_maps
 
-    eng = NarrowRoadEngine(smoke, 1, 4, threads=1)
-    eng.reset(maps=held_out_maps(smoke, 1, 4))
-    held = 0
-    for _ in range(60):
-        a, b = erratic(eng), plain(eng)
-        moving = eng.status == codes.IN_PLAY
-        differ = moving & (a != b).any(-1)
-        assert (a[differ, 0] == -1.0).all() and (a[..., 1] == b[..., 1]).all()
-        held += int(differ.sum())
-        eng.step(a)
+    def drive() -> tuple[int, list[np.ndarray]]:
+        eng = NarrowRoadEngine(smoke, 1, 4, threads=1)
+        eng.reset(maps=held_out_maps(smoke, 1, 4))
+        held, seen = 0, []
+        for _ in range(60):
+            a, b = erratic(eng), plain(eng)
+            moving = eng.status == codes.IN_PLAY
+            differ = moving & (a != b).any(-1)
+            assert (a[differ, 0] == -1.0).all() and (a[..., 1] == b[..., 1]).all()
+            held += int(differ.sum())
+            seen.append(a)
+            eng.step(a)
+        return held, seen
+
+    held, first = drive()
     assert held > 10
+    erratic.reset()  # as every cell does: the same hesitations for every ego
+    _, again = drive()
+    assert all(np.array_equal(x, y) for x, y in zip(first, again, strict=True))
 
 
 def test_cross_play_table(study):
