@@ -27,13 +27,14 @@ Evaluation: every run drives the ego against every evaluation partner, in groups
 (``traffic.EVAL_GROUPS``): the training traffic ``grid`` (each personality of the grid) and
 ``baselines`` (each baseline: the dataset's own checkpoints, as in :func:`.table.run_cell`),
 and the held-out partners that no run trained against (``traffic.HELD_OUT``: the base off
-the grid, mixed personalities, perturbed rule drivers, an erratic driver; the study checks
-that none is among any run's training partners, :func:`check_held_out`). ``episodes``
-held-out test maps per cell and training seed, seed i on its own maps (the same maps for
-every run of seed i). A row of the table pools a cell's seeds: its success is the mean over
-seeds (the pooled rate), ``success_lo`` / ``success_hi`` the Wilson interval of the pooled
-episodes, ``success_seed_lo`` / ``success_seed_hi`` the t interval over the seeds' success
-rates (the training noise included).
+the grid, mixed personalities, perturbed rule drivers, an erratic driver, on request the
+population of another seed; the study checks that none is among any run's training
+partners, :func:`check_held_out`). ``episodes`` held-out test maps per cell and training
+seed, seed i on its own maps (the same maps for every run of seed i). A row of the table
+pools a cell's seeds: its success is the mean over seeds (the pooled rate),
+``success_lo`` / ``success_hi`` the Wilson interval of the pooled episodes,
+``success_seed_lo`` / ``success_seed_hi`` the t interval over the seeds' success rates
+(the training noise included).
 
 Training and evaluation run as tasks on ``jobs`` worker processes, one thread each; every
 trained job is cached by its key, so a rerun only evaluates.
@@ -364,7 +365,8 @@ def ego_study(
             if r.mode == WARM_START:
                 dirs[r] = str(warm_start_policy(root, seed_spec(spec, r.seed, budget), r.level)[1])
         t_ego = time.perf_counter() - t0 - t_self - t_pop
-        # 3. every run against every evaluation partner, none held out a training partner
+        # 3. every run against every evaluation partner, once no held-out one is found
+        # among the runs' training partners
         held_ids = check_held_out(root, pop, runs, dirs, held_out)
         index = {s: i for i, s in enumerate(seeds)}
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r.level,

@@ -371,7 +371,9 @@ def comparisons(rows: Sequence[dict], delta: float = 0.05) -> list[dict]:
         for row, p_holm in zip(level_rows, holm([r["p"] for r in level_rows]), strict=True):
             row["p_holm"] = p_holm
         out += level_rows
-    return out
+    # None for what one seed cannot give (the record is JSON, which has no NaN)
+    return [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in c.items()}
+            for c in out]  # fmt: skip
 
 
 def cross_play_tables(rows: Sequence[dict]) -> list[TextTable]:
@@ -420,7 +422,7 @@ def comparison_tables(rows: Sequence[dict], comps: Sequence[dict] | None = None)
         lines = []
         for c in (c for c in comps if int(c["level"]) == lv):
             diff = "{:+.2f}".format(c["difference"])
-            if not math.isnan(c["difference_lo"]):
+            if c["difference_lo"] is not None:
                 diff += " [{:+.2f}, {:+.2f}]".format(c["difference_lo"], c["difference_hi"])
             poi = _fmt(c["poi"]) if c["poi_lo"] == c["poi_hi"] else (
                 f"{c['poi']:.2f} [{c['poi_lo']:.2f}, {c['poi_hi']:.2f}]")  # fmt: skip

@@ -451,6 +451,7 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     # the three baselines, the warm start and ours, against 5 traffics and 5 held-out partners
     assert len(rows) == 5 * 10 and {r["level"] for r in rows} == {"1"}
     assert "## Cross-play: training traffic against held-out partners" in r.stdout
+    assert "NaN" not in out.with_suffix(".json").read_text()  # one seed: no spread, as null
     r = run("eval", dataset.name, "--level", "1", "--held-out", "chaos")
     assert r.exit_code != 0 and "unknown partner group 'chaos'" in r.output
     assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
