@@ -196,12 +196,21 @@ def test_an_ego_per_training_traffic(dataset):
 # ------------------------------------------------------------------ the study
 STUDY = {"levels": [1], "modes": ("replay", "reactive"),
          "traffics": ["grid", "0.0", "rule", "mfpo"], "seeds": (0, 1), "budget": BUDGET,
-         "episodes": 3, "jobs": 1, "held_out": G.HELD_OUT}  # fmt: skip
+         "episodes": 3, "jobs": 1}  # fmt: skip
+# the other-seed population's group on a smaller study of the same jobs (it trains a
+# population; its partners add cells to every run)
+OTHER_STUDY = {**STUDY, "modes": ("reactive",), "traffics": ["grid"], "seeds": (0,),
+               "held_out": ("other-seed",)}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def study(dataset):
     return G.ego_study(dataset, None, **STUDY)
+
+
+@pytest.fixture(scope="module")
+def other_study(dataset, study):
+    return G.ego_study(dataset, None, **OTHER_STUDY)
 
 
 HELD_OUT_NAMES = {"base 0.5", "base mixed", "rule timid", "rule pushy", "erratic"}
@@ -210,7 +219,7 @@ OTHER_SEED = {f"s{G.HELD_OUT_SEED} {t}" for t in ("0.0", "1.0", "ippo", "mappo",
 
 def test_study_has_every_row_at_one_budget(dataset, study):
     rows, record = study
-    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"} | HELD_OUT_NAMES | OTHER_SEED
+    traffic = {"0.0", "1.0", "ippo", "mappo", "mfpo"} | HELD_OUT_NAMES
     methods = {("ippo", "self-play"), ("mappo", "self-play"), ("mfpo", "self-play"),
                ("clone", "warm-start")}  # fmt: skip
     methods |= {(m, mode) for mode in ("replay", "reactive")
@@ -249,8 +258,6 @@ def test_study_reuses_its_jobs_and_is_deterministic(dataset, study):
     rows, record = study
     jobs = [dataset / r["dir"] / ("bc.json" if r["mode"] == "warm-start" else "job.json")
             for r in record["runs"]]  # fmt: skip
-    jobs += [dataset / d / "job.json" for d in record["held_out_population"]]
-    assert len(record["held_out_population"]) == 6  # its base, 2 pairs, 3 baselines
     mtimes = [p.stat().st_mtime_ns for p in jobs]
     again, record2 = G.ego_study(dataset, None, **STUDY)
     assert again == rows and record2["runs"] == record["runs"]
@@ -298,7 +305,7 @@ def test_held_out_partners_drive_and_no_run_trained_against_them(dataset, study,
     training partner of any run (the check has teeth: the grid's partners are)."""
     rows, record = study
     pop = G.population_spec(dataset)
-    for group in G.HELD_OUT:
+    for group in G.DEFAULT_HELD_OUT:
         got = [r for r in rows if r["group"] == group]
         assert got and {(r["method"], r["mode"]) for r in got} == {
             (r["method"], r["mode"]) for r in rows
@@ -308,7 +315,7 @@ def test_held_out_partners_drive_and_no_run_trained_against_them(dataset, study,
             assert r["success"] + sum(r[k] for k in outcomes) == pytest.approx(1.0)
             assert r["ego_minutes"] > 0  # the ego drove
     held = {pid for group in record["held_out"]["1"].values() for pid in group}
-    assert len(held) == len(HELD_OUT_NAMES | OTHER_SEED)  # a partner, an id
+    assert len(held) == len(HELD_OUT_NAMES)  # a partner, an id
     trained: set[str] = set()
     for run, meta in zip(_runs(record), record["runs"], strict=True):
         trained |= G.training_partner_ids(dataset, pop, run, dataset / meta["dir"])
@@ -318,6 +325,35 @@ def test_held_out_partners_drive_and_no_run_trained_against_them(dataset, study,
     # the driver moved off the grid is not on it
     assert G.off_grid_alphas(smoke.personality.alphas) == [0.5]
     assert G.off_grid_alphas([0.0, 0.2, 0.4, 0.6, 0.8, 1.0]) == [0.1, 0.3, 0.5, 0.7, 0.9]
+
+
+def test_other_seed_population_is_held_out_and_reused(dataset, study, other_study):
+    """The population of another seed drives every run, none of its partners is a training
+    partner of any run of either study, and a rerun trains none of it again."""
+    rows, record = other_study
+    got = {r["traffic"] for r in rows if r["group"] == "other-seed"}
+    assert got == OTHER_SEED and {r["group"] for r in rows} == {"grid", "baselines",
+                                                                "other-seed"}  # fmt: skip
+    assert {(r["method"], r["mode"]) for r in rows if r["group"] == "other-seed"} == {
+        (r["method"], r["mode"]) for r in rows}  # fmt: skip
+    pop = G.population_spec(dataset)
+    held = set(record["held_out"]["1"]["other-seed"])
+    assert len(held) == len(OTHER_SEED)
+    for rec in (study[1], record):
+        for run, meta in zip(_runs(rec), rec["runs"], strict=True):
+            trained = G.training_partner_ids(dataset, pop, run, dataset / meta["dir"])
+            assert not held & trained, (meta, held & trained)
+    dirs = record["held_out_population"]
+    assert len(dirs) == 6  # its base, the 2 pairs, 3 baselines
+    jobs = [dataset / d / "job.json" for d in dirs]
+    jobs += [dataset / r["dir"] / ("bc.json" if r["mode"] == "warm-start" else "job.json")
+             for r in record["runs"]]  # fmt: skip
+    mtimes = [p.stat().st_mtime_ns for p in jobs]
+    again, record2 = G.ego_study(dataset, None, **OTHER_STUDY)
+    assert again == rows and record2["held_out_population"] == dirs
+    assert [p.stat().st_mtime_ns for p in jobs] == mtimes
+    with pytest.raises(G.EgoError, match="1000 is the held-out population's training seed"):
+        G.ego_study(dataset, None, **{**OTHER_STUDY, "seeds": (0, G.HELD_OUT_SEED)})
 
 
 def test_a_held_out_partner_that_a_run_trained_against_is_an_error(dataset, study, monkeypatch):
@@ -384,7 +420,7 @@ def test_cross_play_table(study):
     baselines and the warm start."""
     rows, record = study
     [table] = G.cross_play_tables(rows)
-    groups = ["grid", "baselines", *G.HELD_OUT]  # other-seed included
+    groups = ["grid", "baselines", *G.DEFAULT_HELD_OUT]
     assert table.headers == ("method", "trained against", "held-out mean", "held-out IQM",
                              *groups, "seeds")  # fmt: skip
     assert len(table.rows) == len({(r["method"], r["mode"]) for r in rows}) == 12
@@ -392,7 +428,8 @@ def test_cross_play_table(study):
     held = [r for r in rows if r["method"] == "ours" and r["mode"] == "replay"
             and r["group"] in G.HELD_OUT]  # fmt: skip
     per_group = [np.mean([np.mean([float(x) for x in r["success_by_seed"].split()])
-                          for r in held if r["group"] == g]) for g in G.HELD_OUT]  # fmt: skip
+                          for r in held if r["group"] == g])
+                 for g in G.DEFAULT_HELD_OUT]  # fmt: skip
     assert ours[2].split(" ")[0] == f"{np.mean(per_group):.2f}"
     comps = record["comparisons"]
     # per mode: the 3 other egos of that mode, 3 self-play baselines, the warm start
@@ -442,19 +479,20 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     out = tmp_path / "table.csv"
     monkeypatch.chdir(dataset.parent)  # the dataset by a relative path, as the README writes it
     r = run("eval", dataset.name, "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
-            "--train-seed", "0", "--traffic", "grid", "--mode", "replay",
-            "--out", str(out))  # fmt: skip
+            "--train-seed", "0", "--traffic", "grid", "--mode", "replay", "--held-out",
+            "erratic", "--held-out", "mixed", "--out", str(out))  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "| ours (replay) |" in r.stdout and out.with_suffix(".md").is_file()
-    with out.open() as f:
-        rows = list(csv.DictReader(f))
-    # the three baselines, the warm start and ours, against 5 traffics and 5 held-out partners
-    assert len(rows) == 5 * 10 and {r["level"] for r in rows} == {"1"}
     assert "## Cross-play: training traffic against held-out partners" in r.stdout
     assert "NaN" not in out.with_suffix(".json").read_text()  # one seed: no spread, as null
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    # the three baselines, the warm start and ours, against 5 traffics and 2 held-out partners
+    assert len(rows) == 5 * 7 and {r["level"] for r in rows} == {"1"}
+    assert {r["group"] for r in rows} == {"grid", "baselines", "erratic", "mixed"}
+    assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
     r = run("eval", dataset.name, "--level", "1", "--held-out", "chaos")
     assert r.exit_code != 0 and "unknown partner group 'chaos'" in r.output
-    assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
 
 
 def test_default_table_goes_into_the_report(dataset, study):
