@@ -265,16 +265,18 @@ def held_out_population_jobs(spec: Spec, level: int) -> list:
 
 
 def _rule_timid(prior: RuleConfig) -> RuleConfig:
-    """Gives way with 5 s to spare (the prior: at most 2 s), cruises at 5.5 m/s (the prior:
-    7 - 9 m/s on its 8 m/s base) and keeps a 14 m gap; alpha plays no part."""
+    """Enters a zone only with 5 s to spare before an oncoming car arrives (its margin; the
+    prior's is at most 2 s), cruises at 5.5 m/s (the prior: 7 - 9 m/s on its 8 m/s base)
+    and keeps a 14 m gap; alpha plays no part."""
     return dataclasses.replace(prior, personality=0.0, time_margin_s=5.0, cruise_mps=5.5,
                                follow_gap_m=14.0)  # fmt: skip
 
 
 def _rule_pushy(prior: RuleConfig) -> RuleConfig:
-    """Driven at alpha 1: gives way only if the oncoming car is 7 s behind its own exit
-    (margin 2 - 9 = -7 s; the prior: -4 s at its most selfish), holds its right of way until
-    an oncoming car is 35 m in (the prior: 20 m) and cruises at 10.4 m/s (the prior: 9)."""
+    """Driven at alpha 1: enters a zone unless an oncoming car would reach it more than 7 s
+    before it is out (margin 2 - 9 = -7 s; the prior: -4 s at its most selfish), holds its
+    right of way until an oncoming car is 35 m in (the prior: 20 m) and cruises at 10.4 m/s
+    (the prior: 9)."""
     return dataclasses.replace(prior, personality=1.0, margin_span_s=9.0, commit_span_m=35.0,
                                cruise_span=0.6)  # fmt: skip
 
@@ -409,7 +411,8 @@ def held_out_traffic(
 def partner_id(tr: Traffic) -> str:
     """What makes a partner the partner it is: a policy's checkpoint (and, if conditioned,
     the alpha it is given), a rule driver's parameters (and its alpha, if it has a
-    personality); two traffics drive alike if and only if their ids are equal."""
+    personality). Two partners of one id drive alike; a partner whose id is not among a
+    run's training partners' is one that run never met."""
     if tr.alpha_range is not None:
         at = f"@U[{tr.alpha_range[0]:g},{tr.alpha_range[1]:g}]"
     else:
