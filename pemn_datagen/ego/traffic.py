@@ -438,16 +438,16 @@ def recorded_partner_ids(
     alpha) of a policy's car, the prior's rule driver (and alpha) of a rule car."""
     import polars as pl
 
-    from ..data.schema import level_dir
+    from ..data.dataset import Dataset
 
     check_train_traffic(spec, name)
-    folder = Path(root) / "episodes" / level_dir(level)
+    ds = Dataset(root, schema=False)
     eps = (
-        pl.scan_parquet(str(folder / "*.parquet"), hive_partitioning=False)
+        pl.scan_parquet([str(p) for p in ds.files("episodes", [level])], hive_partitioning=False)
         .filter((pl.col("split") == "train") & pl.col("scene_id").is_null() & traffic_filter(name))
         .select("episode_id")
     )
-    agents = pl.scan_parquet(str(Path(root) / "agents" / level_dir(level) / "*.parquet"),
+    agents = pl.scan_parquet([str(p) for p in ds.files("agents", [level])],
                              hive_partitioning=False)  # fmt: skip
     cars = (agents.join(eps, on="episode_id").filter(pl.col("present"))
             .select("policy", "checkpoint", "alpha").unique().collect())  # fmt: skip
