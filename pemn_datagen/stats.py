@@ -68,22 +68,52 @@ def alpha_trend(alphas, table: np.ndarray, se: np.ndarray) -> tuple[float, float
     return float((w * table.ravel()).sum()), float(np.sqrt((w**2 * se.ravel() ** 2).sum()))
 
 
+def _betacf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the regularized incomplete beta function (modified Lentz),
+    converging fast for x < (a + 1) / (a + b + 2)."""
+    tiny, eps = 1e-300, 1e-15
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+    c, d = 1.0, 1.0 - qab * x / qap
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 400):
+        m2 = 2 * m
+        for num in (m * (b - m) * x / ((qam + m2) * (a + m2)),
+                    -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))):  # fmt: skip
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < eps:
+            break
+    return h
+
+
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b) (0 <= x <= 1, a, b > 0), by its
+    continued fraction (Numerical Recipes 6.4) on the side where it converges."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+                     + a * math.log(x) + b * math.log1p(-x))  # fmt: skip
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * _betacf(a, b, x) / a
+    return 1.0 - front * _betacf(b, a, 1.0 - x) / b
+
+
 def t_sf(x: float, df: int) -> float:
-    """Student's t upper tail P(T > x) for T with ``df`` degrees of freedom, by the density
-    integrated numerically (t = |x| / u maps [|x|, inf) onto (0, 1]; dt = |x| / u^2 du)."""
+    """Student's t upper tail P(T > x) for T with ``df`` degrees of freedom:
+    0.5 I_{df / (df + x^2)}(df / 2, 1 / 2) for x >= 0 (and 1 minus that below 0), exact to
+    about 1e-14 at every x."""
     if df < 1:
         raise ValueError(f"t_sf: need df >= 1, got {df}")
     if math.isnan(x):
         return math.nan
-    ax = abs(x)
-    if ax == 0:
-        return 0.5
-    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-    u = np.linspace(0.0, 1.0, 20001)[1:]  # the integrand is 0 at u = 0
-    t = ax / u
-    dens = np.exp(log_c - (df + 1) / 2 * np.log1p(t * t / df)) * ax / (u * u)
-    tail = float(np.trapezoid(np.concatenate([[0.0], dens]), np.linspace(0.0, 1.0, 20001)))
-    return tail if x > 0 else 1.0 - tail
+    tail = 0.5 * betainc(df / 2.0, 0.5, df / (df + x * x))
+    return tail if x >= 0 else 1.0 - tail
 
 
 @functools.cache
@@ -119,10 +149,10 @@ def t_interval(
 def paired_t_pvalue(differences) -> float:
     """Two-sided p-value of the paired t test that the mean of ``differences`` (one per
     pair, e.g. per training seed: method A's rate minus B's on the same seed and maps) is 0;
-    nan for fewer than 2, 1.0 when every difference is 0, 0.0 when they all equal one
-    non-zero value."""
+    nan for fewer than 2 or any nan, 1.0 when every difference is 0, 0.0 when they all equal
+    one non-zero value."""
     d = np.asarray(differences, float)
-    if len(d) < 2:
+    if len(d) < 2 or np.isnan(d).any():
         return math.nan
     sd = d.std(ddof=1)
     if sd == 0:
@@ -202,10 +232,11 @@ def iqm(scores) -> float:
 
 
 def iqm_batch(scores: np.ndarray) -> np.ndarray:
-    """:func:`iqm` of each ``scores[b]``, (B, ...) -> (B,)."""
+    """:func:`iqm` of each ``scores[b]``, (B, ...) -> (B,); nan where a score is nan."""
     x = np.sort(scores.reshape(len(scores), -1), axis=1)
     cut = int(0.25 * x.shape[1])
-    return x[:, cut : x.shape[1] - cut].mean(1)
+    out = x[:, cut : x.shape[1] - cut].mean(1)
+    return np.where(np.isnan(x).any(1), np.nan, out)
 
 
 def probability_of_improvement(x, y) -> float:

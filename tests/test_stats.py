@@ -148,7 +148,13 @@ def test_paired_t_pvalue_and_t_sf():
     assert t_sf(t_quantile(0.975, 4), 4) == pytest.approx(0.025, abs=1e-9)
     assert t_sf(-1.0, 3) == pytest.approx(1 - t_sf(1.0, 3))
     assert paired_t_pvalue([0.0, 0.0]) == 1.0 and paired_t_pvalue([0.1, 0.1]) == 0.0
-    assert math.isnan(paired_t_pvalue([0.1]))
+    assert math.isnan(paired_t_pvalue([0.1])) and math.isnan(paired_t_pvalue([0.1, math.nan]))
+    # closed forms at every size of t: 1 df is Cauchy, P(T > x) = 1/2 - atan(x) / pi; 2 df,
+    # 1/2 - x / (2 sqrt(2 + x^2)); a mean difference of (float) zero is no evidence at all
+    for x in (1e-16, 1e-5, 1e-3, 0.5, 1.0, 3.0, 40.0):
+        assert t_sf(x, 1) == pytest.approx(0.5 - math.atan(x) / math.pi, rel=1e-9)
+        assert t_sf(x, 2) == pytest.approx(0.5 - x / (2 * math.sqrt(2 + x * x)), rel=1e-9)
+    assert paired_t_pvalue([0.03, -0.02, -0.01]) > 0.99
 
 
 def test_holm_adjusts_step_down():
@@ -162,6 +168,7 @@ def test_holm_adjusts_step_down():
 def test_iqm_and_probability_of_improvement():
     assert iqm([1, 2, 3, 4, 5, 6, 7, 100]) == 4.5  # 2 cut at each end of 8
     assert iqm(np.arange(10.0)) == pytest.approx(np.mean(np.arange(2, 8)))
+    assert math.isnan(iqm([1, 2, 3, math.nan, 5, 6, 7, 8]))  # a failed score is not cut away
     x = np.array([[0.9, 0.5], [0.8, 0.5]])  # (runs, tasks)
     y = np.array([[0.7, 0.5], [0.85, 0.4]])
     # task 0: x > y in 3 of 4 run pairs; task 1: x = y twice, x > y twice: (1 + 1) / 4 + 2 / 4
