@@ -1281,6 +1281,13 @@ def predict(
     ] = 50_000,
     max_test: Annotated[int, typer.Option(min=1, help="Test windows at most (drawn)")] = 20_000,
     out: Annotated[Path | None, _table_out("DATASET/predict/table.csv")] = None,
+    cache: Annotated[
+        bool,
+        typer.Option(
+            "--cache/--no-cache",
+            help="Keep each trained network in DATASET/predict/models and load it on a rerun",
+        ),
+    ] = True,
 ) -> None:
     """Motion forecasting on the dataset: train the reference forecasters, score them.
 
@@ -1311,7 +1318,8 @@ def predict(
                                  list(range(seeds)), level or None, policy,
                                  Task(future=future), max_train, max_test, epochs=epochs,
                                  progress=progress, train_policy=train_policy,
-                                 traffics=train_traffic or ["all"])  # fmt: skip
+                                 traffics=train_traffic or ["all"],
+                                 cache="default" if cache else None)  # fmt: skip
     except PredictError as err:
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)

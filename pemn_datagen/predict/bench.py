@@ -141,7 +141,7 @@ def benchmark(
                 if hasattr(model, "epochs"):
                     model.epochs = epochs
                 t1 = time.perf_counter()
-                key = content_key({"model": name, "seed": seed, "epochs": epochs,
+                key = content_key({"model": name, "seed": seed, "recipe": _recipe(model),
                                    "task": vars(task), "train": _jsonable(wheres[traffic]),
                                    "windows": n_train, "data": data})  # fmt: skip
                 job = None if folder is None else folder / f"{name}-s{seed}-{traffic}-{key}"
@@ -198,14 +198,25 @@ def benchmark(
 
 
 def _data_key(root: str | os.PathLike[str]) -> str:
-    """The dataset's files (path and sha256 of every manifest entry) and the package
-    version, as a content key: a model trained on other data or code is not reused."""
+    """The dataset's files (path and sha256 of every manifest entry) and the code that
+    makes and trains a model (the sha256 of the windows' and the models' modules), as a
+    content key: a model trained on other data or by other code is not reused."""
     from ..data.dataset import Dataset
-    from ..data.manifest import package_version
+    from ..io import sha256_file
+    from . import models, task
 
     files = sorted((str(e.get("path")), str(e.get("sha256")))
                    for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
-    return content_key({"files": files, "version": package_version()})
+    code = [sha256_file(m.__file__) for m in (models, task)]
+    return content_key({"files": files, "code": code})
+
+
+def _recipe(model: Any) -> dict[str, Any]:
+    """A model's settings (its hyper-parameters: modes, hidden width, epochs, batch, step
+    size, inputs), without what fitting it measures."""
+    measured = ("parameters", "windows_per_s")
+    return {k: v for k, v in sorted(vars(model).items())
+            if isinstance(v, (int, float, str, bool)) and k not in measured}  # fmt: skip
 
 
 def _jsonable(where: dict[str, Any]) -> dict[str, Any]:

@@ -155,7 +155,8 @@ def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench
     # another budget is another model: trained, beside the first
     benchmark(drives, ["mlp"], seeds=(0,), epochs=1, max_train=2_000, max_test=500,
               progress=said.append)  # fmt: skip
-    assert "loaded" not in said[-1] and len(list((drives / "predict" / "models").iterdir())) == 3
+    last = [t for t in said if t.startswith("mlp seed 0")][-1]
+    assert "loaded" not in last and len(list((drives / "predict" / "models").iterdir())) == 3
 
 
 def test_the_probe_and_the_report_section(bench, tmp_path):
