@@ -39,6 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pemn_datagen.config import load_spec
+from pemn_datagen.io import content_key
+
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "specs" / "level1-6.yaml"
 COMMON = [
@@ -61,11 +64,13 @@ def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int
           grid_episodes: int = 50) -> dict:  # fmt: skip
     """Build the arm (or reuse its build) and measure it; returns the diversity report."""
     d = out / f"L{level}-seed{seed}-{PRIOR[recipe]}"
-    report = out / f"L{level}-seed{seed}-{recipe}@{budget}.json"
-    if report.is_file():
-        return json.loads(report.read_text())
     sets = [*COMMON, *RECIPES[recipe], f"training.seed={seed}",
             f"training.budget_agent_steps={budget}"]  # fmt: skip
+    # the measurement's name holds what it measured: the resolved spec and the grid's size
+    key = content_key({"spec": load_spec(spec, sets).spec_hash(), "grid": grid_episodes})
+    report = out / f"L{level}-seed{seed}-{recipe}@{budget}-{key}.json"
+    if report.is_file():
+        return json.loads(report.read_text())
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "pemn_datagen.cli", "build", str(spec), "--level", str(level),
            "--out", str(d), "--overwrite", "--jobs", "1", "--workers", "1",
@@ -92,8 +97,8 @@ def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int
         raise SystemExit(f"{' '.join(cmd)} failed: see {log}")
     doc["grid"] = json.loads(tmp.read_text())["levels"][str(level)]
     doc["seconds"] = _timings(d)
-    report.write_text(json.dumps(doc))
-    tmp.unlink()
+    tmp.write_text(json.dumps(doc))
+    os.replace(tmp, report)  # whole or not at all: a killed run measures the arm again
     return doc
 
 

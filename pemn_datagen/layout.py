@@ -14,7 +14,9 @@ with tools that parse ``key=value`` folders, are ``level-<L>`` (:func:`data_leve
 hive folder would give those readers a second ``level`` of their own type beside the one
 every file stores (see :mod:`.data.schema`). The package's own state (shard records, the
 population, egos) is keyed ``level=<L>`` (:func:`state_level`), as the datasets already
-built name it. Every path of a dataset is made here; no other module joins these names.
+built name it. The paths of a dataset's folders and files are made here
+(``tests/test_layout.py`` keeps other modules from joining level folders and table folders
+by hand); a manifest entry's path is the same ``<table>/<level folder>/<file>``.
 """
 
 from __future__ import annotations

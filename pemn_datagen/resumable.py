@@ -6,8 +6,8 @@ It has three parts, all here:
 - a **marker**, a JSON file written before anything else, that says whose the directory
   is and what it is being filled with (a rerun asking for something else is refused by
   the command that owns it);
-- **records**, ``shards/level=<L>/<stem>.json``, one per finished unit of work (a shard),
-  each written once that unit's files are in place, so that a rerun skips it;
+- **records**, ``shards/level=<L>/<stem>.json``, one per unit of work (a shard), saying
+  which of its files are in place, so that a rerun skips a finished unit;
 - the **temp files** of interrupted atomic writes (:mod:`.io`), found by their exact names
   and removed before a run goes on.
 """
@@ -20,7 +20,7 @@ import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
-from .io import atomic_write_text, is_temp
+from .io import TEMP_MARK, atomic_write_text, is_temp
 from .layout import RECORDS, level_of_state_folder, state_level
 
 __all__ = ["ResumableDir", "read_json"]
@@ -83,16 +83,20 @@ class ResumableDir:
         atomic_write_text(path, text, durable=durable)
 
     # ----------------------------------------------------------------- temp files
-    def temp_files(self, dirs: Sequence[str] | None = None) -> list[Path]:
+    def temp_files(
+        self, dirs: Sequence[str] | None = None, root_files: Sequence[str] | None = None
+    ) -> list[Path]:
         """Files and folders left by interrupted atomic writes: anywhere under the folders
-        ``dirs`` of the root (None: the whole directory) and among the root's own files.
-        A temp folder is listed, not what is inside it."""
+        ``dirs`` of the root (None: the whole directory) and, at the root, those of the
+        files ``root_files`` (None: any). A temp folder is listed, not what is inside it."""
         found: list[Path] = []
         tops = None if dirs is None else set(dirs)
         for dirpath, dirnames, filenames in os.walk(self.root):
             d = Path(dirpath)
             at_root = d == self.root
             names = filenames + dirnames if (tops is None or not at_root) else filenames
+            if at_root and root_files is not None:
+                names = [n for n in names if n.split(TEMP_MARK)[0] in root_files]
             found += [d / n for n in names if is_temp(Path(n))]
             dirnames[:] = [
                 n for n in dirnames if not is_temp(Path(n)) and (not at_root or tops is None

@@ -389,6 +389,8 @@ def car_features(
             continue  # a shard without labelled cars (a baseline's, or another split's)
         mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
         level = level_of_data_folder(path.parent.name)
+        if level is None:
+            raise DatasetError(path, f"listed in {MANIFEST} outside a level-<L> folder")
         maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
         if maps not in listed_maps:
             raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")

@@ -59,11 +59,11 @@ def logs_from_batch(batch: EpisodeBatch) -> list[ReplayLog]:
     return logs
 
 
-def _open(root: str | PathLike[str]) -> Dataset:
+def _open(root: str | PathLike[str], what: str = "episodes") -> Dataset:
     try:
         return Dataset(root, schema=False)
     except DatasetError as exc:
-        raise ReplayError(f"{exc}: cannot read the dataset's episodes") from None
+        raise ReplayError(f"{exc}: cannot read the dataset's {what}") from None
 
 
 def dataset_spec(root: str | PathLike[str] | Dataset) -> Spec:
@@ -71,7 +71,7 @@ def dataset_spec(root: str | PathLike[str] | Dataset) -> Spec:
     the manifest's spec hash (an edited spec is refused)."""
     from pydantic import ValidationError
 
-    ds = root if isinstance(root, Dataset) else _open(root)
+    ds = root if isinstance(root, Dataset) else _open(root, "spec; pass spec=")
     path, doc = ds.paths.manifest, ds.manifest
     if spec_dict_hash(doc.get("spec")) != doc.get("spec_hash"):
         raise ReplayError(

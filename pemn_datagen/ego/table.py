@@ -402,7 +402,8 @@ def cross_play_tables(rows: Sequence[dict]) -> list[TextTable]:
                           _mean_cell(held.tolist()), iq, *cells, str(rs[0]["seeds"])))  # fmt: skip
         seeds = sorted({int(r["seeds"]) for r in sub})
         caption = (f"Level {lv}: success against each evaluation partner group (rows: what the "
-                   f"ego trained against; held out: {', '.join(HELD_OUT)}, never a training "
+                   f"ego trained against; held out: "
+                   f"{', '.join(g for g in present if g in HELD_OUT)}, never a training "
                    "partner of any row). Held-out mean: the mean of the held-out groups' "
                    "means, over seeds, with the 95 % t interval over "
                    f"{'/'.join(map(str, seeds))} seeds; IQM: the interquartile mean of the "

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..config import Spec
 from ..data.logs import dataset_spec
+from ..layout import Layout
 from ..rl.ppo import Policy
 from ..scenario import RoadMap
 from ..sim import codes
@@ -68,7 +69,7 @@ def _check_root(root: Path) -> Path:
 def population_spec(root: str | os.PathLike[str], spec: Spec | None = None) -> Spec:
     """The spec the dataset's population was trained with: its manifest's, else ``spec``."""
     root = _check_root(Path(root))
-    if (root / "manifest.json").is_file():
+    if Layout(root).manifest.is_file():
         try:
             return dataset_spec(root)
         except ReplayError as err:
@@ -439,9 +440,15 @@ def recorded_partner_ids(
     import polars as pl
 
     from ..data.dataset import Dataset
+    from ..data.manifest import DatasetError
 
     check_train_traffic(spec, name)
-    ds = Dataset(root, schema=False)
+    try:
+        ds = Dataset(root, schema=False)
+    except DatasetError as err:
+        raise EgoError(str(err)) from None
+    if not ds.files("episodes", [level]) or not ds.files("agents", [level]):
+        raise EgoError(f"{ds.root}: no level-{level} tables; run `pemn-datagen build` for it")
     eps = (
         pl.scan_parquet([str(p) for p in ds.files("episodes", [level])], hive_partitioning=False)
         .filter((pl.col("split") == "train") & pl.col("scene_id").is_null() & traffic_filter(name))

@@ -38,7 +38,7 @@ def claim(out: Path, marker: dict) -> dict | None:
     if path.is_file():
         old = read_json(path)
         if not isinstance(old, dict):
-            raise ExportError(f"{path}: unreadable (not a JSON object); remove the directory")
+            raise ExportError(f"{path}: unreadable, or not a JSON object; remove the directory")
         for k, label in KEY_FIELDS.items():
             if old.get(k) != marker[k]:
                 raise ExportError(

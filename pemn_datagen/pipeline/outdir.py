@@ -20,6 +20,7 @@ from pathlib import Path
 from ..data.manifest import safe_relpath
 from ..layout import (
     BUILD_FILE,
+    CARD,
     DATA_DIRS,
     LOCK_FILE,
     MANIFEST,
@@ -202,7 +203,7 @@ def temp_files(root: Path) -> list[Path]:
     """The files that interrupted atomic writes left in the dataset's folders and beside the
     files it writes at its root (the exact names ``io.temp_path`` makes); the population's
     temp job directories are apart."""
-    found = build_dir(root).temp_files((*DATA_DIRS, RECORDS, REPORT))
+    found = build_dir(root).temp_files((*DATA_DIRS, RECORDS, REPORT), (MANIFEST, BUILD_FILE, CARD))
     return [p for p in found if p.is_file()]
 
 
