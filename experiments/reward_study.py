@@ -145,7 +145,9 @@ def summary(doc: dict, level: int) -> dict:
     paired = doc.get("paired", {}).get("levels", {}).get(str(level), {}).get("pemn", {})
     for ch in paired.get("changes", []):
         if ch["from"] == min(float(k) for k in rates) and ch["to"] == max(float(k) for k in rates):
-            out["d_gives_way_0_to_1"] = ch["paired"].get("d_gives_way", {}).get("mean")
+            iv = ch["paired"].get("d_gives_way", {})
+            out["d_gives_way_0_to_1"] = iv.get("mean")
+            out["d_gives_way_0_to_1_ci"] = [iv.get("lo"), iv.get("hi")]
     return out
 
 
@@ -203,7 +205,8 @@ def main() -> None:
             f"{' / '.join(f'{c:.3f}' for c in r['grid_collision_by_alpha'])} | "
             f"{r['grid_slope']:+.3f} ({r['grid_slope_se']:.3f}) | {fmt(r['recoverability'])} | "
             f"{fmt(r['recoverability_interaction'])} | "
-            f"{fmt(r['learned_vs_rule_interaction'])} | {fmt(r.get('d_gives_way_0_to_1'))} |"
+            f"{fmt(r['learned_vs_rule_interaction'])} | {fmt(r.get('d_gives_way_0_to_1'))} "
+            f"[{', '.join(fmt(v) for v in r.get('d_gives_way_0_to_1_ci', [None, None]))}] |"
         )
 
 
