@@ -43,9 +43,9 @@ HELP = (
 )
 
 # what an option's value is, where its type's name says less ("N" for an int, "X" for a float)
-METAVARS = {"--set": "PATH=VALUE", "--level": "L", "--out": "DIR", "--address": "HOST:PORT",
-            "--executor": "local|ray", "--where": "KEY=VALUE", "--json": "FILE",
-            "--format": "av2|scenarionet", "--pair": "A,B"}  # fmt: skip
+METAVARS = {"--set": "PATH=VALUE", "--eval-set": "PATH=VALUE", "--level": "L", "--out": "DIR",
+            "--address": "HOST:PORT", "--executor": "local|ray", "--where": "KEY=VALUE",
+            "--json": "FILE", "--format": "av2|scenarionet", "--pair": "A,B"}  # fmt: skip
 
 
 def _paragraphs(text: str | None) -> str | None:
@@ -1177,6 +1177,15 @@ def ego_eval(
             "partners only)"
         ),
     ] = None,
+    eval_set: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--eval-set",
+            help="Override an evaluated level's scenario for the evaluation only, repeatable, "
+            "as --set does (levels[i].road, .obstacles, .spawn, .horizon_steps, e.g. "
+            "levels.0.obstacles.gap_m=[30,32]): the same trained egos on harder maps",
+        ),
+    ] = None,
     out: Annotated[Path | None, _table_out("DATASET/ego/table.csv")] = None,
     set_: SetOpt = None,
 ) -> None:
@@ -1192,7 +1201,8 @@ def ego_eval(
     mixed personalities, perturbed and erratic rule drivers), with ours minus each row
     paired by seed (Holm-corrected p, probability of improvement, the seeds needed for a
     0.05 difference). Written as CSV, Markdown and JSON, and into the report when written
-    to DATASET/ego/table.csv.
+    to DATASET/ego/table.csv. --eval-set draws the evaluation's maps from changed levels
+    (the egos are the same jobs); the table's evaluation column and title say so.
 
     Example:
 
@@ -1206,6 +1216,7 @@ def ego_eval(
         SEEDS,
         EgoError,
         ego_study,
+        evaluation_spec,
         table_markdown,
         write_table,
     )
@@ -1222,6 +1233,10 @@ def ego_eval(
     else:
         known = [lv.level for lv in s.levels]
         levels = [lv for lv in PAPER_LEVELS if lv in known] or known
+    try:
+        evaluation_spec(s, eval_set or [], levels)
+    except SpecError as err:
+        _fail(str(err))
     console_err = sys.stderr
 
     def progress(text: str) -> None:
@@ -1230,7 +1245,7 @@ def ego_eval(
     try:
         rows, record = ego_study(dataset, s, levels, modes, traffic or None,
                                  train_seed or SEEDS, budget, episodes, max_logs, seed, jobs,
-                                 progress, groups)  # fmt: skip
+                                 progress, groups, eval_set or [])  # fmt: skip
     except EgoError as err:
         _fail(f"error: {err}", 1)
     csv_path = out or Layout(dataset).ego_table

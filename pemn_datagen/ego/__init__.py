@@ -50,12 +50,16 @@ evaluated).
 from __future__ import annotations
 
 from .study import (
+    ORDINARY,
     SEEDS,
     SELF_PLAY,
     Run,
     check_held_out,
     ego_study,
     eval_partners,
+    evaluation_maps,
+    evaluation_name,
+    evaluation_spec,
     seed_spec,
     study_runs,
     training_partner_ids,
@@ -120,12 +124,13 @@ from .train import (
 
 __all__ = [
     "BASELINES", "CSV_COLUMNS", "DEFAULT_BUDGET", "DEFAULT_HELD_OUT", "EVAL_GROUPS", "GRID",
-    "HELD_OUT", "HELD_OUT_SEED", "METRICS", "MODES", "PAPER_LEVELS", "PAPER_TABLE1", "RULE",
-    "RULE_VARIANTS", "SEEDS", "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv", "EgoError",
-    "EgoPolicy", "EgoTrainer", "ErraticDriver", "MixedDriver", "Run", "Traffic",
+    "HELD_OUT", "HELD_OUT_SEED", "METRICS", "MODES", "ORDINARY", "PAPER_LEVELS", "PAPER_TABLE1",
+    "RULE", "RULE_VARIANTS", "SEEDS", "SELF_PLAY", "CellResult", "EgoCritic", "EgoEnv",
+    "EgoError", "EgoPolicy", "EgoTrainer", "ErraticDriver", "MixedDriver", "Run", "Traffic",
     "ablation_markdown", "check_held_out", "comparison_tables", "comparisons",
     "cross_play_tables", "default_budget", "ego_dir", "ego_key", "ego_name", "ego_study",
-    "eval_partners", "held_out_population_spec", "held_out_traffic", "load_ego",
+    "eval_partners", "evaluation_maps", "evaluation_name", "evaluation_spec",
+    "held_out_population_spec", "held_out_traffic", "load_ego",
     "load_traffic", "markdown", "off_grid_alphas", "partner_id", "population_spec",
     "prior_range", "reactive_traffic", "recorded_partner_ids", "rule_behaviour", "run_cell",
     "seed_spec", "study_runs", "table_markdown", "traffic_filter", "traffic_name",

@@ -36,6 +36,13 @@ pools a cell's seeds: its success is the mean over seeds (the pooled rate),
 ``success_seed_lo`` / ``success_seed_hi`` the t interval over the seeds' success rates
 (the training noise included).
 
+A harder evaluation (``eval_set``, :func:`evaluation_spec`): ``PATH=VALUE`` overrides of the
+evaluated levels' scenario (``levels[i].road``, ``.obstacles``, ``.spawn``,
+``.horizon_steps``; e.g. ``levels[0].obstacles.free_width_m=[2.8, 2.9]``), applied to the
+evaluation's maps and engine only: every run trains on the dataset's levels as without
+them (the same jobs, the same keys), and each row's ``evaluation`` column and the record's
+``evaluation`` field say which evaluation it is (:func:`evaluation_name`).
+
 Training and evaluation run as tasks on ``jobs`` worker processes, one thread each; every
 trained job is cached by its key, so a rerun only evaluates.
 """
@@ -52,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Spec
+from ..config import Spec, SpecError, apply_overrides, override_path, parse_spec
 from ..rl.workers import map_calls, process_pool
 from ..stats import t_interval, wilson
 from .table import SELF_PLAY, WARM_START, CellResult, comparisons, run_cell
@@ -115,6 +122,66 @@ def seed_spec(spec: Spec, seed: int, budget: int) -> Spec:
     if budget != (tr.baseline_budget_agent_steps or tr.budget_agent_steps):
         update["baseline_budget_agent_steps"] = budget  # else as it is: the same job keys
     return spec.model_copy(update={"training": tr.model_copy(update=update)})
+
+
+EVAL_SET = "--eval-set"  # where an evaluation override's problem is reported
+EVAL_FIELDS = ("road", "obstacles", "spawn", "horizon_steps")  # of a level: its scenario
+ORDINARY = "ordinary"  # the evaluation on the dataset's own levels
+
+
+def evaluation_spec(spec: Spec, overrides: Sequence[str], levels: Sequence[int] = ()) -> Spec:
+    """``spec`` with the evaluation's overrides (``PATH=VALUE``, as ``--set`` writes them)
+    applied: each must change the scenario of a level (``levels[i].`` followed by one of
+    :data:`EVAL_FIELDS`), of one of ``levels`` when given (the levels evaluated); the
+    engine, rewards and training stay the dataset's, so that its policies drive as they
+    trained. :class:`~pemn_datagen.config.SpecError` with each problem's dotted path."""
+    if not overrides:
+        return spec
+    problems = []
+    for item in overrides:
+        path = item.partition("=")[0].strip()
+        parts = override_path(path)
+        if parts is None:
+            continue  # apply_overrides says what is wrong with it
+        if (len(parts) < 3 or parts[0] != "levels" or not isinstance(parts[1], int)
+                or parts[2] not in EVAL_FIELDS):  # fmt: skip
+            problems.append((path, "an evaluation changes only a level's scenario: "
+                             f"levels[i].{{{','.join(EVAL_FIELDS)}}}"))  # fmt: skip
+        elif levels and parts[1] < len(spec.levels):
+            lv = spec.levels[parts[1]].level
+            if lv not in levels:
+                driven = ", ".join(map(str, levels))
+                problems.append((path, f"levels[{parts[1]}] is level {lv}, which this "
+                                 f"evaluation does not drive (levels {driven})"))  # fmt: skip
+    if problems:
+        raise SpecError(EVAL_SET, problems)
+    return parse_spec(apply_overrides(spec.model_dump(mode="json"), list(overrides), EVAL_SET),
+                      EVAL_SET)  # fmt: skip
+
+
+def evaluation_name(overrides: Sequence[str]) -> str:
+    """Which evaluation a table is: ``ordinary`` (the dataset's levels), else ``eval-set``
+    and its overrides (``eval-set levels[0].obstacles.free_width_m=[2.8, 2.9]``)."""
+    if not overrides:
+        return ORDINARY
+    return "eval-set " + "; ".join(o.strip() for o in overrides)
+
+
+def evaluation_maps(
+    spec: Spec,
+    level: int,
+    episodes: int,
+    seed: int,
+    index: int,
+    overrides: Sequence[str] = (),
+) -> list:
+    """The held-out test maps of the training seed of ``index`` (its own ``episodes``), drawn
+    from ``level`` of :func:`evaluation_spec`."""
+    from ..sim.rollout import held_out_maps
+
+    ev = evaluation_spec(spec, overrides)
+    maps = held_out_maps(ev, level, episodes * (index + 1), seed=seed, split="test")
+    return maps[episodes * index :]
 
 
 def study_runs(
@@ -185,20 +252,21 @@ def _evaluate(
     seed: int,
     index: int,
     held_out: Sequence[str] = DEFAULT_HELD_OUT,
+    eval_set: Sequence[str] = (),
 ) -> list[tuple[str, str, str, dict[str, int], float]]:
     """One run (its job directory; None: the warm start of ``spec``'s seed) against every
-    evaluation partner on the maps of its seed's index: (group, traffic, traffic checkpoint,
-    outcome counts, ego seconds) per partner."""
+    evaluation partner on the maps of its seed's index (:func:`evaluation_maps`, driven on
+    :func:`evaluation_spec`): (group, traffic, traffic checkpoint, outcome counts, ego
+    seconds) per partner."""
     from ..rl.checkpoints import load_policy
-    from ..sim.rollout import held_out_maps
 
     spec, root = Spec.model_validate(spec_dict), Path(root)
-    maps = held_out_maps(spec, level, episodes * (index + 1), seed=seed, split="test")
-    maps = maps[episodes * index :]
+    maps = evaluation_maps(spec, level, episodes, seed, index, eval_set)
     policy = load_policy(run_dir) if run_dir else warm_start_policy(root, spec, level)[0]
+    ev = evaluation_spec(spec, eval_set)
     out = []
     for group, tr in eval_partners(root, level, held_out):
-        res = run_cell(spec, level, maps, policy, tr, 1)
+        res = run_cell(ev, level, maps, policy, tr, 1)
         out.append((group, tr.name, tr.checkpoint, res.counts, res.ego_seconds))
     return out
 
@@ -278,6 +346,7 @@ def ego_study(
     jobs: int = 2,
     progress: Callable[[str], None] | None = None,
     held_out: Sequence[str] = DEFAULT_HELD_OUT,
+    eval_set: Sequence[str] = (),
 ) -> tuple[list[dict], dict]:
     """Train every run of the study that is not trained yet (see the module docstring),
     evaluate them all, and return the table rows (one per level, method, mode and
@@ -289,7 +358,8 @@ def ego_study(
     replays (default: the fewest that any training traffic has, so that each has as many);
     ``held_out``: the held-out partner groups to evaluate against besides the training
     traffic (``traffic.HELD_OUT``; none: Table 1's partners only; ``other-seed`` trains a
-    population of seed ``traffic.HELD_OUT_SEED`` first, reused when finished)."""
+    population of seed ``traffic.HELD_OUT_SEED`` first, reused when finished); ``eval_set``:
+    the overrides of a harder evaluation (:func:`evaluation_spec`; the runs are the same)."""
     if episodes < 1:
         raise EgoError(f"episodes: need at least 1, got {episodes}")
     if not seeds:
@@ -302,6 +372,8 @@ def ego_study(
     spec = spec or pop
     for lv in levels:
         _check_compatible(spec, pop, lv)
+    eval_set = [o.strip() for o in eval_set]
+    evaluation_spec(spec, eval_set, levels)  # a bad override fails before any training
     if "pemn" not in pop.training.algorithms:
         raise EgoError(f"{root}: the dataset has no PeMN population to draw traffic from")
     from ..rl.jobs import baseline_job
@@ -371,7 +443,7 @@ def ego_study(
         index = {s: i for i, s in enumerate(seeds)}
         calls = [(seed_spec(spec, r.seed, budget).model_dump(mode="json"), str(root), r.level,
                   None if r.mode == WARM_START else dirs[r], episodes, eval_seed,
-                  index[r.seed], list(held_out)) for r in runs]  # fmt: skip
+                  index[r.seed], list(held_out), eval_set) for r in runs]  # fmt: skip
         got = map_calls(pool, _evaluate, calls, report([name(r) for r in runs], "evaluated"))
     t_eval = time.perf_counter() - t0 - t_self - t_pop - t_ego
     cells: dict[tuple, list[tuple[Run, CellResult, str]]] = {}
@@ -380,8 +452,11 @@ def ego_study(
             cells.setdefault((r.level, r.method, r.mode, group, name), []).append(
                 (r, CellResult(episodes, counts, seconds), ckpt)
             )
-    rows = [_row(key, parts, budget, dirs, eval_seed) for key, parts in cells.items()]
+    evaluation = evaluation_name(eval_set)
+    rows = [{**_row(key, parts, budget, dirs, eval_seed), "evaluation": evaluation}
+            for key, parts in cells.items()]  # fmt: skip
     record = {
+        "evaluation": {"name": evaluation, "overrides": eval_set},
         "levels": list(levels), "modes": list(modes), "seeds": list(seeds),
         "budget_agent_steps": budget, "max_logs": max_logs, "episodes_per_seed": episodes,
         "eval_seed": eval_seed, "jobs": jobs,

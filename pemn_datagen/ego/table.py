@@ -40,7 +40,7 @@ CSV_COLUMNS = (
     "efficiency", "seeds", "budget_agent_steps", "train_traffic", "mode", "success_seed_lo",
     "success_seed_hi", "success_seed_sd", "success_by_seed", "collision", "offroad",
     "deadlock", "timeout", "ego_minutes", "seed", "train_seeds", "method_checkpoint",
-    "traffic_checkpoint", "group",
+    "traffic_checkpoint", "group", "evaluation",
 )  # fmt: skip
 """A row per (level, method, mode, evaluation traffic), the training seeds pooled: see
 :mod:`.study` for each column's meaning."""
@@ -462,9 +462,12 @@ def ablation_markdown(rows: Sequence[dict]) -> str:
 def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
     """Table 1 (success, safety, efficiency) and the ablation, with what every row had."""
     budget = sorted({int(r["budget_agent_steps"]) for r in rows})
+    evaluation = sorted({str(r.get("evaluation") or "ordinary") for r in rows})
+    title = "# Ego policies against background traffic of diverse personalities (Table 1 protocol)"
+    if evaluation != ["ordinary"]:
+        title += f", evaluation {' / '.join(evaluation)}"
     head = (
-        "# Ego policies against background traffic of diverse personalities (Table 1 protocol)"
-        "\n\nRows: the policy driving the ego car. ippo / mappo / mfpo (self-play): the "
+        f"{title}\n\nRows: the policy driving the ego car. ippo / mappo / mfpo (self-play): the "
         "baseline trained by self-play; ours: the ego learner trained against the whole "
         "personality grid of the dataset (replay: its recorded episodes; reactive: its "
         "policies); ego-X: the same learner trained against X only (a personality's pair, "
@@ -478,6 +481,11 @@ def table_markdown(rows: Sequence[dict], record: dict | None = None) -> str:
         "right in odd ones. Failure: any outcome but the goal; T: the ego's summed time on "
         "the road in minutes. Paper rows: the paper's Table 1, on its simulator.\n"
     )
+    if evaluation != ["ordinary"]:
+        head += (
+            "\nEvaluation maps: the dataset's levels with the overrides of the title "
+            "(`ego eval --eval-set`); every row trained on the dataset's own levels.\n"
+        )
     if record:
         sec = record.get("seconds", {})
         head += (f"\nSeeds {record.get('seeds')}, {record.get('episodes_per_seed')} episodes "

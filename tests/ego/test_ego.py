@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from typer.testing import CliRunner
 
 from pemn_datagen import ego as G
 from pemn_datagen.cli import app
-from pemn_datagen.config import Spec
+from pemn_datagen.config import Spec, SpecError
 from pemn_datagen.pipeline.build import build
 from pemn_datagen.rl.checkpoints import load_policy
 from pemn_datagen.rl.ppo import Policy
@@ -441,6 +442,67 @@ def test_cross_play_table(study):
         assert c["p_holm"] >= c["p"] and c["seeds"] == 2 and 0 <= c["poi"] <= 1
     [ctable] = G.comparison_tables(rows, comps)
     assert len(ctable.rows) == len(comps)
+
+
+# a harder evaluation of the study's seed-0 jobs: narrower free width, tighter gaps
+HARDER = ["levels[0].obstacles.free_width_m=[2.8, 2.9]", "levels[0].obstacles.gap_m=[30, 32]"]
+HARDER_STUDY = {**STUDY, "modes": ("reactive",), "traffics": ["grid"], "seeds": (0,),
+                "held_out": ("erratic",), "eval_set": HARDER}  # fmt: skip
+
+
+def test_harder_evaluation_changes_the_maps_not_the_egos(dataset, study, smoke):
+    """``eval_set``: the same map seeds drawn from the changed level (every obstacle within
+    the overrides), driven by the same jobs, none retrained; the table says which it is."""
+    ordinary = G.evaluation_maps(smoke, 1, 3, 0, 1)
+    harder = G.evaluation_maps(smoke, 1, 3, 0, 1, HARDER)
+    assert [m.seed for m in harder] == [m.seed for m in ordinary]  # paired by map
+    for a, b in zip(ordinary, harder, strict=True):
+        assert ((b.free_width >= 2.8) & (b.free_width <= 2.9)).all()
+        assert ((a.free_width >= 3.2) & (a.free_width <= 3.4)).all()
+        gaps = b.obstacle_s[1:, 0] - b.obstacle_s[:-1, 1]
+        assert ((gaps >= 30 - 1e-6) & (gaps <= 32 + 1e-6)).all()
+    assert G.evaluation_spec(smoke, HARDER).spec_hash() != smoke.spec_hash()
+    assert G.evaluation_spec(smoke, []) is smoke
+    _, record = study
+    jobs = {(r["method"], r["mode"], r["seed"]): r["dir"] for r in record["runs"]}
+    files = [dataset / d / ("bc.json" if k[1] == "warm-start" else "job.json")
+             for k, d in jobs.items()]  # fmt: skip
+    mtimes = [p.stat().st_mtime_ns for p in files]
+    rows, rec = G.ego_study(dataset, None, **HARDER_STUDY)
+    assert [p.stat().st_mtime_ns for p in files] == mtimes  # reused, none retrained
+    assert all(jobs[(r["method"], r["mode"], r["seed"])] == r["dir"] for r in rec["runs"])
+    assert {r["method"] for r in rows} == {"ippo", "mappo", "mfpo", "clone", "ours"}
+    name = "eval-set " + "; ".join(HARDER)
+    assert rec["evaluation"] == {"name": name, "overrides": HARDER}
+    assert {r["evaluation"] for r in rows} == {name}
+    assert {r["evaluation"] for r in study[0]} == {G.ORDINARY}
+    md = G.table_markdown(rows, rec)
+    assert md.splitlines()[0].endswith(f"(Table 1 protocol), evaluation {name}")
+    assert "# Ego policies" in G.table_markdown(*study).splitlines()[0]
+    assert "evaluation" not in G.table_markdown(*study).splitlines()[0]
+
+
+@pytest.mark.parametrize(
+    ("override", "path", "says"),
+    [
+        ("levels[0].obstacles.free_width_m=[2.9, 2.8]", "levels[0].obstacles.free_width_m",
+         "low <= high"),
+        ("levels[0].obstacles.free_width_m=[3.6, 3.7]", "levels[0].obstacles.free_width_m",
+         "centre line open"),
+        ("levels[0].obstacles.nope=1", "levels[0].obstacles.nope", "Extra inputs"),
+        ("engine.dt_s=0.2", "engine.dt_s", "only a level's scenario"),
+        ("levels[0].level=2", "levels[0].level", "only a level's scenario"),
+        ("levels[1].horizon_steps=300", "levels[1].horizon_steps", "is level 3, which this"),
+    ],
+)  # fmt: skip
+def test_a_bad_evaluation_override_is_a_one_line_error(dataset, override, path, says):
+    with pytest.raises(SpecError, match=r"^--eval-set: " + re.escape(path) + ": .*" + says):
+        G.ego_study(dataset, None, [1], episodes=2, eval_set=[override])
+    r = CliRunner().invoke(app, ["ego", "eval", str(dataset), "--level", "1", "--eval-set",
+                                 override])  # fmt: skip
+    assert r.exit_code != 0 and "Traceback" not in r.output
+    [line] = [x for x in r.output.splitlines() if x.strip()]
+    assert line.startswith(f"--eval-set: {path}: ") and says in line
 
 
 def test_missing_inputs_are_clear_errors(dataset, tmp_path):

@@ -25,7 +25,7 @@ from ...ego.table import (  # noqa: E402
     table1_tables,
 )
 from .figures import _save  # noqa: E402
-from .html import _img, _table  # noqa: E402
+from .html import _e, _img, _table  # noqa: E402
 from .tables import DPI  # noqa: E402
 
 # ---------------------------------------------------------------------- ego: Table 1
@@ -105,7 +105,11 @@ def _ego_section(root: Path, out: Path, written: set[str]) -> str:
     rows = ego_rows(root)
     if not rows:
         return ""
-    parts = ['<section id="ego"><h2>Ego policies against the diverse traffic (Table 1)</h2>',
+    evaluation = sorted({r.get("evaluation") or "ordinary" for r in rows})
+    title = "Ego policies against the diverse traffic (Table 1)"
+    if evaluation != ["ordinary"]:  # ego eval --eval-set: maps of changed levels
+        title += f", evaluation {_e(' / '.join(evaluation))}"
+    parts = [f'<section id="ego"><h2>{title}</h2>',
              '<p class="lead">From <code>ego/table.csv</code> (<code>pemn-datagen ego eval</code>)'
              ": each method drives the ego car against each background traffic on held-out "
              "maps. Rows: ippo / mappo / mfpo (self-play), the baseline trained by self-play; "
