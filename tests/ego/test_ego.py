@@ -553,6 +553,15 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     assert len(rows) == 5 * 7 and {r["level"] for r in rows} == {"1"}
     assert {r["group"] for r in rows} == {"grid", "baselines", "erratic", "mixed"}
     assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
+    assert {r["evaluation"] for r in rows} == {"ordinary"}
+    # the same jobs on a harder evaluation: said in every row and in the title
+    r = run("eval", dataset.name, "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
+            "--train-seed", "0", "--traffic", "grid", "--mode", "replay", "--held-out", "none",
+            "--eval-set", HARDER[0], "--out", str(tmp_path / "harder.csv"))  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert f"(Table 1 protocol), evaluation eval-set {HARDER[0]}" in r.stdout
+    with (tmp_path / "harder.csv").open() as f:
+        assert {r["evaluation"] for r in csv.DictReader(f)} == {f"eval-set {HARDER[0]}"}
     r = run("eval", dataset.name, "--level", "1", "--held-out", "chaos")
     assert r.exit_code != 0 and "unknown partner group 'chaos'" in r.output
 
