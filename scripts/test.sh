@@ -9,6 +9,6 @@ bash scripts/install_chromium.sh  # the report test screenshots the page in head
 # OpenMP workers that wait passively (the tests import the package, which sets neither)
 export NUMBA_NUM_THREADS="${NUMBA_NUM_THREADS:-2}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 export OMP_WAIT_POLICY=PASSIVE
-ruff check pemn_datagen tests benchmarks experiments examples
-ruff format --check pemn_datagen tests benchmarks experiments examples
+ruff check pemn_datagen tests benchmarks experiments examples scripts
+ruff format --check pemn_datagen tests benchmarks experiments examples scripts
 python -m pytest -q
