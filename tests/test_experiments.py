@@ -95,8 +95,9 @@ def test_base_seeds_scores_the_clone_and_its_base(tmp_path):
 
 
 def test_reward_study_builds_an_arm_and_tabulates_it(tmp_path):
-    args = ["--levels", "1", "--seeds", "0", "--arms", "reward@2000", "--out", tmp_path]
-    out = _experiment("reward_study.py", *args, "--grid-episodes", "2", "--parallel", "1")
+    args = ["--levels", "1", "--seeds", "0", "--arms", "reward@2000", "--out", tmp_path,
+            "--grid-episodes", "2"]  # fmt: skip
+    out = _experiment("reward_study.py", *args, "--parallel", "1")
     rows = [ln.split(" | ") for ln in out.splitlines() if ln.startswith("| 1 |")]
     assert [r[1] for r in rows] == ["reward@2000"]
     assert len(_rates("collision by alpha " + rows[0][4])) == 2  # the smoke grid: alphas 0, 1
@@ -104,6 +105,13 @@ def test_reward_study_builds_an_arm_and_tabulates_it(tmp_path):
     assert [p.name for p in tmp_path.iterdir() if p.is_dir()] == ["L1-seed0-blind"]
     spec = json.loads((tmp_path / "L1-seed0-blind" / "manifest.json").read_text())["spec"]
     assert spec["training"]["bc_prior"]["strength"] == 0 and spec["training"]["bc_anchor"] == 0
-    # a rerun reads the measured arm back and builds nothing
+    # a rerun reads the measured arm back (one measurement, named by what it measured) and
+    # builds nothing
+    files = sorted(p.name for p in tmp_path.iterdir())
     again = _experiment("reward_study.py", *args)
     assert [ln.split(" | ") for ln in again.splitlines() if ln.startswith("| 1 |")] == rows
+    assert sorted(p.name for p in tmp_path.iterdir()) == files
+    assert (
+        len([f for f in files if f.startswith("L1-seed0-reward@2000-") and f.endswith(".json")])
+        == 1
+    )
