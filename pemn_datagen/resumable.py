@@ -50,12 +50,6 @@ class ResumableDir:
         text = json.dumps(doc, indent=indent, sort_keys=indent is not None)
         atomic_write_text(self.marker, text + "\n")
 
-    def is_empty(self, ignore: Sequence[str] = ()) -> bool:
-        """Absent, or a directory holding nothing but the names in ``ignore``."""
-        if not self.root.exists():
-            return True
-        return not any(p.name not in ignore for p in self.root.iterdir())
-
     # -------------------------------------------------------------------- records
     def record(self, level: int, stem: str) -> Path:
         """Where the record of the unit ``stem`` of ``level`` lives."""
