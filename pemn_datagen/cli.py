@@ -1266,7 +1266,9 @@ def predict(
     model: Annotated[
         list[str] | None,
         typer.Option(
-            "--model", "-m", help="Models (repeatable): cv, cv-k, nn, mlp, mlp+alpha; default all"
+            "--model",
+            "-m",
+            help="Models (repeatable): cv, cv-k, nn, mlp, mlp+alpha, mlp+infer; default all",
         ),  # fmt: skip
     ] = None,
     seeds: Annotated[int, typer.Option(min=1, help="Training seeds of the MLPs: 0, 1, ...")] = 1,
@@ -1286,7 +1288,17 @@ def predict(
             "--train-traffic",
             help="Training traffics (repeatable), each on the same number of windows: all "
             "(the whole grid, default), inner (both extreme alphas left out: the extremes' "
-            "windows are unseen personalities), pair (one pair, (0.4, 0.4))",
+            "windows are unseen personalities), pair (one pair, (0.4, 0.4)); rule, pemn, "
+            "baselines (that kind of driver only, whatever --policy says)",
+        ),
+    ] = None,
+    test_policy: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--test-policy",
+            help="Test sets (repeatable): all, rule, pemn, baselines or a policy kind; "
+            "every model is scored on each (cross-traffic: --train-traffic pemn "
+            "--train-traffic rule --test-policy pemn --test-policy rule); default --policy",
         ),
     ] = None,
     future: Annotated[int, typer.Option(min=1, help="Future steps to forecast: 30 (3 s), 60")] = 30,
@@ -1311,10 +1323,11 @@ def predict(
     as context; trained on the train split, scored on the held-out test maps: minADE,
     minFDE, miss rate (FDE > 2 m) and brier-minFDE at K = 1 and 6, each with a 95 % interval
     clustered by episode, overall and per slice (level, interacting or free, alpha). The
-    paired rows "mlp+alpha - mlp" give the effect of the cars' personality as an input and
-    the smallest effect the run could detect (mde). With counterfactual scenes, each model is
-    probed on them: does its forecast move with the other car's alpha as the driving does
-    (slope 1: as far; 0: not at all)?
+    paired rows "mlp+alpha - mlp" give the effect of the cars' personality as an input
+    ("mlp+infer - mlp": of learning to infer it) and the smallest effect the run could
+    detect (mde); "mlp - mlp" rows, of the training traffic. With counterfactual scenes,
+    each model is probed on them: does its forecast move with the other car's alpha as the
+    driving does (slope 1: as far; 0: not at all)?
 
     Example:
 
@@ -1334,11 +1347,16 @@ def predict(
                                  Task(future=future), max_train, max_test, epochs=epochs,
                                  progress=progress, train_policy=train_policy,
                                  traffics=train_traffic or ["all"],
-                                 cache="default" if cache else None)  # fmt: skip
+                                 cache="default" if cache else None,
+                                 tests=test_policy or ())  # fmt: skip
     except PredictError as err:
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)
     typer.echo(table_markdown(rows))
+    if record.get("alpha_inference"):
+        from .predict.bench import ALPHA_TITLE, alpha_markdown
+
+        typer.echo(ALPHA_TITLE + "\n\n" + alpha_markdown(record["alpha_inference"]))
     if record.get("probe"):
         from .predict.bench import PROBE_TITLE
         from .predict.probe import probe_markdown

@@ -5,17 +5,19 @@ of giving the MLP the cars' personality.
 With counterfactual scenes in the dataset, every trained model is also probed on them
 (:mod:`.probe`): does its forecast move with the other car's alpha as the driving does?
 
-The paired effect compares ``mlp+alpha`` (every car's true alpha among its inputs, an
-oracle) with ``mlp`` (the same network, seed and batches, the alpha inputs zero) on the
-same test windows: the per-window difference of each metric, its mean with an interval
-clustered by episode, and the smallest difference the run could have detected (80 % power
-at the 5 % level: 2.8 standard errors).
+The paired effects compare ``mlp+alpha`` (every car's true alpha among its inputs, an
+oracle) and ``mlp+infer`` (no alpha given; a second head learns to infer it) with ``mlp``
+(the same network, seed and batches, the alpha inputs zero), and every two training
+traffics, on the same test windows: the per-window difference of each metric, its mean
+with an interval clustered by episode, and the smallest difference the run could have
+detected (80 % power at the 5 % level: 2.8 standard errors).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -36,13 +38,21 @@ __all__ = ["PredictError", "benchmark", "write_table"]
 
 KS = (1, 6)
 MDE_SE = 2.8  # standard errors: the smallest effect found with 80 % power at the 5 % level
-COLUMNS = ("model", "train", "seed", "slice", "k", "metric", "mean", "lo", "hi", "mde",
-           "windows", "episodes", "parameters", "train_windows_per_s")  # fmt: skip
-#: training traffics: the whole grid; its inner alphas only (both extremes left out: the
-#: windows of cars with an extreme alpha, or beside one, are then unseen personalities);
-#: one personality pair, (0.4, 0.4) on the default grid
-TRAFFICS = ("all", "inner", "pair")
+COLUMNS = ("model", "train", "test", "seed", "slice", "k", "metric", "mean", "lo", "hi",
+           "mde", "windows", "episodes", "parameters", "train_windows_per_s")  # fmt: skip
+#: training traffics over the personality grid, of the cars ``policy`` selects: the whole
+#: grid; its inner alphas only (both extremes left out: the windows of cars with an extreme
+#: alpha, or beside one, are then unseen personalities); one personality pair, (0.4, 0.4)
+#: on the default grid
+GRID_TRAFFICS = ("all", "inner", "pair")
+#: training traffics of one kind of driver, whatever ``policy`` selects: the rule drivers
+#: over the grid, the learned population over the grid, the baselines' self-play
+POLICY_TRAFFICS = {"rule": ("rule",), "pemn": ("pemn",), "baselines": ("ippo", "mappo", "mfpo")}
+TRAFFICS = GRID_TRAFFICS + tuple(POLICY_TRAFFICS)
 UNTRAINED = ("cv",)  # models whose forecast does not depend on the training windows
+#: the personality-input ablation, each against ``mlp`` (same seed and batches): trained on
+#: the first training traffic only
+ALPHA_VARIANTS = ("mlp+alpha", "mlp+infer")
 
 
 PROBE_TITLE = (
@@ -57,10 +67,13 @@ class PredictError(ValueError):
 
 
 def traffic_filter(traffic: str, grid: Sequence[float]) -> dict[str, Any]:
-    """The loader filter of a training traffic (:data:`TRAFFICS`) on the alpha ``grid``."""
+    """The loader filter of a training traffic (:data:`TRAFFICS`) on the alpha ``grid``; a
+    policy traffic's replaces the run's policy."""
     g = sorted(grid)
     if traffic == "all":
         return {}
+    if traffic in POLICY_TRAFFICS:
+        return {"policy": list(POLICY_TRAFFICS[traffic])}
     if len(g) < 3:
         raise PredictError(
             f"--train-traffic {traffic}: needs a personality grid of 3 alphas or more, this "
@@ -72,6 +85,32 @@ def traffic_filter(traffic: str, grid: Sequence[float]) -> dict[str, Any]:
         a = min(g[1:-1], key=lambda x: abs(x - 0.4))
         return {"alpha_left": (a, a), "alpha_right": (a, a)}
     raise PredictError(f"--train-traffic: unknown {traffic!r}; use {', '.join(TRAFFICS)}")
+
+
+def test_filter(name: str) -> dict[str, Any]:
+    """The loader filter of a test set by name: ``all`` (every car), ``baselines`` (IPPO,
+    MAPPO, MFPO) or one policy kind (``pemn``, ``rule``, ...)."""
+    if name == "all":
+        return {}
+    return {"policy": list(POLICY_TRAFFICS.get(name, (name,)))}
+
+
+def _lacking(root: str | os.PathLike[str], what: str, where: dict[str, Any]) -> str:
+    """Why the dataset has no windows for ``what`` (a traffic or test set), and how to build
+    one that has."""
+    from ..data.dataset import Dataset
+
+    spec = Dataset(root, schema=False).spec_dict
+    kinds = set(where.get("policy") or ())
+    made = set(spec.get("training", {}).get("algorithms") or ())
+    if spec.get("generation", {}).get("rule"):
+        made.add("rule")
+    if kinds and not kinds & made:
+        return (f"{what}: {root} has no {'/'.join(sorted(kinds))} cars (its spec makes "
+                f"{', '.join(sorted(made)) or 'none'}); build a dataset whose spec has them: "
+                "training.algorithms for the learned ones, generation.rule for the rule "
+                "drivers (specs/level1-6.yaml has every kind)")  # fmt: skip
+    return f"{what}: {root}: no windows where {where}"
 
 
 def _grid(root: str | os.PathLike[str]) -> list[float]:
@@ -87,7 +126,7 @@ def benchmark(
     max_train: int = 50_000, max_test: int = 20_000, within_m: float = 20.0,
     epochs: int = 20, progress: Callable[[str], None] | None = None,
     train_policy: str | None = None, traffics: Sequence[str] = ("all",),
-    cache: str | os.PathLike[str] | None = "default",
+    cache: str | os.PathLike[str] | None = "default", tests: Sequence[str] = (),
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
     Every trained network is kept in ``cache`` (default ``DIR/predict/models``; None: not
@@ -95,47 +134,59 @@ def benchmark(
     epochs, the task, the training filter and window count, the dataset's files and the
     package version): a rerun loads it instead of training, and gives the same rows.
     ``policy``: the cars whose windows are used (None: every car of the dataset);
-    ``train_policy``: other cars to train on (cross-traffic: trained on the rule drivers,
-    scored on the learned population, say), else ``policy``'s. ``traffics``: the training
-    traffics (:data:`TRAFFICS`), each trained on the same number of windows (the fewest any
-    of them has, at most ``max_train``) and scored on the same test windows."""
+    ``train_policy``: other cars to train the grid traffics on, else ``policy``'s.
+    ``traffics``: the training traffics (:data:`TRAFFICS`), each trained on the same number
+    of windows (the fewest any of them has, at most ``max_train``); the alpha variants
+    (:data:`ALPHA_VARIANTS`) train on the first only. ``tests``: the test sets (see
+    :func:`test_filter`; default ``policy``'s cars), every model scored on each; the paired
+    differences are taken within a test set (cross-traffic: ``traffics=("pemn", "rule"),
+    tests=("pemn", "rule")``)."""
     unknown = [m for m in models if m not in MODELS]
     if unknown:
         raise PredictError(f"--model: unknown {unknown}; use {', '.join(MODELS)}")
     bad = [t for t in traffics if t not in TRAFFICS]
     if bad or not traffics:
         raise PredictError(f"--train-traffic: unknown {bad}; use {', '.join(TRAFFICS)}")
+    if len(set(traffics)) < len(traffics) or len(set(tests)) < len(tests):
+        raise PredictError("--train-traffic / --test-policy: each may be named once")
     say = progress or (lambda _t: None)
     task = task or Task()
+    tests = tuple(tests) or (policy or "all",)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     grid = _grid(root)
     wheres = {t: where_of("train", levels, train_policy or policy) | traffic_filter(t, grid)
               for t in traffics}  # fmt: skip
+    test_wheres = {n: where_of("test", levels, None) | test_filter(n) for n in tests}
     try:
         counts = {t: count_windows(root, task, w) for t, w in wheres.items()}
         empty = [t for t, n in counts.items() if n == 0]
         if empty:
-            raise ValueError(f"{root}: no windows where {wheres[empty[0]]} (train traffic "
-                             f"{empty[0]})")  # fmt: skip
+            raise PredictError(_lacking(root, f"--train-traffic {empty[0]}", wheres[empty[0]]))
+        n_test = {n: count_windows(root, task, w) for n, w in test_wheres.items()}
+        empty = [n for n, c in n_test.items() if c == 0]
+        if empty:
+            raise PredictError(_lacking(root, f"test set {empty[0]}", test_wheres[empty[0]]))
         n_train = min(max_train, *counts.values())
         trains = {t: load_windows(root, task, w, n_train, 0) for t, w in wheres.items()}
-        test = load_windows(root, task, where_of("test", levels, policy), max_test, 1)
+        test_sets = {n: load_windows(root, task, w, max_test, 1) for n, w in test_wheres.items()}
     except ValueError as err:
         raise PredictError(f"{err}; build a dataset with train and test episodes there") from None
-    say(f"{n_train:,} train windows per traffic ({', '.join(traffics)}) and {len(test):,} test "
-        f"windows ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
-    cuts = slices(test, within_m, grid)
+    say(f"{n_train:,} train windows per traffic ({', '.join(traffics)}) and "
+        + ", ".join(f"{len(t):,} test windows ({n})" for n, t in test_sets.items())
+        + f" ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    cuts = {n: slices(t, within_m, grid) for n, t in test_sets.items()}
     folder = None if cache is None else (Layout(root).predict_models if cache == "default"
                                          else Path(cache))  # fmt: skip
     data = _data_key(root)
     rows: list[dict[str, Any]] = []
-    scored: dict[tuple[str, int, str], dict[int, dict[str, np.ndarray]]] = {}
+    scored: dict[tuple[str, int, str, str], dict[int, dict[str, np.ndarray]]] = {}
     fitted: dict[tuple[str, int], Any] = {}
+    inferred: list[dict[str, Any]] = []
     for traffic, train in trains.items():
         for name in models:
-            if traffic != traffics[0] and name in UNTRAINED:
-                continue  # the same forecast whatever it is trained on
+            if traffic != traffics[0] and (name in UNTRAINED or name in ALPHA_VARIANTS):
+                continue  # the same forecast whatever it is trained on; the first only
             for seed in seeds if name.startswith("mlp") else seeds[:1]:
                 model = MODELS[name](max(KS))
                 if hasattr(model, "epochs"):
@@ -146,41 +197,38 @@ def benchmark(
                                    "windows": n_train, "data": data})  # fmt: skip
                 job = None if folder is None else folder / f"{name}-s{seed}-{traffic}-{key}"
                 loaded = _fit(model, train, seed, job)
-                pred, prob = model.predict(test)
-                per_k = {k: forecast_metrics(pred, prob, test.future, k) for k in KS
-                         if k <= pred.shape[1]}  # fmt: skip
-                scored[(name, seed, traffic)] = per_k
                 if traffic == traffics[0]:
                     fitted[(name, seed)] = model
                 wps = getattr(model, "windows_per_s", float("nan"))
+                for tname, test in test_sets.items():
+                    per_k = _score(model, test)
+                    scored[(name, seed, traffic, tname)] = per_k
+                    rows += _rows(per_k, cuts[tname], test, (name, seed), model.parameters,
+                                  wps, traffic, tname)  # fmt: skip
+                    if getattr(model, "infer", False):
+                        err = _alpha_error(model, train, test)
+                        inferred.append({"model": name, "seed": seed, "train": traffic,
+                                         "test": tname, **err})  # fmt: skip
                 say(f"{name} seed {seed} (train traffic {traffic}): {model.parameters:,} "
                     f"parameters, {time.perf_counter() - t1:.1f} s"
                     + (" (trained before: loaded)" if loaded else "")
                     + (f", {wps:,.0f} train windows/s" if wps == wps else ""))  # fmt: skip
-                for k, mets in per_k.items():
-                    for cut, keep in cuts.items():
-                        for metric in METRICS:
-                            iv = clustered_mean(mets[metric][keep], test.episode[keep])
-                            rows.append(_row(name, seed, cut, k, metric, iv, model.parameters,
-                                             wps, traffic))  # fmt: skip
-    # paired by seed on the same test windows: the alpha input, and every two training
-    # traffics (the later listed minus the earlier)
-    pairs = [(("mlp+alpha", t), ("mlp", t), "mlp+alpha - mlp", t) for t in traffics]
+    # paired by seed on the same test windows: the alpha inputs (on the first traffic), and
+    # every two training traffics (the later listed minus the earlier)
+    first = traffics[0]
+    pairs = [((v, first), ("mlp", first), f"{v} - mlp", first) for v in ALPHA_VARIANTS]
+    trained = [m for m in models if m not in UNTRAINED and m not in ALPHA_VARIANTS]
     pairs += [((name, tb), (name, ta), f"{name} - {name}", f"{tb} - {ta}")
               for i, ta in enumerate(traffics) for tb in traffics[i + 1:]
-              for name in models if name not in UNTRAINED]  # fmt: skip
+              for name in trained]  # fmt: skip
     for (ma, ta), (mb, tb), label, traffic in pairs:
-        for seed in seeds:
-            a, b = scored.get((ma, seed, ta)), scored.get((mb, seed, tb))
-            if a is None or b is None:
-                continue
-            for k in a:
-                for cut, keep in cuts.items():
-                    for metric in METRICS:
-                        diff = a[k][metric][keep] - b[k][metric][keep]
-                        iv = clustered_mean(diff, test.episode[keep])
-                        rows.append(_row(label, seed, cut, k, metric, iv, 0, float("nan"),
-                                         traffic))  # fmt: skip
+        for tname, test in test_sets.items():
+            for seed in seeds:
+                a, b = scored.get((ma, seed, ta, tname)), scored.get((mb, seed, tb, tname))
+                if a is not None and b is not None:
+                    diff = {k: {m: a[k][m] - b[k][m] for m in METRICS} for k in a}
+                    rows += _rows(diff, cuts[tname], test, (label, seed), 0, float("nan"),
+                                  traffic, tname)  # fmt: skip
     t2 = time.perf_counter()
     scene_where = {k: v for k, v in where_of("test", levels, policy).items()
                    if k not in ("split", "counterfactual")}  # fmt: skip
@@ -188,13 +236,52 @@ def benchmark(
     if probe:
         say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
-    record = {"probe": probe, "train_windows": n_train, "test_windows": len(test),
-              "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
+    record = {"probe": probe, "train_windows": n_train,
+              "test_windows": len(test_sets[tests[0]]),
+              "test_episodes": int(len(np.unique(test_sets[tests[0]].episode))),
+              "tests": {n: {"windows": len(t), "episodes": int(len(np.unique(t.episode))),
+                            "filter": _jsonable(test_wheres[n])} for n, t in test_sets.items()},
+              "task": vars(task), "alpha_inference": inferred,
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy, "traffics": list(traffics),
               "train_filters": {t: _jsonable(w) for t, w in wheres.items()},
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
+
+
+def _score(model: Any, test: Any) -> dict[int, dict[str, np.ndarray]]:
+    """Per K, each metric's value on every test window."""
+    pred, prob = model.predict(test)
+    return {k: forecast_metrics(pred, prob, test.future, k) for k in KS if k <= pred.shape[1]}
+
+
+def _rows(per_k: dict[int, dict[str, np.ndarray]], cuts: dict[str, np.ndarray], test: Any,
+          model: tuple[str, int], params: int, wps: float, traffic: str,
+          tname: str) -> list[dict[str, Any]]:  # fmt: skip
+    """The table's rows of one model (name, seed) on one test set: per K, slice and metric,
+    the mean with its interval clustered by episode."""
+    out = []
+    for k, mets in per_k.items():
+        for cut, keep in cuts.items():
+            for metric in METRICS:
+                iv = clustered_mean(mets[metric][keep], test.episode[keep])
+                out.append(_row(*model, cut, k, metric, iv, params, wps, traffic, tname))
+    return out
+
+
+def _alpha_error(model: Any, train: Any, test: Any) -> dict[str, float]:
+    """How well an inferring model reads the focal car's alpha on the test windows: its mean
+    absolute error, against that of guessing the training windows' mean alpha, and the
+    correlation of its guess with the label (windows whose focal car has an alpha)."""
+    guess = model.alpha_of(test)[:, 0]
+    keep = ~np.isnan(test.alpha)
+    if not keep.any():
+        return {"windows": 0, "mae": math.nan, "mae_mean_guess": math.nan, "corr": math.nan}
+    y, g = test.alpha[keep].astype(np.float64), guess[keep]
+    mean = float(np.nanmean(train.alpha)) if (~np.isnan(train.alpha)).any() else 0.5
+    corr = float(np.corrcoef(g, y)[0, 1]) if y.std() > 0 and g.std() > 0 else math.nan
+    return {"windows": int(keep.sum()), "mae": float(np.abs(g - y).mean()),
+            "mae_mean_guess": float(np.abs(mean - y).mean()), "corr": corr}  # fmt: skip
 
 
 def _data_key(root: str | os.PathLike[str]) -> str:
@@ -245,8 +332,8 @@ def _fit(model: Any, train: Any, seed: int, job: Path | None) -> bool:
 
 
 def _row(model: str, seed: int, cut: str, k: int, metric: str, iv, params: int, wps: float,
-         traffic: str = "all"):  # fmt: skip
-    return {"model": model, "train": traffic, "seed": seed, "slice": cut, "k": k,
+         traffic: str = "all", test: str = "all"):  # fmt: skip
+    return {"model": model, "train": traffic, "test": test, "seed": seed, "slice": cut, "k": k,
             "metric": metric, "mean": iv.mean, "lo": iv.lo, "hi": iv.hi, "mde": MDE_SE * iv.se,
             "windows": iv.n, "episodes": iv.clusters, "parameters": params,
             "train_windows_per_s": wps}  # fmt: skip
@@ -258,11 +345,12 @@ def table_markdown(rows: list[dict[str, Any]], cut: str = "all") -> str:
     keyed: dict[tuple, dict[str, dict]] = {}
     for r in rows:
         if r["slice"] == cut:
-            key = (r["model"], r.get("train", "all"), r["seed"], r["k"])
+            key = (r["model"], r.get("train", "all"), r.get("test", "all"), r["seed"], r["k"])
             keyed.setdefault(key, {})[r["metric"]] = r
-    head = "| model | train | seed | K | " + " | ".join(METRICS) + " | windows (episodes) |"
-    out = [head, "|" + "---|" * (len(METRICS) + 5)]
-    for (model, train, seed, k), m in keyed.items():
+    head = ("| model | train | test | seed | K | " + " | ".join(METRICS)
+            + " | windows (episodes) |")  # fmt: skip
+    out = [head, "|" + "---|" * (len(METRICS) + 6)]
+    for (model, train, test, seed, k), m in keyed.items():
         cells = []
         for metric in METRICS:
             r = m[metric]
@@ -271,8 +359,25 @@ def table_markdown(rows: list[dict[str, Any]], cut: str = "all") -> str:
                 cell += f" (mde {r['mde']:.3f})"
             cells.append(cell)
         any_r = next(iter(m.values()))
-        out.append(f"| {model} | {train} | {seed} | {k} | " + " | ".join(cells)
+        out.append(f"| {model} | {train} | {test} | {seed} | {k} | " + " | ".join(cells)
                    + f" | {any_r['windows']:,} ({any_r['episodes']:,}) |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
+ALPHA_TITLE = (
+    "Alpha read from the driving (mlp+infer's second head): the focal car's alpha on the "
+    "test windows, mean absolute error against guessing the training mean, and correlation"
+)
+
+
+def alpha_markdown(inferred: list[dict[str, Any]]) -> str:
+    """The inferring models' alpha errors as a Markdown table."""
+    out = ["| model | train | test | seed | MAE | MAE of the mean guess | correlation | windows |",
+           "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in inferred:
+        out.append(f"| {r['model']} | {r['train']} | {r['test']} | {r['seed']} | "
+                   f"{r['mae']:.3f} | {r['mae_mean_guess']:.3f} | {r['corr']:.3f} | "
+                   f"{r['windows']:,} |")  # fmt: skip
     return "\n".join(out) + "\n"
 
 
@@ -290,6 +395,8 @@ def write_table(rows: list[dict[str, Any]], record: dict[str, Any], csv_path: Pa
     md, js = csv_path.with_suffix(".md"), csv_path.with_suffix(".json")
     atomic_write_text(csv_path, buf.getvalue())
     text = table_markdown(rows)
+    if record.get("alpha_inference"):
+        text += "\n" + ALPHA_TITLE + "\n\n" + alpha_markdown(record["alpha_inference"])
     if record.get("probe"):
         text += "\n" + PROBE_TITLE + "\n\n" + probe_markdown(record["probe"])
     atomic_write_text(md, text)

@@ -1,5 +1,6 @@
 """Reference forecasters of the prediction benchmark: constant velocity (one mode, and K
-speed-scaled modes), nearest neighbour over the training histories, and a multi-modal MLP.
+speed-scaled modes), nearest neighbour over the training histories, and a multi-modal MLP
+(without the cars' alpha, given it, or inferring it).
 
 Every model sees a :class:`Windows` in the focal car's frame at its current step (the car at
 the origin facing +x) and forecasts ``(B, K, F, 2)`` positions with ``(B, K)``
@@ -161,14 +162,22 @@ class MultiModalMLP:
     """K trajectories and their probabilities from :func:`mlp_inputs`: two hidden layers
     whose K trajectories are offsets from the constant-velocity forecast, trained by
     winner-takes-all regression (the mode of the lowest mean displacement is pulled toward
-    the recorded future) plus cross-entropy on that mode's logit. ``personality``: the
-    cars' alpha among the inputs (the oracle variant)."""
+    the recorded future) plus cross-entropy on that mode's logit, the step size decayed
+    from ``lr`` to zero over the run (a cosine). ``personality``: the cars' alpha among the
+    inputs (the oracle variant). ``infer``: no alpha among the inputs, but a second head on
+    the last hidden layer regresses every car's alpha (the focal car's and its
+    neighbours', where the label is known) beside the forecast, so that the network learns
+    to read the personality from the driving; at test time it is given no alpha."""
 
     def __init__(self, modes: int = 6, personality: bool = False, hidden: int = 256,
-                 epochs: int = 20, batch: int = 256, lr: float = 1e-3):  # fmt: skip
+                 epochs: int = 20, batch: int = 256, lr: float = 1e-3, infer: bool = False,
+                 alpha_weight: float = 1.0):  # fmt: skip
+        if personality and infer:
+            raise ValueError("personality and infer: the alpha is either given or inferred")
         self.modes, self.personality, self.hidden = modes, personality, hidden
         self.epochs, self.batch, self.lr = epochs, batch, lr
-        self.name = f"mlp-{modes}" + ("+alpha" if personality else "")
+        self.infer, self.alpha_weight = infer, alpha_weight
+        self.name = f"mlp-{modes}" + ("+alpha" if personality else "+infer" if infer else "")
         self.parameters = 0
         self.windows_per_s = math.nan
 
@@ -176,47 +185,70 @@ class MultiModalMLP:
         x = torch.from_numpy(mlp_inputs(train, self.personality))
         base = torch.from_numpy(_cv(train) / POS_SCALE)  # (B, F, 2)
         y = torch.from_numpy(train.future.astype(np.float32) / POS_SCALE)  # (B, F, 2)
+        labels = torch.from_numpy(_alpha_labels(train))  # (B, 1 + N), NaN: unknown
         F = y.shape[1]
         torch.manual_seed(seed)
-        self._make_net(x.shape[1], F)
-        opt = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        self._make_net(x.shape[1], F, labels.shape[1])
+        opt = torch.optim.Adam(self._modules().parameters(), lr=self.lr)
         gen = torch.Generator().manual_seed(seed)
+        steps = self.epochs * -(-len(x) // self.batch)
+        step = 0
         t0 = time.perf_counter()
         for _ in range(self.epochs):
             for idx in torch.randperm(len(x), generator=gen).split(self.batch):
-                traj, logits = self._heads(self.net(x[idx]), F)
+                for g in opt.param_groups:
+                    g["lr"] = 0.5 * self.lr * (1.0 + math.cos(math.pi * step / steps))
+                step += 1
+                hid = self.net[:-1](x[idx])
+                traj, logits = self._heads(self.net[-1](hid), F)
                 traj = traj + base[idx, None]
                 dist = torch.linalg.norm(traj - y[idx, None], dim=-1).mean(-1)  # (b, K)
                 win = dist.argmin(dim=1)
                 rows = torch.arange(len(idx))
                 loss = nn.functional.smooth_l1_loss(traj[rows, win], y[idx], beta=0.1)
                 loss = loss + 0.1 * nn.functional.cross_entropy(logits, win)
+                if self.infer:
+                    lab = labels[idx]
+                    known = ~torch.isnan(lab)
+                    if known.any():
+                        guess = torch.sigmoid(self.alpha_head(hid))
+                        err = (guess - torch.nan_to_num(lab)) ** 2
+                        loss = loss + self.alpha_weight * err[known].mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
         self.windows_per_s = self.epochs * len(x) / (time.perf_counter() - t0)
 
-    def _make_net(self, inputs: int, F: int) -> None:
-        self.shape = {"inputs": int(inputs), "future": int(F)}
+    def _make_net(self, inputs: int, F: int, cars: int = 0) -> None:
+        self.shape = {"inputs": int(inputs), "future": int(F), "cars": int(cars)}
         self.net = nn.Sequential(
             nn.Linear(inputs, self.hidden), nn.ReLU(),
             nn.Linear(self.hidden, self.hidden), nn.ReLU(),
             nn.Linear(self.hidden, self.modes * (F * 2 + 1)),
         )  # fmt: skip
-        self.parameters = sum(p.numel() for p in self.net.parameters())
+        # made after the forecaster, so that its weights are those of the same seed's mlp
+        self.alpha_head = nn.Linear(self.hidden, cars) if self.infer else None
+        self.parameters = sum(p.numel() for p in self._modules().parameters())
+
+    def _modules(self) -> nn.Module:
+        """What is trained and saved: the forecaster, and the alpha head where it infers."""
+        if self.alpha_head is None:
+            return self.net
+        return nn.ModuleDict({"net": self.net, "alpha": self.alpha_head})
 
     def save(self, folder: Path) -> None:
         """The fitted network (``model.pt``, a state dict) and what rebuilds it
         (``model.json``: its input and output sizes, its training rate) into ``folder``."""
-        torch.save(self.net.state_dict(), folder / "model.pt")
+        torch.save(self._modules().state_dict(), folder / "model.pt")
         meta = {**self.shape, "windows_per_s": self.windows_per_s, "name": self.name}
         (folder / "model.json").write_text(json.dumps(meta) + "\n")
 
     def load(self, folder: Path) -> None:
         """The network :meth:`save` wrote (loaded with ``weights_only``)."""
         meta = json.loads((folder / "model.json").read_text())
-        self._make_net(meta["inputs"], meta["future"])
-        self.net.load_state_dict(torch.load(folder / "model.pt", weights_only=True))
+        self._make_net(meta["inputs"], meta["future"], meta.get("cars", 0))
+        state = torch.load(folder / "model.pt", weights_only=True)
+        self._modules().load_state_dict(state)
         self.windows_per_s = float(meta["windows_per_s"])
 
     def _heads(self, out: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -231,6 +263,21 @@ class MultiModalMLP:
         traj = traj.double().numpy() * POS_SCALE + _cv(w)[:, None].astype(np.float64)
         return traj, torch.softmax(logits, 1).double().numpy()
 
+    @torch.no_grad()
+    def alpha_of(self, w: Windows) -> np.ndarray:
+        """(B, 1 + N) the alphas the network infers for the focal car and its neighbours
+        (``infer`` only), in the order of :func:`_alpha_labels`."""
+        if self.alpha_head is None:
+            raise ValueError(f"{self.name}: infers no alpha")
+        x = torch.from_numpy(mlp_inputs(w, self.personality))
+        return torch.sigmoid(self.alpha_head(self.net[:-1](x))).double().numpy()
+
+
+def _alpha_labels(w: Windows) -> np.ndarray:
+    """(B, 1 + N) float32: the focal car's alpha, then each neighbour slot's; NaN where a car
+    has none (a baseline policy) or the slot is empty."""
+    return np.concatenate([w.alpha[:, None], w.neighbours_alpha], axis=1).astype(np.float32)
+
 
 MODELS = {
     "cv": lambda k: ConstantVelocity(1),
@@ -238,5 +285,6 @@ MODELS = {
     "nn": NearestNeighbour,
     "mlp": lambda k: MultiModalMLP(k, personality=False),
     "mlp+alpha": lambda k: MultiModalMLP(k, personality=True),
+    "mlp+infer": lambda k: MultiModalMLP(k, infer=True),
 }
 """Each model's name as ``predict --model`` takes it, and how it is made for K modes."""

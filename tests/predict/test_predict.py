@@ -12,9 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2
 
 from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics, write_table
+from pemn_datagen.predict.bench import PredictError
 from pemn_datagen.predict.models import ConstantVelocity, Windows
 from tests.conftest import build_rule_only
 
@@ -106,7 +108,7 @@ def drives(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def bench(drives):
-    return benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10)
+    return benchmark(drives, ["cv", "mlp", "mlp+alpha", "mlp+infer"], seeds=(0,), epochs=10)
 
 
 def _cell(rows, model, metric, k=1, cut="all"):
@@ -144,19 +146,20 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
 
 def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench):
     said: list[str] = []
-    rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10,
-                             progress=said.append)  # fmt: skip
+    rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha", "mlp+infer"], seeds=(0,),
+                             epochs=10, progress=said.append)  # fmt: skip
     same = lambda a, b: json.dumps(a) == json.dumps(b)  # noqa: E731 (NaN rows compare equal)
     assert same(rows, bench[0]) and same(record["probe"], bench[1]["probe"])
+    assert same(record["alpha_inference"], bench[1]["alpha_inference"])
     trained = [t for t in said if t.startswith("mlp")]
-    assert len(trained) == 2 and all("(trained before: loaded)" in t for t in trained), said
+    assert len(trained) == 3 and all("(trained before: loaded)" in t for t in trained), said
     jobs = sorted(p.name for p in (drives / "predict" / "models").iterdir())
-    assert sorted(j.split("-s0-")[0] for j in jobs) == ["mlp", "mlp+alpha"], jobs
+    assert sorted(j.split("-s0-")[0] for j in jobs) == ["mlp", "mlp+alpha", "mlp+infer"], jobs
     # another budget is another model: trained, beside the first
     benchmark(drives, ["mlp"], seeds=(0,), epochs=1, max_train=2_000, max_test=500,
               progress=said.append)  # fmt: skip
     last = [t for t in said if t.startswith("mlp seed 0")][-1]
-    assert "loaded" not in last and len(list((drives / "predict" / "models").iterdir())) == 3
+    assert "loaded" not in last and len(list((drives / "predict" / "models").iterdir())) == 4
 
 
 def test_the_probe_and_the_report_section(bench, tmp_path):
@@ -164,7 +167,7 @@ def test_the_probe_and_the_report_section(bench, tmp_path):
 
     rows, record = bench
     probe = record["probe"]
-    assert {r["model"] for r in probe} == {"cv", "mlp", "mlp+alpha"}
+    assert {r["model"] for r in probe} == {"cv", "mlp", "mlp+alpha", "mlp+infer"}
     assert {r["metric"] for r in probe} == {"slope", "corr", "ordered"}
     assert {r["level"] for r in probe} == {"all", "1", "3"}
     slope = next(r for r in probe if (r["model"], r["metric"], r["level"]) == ("mlp", "slope",
@@ -205,14 +208,72 @@ def test_the_command_writes_its_table_and_names_bad_input(drives, tmp_path):
         assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_the_inferring_model_reads_alpha_from_the_driving(drives, bench):
+    from pemn_datagen.predict.models import MultiModalMLP, _alpha_labels
+
+    rows, record = bench
+    (got,) = record["alpha_inference"]
+    # the rule driver's alpha sets its margin, hold and cruise speed: 2 s of driving show it
+    assert got["windows"] == record["test_windows"] and got["corr"] > 0.5, got
+    assert got["mae"] < got["mae_mean_guess"], got  # better than guessing the mean
+    paired = _cell(rows, "mlp+infer - mlp", "min_fde")
+    assert paired["lo"] <= paired["mean"] <= paired["hi"] and paired["mde"] > 0
+    # it is given no alpha: its forecast is the same with the labels removed
+    from pemn_datagen.predict.task import Task, load_windows, where_of
+
+    test = load_windows(drives, Task(), where_of("test", [1], None), 200, 1)
+    model = MultiModalMLP(6, infer=True, epochs=1)
+    model.fit(test, 0)
+    blind = test.take(np.arange(len(test)))
+    blind.alpha = np.full_like(test.alpha, np.nan)
+    blind.neighbours_alpha = np.full_like(test.neighbours_alpha, np.nan)
+    assert np.array_equal(model.predict(test)[0], model.predict(blind)[0])
+    assert model.alpha_of(test).shape == _alpha_labels(test).shape
+    # the same seed's forecaster starts from the same weights as mlp's: a paired comparison
+    nets = []
+    for infer in (False, True):
+        torch.manual_seed(0)
+        m = MultiModalMLP(6, infer=infer)
+        m._make_net(model.shape["inputs"], model.shape["future"], 4)
+        nets.append(list(m.net.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(*nets, strict=True))
+    with pytest.raises(ValueError, match="either given or inferred"):
+        MultiModalMLP(6, personality=True, infer=True)
+
+
+def test_cross_traffic_scores_every_model_on_every_test_set(drives):
+    rows, record = benchmark(drives, ["cv", "mlp"], seeds=(0,), epochs=2, max_train=3_000,
+                             max_test=800, traffics=("all", "rule"),
+                             tests=("rule", "all"))  # fmt: skip
+    assert set(record["tests"]) == {"rule", "all"}
+    assert {(r["model"], r["train"], r["test"]) for r in rows if r["slice"] == "all"} == {
+        ("cv", "all", "rule"), ("cv", "all", "all"), ("mlp", "all", "rule"),
+        ("mlp", "all", "all"), ("mlp", "rule", "rule"), ("mlp", "rule", "all"),
+        ("mlp - mlp", "rule - all", "rule"), ("mlp - mlp", "rule - all", "all"),
+    }  # fmt: skip
+    # a rule-only dataset: every car is a rule driver, so the two traffics are one
+    diff = _cell([r for r in rows if r["test"] == "all"], "mlp - mlp", "min_fde")
+    assert diff["mean"] == 0.0, diff
+    with pytest.raises(PredictError, match="no pemn cars .*training.algorithms"):
+        benchmark(drives, ["cv"], traffics=("all", "pemn"))
+    with pytest.raises(PredictError, match="test set baselines: .* no ippo/mappo/mfpo cars"):
+        benchmark(drives, ["cv"], tests=("baselines",))
+
+
 def test_training_traffics_leave_out_what_they_say():
-    from pemn_datagen.predict.bench import PredictError, traffic_filter
+    from pemn_datagen.predict.bench import traffic_filter
 
     grid = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
     assert traffic_filter("all", grid) == {}
     assert traffic_filter("inner", grid) == {"alpha": (0.2, 0.8)}
     assert traffic_filter("pair", grid) == {"alpha_left": (0.4, 0.4), "alpha_right": (0.4, 0.4)}
     assert traffic_filter("pair", [0.0, 0.5, 1.0])["alpha_left"] == (0.5, 0.5)
+    assert traffic_filter("baselines", grid) == {"policy": ["ippo", "mappo", "mfpo"]}
+    assert traffic_filter("rule", [0.0, 1.0]) == {"policy": ["rule"]}
+    from pemn_datagen.predict.bench import test_filter
+
+    assert test_filter("all") == {} and test_filter("pemn") == {"policy": ["pemn"]}
+    assert test_filter("ippo") == {"policy": ["ippo"]}
     with pytest.raises(PredictError, match="needs a personality grid of 3 alphas"):
         traffic_filter("inner", [0.0, 1.0])
     with pytest.raises(PredictError, match="unknown 'grid'"):

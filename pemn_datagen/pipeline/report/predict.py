@@ -69,6 +69,9 @@ def predict_section(root: Path) -> str:
         )
     rows, record = got
     traffics = record.get("traffics") or ["all"]
+    first_test = next(iter(record.get("tests") or {}), None)
+    if first_test is not None:  # the first test set's rows (each is scored on every one)
+        rows = [r for r in rows if r.get("test", first_test) == first_test]
     every = rows
     rows = [r for r in rows if r.get("train", "all") == traffics[0]]
     models = list(dict.fromkeys((r["model"], r["seed"]) for r in rows if " - " not in r["model"]))
