@@ -557,6 +557,10 @@ class TrainingSpec(_Strict):
     started from) or ``rule`` (the action the rule driver the clone imitates takes in the
     rollout's own states: the conditioned prior for PeMN jobs, the personality-blind driver
     for the baselines), a teacher kept through PPO as in kickstarting (Schmitt et al., 2018)."""
+    bc_anchor_decay_agent_steps: Annotated[int, _WHOLE, Field(ge=1, le=BUDGET_MAX)] | None = None
+    """The anchor's weight falls linearly from ``bc_anchor`` to 0 over this many agent-steps
+    of each job, then stays 0, so that PPO starts near the teacher and ends free of it
+    (None: the weight stays ``bc_anchor``)."""
     reward_alpha: Annotated[float, Field(ge=0.0, le=1.0)] | None = None
     """An ablation: PPO computes every car's personality reward with this alpha instead of
     its own (the actor and the rule prior still see the car's own); None: its own (the

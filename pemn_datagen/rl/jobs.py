@@ -66,6 +66,7 @@ _CANDIDATES = "bc_candidates"
 # settings added later: in a PeMN job's key only when in use, so older jobs keep their keys
 _SELECT = "select"
 _REWARD_ALPHA = "reward_alpha"
+_DECAY = "bc_anchor_decay_agent_steps"
 _BASE_SELECT = ("every_iters", "episodes")  # the rest of training.select concerns pairs
 
 
@@ -88,6 +89,8 @@ def job_key(spec: Spec, job: Job, parent_key: str | None) -> str:
     anchor = spec.training.anchor_coef(job.level)
     if anchor and (job.parent is not None or spec.training.warm_start == "rule_bc"):
         payload["training"][_ANCHOR] = anchor
+        if spec.training.bc_anchor_decay_agent_steps is not None:
+            payload["training"][_DECAY] = spec.training.bc_anchor_decay_agent_steps
     if job.algo == "pemn":
         onc = spec.training.bc_prior.oncoming_min(job.level)
         if onc != ONCOMING_MIN_MPS:  # this level's only, as the weight above
@@ -116,7 +119,15 @@ def _key_exclude(algo: str) -> dict:
         drop = dict.fromkeys(_CONDITIONED_CLONE, True)
     else:
         drop = {_PER_LEVEL: True, "bc_prior": {_ONCOMING}}
-    later = (_SELECT, _OVER_ACCEL, _ANCHOR, _CANDIDATES, "bc_candidate_episodes", _REWARD_ALPHA)
+    later = (
+        _SELECT,
+        _OVER_ACCEL,
+        _ANCHOR,
+        _CANDIDATES,
+        "bc_candidate_episodes",
+        _REWARD_ALPHA,
+        _DECAY,
+    )
     return drop | dict.fromkeys(later, True)
 
 

@@ -174,7 +174,8 @@ class Trainer:
         self._set_alphas(np.ones(E, bool))
         self.obs = self.eng.reset().copy()
         self.update_norm = True  # run_job turns it off for a warm-started policy
-        self.anchor_coef = tr.anchor_coef(level)
+        self.anchor_coef = self.anchor_start = tr.anchor_coef(level)
+        self.anchor_decay = tr.bc_anchor_decay_agent_steps  # None: the weight stays
         self.anchor: torch.nn.Module | None = None  # see set_anchor
         self.teacher: RuleDriver | None = None  # the rule driver, when it is the anchor
         self.over_accel = tr.over_accel_weight(level)  # the teacher's loss, as the clone's
@@ -383,7 +384,7 @@ class Trainer:
                     pg_loss = pg_loss.mean()
                     ent = dist.entropy().sum(-1).mean()
                     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                    if anchor is None:
+                    if anchor is None or self.anchor_coef <= 0:
                         anc = torch.tensor(0.0)
                     else:  # squared distance of the mean actions from the warm start's
                         # toward the rule teacher: the clone's own loss
@@ -422,6 +423,9 @@ class Trainer:
         self.stop = False  # on_iter may set it to end training early
         while self.agent_steps - start < budget and not self.stop:
             frac = (self.agent_steps - start) / budget
+            if self.anchor_decay is not None:  # from the job's first step, to 0
+                left = 1.0 - self.agent_steps / self.anchor_decay
+                self.anchor_coef = self.anchor_start * max(left, 0.0)
             if self.cfg.lr_schedule == "linear":
                 for g in self.opt.param_groups:
                     g["lr"] = self.cfg.lr * (1.0 - frac)

@@ -145,6 +145,12 @@ def test_bc_anchor_keys_every_job_of_its_levels_only(spec, tmp_path):
     base, pair = plan(spec, [1], algos=["pemn"])[:2]
     assert job_key(level1_s, base, None) == job_key(unset_s, base, None)
     assert job_key(level1_s, pair, "parent") != job_key(unset_s, pair, "parent")
+    # a decaying anchor is another job where there is an anchor, the same where there is none
+    decay = level1.model_copy(update={"training": level1.training.model_copy(
+        update={"bc_anchor_decay_agent_steps": 1_000_000})})  # fmt: skip
+    for level, changed in ((1, True), (3, False)):
+        for job in plan(spec, [level], algos=["pemn"])[:2]:
+            assert (job_key(decay, job, None) != job_key(level1, job, None)) is changed
 
 
 def test_bc_candidates_key_the_pemn_jobs_of_its_levels_only(spec, tmp_path):

@@ -97,6 +97,32 @@ def test_bc_anchor_holds_the_actor_near_its_warm_start(smoke):
     assert drift(100.0, lr=1e-12)[1] < 1e-8
 
 
+def test_the_anchor_decays_to_zero_over_its_agent_steps(smoke):
+    """``training.bc_anchor_decay_agent_steps``: each iteration's anchor weight is
+    ``bc_anchor`` x (1 - the job's agent-steps so far / the decay's), then 0 for good; the
+    rollouts' anchor term is then 0."""
+    ppo = smoke.training.ppo.model_copy(update={"value_warmup_iters": 0, "rollout_steps": 8})
+    tr_spec = smoke.training.model_copy(update={
+        "bc_anchor": 2.0, "bc_anchor_target": "rule", "bc_anchor_decay_agent_steps": 300,
+        "ppo": ppo})  # fmt: skip
+    trainer = Trainer(smoke.model_copy(update={"training": tr_spec}), 1, "pemn",
+                      alphas=(0.2, 0.8), seed=0, num_envs=8)  # fmt: skip
+    trainer.set_anchor()
+    seen: list[tuple[int, float, float]] = []
+    before = [0]
+
+    def on_iter(st) -> None:
+        seen.append((before[0], trainer.anchor_coef, st.extra["anchor"]))
+        before[0] = trainer.agent_steps
+
+    trainer.train(600, on_iter)
+    assert len(seen) >= 4 and seen[0][1] == 2.0
+    for steps, coef, _ in seen:
+        assert coef == pytest.approx(2.0 * max(0.0, 1.0 - steps / 300))
+    assert seen[-1][1] == 0.0 and seen[-1][2] == 0.0  # past the decay: no anchor term
+    assert seen[0][2] > 0.0
+
+
 def test_rule_anchor_pulls_the_actor_toward_the_rule_drivers_actions(smoke):
     """``bc_anchor_target: rule``: each rollout records the action the clone's rule driver
     (with the level's personality prior) takes in every state the policy visits, and the
