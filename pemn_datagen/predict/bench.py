@@ -27,6 +27,7 @@ import torch
 
 from ..io import atomic_dir, atomic_write_text, content_key, is_temp
 from ..layout import Layout
+from .examples import example_windows
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
@@ -188,11 +189,13 @@ def benchmark(
     if probe:
         say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
+    examples = example_windows(test, fitted, within_m=within_m)  # for the report's figures
     record = {"probe": probe, "train_windows": n_train, "test_windows": len(test),
               "test_episodes": int(len(np.unique(test.episode))), "task": vars(task),
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy, "traffics": list(traffics),
               "train_filters": {t: _jsonable(w) for t, w in wheres.items()},
+              "examples": examples,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
 

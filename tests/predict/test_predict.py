@@ -142,6 +142,73 @@ def test_the_learned_model_beats_constant_velocity_on_held_out_maps(bench):
     assert fork["windows"] + away["windows"] == record["test_windows"] and fork["windows"] > 0
 
 
+def _cached(drives: Path, name: str):
+    """The ``name`` network the ``bench`` fixture trained (the first kept of that name)."""
+    from pemn_datagen.predict.models import MODELS
+
+    jobs = sorted((drives / "predict" / "models").glob(f"{name}-s0-all-*"),
+                  key=lambda p: p.stat().st_mtime_ns)  # fmt: skip
+    model = MODELS[name](6)
+    model.load(jobs[0])
+    return model
+
+
+def test_the_example_windows_follow_their_rule_and_hold_each_models_forecast(drives, bench):
+    from pemn_datagen.predict.examples import KINDS
+    from pemn_datagen.predict.task import GIVE_WAY_S, interacting, load_windows, where_of
+
+    rows, record = bench
+    test = load_windows(drives, Task(), where_of("test", None, None), 20_000, 1)  # the bench's
+    assert len(test) == record["test_windows"]
+    fork = np.abs(test.step - test.yield_step) * test.dt <= GIVE_WAY_S
+    near = interacting(test, 20.0)
+    assert (fork & near).any() and (~fork & ~near).any() and (~fork & near).any()
+    examples = record["examples"]
+    assert [e["chosen_as"] for e in examples] == list(KINDS)
+    assert len({e["episode_id"] for e in examples}) == 3  # three episodes shown
+    first = examples[0]
+    assert first["fork"] and first["interacting"] and first["yield_step"] is not None
+    assert abs(first["step"] - first["yield_step"]) * test.dt <= GIVE_WAY_S
+    assert first["from_yield_s"] == pytest.approx((first["step"] - first["yield_step"]) * test.dt)
+    assert [(e["fork"], e["interacting"]) for e in examples[1:]] == [(False, False), (False, True)]
+    # the reference: the MLP of the lower mean minFDE at K = 6
+    fde = {m: _cell(rows, m, "min_fde", 6)["mean"] for m in ("mlp", "mlp+alpha")}
+    assert first["reference"] == {"model": min(fde, key=fde.get), "seed": 0}
+    models = {"cv": ConstantVelocity(1), "mlp": _cached(drives, "mlp"),
+              "mlp+alpha": _cached(drives, "mlp+alpha")}  # fmt: skip
+    pred, prob = models[first["reference"]["model"]].predict(test)
+    p = prob / prob.sum(1, keepdims=True)
+    end = pred[:, :, -1]
+    mean = (p[..., None] * end).sum(1, keepdims=True)
+    spread = np.sqrt((p * ((end - mean) ** 2).sum(-1)).sum(1))
+    # the fork window: the largest spread of the interacting fork windows
+    assert first["window"] == int(np.flatnonzero(fork & near)[np.argmax(spread[fork & near])])
+    for e in examples:
+        i = e["window"]
+        assert (test.episode_ids[test.episode[i]], int(test.step[i]), int(test.level[i])) == (
+            e["episode_id"], e["step"], e["level"])  # fmt: skip
+        assert e["spread_m"] == pytest.approx(spread[i], abs=1e-3)
+        for got_a, a in (
+            (e["alpha"], test.alpha[i]),
+            (e["other_alpha"], test.neighbours_alpha[i, 0]),
+        ):
+            assert got_a == pytest.approx(float(a)) if a == a else got_a is None
+        assert np.allclose(e["future"], test.future[i], atol=0.005 + 1e-6)
+        assert len(e["history"]) == test.history_valid[i].sum()
+        assert len(e["neighbours"]) == test.neighbours_valid[i].any(axis=1).sum()
+        assert len(e["obstacles"]) == test.obstacles_valid[i].sum()
+        assert e["map_polylines"] and all(len(q) >= 2 for q in e["map_polylines"])
+        got = {f["model"]: f for f in e["forecasts"]}
+        assert sorted(got) == sorted(models) and {f["seed"] for f in e["forecasts"]} == {0}
+        for name, model in models.items():
+            own, own_p = model.predict(test.take(np.array([i])))
+            modes, probs = np.asarray(got[name]["modes"]), np.asarray(got[name]["prob"])
+            assert modes.shape == own[0].shape == ((6 if name != "cv" else 1), 30, 2)
+            assert np.abs(modes - own[0]).max() <= 0.005 + 1e-4, name  # to the cm
+            assert np.abs(probs - own_p[0]).max() <= 5e-5 + 1e-6, name
+    json.dumps(examples, allow_nan=False)  # JSON as it stands
+
+
 def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench):
     said: list[str] = []
     rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10,
