@@ -331,6 +331,42 @@ def test_level_without_pairs(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert report_main(tmp_path / "nothing-here") == 2
 
 
+def test_the_prediction_examples_are_the_reports_files(tmp_path: Path) -> None:
+    """The prediction section's example figures are written beside the others and listed
+    in the report's record; a rerun from a table without examples removes them."""
+    build_dataset(tmp_path, {3: [("rule", None, "ippo", None, 2, "train")]})
+    list_files(tmp_path)
+    line = [[0.5 * s, 0.0] for s in range(1, 31)]
+    example = {
+        "episode_id": "L3-s0-e00", "step": 40, "yield_step": 45.0, "from_yield_s": -1.0,
+        "level": 3, "alpha": 0.0, "other_alpha": 1.0, "chosen_as": "give-way fork",
+        "fork": True, "interacting": True, "reference": {"model": "mlp", "seed": 0},
+        "spread_m": 1.25, "history": [[0.5 * s, 0.0] for s in range(-19, 1)], "future": line,
+        "neighbours": [{"alpha": 1.0, "history": [[30.0 - 0.4 * s, 1.8] for s in range(20)]}],
+        "map_polylines": [[[-20.0, -3.6], [40.0, -3.6]], [[-20.0, 3.6], [40.0, 3.6]]],
+        "obstacles": [[[10.0, 2.0], [14.0, 2.0], [14.0, 3.6], [10.0, 3.6]]],
+        "forecasts": [{"model": "mlp", "seed": 0, "prob": [0.7, 0.3],
+                       "modes": [line, [[x, 0.05 * x] for x, _ in line]]}],
+    }  # fmt: skip
+    table = tmp_path / "predict" / "table.json"
+    table.parent.mkdir()
+    table.write_text(json.dumps({"rows": [], "record": {"examples": [example]}}))
+    index = render_report(tmp_path)
+    srcs = [im["src"] for im in _parse(index).imgs]
+    assert (
+        "predict_example_1.png" in srcs
+        and (tmp_path / "report" / "predict_example_1.png").is_file()
+    )
+    files = json.loads((tmp_path / "report" / "files.json").read_text())["files"]
+    assert "predict_example_1.png" in files
+    assert "L3-s0-e00" in index.read_text(encoding="utf-8")
+    table.write_text(json.dumps({"rows": [], "record": {}}))  # an older table
+    index = render_report(tmp_path)
+    assert "predict_example_1.png" not in [im["src"] for im in _parse(index).imgs]
+    assert not (tmp_path / "report" / "predict_example_1.png").exists()
+    assert 'id="predict"' in index.read_text(encoding="utf-8")
+
+
 def test_page_renders_in_chromium(
     dataset: tuple[Path, dict[int, list], Path], tmp_path: Path, chromium: list[str]
 ) -> None:

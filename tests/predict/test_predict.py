@@ -209,6 +209,40 @@ def test_the_example_windows_follow_their_rule_and_hold_each_models_forecast(dri
     json.dumps(examples, allow_nan=False)  # JSON as it stands
 
 
+def test_the_report_draws_the_examples_and_does_without_them(bench, tmp_path):
+    from pemn_datagen.pipeline.report.figures import png_size
+    from pemn_datagen.pipeline.report.predict import predict_section
+
+    rows, record = bench
+    write_table(rows, record, tmp_path / "predict" / "table.csv")
+    out, written = tmp_path / "report", set()
+    out.mkdir()
+    html = predict_section(tmp_path, out, written)
+    names = [f"predict_example_{j}.png" for j in (1, 2, 3)]
+    assert written == set(names) and sorted(p.name for p in out.iterdir()) == names
+    for name in names:
+        w, h = png_size(out / name)
+        assert f'src="{name}"' in html and 400 < w < 2000 and 150 < h < 1000, (name, w, h)
+    assert html.count("<figcaption>") == 3 and 'id="predict-examples"' in html
+    ex = record["examples"][0]
+    assert f"step {ex['step']} · give-way fork" in html and ex["episode_id"] in html
+    assert html.index('id="predict-examples"') < html.index("</section>")
+    # an older table.json, without examples: the section as before, no figure
+    doc = json.loads((tmp_path / "predict" / "table.json").read_text())
+    del doc["record"]["examples"]
+    (tmp_path / "predict" / "table.json").write_text(json.dumps(doc))
+    written.clear()
+    older = predict_section(tmp_path, out, written)
+    assert 'id="predict-all"' in older and "<img" not in older and not written
+    assert older.endswith("</section>")
+    # a damaged example: a note in its place, the others drawn
+    doc["record"]["examples"] = [{**ex, "history": "x"}, ex]
+    (tmp_path / "predict" / "table.json").write_text(json.dumps(doc))
+    damaged = predict_section(tmp_path, out, written)
+    assert "Example 1: unreadable" in damaged and damaged.count("<img") == 1
+    assert written == {"predict_example_2.png"}
+
+
 def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench):
     said: list[str] = []
     rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha"], seeds=(0,), epochs=10,

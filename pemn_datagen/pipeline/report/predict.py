@@ -1,7 +1,8 @@
 """The report's prediction section, from ``DIR/predict/table.json`` (``pemn-datagen
 predict``): the benchmark's models on the held-out test maps, their minFDE and miss rate by
 the focal car's alpha and the other car's, the paired effect of the alpha input, and the
-counterfactual probe; empty when the benchmark has not been run."""
+counterfactual probe, and example test windows drawn with every model's modes; empty when
+the benchmark has not been run."""
 
 from __future__ import annotations
 
@@ -10,9 +11,19 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ... import layout
-from ...predict.task import EXTREME, INNER
-from .html import _e, _table
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from ... import layout  # noqa: E402
+from ...predict.task import EXTREME, GIVE_WAY_S, INNER  # noqa: E402
+from .figures import _fmt_alpha, _save  # noqa: E402
+from .html import _e, _img, _table  # noqa: E402
 
 TABLE = Path(layout.PREDICT_TABLE).with_suffix(".json")
 METRICS = ("min_ade", "min_fde", "miss_rate", "brier_min_fde")
@@ -55,9 +66,133 @@ def _differences(rows: list[dict], names: list[tuple[str, Any]], table_id: str,
     return _table(headers, cells, table_id, caption)
 
 
-def predict_section(root: Path) -> str:
+def _alpha(v: Any) -> str:
+    return _fmt_alpha(float("nan") if v is None else float(v))
+
+
+def _title(ex: dict) -> str:
+    fork = " · give-way fork" if ex.get("fork") else ""
+    return (f"Level {ex['level']} · α {_alpha(ex.get('alpha'))}, other car's α "
+            f"{_alpha(ex.get('other_alpha'))} · episode {ex['episode_id']} · step "
+            f"{ex['step']}{fork}")  # fmt: skip
+
+
+def example_figure(ex: dict) -> Figure:
+    """One example window (:func:`~pemn_datagen.predict.examples.example_windows`) in the
+    focal car's frame: road-edge pieces and obstacles in grey, the other cars' histories,
+    the focal car's history in black and its recorded future dashed, each model's modes in
+    its colour with opacity and width by probability, the top mode's probability at its
+    end. The view: the focal car's history, future and forecasts, padded by 4 m, at
+    least 20 m x 12 m, at one scale on both axes."""
+    pts = [np.asarray(ex["history"], float).reshape(-1, 2),
+           np.asarray(ex["future"], float).reshape(-1, 2)]  # fmt: skip
+    pts += [np.asarray(f["modes"], float).reshape(-1, 2) for f in ex.get("forecasts") or []]
+    allpts = np.concatenate(pts)
+    lo, hi = allpts.min(axis=0) - 4.0, allpts.max(axis=0) + 4.0
+    mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, [10.0, 6.0])
+    axes_w = 6.0  # [in] the panel, a legend of 3 in beside it
+    axes_h = float(np.clip(axes_w * half[1] / half[0], 1.2, 6.0))
+    fig, ax = plt.subplots(figsize=(axes_w + 3.0, axes_h + 1.0), layout="constrained")
+    try:
+        _draw_example(ax, ex)
+    except Exception:
+        plt.close(fig)
+        raise
+    ax.set_xlim(mid[0] - half[0], mid[0] + half[0])
+    ax.set_ylim(mid[1] - half[1], mid[1] + half[1])
+    ax.set_aspect("equal", adjustable="box")
+    return fig
+
+
+def _draw_example(ax: Any, ex: dict) -> None:
+    for piece in ex.get("map_polylines") or []:
+        p = np.asarray(piece, float)
+        ax.plot(p[:, 0], p[:, 1], "-", color="0.6", lw=1.0, zorder=1)
+    for box in ex.get("obstacles") or []:
+        ax.add_patch(Polygon(np.asarray(box, float), closed=True, fc="0.8", ec="0.5", lw=0.6,
+                             zorder=1))  # fmt: skip
+    for nb in ex.get("neighbours") or []:
+        p = np.asarray(nb["history"], float)
+        ax.plot(p[:, 0], p[:, 1], "-", color="tab:brown", lw=1.2, zorder=3)
+        ax.plot(*p[-1], "o", color="tab:brown", ms=4, zorder=3)
+    hist, fut = np.asarray(ex["history"], float), np.asarray(ex["future"], float)
+    ax.plot(hist[:, 0], hist[:, 1], "-", color="k", lw=2.2, zorder=5)
+    ax.plot(fut[:, 0], fut[:, 1], "--", color="k", lw=1.4, zorder=5)
+    ax.plot(0.0, 0.0, "o", color="k", ms=5, zorder=6)
+    handles = [Line2D([], [], color="k", lw=2.2, label="history (2 s)"),
+               Line2D([], [], color="k", lw=1.4, ls="--", label="recorded future")]  # fmt: skip
+    if ex.get("neighbours"):
+        handles.append(Line2D([], [], color="tab:brown", lw=1.2, marker="o", ms=4,
+                              label="other cars' histories"))  # fmt: skip
+    for j, f in enumerate(ex.get("forecasts") or []):
+        colour = f"C{j % 10}"
+        modes, prob = np.asarray(f["modes"], float), np.asarray(f["prob"], float)
+        top = int(np.argmax(prob))
+        for k in np.argsort(prob):  # the most probable drawn last, on top
+            share = prob[k] / max(prob[top], 1e-9)
+            ax.plot(modes[k, :, 0], modes[k, :, 1], "-", color=colour, lw=0.6 + 2.4 * prob[k],
+                    alpha=0.2 + 0.8 * share, zorder=4)  # fmt: skip
+        ax.annotate(f"{prob[top]:.2f}", modes[top, -1], xytext=(3, 3), fontsize=7,
+                    textcoords="offset points", color=colour, zorder=7)  # fmt: skip
+        label = f"{f['model']} (seed {f['seed']}, K = {len(prob)}, top p = {prob[top]:.2f})"
+        handles.append(Line2D([], [], color=colour, lw=2.0, label=label))
+    if ex.get("obstacles"):
+        handles.append(Polygon(np.zeros((3, 2)), fc="0.8", ec="0.5", label="obstacle"))
+    ax.set_title(_title(ex), fontsize=9, loc="left")
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("x [m] (the focal car's frame: at the origin, facing +x)", fontsize=8)
+    ax.set_ylabel("y [m]", fontsize=8)
+    ax.figure.legend(handles=handles, fontsize=7, loc="outside right upper", frameon=False)
+
+
+def _caption(ex: dict) -> str:
+    ys, dy = ex.get("yield_step"), ex.get("from_yield_s")
+    when = "" if ys is None else f", the episode's give-way at step {ys:g} ({dy:+.1f} s)"
+    fork = f" (within {GIVE_WAY_S:g} s: a give-way fork)" if ex.get("fork") else ""
+    ref = ex.get("reference") or {}
+    spread = ex.get("spread_m")
+    return (
+        f"{_e(str(ex.get('chosen_as', 'example')).capitalize())}: level {ex['level']}, focal "
+        f"α {_alpha(ex.get('alpha'))}, other car's α {_alpha(ex.get('other_alpha'))}, episode "
+        f"<code>{_e(ex['episode_id'])}</code>, step {ex['step']}{_e(when)}{fork}; the spread "
+        f"of {_e(ref.get('model', '?'))}'s modes "
+        f"{'–' if spread is None else f'{spread:.1f} m'}. In the focal car's frame: history "
+        "black, recorded future dashed, the top mode's probability at its end."
+    )
+
+
+def _examples(record: dict, out: Path, written: set[str]) -> list[str]:
+    """The record's example windows as figures in ``out`` (named in ``written``) and their
+    ``<img>`` with a caption; none without examples."""
+    shown = [ex for ex in record.get("examples") or [] if isinstance(ex, dict)]
+    if not shown:
+        return []
+    parts = [
+        '<h3 id="predict-examples">Example forecasts</h3><p class="lead">A few test windows '
+        "chosen by a fixed rule (<code>pemn_datagen.predict.examples</code>): at a give-way "
+        "fork, on a free road and interacting away from a fork, each the window of its kind "
+        "where the modes of the reference model (the MLP of the lowest minFDE at K = 6) "
+        "spread the most; each model's modes drawn with opacity and width by probability.</p>"
+    ]
+    for j, ex in enumerate(shown, 1):
+        name = f"predict_example_{j}.png"
+        try:
+            caption = _caption(ex)
+            _save(example_figure(ex), out / name)
+        except (KeyError, TypeError, ValueError, IndexError):
+            parts.append(f'<p class="note">Example {j}: unreadable; rerun pemn-datagen '
+                         "predict.</p>")  # fmt: skip
+            continue
+        written.add(name)
+        parts.append(_img(name, f"Forecasts of every model for one test window, {_title(ex)}",
+                          caption, out))  # fmt: skip
+    return parts
+
+
+def predict_section(root: Path, out: Path | None = None, written: set[str] | None = None) -> str:
     """HTML of the prediction section ('' without ``predict/table.json``; a note when the
-    file cannot be read)."""
+    file cannot be read). With ``out`` (the report's folder), the record's example windows
+    are drawn there, each figure's name added to ``written``."""
     if not (root / TABLE).exists():
         return ""
     got = _load(root)
@@ -179,5 +314,7 @@ def predict_section(root: Path) -> str:
                 "Does the forecast move with the other car's alpha?",
             )
         )
+    if out is not None:
+        parts += _examples(record, out, written if written is not None else set())
     parts.append("</section>")
     return "\n".join(parts)

@@ -294,7 +294,7 @@ def _render_report(root: Path, on_progress: Progress | None) -> Path:
     nav += ' <a href="#diversity">Diversity</a>'
     if ego:
         nav += ' <a href="#ego">Table 1</a>'
-    forecast = predict_section(root)
+    forecast = predict_section(root, out, written)
     if forecast:
         nav += ' <a href="#predict">Prediction</a>'
     body = [
