@@ -29,6 +29,7 @@ import torch
 
 from ..io import atomic_dir, atomic_write_text, content_key, is_temp
 from ..layout import Layout
+from .examples import example_windows
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
@@ -236,6 +237,8 @@ def benchmark(
     if probe:
         say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
+    # the report's figures: on the first test set, by the models of the first traffic
+    examples = example_windows(test_sets[tests[0]], fitted, within_m=within_m)
     record = {"probe": probe, "train_windows": n_train,
               "test_windows": len(test_sets[tests[0]]),
               "test_episodes": int(len(np.unique(test_sets[tests[0]].episode))),
@@ -245,6 +248,7 @@ def benchmark(
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy, "traffics": list(traffics),
               "train_filters": {t: _jsonable(w) for t, w in wheres.items()},
+              "examples": examples,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
 
