@@ -281,6 +281,7 @@ def test_the_probe_and_the_report_section(bench, tmp_path):
     html = predict_section(tmp_path)
     assert 'id="predict-all"' in html and 'id="predict-probe-table"' in html
     assert 'id="predict-alpha"' in html and "mlp+alpha - mlp" in html
+    assert 'id="predict-infer"' in html and "mlp+infer - mlp" in html
     assert "Counterfactual probe" in (tmp_path / "predict" / "table.md").read_text()
     (tmp_path / "predict" / "table.json").write_text("{not json")
     assert "unreadable" in predict_section(tmp_path)

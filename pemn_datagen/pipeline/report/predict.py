@@ -204,10 +204,10 @@ def predict_section(root: Path, out: Path | None = None, written: set[str] | Non
         )
     rows, record = got
     traffics = record.get("traffics") or ["all"]
+    every = rows  # every test set's: the traffic differences show each
     first_test = next(iter(record.get("tests") or {}), None)
     if first_test is not None:  # the first test set's rows (each is scored on every one)
         rows = [r for r in rows if r.get("test", first_test) == first_test]
-    every = rows
     rows = [r for r in rows if r.get("train", "all") == traffics[0]]
     models = list(dict.fromkeys((r["model"], r["seed"]) for r in rows if " - " not in r["model"]))
     lead = (
@@ -273,17 +273,35 @@ def predict_section(root: Path, out: Path | None = None, written: set[str] | Non
         parts.append(_differences(
             diff, [("paired", lambda r: r["model"]), ("metric", lambda r: r["metric"])],
             "predict-paired", "The alpha input's paired effect: the same network, seed and "
-            "test windows with and without every car's true alpha.",
+            "test windows with and without every car's true alpha (mlp+alpha) or with a "
+            "second head that learns to infer it (mlp+infer, given no alpha).",
+        ))  # fmt: skip
+    inferred = [r for r in record.get("alpha_inference") or [] if isinstance(r, dict)]
+    if inferred:
+        num = lambda v: "–" if not isinstance(v, (int, float)) or v != v else f"{v:.3f}"  # noqa: E731
+        parts.append(_table(
+            ["model", "train", "test cars", "seed", "MAE", "MAE of the mean guess",
+             "correlation", "windows"],
+            [[(r.get("model", ""), False), (r.get("train", ""), False),
+              (r.get("test", ""), False), (str(r.get("seed", "")), True),
+              (num(r.get("mae")), True), (num(r.get("mae_mean_guess")), True),
+              (num(r.get("corr")), True), (f"{r.get('windows', 0):,}", True)]
+             for r in inferred],
+            "predict-infer", "The alpha mlp+infer reads from 2 s of driving: the focal car's, "
+            "on the test windows, against guessing the training windows' mean alpha.",
         ))  # fmt: skip
     versus = [r for r in every if " - " in r.get("train", "") and r["metric"] == "min_fde"
               and r["slice"] in ("all", EXTREME, INNER)]  # fmt: skip
     if versus:
         parts.append(_differences(
             versus, [("model", lambda r: r["model"].split(" - ")[0]),
-                     ("train traffics", lambda r: r["train"])],
+                     ("train traffics", lambda r: r["train"]),
+                     ("test cars", lambda r: r.get("test", "all"))],
             "predict-traffic", "Training traffic, minFDE: the same network and seed trained on "
             "as many windows of each traffic, on the same test windows (positive: the first "
-            "named is worse). inner leaves out both extreme alphas; pair is one personality pair.",
+            "named is worse). inner leaves out both extreme alphas; pair is one personality "
+            "pair; rule, pemn and baselines are the windows of that kind of driver only "
+            "(cross-traffic: trained on one kind, tested on another).",
         ))  # fmt: skip
     probe = [
         r for r in record.get("probe") or [] if isinstance(r, dict) and r.get("level") == "all"
