@@ -11,7 +11,10 @@ An arm is ``<recipe>@<base agent-steps>``:
 - ``reward``: prior off (``training.bc_prior.strength=0``) and no anchor
   (``training.bc_anchor=0``): the personality-blind clone, then PPO under the paper's
   personality reward alone;
-- ``reward-anchor``: prior off, the anchor kept (3, now to the personality-blind driver).
+- ``reward-anchor``: prior off, the anchor kept (3, now to the personality-blind driver);
+- ``reward-decay``: prior off, the anchor to the personality-blind driver falling from 3 to
+  0 over the first half of the budget (``training.bc_anchor_decay_agent_steps``), so that
+  PPO starts near the safe clone and spends the second half under the reward alone.
 
 Every arm builds ``specs/level1-6.yaml`` for one level and ``training.seed``, with PeMN
 only, no pair fine-tune (``training.pair_budget_agent_steps=0``: every pair drives the
@@ -56,15 +59,17 @@ RECIPES = {
     "recipe": [],
     "reward": ["training.bc_prior.strength=0", "training.bc_anchor=0"],
     "reward-anchor": ["training.bc_prior.strength=0"],
+    "reward-decay": ["training.bc_prior.strength=0", "training.bc_anchor_decay_agent_steps={half}"],
 }
-PRIOR = {"recipe": "prior", "reward": "blind", "reward-anchor": "blind"}
+PRIOR = {"recipe": "prior", "reward": "blind", "reward-anchor": "blind", "reward-decay": "blind"}
 
 
 def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int,
           grid_episodes: int = 50) -> dict:  # fmt: skip
     """Build the arm (or reuse its build) and measure it; returns the diversity report."""
     d = out / f"L{level}-seed{seed}-{PRIOR[recipe]}"
-    sets = [*COMMON, *RECIPES[recipe], f"training.seed={seed}",
+    arm = [x.format(half=budget // 2) for x in RECIPES[recipe]]
+    sets = [*COMMON, *arm, f"training.seed={seed}",
             f"training.budget_agent_steps={budget}"]  # fmt: skip
     # the measurement's name holds what it measured: the resolved spec and the grid's size
     key = content_key({"spec": load_spec(spec, sets).spec_hash(), "grid": grid_episodes})
