@@ -1,13 +1,16 @@
 """Cost of the prediction benchmark (``pemn-datagen predict``) on a built dataset.
 
     python benchmarks/predict.py DATA [--level L ...] [--max-train 50000] [--max-test 20000]
-                                 [--epochs 20] [--seeds 1] [--json PATH]
+                                 [--epochs 20] [--seeds 1] [--model NAME ...] [--json PATH]
+                                 [--mlp THREADS:BATCH[:LR] ...]
 
 Loads the train and test windows once, then fits and scores each reference model in turn,
 and prints a table: parameters, fit and predict seconds, training windows per second (the
 MLPs), minFDE at K = 1 and 6 on the test windows, and the process's peak memory. One torch
 thread (as the command), on the CPU kernels torch reports (``cpu capability``; force AVX2
-with ``ATEN_CPU_CAPABILITY=avx2``).
+with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also trains the plain MLP with
+each torch thread count and batch size, side by side in the one run (the step size scaled
+with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--model", nargs="*", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--mlp", nargs="*", default=[], metavar="THREADS:BATCH[:LR]")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = Task()
@@ -44,13 +49,23 @@ def main() -> int:
     test = load_windows(args.data, task, where_of("test", args.level, None), args.max_test, 1)
     load_s = time.perf_counter() - t0
     rows = []
-    for name, make in MODELS.items():
+    runs = [(name, None) for name in args.model] + [("mlp", v) for v in args.mlp]
+    for name, setting in runs:
         for seed in range(args.seeds if name.startswith("mlp") else 1):
-            model = make(6)
+            model = MODELS[name](6)
             if hasattr(model, "epochs"):
                 model.epochs = args.epochs
+            threads = 1
+            if setting is not None:
+                parts = setting.split(":")
+                threads, batch = int(parts[0]), int(parts[1])
+                model.lr = float(parts[2]) if len(parts) > 2 else model.lr * batch / model.batch
+                model.batch = batch
+                name = f"mlp {threads}t b{batch} {model.lr:g}"
+            torch.set_num_threads(threads)
             t1 = time.perf_counter()
             model.fit(train, seed)
+            torch.set_num_threads(1)
             t2 = time.perf_counter()
             pred, prob = model.predict(test)
             t3 = time.perf_counter()
@@ -68,12 +83,12 @@ def main() -> int:
         f"{torch.backends.cpu.get_cpu_capability()}, 1 thread; peak RSS {peak_mb:,.0f} MB"
     )
     print(
-        f"{'model':<10} {'seed':>4} {'params':>9} {'fit s':>7} {'pred s':>7} "
+        f"{'model':<20} {'seed':>4} {'params':>9} {'fit s':>7} {'pred s':>7} "
         f"{'train win/s':>11} {'minFDE K=1':>10} {'minFDE K=6':>10}"
     )
     for r in rows:
         print(
-            f"{r['model']:<10} {r['seed']:>4} {r['parameters']:>9,} {r['fit_s']:>7.1f} "
+            f"{r['model']:<20} {r['seed']:>4} {r['parameters']:>9,} {r['fit_s']:>7.1f} "
             f"{r['predict_s']:>7.2f} {r['train_windows_per_s']:>11,.0f} "
             f"{r['min_fde_k1']:>10.3f} {r['min_fde_k6']:>10.3f}"
         )
