@@ -409,7 +409,7 @@ def _fit_softmax(x: np.ndarray, y: np.ndarray, k: int, l2: float = 1e-3) -> np.n
     import torch
 
     xt = torch.as_tensor(np.column_stack([x, np.ones(len(x))]), dtype=torch.float64)
-    yt = torch.as_tensor(y, dtype=torch.long)
+    yt = torch.as_tensor(np.array(y, dtype=np.int64))  # a copy: y may be a read-only view
     w = torch.zeros(xt.shape[1], k, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([w], max_iter=500, tolerance_grad=1e-9, line_search_fn="strong_wolfe")
 
