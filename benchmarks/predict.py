@@ -55,13 +55,13 @@ def main() -> int:
             model = MODELS[name](6)
             if hasattr(model, "epochs"):
                 model.epochs = args.epochs
-            threads = 1
+            threads, label = 1, name
             if setting is not None:
                 parts = setting.split(":")
                 threads, batch = int(parts[0]), int(parts[1])
                 model.lr = float(parts[2]) if len(parts) > 2 else model.lr * batch / model.batch
                 model.batch = batch
-                name = f"mlp {threads}t b{batch} {model.lr:g}"
+                label = f"mlp {threads}t b{batch} {model.lr:g}"
             torch.set_num_threads(threads)
             t1 = time.perf_counter()
             model.fit(train, seed)
@@ -71,7 +71,7 @@ def main() -> int:
             t3 = time.perf_counter()
             fde = {k: forecast_metrics(pred, prob, test.future, k)["min_fde"].mean()
                    for k in (1, 6) if k <= pred.shape[1]}  # fmt: skip
-            rows.append({"model": name, "seed": seed, "parameters": model.parameters,
+            rows.append({"model": label, "seed": seed, "parameters": model.parameters,
                          "fit_s": t2 - t1, "predict_s": t3 - t2,
                          "train_windows_per_s": getattr(model, "windows_per_s", float("nan")),
                          "min_fde_k1": fde.get(1, float("nan")),

@@ -1307,6 +1307,9 @@ def predict(
         int, typer.Option(min=1, help="Training windows at most (drawn)")
     ] = 50_000,
     max_test: Annotated[int, typer.Option(min=1, help="Test windows at most (drawn)")] = 20_000,
+    threads: Annotated[
+        int, typer.Option(min=1, help="torch threads while a network trains (2: two cores)")
+    ] = 2,
     out: Annotated[Path | None, _table_out("DATASET/predict/table.csv")] = None,
     cache: Annotated[
         bool,
@@ -1348,7 +1351,7 @@ def predict(
                                  progress=progress, train_policy=train_policy,
                                  traffics=train_traffic or ["all"],
                                  cache="default" if cache else None,
-                                 tests=test_policy or ())  # fmt: skip
+                                 tests=test_policy or (), threads=threads)  # fmt: skip
     except PredictError as err:
         _fail(f"error: {err}", 2)
     paths = write_table(rows, record, csv_path)

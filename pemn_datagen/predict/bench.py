@@ -128,6 +128,7 @@ def benchmark(
     epochs: int = 20, progress: Callable[[str], None] | None = None,
     train_policy: str | None = None, traffics: Sequence[str] = ("all",),
     cache: str | os.PathLike[str] | None = "default", tests: Sequence[str] = (),
+    threads: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     """Rows of the table (:data:`COLUMNS`) and a record of the run (windows, timings).
     Every trained network is kept in ``cache`` (default ``DIR/predict/models``; None: not
@@ -141,7 +142,8 @@ def benchmark(
     (:data:`ALPHA_VARIANTS`) train on the first only. ``tests``: the test sets (see
     :func:`test_filter`; default ``policy``'s cars), every model scored on each; the paired
     differences are taken within a test set (cross-traffic: ``traffics=("pemn", "rule"),
-    tests=("pemn", "rule")``)."""
+    tests=("pemn", "rule")``). ``threads``: torch's threads while a network trains (part of
+    its cache key: another count may round otherwise); everything else runs on one."""
     unknown = [m for m in models if m not in MODELS]
     if unknown:
         raise PredictError(f"--model: unknown {unknown}; use {', '.join(MODELS)}")
@@ -195,9 +197,14 @@ def benchmark(
                 t1 = time.perf_counter()
                 key = content_key({"model": name, "seed": seed, "recipe": _recipe(model),
                                    "task": vars(task), "train": _jsonable(wheres[traffic]),
-                                   "windows": n_train, "data": data})  # fmt: skip
+                                   "windows": n_train, "data": data,
+                                   "threads": threads})  # fmt: skip
                 job = None if folder is None else folder / f"{name}-s{seed}-{traffic}-{key}"
-                loaded = _fit(model, train, seed, job)
+                torch.set_num_threads(threads)
+                try:
+                    loaded = _fit(model, train, seed, job)
+                finally:
+                    torch.set_num_threads(1)
                 if traffic == traffics[0]:
                     fitted[(name, seed)] = model
                 wps = getattr(model, "windows_per_s", float("nan"))
@@ -239,7 +246,7 @@ def benchmark(
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
     # the report's figures: on the first test set, by the models of the first traffic
     examples = example_windows(test_sets[tests[0]], fitted, within_m=within_m)
-    record = {"probe": probe, "train_windows": n_train,
+    record = {"probe": probe, "train_windows": n_train, "threads": threads,
               "test_windows": len(test_sets[tests[0]]),
               "test_episodes": int(len(np.unique(test_sets[tests[0]].episode))),
               "tests": {n: {"windows": len(t), "episodes": int(len(np.unique(t.episode))),

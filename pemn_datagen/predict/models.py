@@ -189,8 +189,9 @@ class MultiModalMLP:
         F = y.shape[1]
         torch.manual_seed(seed)
         self._make_net(x.shape[1], F, labels.shape[1])
-        opt = torch.optim.Adam(self._modules().parameters(), lr=self.lr)
+        opt = torch.optim.Adam(self._modules().parameters(), lr=self.lr, fused=True)
         gen = torch.Generator().manual_seed(seed)
+        trunk, head = self.net[:-1], self.net[-1]
         steps = self.epochs * -(-len(x) // self.batch)
         step = 0
         t0 = time.perf_counter()
@@ -199,8 +200,8 @@ class MultiModalMLP:
                 for g in opt.param_groups:
                     g["lr"] = 0.5 * self.lr * (1.0 + math.cos(math.pi * step / steps))
                 step += 1
-                hid = self.net[:-1](x[idx])
-                traj, logits = self._heads(self.net[-1](hid), F)
+                hid = trunk(x[idx])
+                traj, logits = self._heads(head(hid), F)
                 traj = traj + base[idx, None]
                 dist = torch.linalg.norm(traj - y[idx, None], dim=-1).mean(-1)  # (b, K)
                 win = dist.argmin(dim=1)
