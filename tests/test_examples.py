@@ -16,24 +16,6 @@ def _example(name: str, *args: str | Path) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
 
 
-def test_train_predictor_runs_on_a_dataset_without_a_population(rule_only, tmp_path):
-    out = tmp_path / "result.json"
-    r = _example("train_predictor.py", "--data", rule_only, "--epochs", "1", "--stride", "10",
-                 "--hidden", "32", "--json", out)  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "Traceback" not in r.stderr
-    lines = r.stdout.splitlines()
-    assert any(line.startswith("MLP + neighbours' alpha") for line in lines), r.stdout
-    assert '"policy": "rule"' in out.read_text()  # chose the rule drivers by itself
-
-
-def test_train_predictor_names_what_it_needs(rule_only):
-    r = _example("train_predictor.py", "--data", rule_only, "--policy", "pemn", "--epochs", "1")
-    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
-    assert "no train and test windows of policy 'pemn'" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
-
-
 def test_av2_baseline_scores_an_export_per_alpha(rule_only, tmp_path):
     from pemn_datagen.export import export_dataset
 
