@@ -921,9 +921,21 @@ class Spec(_Strict):
         return spec_dict_hash(self.model_dump(mode="json"))
 
 
+#: optional settings the hash leaves out while they are unset (None), so that a spec that
+#: does not use one hashes the same whether or not its dump names it: a dataset built
+#: without the setting stays the same spec's
+UNSET_UNHASHED = (("training", "bc_anchor_decay_agent_steps"),)
+
+
 def spec_dict_hash(spec_dict: object) -> str:
     """The spec hash of a resolved spec as plain data (``Spec.model_dump(mode="json")``):
     what ``Spec.spec_hash`` returns, and what a manifest's stored spec must hash to."""
+    if isinstance(spec_dict, dict):
+        spec_dict = copy.deepcopy(spec_dict)
+        for section, name in UNSET_UNHASHED:
+            part = spec_dict.get(section)
+            if isinstance(part, dict) and name in part and part[name] is None:
+                del part[name]
     return content_key(spec_dict, 16)
 
 

@@ -356,6 +356,24 @@ def test_every_shipped_spec_still_validates():
         assert Spec.model_validate(s.model_dump(mode="json")).spec_hash() == s.spec_hash()
 
 
+def test_an_unset_optional_setting_leaves_the_hash_as_it_was(spec):
+    """The settings of ``UNSET_UNHASHED`` count in the hash only when set: a manifest's spec
+    that does not name one (written before it existed) and one that names it unset hash
+    alike, and setting it makes another spec."""
+    from pemn_datagen.config.spec import UNSET_UNHASHED, spec_dict_hash
+
+    d = spec.model_dump(mode="json")
+    for section, name in UNSET_UNHASHED:
+        assert d[section][name] is None
+        without = {k: ({kk: vv for kk, vv in v.items() if kk != name} if k == section else v)
+                   for k, v in d.items()}  # fmt: skip
+        assert spec_dict_hash(without) == spec_dict_hash(d) == spec.spec_hash()
+        assert d[section][name] is None  # the caller's dict is left whole
+    decayed = load_spec(ROOT / "specs" / "level1-6.yaml",
+                        ["training.bc_anchor_decay_agent_steps=1000"])  # fmt: skip
+    assert decayed.spec_hash() != spec.spec_hash()
+
+
 def test_the_memory_estimates_match_the_code_they_restate():
     from pemn_datagen.data import record
     from pemn_datagen.pipeline import build
