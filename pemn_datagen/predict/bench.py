@@ -237,6 +237,7 @@ def benchmark(
                     diff = {k: {m: a[k][m] - b[k][m] for m in METRICS} for k in a}
                     rows += _rows(diff, cuts[tname], test, (label, seed), 0, float("nan"),
                                   traffic, tname)  # fmt: skip
+    rows += over_seeds(rows)
     t2 = time.perf_counter()
     scene_where = {k: v for k, v in where_of("test", levels, policy).items()
                    if k not in ("split", "counterfactual")}  # fmt: skip
@@ -258,6 +259,36 @@ def benchmark(
               "examples": examples,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
+
+
+OVER_SEEDS = "over seeds"
+
+
+def over_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """For every paired difference measured on two or more seeds, a row whose ``seed`` is
+    :data:`OVER_SEEDS`: the mean of the per-seed differences with its t interval over the
+    seeds (the seeds, not the windows, are the independent runs: a network's seed moves
+    the forecast more than the windows' sampling does), and as ``mde`` the smallest mean
+    difference that many seeds could detect (80 % power, 5 % level, the seeds' spread)."""
+    from ..stats import detectable_difference, t_interval
+
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        if " - " in r["model"] and r["seed"] != OVER_SEEDS:
+            key = (r["model"], r["train"], r["test"], r["slice"], r["k"], r["metric"])
+            groups.setdefault(key, []).append(r)
+    out = []
+    for (model, train, test, cut, k, metric), rs in groups.items():
+        v = np.array([r["mean"] for r in rs], float)
+        if len(v) < 2 or np.isnan(v).any():
+            continue
+        lo, hi = t_interval(v, bounds=(-math.inf, math.inf))
+        out.append({"model": model, "train": train, "test": test, "seed": OVER_SEEDS,
+                    "slice": cut, "k": k, "metric": metric, "mean": float(v.mean()), "lo": lo,
+                    "hi": hi, "mde": detectable_difference(float(v.std(ddof=1)), len(v)),
+                    "windows": rs[0]["windows"], "episodes": rs[0]["episodes"],
+                    "parameters": 0, "train_windows_per_s": math.nan})  # fmt: skip
+    return out
 
 
 def _score(model: Any, test: Any) -> dict[int, dict[str, np.ndarray]]:

@@ -363,6 +363,25 @@ def test_cross_traffic_scores_every_model_on_every_test_set(drives):
         benchmark(drives, ["cv"], tests=("baselines",))
 
 
+def test_paired_differences_over_seeds_take_the_seed_as_the_unit():
+    from pemn_datagen.predict.bench import OVER_SEEDS, over_seeds
+
+    def row(model, seed, mean):
+        return {"model": model, "train": "all", "test": "all", "seed": seed, "slice": "all",
+                "k": 1, "metric": "min_fde", "mean": mean, "lo": mean - 0.01,
+                "hi": mean + 0.01, "mde": 0.02, "windows": 100, "episodes": 10}  # fmt: skip
+
+    rows = [row("mlp+alpha - mlp", s, m) for s, m in enumerate((-0.10, -0.04, -0.07))]
+    rows += [row("mlp", 0, 0.6), row("mlp - mlp", 0, 0.05)]  # a model; one seed only
+    (got,) = over_seeds(rows)
+    assert got["seed"] == OVER_SEEDS and got["model"] == "mlp+alpha - mlp"
+    assert got["mean"] == pytest.approx(-0.07)
+    # by hand: sd 0.03, t_{0.975, 2} = 4.303: half-width 4.303 x 0.03 / sqrt(3) = 0.0745
+    assert (got["lo"], got["hi"]) == pytest.approx((-0.07 - 0.0745, -0.07 + 0.0745), abs=1e-4)
+    # (t_{0.975, 2} + t_{0.8, 2}) x 0.03 / sqrt(3) = (4.303 + 1.061) x 0.01732 = 0.0929
+    assert got["mde"] == pytest.approx(0.0929, abs=1e-3)
+
+
 def test_training_traffics_leave_out_what_they_say():
     from pemn_datagen.predict.bench import traffic_filter
 
