@@ -6,9 +6,10 @@
 
 Loads the train and test windows once, then fits and scores each reference model in turn,
 and prints a table: parameters, fit and predict seconds, training windows per second (the
-MLPs), minFDE at K = 1 and 6 on the test windows, and the process's peak memory. One torch
-thread (as the command), on the CPU kernels torch reports (``cpu capability``; force AVX2
-with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also trains the plain MLP with
+MLPs), minFDE at K = 1 and 6 on the test windows, and the process's peak memory. The models
+train on one torch thread (``pemn-datagen predict --threads 1``; the command's default is
+2), on the CPU kernels torch reports (``cpu capability``; force AVX2 with
+``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also trains the plain MLP with
 each torch thread count and batch size, side by side in the one run (the step size scaled
 with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
 """
@@ -80,7 +81,8 @@ def main() -> int:
     print(
         f"{args.data}: {len(train):,} train and {len(test):,} test windows, loaded in "
         f"{load_s:.1f} s; torch {torch.__version__}, cpu capability "
-        f"{torch.backends.cpu.get_cpu_capability()}, 1 thread; peak RSS {peak_mb:,.0f} MB"
+        f"{torch.backends.cpu.get_cpu_capability()}, 1 thread unless --mlp says; peak RSS "
+        f"{peak_mb:,.0f} MB"
     )
     print(
         f"{'model':<20} {'seed':>4} {'params':>9} {'fit s':>7} {'pred s':>7} "

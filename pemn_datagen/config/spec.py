@@ -841,6 +841,14 @@ class Spec(_Strict):
                         f"@training.{field}: level {lv} is not one of the spec's "
                         f"levels {sorted(seen)}"
                     )
+        tr = self.training
+        if tr.bc_anchor_decay_agent_steps is not None and not any(
+            tr.anchor_coef(lv.level) > 0 for lv in self.levels
+        ):
+            problems.append(
+                "@training.bc_anchor_decay_agent_steps: decays an anchor that no level has "
+                "(training.bc_anchor is 0 on every level): set bc_anchor, or leave this unset"
+            )
         if not self.training.algorithms and not self.generation.rule:
             problems.append(
                 "@training.algorithms: nothing to roll out: list at least one of pemn, ippo, "

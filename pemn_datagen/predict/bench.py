@@ -51,6 +51,8 @@ GRID_TRAFFICS = ("all", "inner", "pair")
 POLICY_TRAFFICS = {"rule": ("rule",), "pemn": ("pemn",), "baselines": ("ippo", "mappo", "mfpo")}
 TRAFFICS = GRID_TRAFFICS + tuple(POLICY_TRAFFICS)
 UNTRAINED = ("cv",)  # models whose forecast does not depend on the training windows
+#: every policy kind a dataset can hold (a test set of one of them)
+KINDS = ("pemn", "ippo", "mappo", "mfpo", "rule")
 #: the personality-input ablation, each against ``mlp`` (same seed and batches): trained on
 #: the first training traffic only
 ALPHA_VARIANTS = ("mlp+alpha", "mlp+infer")
@@ -102,7 +104,8 @@ def _lacking(root: str | os.PathLike[str], what: str, where: dict[str, Any]) -> 
     from ..data.dataset import Dataset
 
     spec = Dataset(root, schema=False).spec_dict
-    kinds = set(where.get("policy") or ())
+    pol = where.get("policy")
+    kinds = {pol} if isinstance(pol, str) else set(pol or ())
     made = set(spec.get("training", {}).get("algorithms") or ())
     if spec.get("generation", {}).get("rule"):
         made.add("rule")
@@ -155,6 +158,10 @@ def benchmark(
     say = progress or (lambda _t: None)
     task = task or Task()
     tests = tuple(tests) or (policy or "all",)
+    kinds = ("all", *POLICY_TRAFFICS, *KINDS)
+    odd = [t for t in tests if t not in kinds]
+    if odd:
+        raise PredictError(f"--test-policy: unknown {odd}; use {', '.join(dict.fromkeys(kinds))}")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     grid = _grid(root)
@@ -172,7 +179,17 @@ def benchmark(
             raise PredictError(_lacking(root, f"test set {empty[0]}", test_wheres[empty[0]]))
         n_train = min(max_train, *counts.values())
         trains = {t: load_windows(root, task, w, n_train, 0) for t, w in wheres.items()}
+        lead = trains[traffics[0]]
+        wanted = [m for m in models if m in ALPHA_VARIANTS]
+        if wanted and np.isnan(lead.alpha).all() and np.isnan(lead.neighbours_alpha).all():
+            raise PredictError(
+                f"--model {wanted[0]}: the alpha variants train on the first --train-traffic, "
+                f"{traffics[0]}, whose cars have no alpha; list a traffic with personalities "
+                "first (all, inner, pair, rule, pemn)"
+            )
         test_sets = {n: load_windows(root, task, w, max_test, 1) for n, w in test_wheres.items()}
+    except PredictError:
+        raise
     except ValueError as err:
         raise PredictError(f"{err}; build a dataset with train and test episodes there") from None
     say(f"{n_train:,} train windows per traffic ({', '.join(traffics)}) and "

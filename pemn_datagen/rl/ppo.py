@@ -236,7 +236,9 @@ class Trainer:
             "done": np.zeros((T, E, A), bool),
             "boot_obs": [],  # (t, env, obs (A, D), valid (A,), alpha (A,)) for timeouts
         }
-        if self.teacher is not None:  # the anchor's targets: the rule driver's actions
+        # the anchor's targets, the rule driver's actions (none once a decay has ended it)
+        teacher = self.teacher if self.anchor_coef > 0 else None
+        if teacher is not None:
             buf["teach"] = np.zeros((T, E, A, 2), np.float32)
         st = IterStats(agent_steps=0)
         t_env = t_inf = 0.0
@@ -247,8 +249,8 @@ class Trainer:
             buf["obs"][t] = self.obs
             buf["valid"][t] = valid
             buf["alpha"][t] = self.eng.alpha
-            if self.teacher is not None:
-                buf["teach"][t] = self.teacher(self.eng)
+            if teacher is not None:
+                buf["teach"][t] = teacher(self.eng)
             t0 = time.perf_counter()
             with torch.no_grad():
                 o = self.policy.norm(torch.from_numpy(self.obs))
@@ -351,7 +353,7 @@ class Trainer:
             act_in = pol.actor.inputs(cars(obs), cars(alpha))
             c_act, c_logp = cars(torch.from_numpy(buf["act"])), cars(torch.from_numpy(buf["logp"]))
             c_adv, c_ret = cars(adv.sum(-1)), cars(ret)
-            if self.teacher is not None:
+            if "teach" in buf:
                 anchor = cars(torch.from_numpy(buf["teach"]))
             else:
                 anchor = self.anchor(act_in) if self.anchor is not None else None
@@ -385,7 +387,9 @@ class Trainer:
                     ent = dist.entropy().sum(-1).mean()
                     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                     if anchor is None or self.anchor_coef <= 0:
-                        anc = torch.tensor(0.0)
+                        # not measured: no anchor (0, as ever), or one a decay has ended (nan)
+                        ended = self.teacher is not None or self.anchor is not None
+                        anc = torch.tensor(math.nan if ended else 0.0)
                     else:  # squared distance of the mean actions from the warm start's
                         # toward the rule teacher: the clone's own loss
                         w = self.over_accel if self.teacher is not None else 1.0

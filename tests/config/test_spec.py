@@ -372,6 +372,9 @@ def test_an_unset_optional_setting_leaves_the_hash_as_it_was(spec):
     decayed = load_spec(ROOT / "specs" / "level1-6.yaml",
                         ["training.bc_anchor_decay_agent_steps=1000"])  # fmt: skip
     assert decayed.spec_hash() != spec.spec_hash()
+    with pytest.raises(SpecError, match="training.bc_anchor_decay_agent_steps: decays an anchor"):
+        load_spec(ROOT / "specs" / "level1-6.yaml", ["training.bc_anchor=0",
+                  "training.bc_anchor_decay_agent_steps=1000"])  # fmt: skip
 
 
 def test_the_memory_estimates_match_the_code_they_restate():

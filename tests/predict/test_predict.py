@@ -361,6 +361,11 @@ def test_cross_traffic_scores_every_model_on_every_test_set(drives):
         benchmark(drives, ["cv"], traffics=("all", "pemn"))
     with pytest.raises(PredictError, match="test set baselines: .* no ippo/mappo/mfpo cars"):
         benchmark(drives, ["cv"], tests=("baselines",))
+    with pytest.raises(PredictError, match=r"has no pemn cars \(its spec makes rule\)") as got:
+        benchmark(drives, ["cv"], policy="pemn")  # the run's own policy, a string
+    assert "build a dataset with train and test" not in str(got.value)  # said once
+    with pytest.raises(PredictError, match=r"--test-policy: unknown \['pemm'\]"):
+        benchmark(drives, ["cv"], tests=("pemm",))
 
 
 def test_paired_differences_over_seeds_take_the_seed_as_the_unit():

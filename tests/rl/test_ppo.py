@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -119,7 +121,9 @@ def test_the_anchor_decays_to_zero_over_its_agent_steps(smoke):
     assert len(seen) >= 4 and seen[0][1] == 2.0
     for steps, coef, _ in seen:
         assert coef == pytest.approx(2.0 * max(0.0, 1.0 - steps / 300))
-    assert seen[-1][1] == 0.0 and seen[-1][2] == 0.0  # past the decay: no anchor term
+    # past the decay: no anchor term, no teacher queried, and the distance not measured
+    assert seen[-1][1] == 0.0 and math.isnan(seen[-1][2])
+    assert "teach" not in trainer.collect()
     assert seen[0][2] > 0.0
 
 

@@ -214,7 +214,14 @@ def predict_section(root: Path, out: Path | None = None, written: set[str] | Non
         f'<p class="lead">From <code>{_e(str(TABLE))}</code> (<code>pemn-datagen predict'
         "</code>): forecasters trained on "
         f"{record.get('train_windows', 0):,} windows of the train split, scored on "
-        f"{record.get('test_windows', 0):,} windows of the held-out test maps "
+        f"{record.get('test_windows', 0):,} windows of the held-out test maps"
+        + (
+            f" (the {_e(first_test)} cars', the first of the run's test sets: "
+            f"{_e(', '.join(record.get('tests') or {}))})"
+            if first_test
+            else ""
+        )
+        + " "
         f"({record.get('test_episodes', 0):,} episodes), 2 s of history, "
         f"{(record.get('task') or {}).get('future', 30) / 10:g} s of future; minADE, minFDE "
         "[m], miss rate (FDE &gt; 2 m) and brier-minFDE at K = 1 and 6, each with a 95 % "
