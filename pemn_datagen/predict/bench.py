@@ -33,7 +33,7 @@ from .examples import example_windows
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
-from .task import Task, count_windows, load_windows, slices, where_of
+from .task import Task, _dataset, count_windows, load_windows, slices, where_of
 
 __all__ = ["PredictError", "benchmark", "write_table"]
 
@@ -169,16 +169,24 @@ def benchmark(
               for t in traffics}  # fmt: skip
     test_wheres = {n: where_of("test", levels, None) | test_filter(n) for n in tests}
     try:
-        counts = {t: count_windows(root, task, w) for t, w in wheres.items()}
+        # one traffic: its loader is built once, for the count and the draw; several: each
+        # counted, then built again to draw the fewest's count (one index in memory at a time)
+        only = _dataset(root, task, next(iter(wheres.values()))) if len(wheres) == 1 else None
+        counts = {t: len(only) if only is not None else count_windows(root, task, w)
+                  for t, w in wheres.items()}  # fmt: skip
         empty = [t for t, n in counts.items() if n == 0]
         if empty:
             raise PredictError(_lacking(root, f"--train-traffic {empty[0]}", wheres[empty[0]]))
-        n_test = {n: count_windows(root, task, w) for n, w in test_wheres.items()}
-        empty = [n for n, c in n_test.items() if c == 0]
-        if empty:
-            raise PredictError(_lacking(root, f"test set {empty[0]}", test_wheres[empty[0]]))
+        test_sets = {}
+        for n, w in test_wheres.items():  # each loader's index built once, used at once
+            view = _dataset(root, task, w)
+            if not len(view):
+                raise PredictError(_lacking(root, f"test set {n}", w))
+            test_sets[n] = load_windows(root, task, w, max_test, 1, view=view)
+            del view
         n_train = min(max_train, *counts.values())
-        trains = {t: load_windows(root, task, w, n_train, 0) for t, w in wheres.items()}
+        trains = {t: load_windows(root, task, w, n_train, 0, view=only) for t, w in wheres.items()}
+        del only
         lead = trains[traffics[0]]
         wanted = [m for m in models if m in ALPHA_VARIANTS]
         if wanted and np.isnan(lead.alpha).all() and np.isnan(lead.neighbours_alpha).all():
@@ -187,7 +195,6 @@ def benchmark(
                 f"{traffics[0]}, whose cars have no alpha; list a traffic with personalities "
                 "first (all, inner, pair, rule, pemn)"
             )
-        test_sets = {n: load_windows(root, task, w, max_test, 1) for n, w in test_wheres.items()}
     except PredictError:
         raise
     except ValueError as err:

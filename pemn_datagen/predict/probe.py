@@ -92,7 +92,7 @@ def scene_windows(
     pick = np.array(sorted(best.values()), np.int64)
     if not len(pick):
         return None
-    w = load_windows(root, task, cf_where, index=pick)
+    w = load_windows(root, task, cf_where, index=pick, view=ds)
     names = sorted(set(scene[pick]))
     return w, np.array([names.index(s) for s in scene[pick]]), agent[pick]
 

@@ -52,13 +52,15 @@ def _dataset(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any])
 def load_windows(
     root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
     max_windows: int | None = None, seed: int = 0, chunk: int = 4096,
-    index: np.ndarray | None = None,
+    index: np.ndarray | None = None, view: TrajectoryWindows | None = None,
 ) -> Windows:  # fmt: skip
     """The windows of the dataset at ``root`` that ``where`` keeps (see
     :class:`~pemn_datagen.data.Filter`), as arrays; at most ``max_windows`` of them, drawn
     without replacement by ``seed`` (the same draw for the same dataset and arguments), or
-    those at ``index`` (sorted) of the loader's order."""
-    ds = _dataset(root, task, where)
+    those at ``index`` (sorted) of the loader's order. ``view``: the loader of those
+    windows when the caller has built it already (``_dataset(root, task, where)``; its
+    index takes seconds to build on a large dataset)."""
+    ds = view if view is not None else _dataset(root, task, where)
     n = len(ds)
     if index is None:
         index = np.arange(n)
