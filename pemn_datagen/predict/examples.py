@@ -24,7 +24,7 @@ import numpy as np
 
 from .metrics import forecast_metrics
 from .models import Windows
-from .task import GIVE_WAY_S, interacting
+from .task import at_fork, interacting
 
 __all__ = ["KINDS", "example_windows"]
 
@@ -112,7 +112,7 @@ def example_windows(
         return []
     ref, spread = _reference(test, models)
     near = interacting(test, within_m)
-    fork = np.abs(test.step - test.yield_step) * test.dt <= GIVE_WAY_S  # NaN: False
+    fork = at_fork(test)
     wants = {KINDS[0]: [fork & near, fork], KINDS[1]: [~near & ~fork],
              KINDS[2]: [near & ~fork]}  # fmt: skip
     chosen: list[tuple[int, str]] = []

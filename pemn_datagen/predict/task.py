@@ -114,6 +114,12 @@ def interacting(w: Windows, within_m: float) -> np.ndarray:
 GIVE_WAY_S = 2.0  # [s] a window is at the give-way fork within this of the episode's yield
 
 
+def at_fork(w: Windows) -> np.ndarray:
+    """(B,) bool: the current step within :data:`GIVE_WAY_S` of the episode's give-way step
+    (False where no car gave way)."""
+    return np.abs(w.step - w.yield_step) * w.dt <= GIVE_WAY_S  # NaN: False
+
+
 def slices(
     w: Windows, within_m: float, grid: Sequence[float] | None = None
 ) -> dict[str, np.ndarray]:
@@ -131,7 +137,7 @@ def slices(
     near = interacting(w, within_m)
     out[f"interacting (<= {within_m:g} m)"] = near
     out["free"] = ~near
-    fork = np.abs(w.step - w.yield_step) * w.dt <= GIVE_WAY_S  # NaN: False
+    fork = at_fork(w)
     out[f"give-way fork (+-{GIVE_WAY_S:g} s)"] = fork
     out["away from a fork"] = ~fork
     for code in np.unique(w.outcome[w.outcome >= 0]):
