@@ -1315,7 +1315,8 @@ def predict(
         bool,
         typer.Option(
             "--cache/--no-cache",
-            help="Keep each trained network in DATASET/predict/models and load it on a rerun",
+            help="Keep each trained network in DATASET/predict/models, and the windows and "
+            "scores in DATASET/predict/windows, and read them on a rerun",
         ),
     ] = True,
 ) -> None:

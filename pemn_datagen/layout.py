@@ -185,6 +185,11 @@ class Layout:
         return self.root / PREDICT / "models"
 
     @property
+    def predict_windows(self) -> Path:
+        """The forecasting benchmark's windows and counts, kept by what they are."""
+        return self.root / PREDICT / "windows"
+
+    @property
     def predict_table(self) -> Path:
         """The forecasting benchmark as ``predict`` writes it by default (``.md``, ``.json``
         beside it)."""

@@ -29,11 +29,12 @@ import torch
 
 from ..io import atomic_dir, atomic_write_text, content_key, is_temp
 from ..layout import Layout
+from .cache import WindowCache, windows_key
 from .examples import example_windows
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
 from .probe import probe_markdown, scene_probe
-from .task import Task, _dataset, count_windows, load_windows, slices, where_of
+from .task import Task, _dataset, count_windows, jsonable, load_windows, slices, where_of
 
 __all__ = ["PredictError", "benchmark", "write_table"]
 
@@ -137,7 +138,10 @@ def benchmark(
     Every trained network is kept in ``cache`` (default ``DIR/predict/models``; None: not
     kept), one folder per model, keyed by what it was trained on (the model, its seed and
     epochs, the task, the training filter and window count, the dataset's files and the
-    package version): a rerun loads it instead of training, and gives the same rows.
+    package version): a rerun loads it instead of training, and gives the same rows. The
+    windows the run reads (training draws, test sets, the probe's scenes) and their counts
+    are kept beside them (default ``DIR/predict/windows``, else ``cache/windows``;
+    :mod:`.cache`), so that a rerun indexes no shard.
     ``policy``: the cars whose windows are used (None: every car of the dataset);
     ``train_policy``: other cars to train the grid traffics on, else ``policy``'s.
     ``traffics``: the training traffics (:data:`TRAFFICS`), each trained on the same number
@@ -168,25 +172,29 @@ def benchmark(
     wheres = {t: where_of("train", levels, train_policy or policy) | traffic_filter(t, grid)
               for t in traffics}  # fmt: skip
     test_wheres = {n: where_of("test", levels, None) | test_filter(n) for n in tests}
+    folder = None if cache is None else (Layout(root).predict_models if cache == "default"
+                                         else Path(cache))  # fmt: skip
+    kept = None if folder is None else (Layout(root).predict_windows if cache == "default"
+                                        else folder / "windows")  # fmt: skip
+    windows = WindowCache(kept, windows_key(root))
+    views = _Views(root, task)
     try:
-        # one traffic: its loader is built once, for the count and the draw; several: each
-        # counted, then built again to draw the fewest's count (one index in memory at a time)
-        only = _dataset(root, task, next(iter(wheres.values()))) if len(wheres) == 1 else None
-        counts = {t: len(only) if only is not None else count_windows(root, task, w)
-                  for t, w in wheres.items()}  # fmt: skip
+        test_sets = {}
+        for n, w in test_wheres.items():  # each loader's index built once, used at once
+            if not count_windows(root, task, w, views.of(w), windows):
+                raise PredictError(_lacking(root, f"test set {n}", w))
+            test_sets[n] = load_windows(root, task, w, max_test, 1, view=views.of(w),
+                                        cache=windows)  # fmt: skip
+        counts = {t: count_windows(root, task, w, views.of(w), windows) for t, w in wheres.items()}
         empty = [t for t, n in counts.items() if n == 0]
         if empty:
             raise PredictError(_lacking(root, f"--train-traffic {empty[0]}", wheres[empty[0]]))
-        test_sets = {}
-        for n, w in test_wheres.items():  # each loader's index built once, used at once
-            view = _dataset(root, task, w)
-            if not len(view):
-                raise PredictError(_lacking(root, f"test set {n}", w))
-            test_sets[n] = load_windows(root, task, w, max_test, 1, view=view)
-            del view
         n_train = min(max_train, *counts.values())
-        trains = {t: load_windows(root, task, w, n_train, 0, view=only) for t, w in wheres.items()}
-        del only
+        # the last counted first: its loader is still built
+        trains = {t: load_windows(root, task, wheres[t], n_train, 0, view=views.of(wheres[t]),
+                                  cache=windows) for t in reversed(traffics)}  # fmt: skip
+        trains = {t: trains[t] for t in traffics}
+        views.drop()
         lead = trains[traffics[0]]
         wanted = [m for m in models if m in ALPHA_VARIANTS]
         if wanted and np.isnan(lead.alpha).all() and np.isnan(lead.neighbours_alpha).all():
@@ -203,12 +211,13 @@ def benchmark(
         + ", ".join(f"{len(t):,} test windows ({n})" for n, t in test_sets.items())
         + f" ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
     cuts = {n: slices(t, within_m, grid) for n, t in test_sets.items()}
-    folder = None if cache is None else (Layout(root).predict_models if cache == "default"
-                                         else Path(cache))  # fmt: skip
     data = _data_key(root)
     rows: list[dict[str, Any]] = []
     scored: dict[tuple[str, int, str, str], dict[int, dict[str, np.ndarray]]] = {}
     fitted: dict[tuple[str, int], Any] = {}
+    fitted_keys: list[str] = []  # their cache keys, in order
+    test_what = {n: {"where": jsonable(w), "windows": max_test, "task": vars(task)}
+                 for n, w in test_wheres.items()}  # fmt: skip
     inferred: list[dict[str, Any]] = []
     for traffic, train in trains.items():
         for name in models:
@@ -220,7 +229,7 @@ def benchmark(
                     model.epochs = epochs
                 t1 = time.perf_counter()
                 key = content_key({"model": name, "seed": seed, "recipe": _recipe(model),
-                                   "task": vars(task), "train": _jsonable(wheres[traffic]),
+                                   "task": vars(task), "train": jsonable(wheres[traffic]),
                                    "windows": n_train, "data": data,
                                    "threads": threads})  # fmt: skip
                 job = None if folder is None else folder / f"{name}-s{seed}-{traffic}-{key}"
@@ -231,14 +240,19 @@ def benchmark(
                     torch.set_num_threads(1)
                 if traffic == traffics[0]:
                     fitted[(name, seed)] = model
+                    fitted_keys.append(key)
                 wps = getattr(model, "windows_per_s", float("nan"))
                 for tname, test in test_sets.items():
-                    per_k = _score(model, test)
+                    what = {"model": key, "test": test_what[tname]}
+                    score = lambda m=model, t=test: _flat(_score(m, t))  # noqa: E731
+                    per_k = _unflat(windows.arrays(what, score, kind="scores"))
                     scored[(name, seed, traffic, tname)] = per_k
                     rows += _rows(per_k, cuts[tname], test, (name, seed), model.parameters,
                                   wps, traffic, tname)  # fmt: skip
                     if getattr(model, "infer", False):
-                        err = _alpha_error(model, train, test)
+                        err = windows.value(  # the model's key names its training windows
+                            "alpha", what, lambda m=model, a=train, t=test: _alpha_error(m, a, t)
+                        )
                         inferred.append({"model": name, "seed": seed, "train": traffic,
                                          "test": tname, **err})  # fmt: skip
                 say(f"{name} seed {seed} (train traffic {traffic}): {model.parameters:,} "
@@ -265,27 +279,60 @@ def benchmark(
     t2 = time.perf_counter()
     scene_where = {k: v for k, v in where_of("test", levels, policy).items()
                    if k not in ("split", "counterfactual")}  # fmt: skip
-    probe = scene_probe(root, task, scene_where, fitted)
+    probe_what = {"models": fitted_keys, "where": jsonable(scene_where), "task": vars(task)}
+    probe = windows.value(
+        "probe", probe_what, lambda: scene_probe(root, task, scene_where, fitted, windows)
+    )
     if probe:
         say(f"counterfactual probe: {probe[0]['windows']:,} scene windows, "
             f"{time.perf_counter() - t2:.1f} s")  # fmt: skip
     # the report's figures: on the first test set, by the models of the first traffic
-    examples = example_windows(test_sets[tests[0]], fitted, within_m=within_m)
+    examples = windows.value(
+        "examples",
+        {"models": fitted_keys, "test": test_what[tests[0]], "within_m": within_m},
+        lambda: example_windows(test_sets[tests[0]], fitted, within_m=within_m),
+    )
     record = {"probe": probe, "train_windows": n_train, "threads": threads,
               "test_windows": len(test_sets[tests[0]]),
               "test_episodes": int(len(np.unique(test_sets[tests[0]].episode))),
               "tests": {n: {"windows": len(t), "episodes": int(len(np.unique(t.episode))),
-                            "filter": _jsonable(test_wheres[n])} for n, t in test_sets.items()},
+                            "filter": jsonable(test_wheres[n])} for n, t in test_sets.items()},
               "task": vars(task), "alpha_inference": inferred,
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
               "train_policy": train_policy or policy, "traffics": list(traffics),
-              "train_filters": {t: _jsonable(w) for t, w in wheres.items()},
+              "train_filters": {t: jsonable(w) for t, w in wheres.items()},
               "examples": examples,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip
     return rows, record
 
 
 OVER_SEEDS = "over seeds"
+
+
+class _Views:
+    """The window loaders of a run, built when first needed and one at a time (the last
+    asked for is kept: its index is built once for its count and its draw, and two large
+    indexes are never held together)."""
+
+    def __init__(self, root: str | os.PathLike[str], task: Task):
+        self.root, self.task = root, task
+        self.key: str | None = None
+        self.view: Any = None
+
+    def of(self, where: dict[str, Any]) -> Callable[[], Any]:
+        """What builds (or gives back) the loader of ``where``."""
+
+        def make() -> Any:
+            key = json.dumps(jsonable(where), sort_keys=True)
+            if key != self.key:
+                self.view = None  # the old index freed before the new one is built
+                self.view, self.key = _dataset(self.root, self.task, where), key
+            return self.view
+
+        return make
+
+    def drop(self) -> None:
+        self.key = self.view = None
 
 
 def over_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -319,6 +366,19 @@ def _score(model: Any, test: Any) -> dict[int, dict[str, np.ndarray]]:
     """Per K, each metric's value on every test window."""
     pred, prob = model.predict(test)
     return {k: forecast_metrics(pred, prob, test.future, k) for k in KS if k <= pred.shape[1]}
+
+
+def _flat(per_k: dict[int, dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """:func:`_score`'s answer as named arrays (``"K/metric"``), as the cache keeps them."""
+    return {f"{k}/{m}": v for k, ms in per_k.items() for m, v in ms.items()}
+
+
+def _unflat(arrays: dict[str, np.ndarray]) -> dict[int, dict[str, np.ndarray]]:
+    out: dict[int, dict[str, np.ndarray]] = {}
+    for name, v in arrays.items():
+        k, m = name.split("/", 1)
+        out.setdefault(int(k), {})[m] = v
+    return out
 
 
 def _rows(per_k: dict[int, dict[str, np.ndarray]], cuts: dict[str, np.ndarray], test: Any,
@@ -370,10 +430,6 @@ def _recipe(model: Any) -> dict[str, Any]:
     measured = ("parameters", "windows_per_s")
     return {k: v for k, v in sorted(vars(model).items())
             if isinstance(v, (int, float, str, bool)) and k not in measured}  # fmt: skip
-
-
-def _jsonable(where: dict[str, Any]) -> dict[str, Any]:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in where.items()}
 
 
 def _fit(model: Any, train: Any, seed: int, job: Path | None) -> bool:

@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from ..stats import t_interval, t_quantile
-from .task import Task, _dataset, load_windows
+from .cache import WindowCache
+from .task import Task, _dataset, from_arrays, jsonable, load_windows, to_arrays
 
 __all__ = ["LEAD_S", "ORDER_M", "probe_markdown", "scene_probe"]
 
@@ -65,11 +66,19 @@ def _probe_steps(root: str | os.PathLike[str], where: Mapping[str, Any]) -> dict
 
 
 def scene_windows(
-    root: str | os.PathLike[str], task: Task, where: Mapping[str, Any]
-) -> tuple[Any, np.ndarray, np.ndarray] | None:
+    root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
+    cache: WindowCache | None = None,
+) -> tuple[Any, np.ndarray, np.ndarray] | None:  # fmt: skip
     """The probe's windows (one per scene run and car, at the scene's probe step), each
     window's scene index and focal car's slot; None when the dataset has no scene with a
-    give-way there."""
+    give-way there. ``cache``: where they are kept (:mod:`.cache`)."""
+    if cache is not None:
+        got = cache.arrays({"probe": LEAD_S, "task": vars(task), "where": jsonable(where)},
+                           lambda: _scene_arrays(scene_windows(root, task, where)))  # fmt: skip
+        if "scene" not in got:
+            return None
+        scene, agent = got.pop("scene"), got.pop("agent")
+        return from_arrays(got), scene, agent
     steps = _probe_steps(root, where)
     if not steps:
         return None
@@ -95,6 +104,14 @@ def scene_windows(
     w = load_windows(root, task, cf_where, index=pick, view=ds)
     names = sorted(set(scene[pick]))
     return w, np.array([names.index(s) for s in scene[pick]]), agent[pick]
+
+
+def _scene_arrays(got: tuple[Any, np.ndarray, np.ndarray] | None) -> dict[str, np.ndarray]:
+    """:func:`scene_windows`' answer as named arrays (none for None)."""
+    if got is None:
+        return {}
+    w, scene, agent = got
+    return {**to_arrays(w), "scene": scene, "agent": agent}
 
 
 def _groups(w, scene: np.ndarray, agent: np.ndarray) -> np.ndarray:
@@ -161,12 +178,13 @@ def _figures(per: dict) -> dict[str, tuple[float, float, float]]:
 
 def scene_probe(
     root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
-    fitted: Mapping[tuple[str, int], Any],
+    fitted: Mapping[tuple[str, int], Any], cache: WindowCache | None = None,
 ) -> list[dict[str, Any]]:  # fmt: skip
     """Rows ``{model, seed, level, metric, mean, lo, hi, scenes, windows}`` of the probe for
     each fitted model (``(name, seed) -> model``), over all levels and per level; [] when the
-    dataset has no counterfactual scene with a give-way."""
-    got = scene_windows(root, task, where)
+    dataset has no counterfactual scene with a give-way. ``cache``: where the scenes'
+    windows are kept (:mod:`.cache`)."""
+    got = scene_windows(root, task, where, cache)
     if got is None:
         return []
     w, scene, agent = got

@@ -9,16 +9,18 @@ times)."""
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..data.loaders import TrajectoryWindows
+from ..io import content_key
+from .cache import WindowCache
 from .models import Windows
 
-__all__ = ["FEATURES", "Task", "load_windows"]
+__all__ = ["FEATURES", "Task", "from_arrays", "load_windows", "to_arrays"]
 
 FEATURES = ("x", "y", "yaw", "speed", "vx", "vy")  # the channels: models read x, y, vx, vy
 
@@ -36,9 +38,41 @@ class Task:
     obstacles: int = 4
 
 
-def count_windows(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any]) -> int:
-    """How many windows of ``task`` the episodes that ``where`` keeps hold."""
-    return len(_dataset(root, task, where))
+ViewMaker = Callable[[], TrajectoryWindows]
+
+
+def count_windows(
+    root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
+    view: TrajectoryWindows | ViewMaker | None = None, cache: WindowCache | None = None,
+) -> int:  # fmt: skip
+    """How many windows of ``task`` the episodes that ``where`` keeps hold (``view`` and
+    ``cache`` as :func:`load_windows` takes them)."""
+    if cache is not None:
+        what = {"task": vars(task), "where": jsonable(where)}
+        return cache.count(what, lambda: count_windows(root, task, where, view))
+    return len(view() if callable(view) else view if view is not None
+               else _dataset(root, task, where))  # fmt: skip
+
+
+def jsonable(where: Mapping[str, Any]) -> dict[str, Any]:
+    """A loader filter as JSON takes it (tuples as lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in where.items()}
+
+
+def to_arrays(w: Windows) -> dict[str, np.ndarray]:
+    """``w`` as named arrays (its step ``dt`` and episode ids among them), as
+    :class:`~.cache.WindowCache` keeps them."""
+    out = {k: v for k, v in vars(w).items() if isinstance(v, np.ndarray)}
+    out["dt"] = np.asarray(w.dt, np.float64)
+    out["episode_ids"] = np.asarray(w.episode_ids, dtype=np.str_)
+    return out
+
+
+def from_arrays(arrays: Mapping[str, np.ndarray]) -> Windows:
+    """The :class:`Windows` that :func:`to_arrays` made ``arrays`` of."""
+    fields = {k: v for k, v in arrays.items() if k not in ("dt", "episode_ids")}
+    return Windows(**fields, dt=float(arrays["dt"]),
+                   episode_ids=[str(e) for e in arrays["episode_ids"]])  # fmt: skip
 
 
 def _dataset(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any]):
@@ -52,15 +86,28 @@ def _dataset(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any])
 def load_windows(
     root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
     max_windows: int | None = None, seed: int = 0, chunk: int = 4096,
-    index: np.ndarray | None = None, view: TrajectoryWindows | None = None,
+    index: np.ndarray | None = None, view: TrajectoryWindows | ViewMaker | None = None,
+    cache: WindowCache | None = None,
 ) -> Windows:  # fmt: skip
     """The windows of the dataset at ``root`` that ``where`` keeps (see
     :class:`~pemn_datagen.data.Filter`), as arrays; at most ``max_windows`` of them, drawn
     without replacement by ``seed`` (the same draw for the same dataset and arguments), or
     those at ``index`` (sorted) of the loader's order. ``view``: the loader of those
     windows when the caller has built it already (``_dataset(root, task, where)``; its
-    index takes seconds to build on a large dataset)."""
-    ds = view if view is not None else _dataset(root, task, where)
+    index takes seconds to build on a large dataset), or what builds it when it is needed.
+    ``cache``: where the windows are kept by what they are (:mod:`.cache`): a hit reads
+    them without building the loader."""
+    if cache is not None:
+        what = {
+            "task": vars(task),
+            "where": jsonable(where),
+            "max_windows": max_windows,
+            "seed": seed,
+            "index": None if index is None else content_key(index.tolist()),
+        }
+        return from_arrays(cache.arrays(what, lambda: to_arrays(
+            load_windows(root, task, where, max_windows, seed, chunk, index, view))))  # fmt: skip
+    ds = view() if callable(view) else view if view is not None else _dataset(root, task, where)
     n = len(ds)
     if index is None:
         index = np.arange(n)

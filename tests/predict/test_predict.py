@@ -17,7 +17,7 @@ from av2.datasets.motion_forecasting.eval import metrics as av2
 
 from pemn_datagen.predict import Task, benchmark, clustered_mean, forecast_metrics, write_table
 from pemn_datagen.predict.bench import PredictError
-from pemn_datagen.predict.models import ConstantVelocity, Windows
+from pemn_datagen.predict.models import ConstantVelocity, MultiModalMLP, Windows
 from tests.conftest import build_rule_only
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -246,13 +246,40 @@ def test_the_report_draws_the_examples_and_does_without_them(bench, tmp_path):
     assert written == {"predict_example_2.png"}
 
 
-def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench):
-    said: list[str] = []
-    rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha", "mlp+infer"], seeds=(0,),
-                             epochs=10, progress=said.append)  # fmt: skip
+def test_a_rerun_loads_every_trained_model_and_gives_the_same_rows(drives, bench, monkeypatch):
+    from pemn_datagen.predict import bench as bench_module
+    from pemn_datagen.predict import task as task_module
+
+    def no_shards(*a, **k):
+        raise AssertionError("a rerun indexed the shards")
+
+    def no_forecast(*a, **k):
+        raise AssertionError("a rerun forecast again")
+
+    # everything the fixture read and scored is kept: the rerun reads no shard, forecasts
+    # nothing, and gives the same rows, probe, inferred alphas and example windows
+    with monkeypatch.context() as m:
+        m.setattr(task_module, "TrajectoryWindows", no_shards)
+        m.setattr(bench_module, "_score", no_forecast)
+        for cls in (ConstantVelocity, MultiModalMLP):
+            m.setattr(cls, "predict", no_forecast)
+        said: list[str] = []
+        rows, record = benchmark(drives, ["cv", "mlp", "mlp+alpha", "mlp+infer"], seeds=(0,),
+                                 epochs=10, progress=said.append)  # fmt: skip
     same = lambda a, b: json.dumps(a) == json.dumps(b)  # noqa: E731 (NaN rows compare equal)
     assert same(rows, bench[0]) and same(record["probe"], bench[1]["probe"])
     assert same(record["alpha_inference"], bench[1]["alpha_inference"])
+    assert same(record["examples"], bench[1]["examples"])
+    kept = drives / "predict" / "windows"
+    assert {p.name.split("-")[0] for p in kept.iterdir()} == {
+        "count", "windows", "scores", "probe", "alpha", "examples"}  # fmt: skip
+    # a damaged entry is read as a miss: made again, the same rows
+    for p in kept.glob("windows-*.npz"):
+        p.write_bytes(p.read_bytes()[:1000])
+    for p in kept.glob("scores-*.npz"):
+        p.write_bytes(b"not a zip")
+    again, _ = benchmark(drives, ["cv", "mlp", "mlp+alpha", "mlp+infer"], seeds=(0,), epochs=10)
+    assert same(again, bench[0])
     trained = [t for t in said if t.startswith("mlp")]
     assert len(trained) == 3 and all("(trained before: loaded)" in t for t in trained), said
     jobs = sorted(p.name for p in (drives / "predict" / "models").iterdir())
