@@ -4,14 +4,15 @@
                                  [--epochs 20] [--seeds 1] [--model NAME ...] [--json PATH]
                                  [--mlp THREADS:BATCH[:LR] ...]
 
-Loads the train and test windows once, then fits and scores each reference model in turn,
-and prints a table: parameters, fit and predict seconds, training windows per second (the
-MLPs), minFDE at K = 1 and 6 on the test windows, and the process's peak memory. The models
-train on one torch thread (``pemn-datagen predict --threads 1``; the command's default is
-2), on the CPU kernels torch reports (``cpu capability``; force AVX2 with
-``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also trains the plain MLP with
-each torch thread count and batch size, side by side in the one run (the step size scaled
-with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
+Loads the train and test windows once (from ``DATA/predict/windows`` where ``pemn-datagen
+predict`` kept them, else from the shards, then kept there), then fits and scores each
+reference model in turn, and prints a table: parameters, fit and predict seconds, training
+windows per second (the networks), minFDE at K = 1 and 6 on the test windows, and the
+process's peak memory. The models train on one torch thread (``pemn-datagen predict
+--threads 1``; the command's default is 2), on the CPU kernels torch reports (``cpu
+capability``; force AVX2 with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also
+trains the plain MLP with each torch thread count and batch size, side by side in the one
+run (the step size scaled with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
+from pemn_datagen.layout import Layout  # noqa: E402
 from pemn_datagen.predict import MODELS, Task, forecast_metrics  # noqa: E402
+from pemn_datagen.predict.cache import WindowCache, windows_key  # noqa: E402
 from pemn_datagen.predict.task import load_windows, where_of  # noqa: E402
 
 
@@ -46,8 +49,11 @@ def main() -> int:
     torch.set_num_threads(1)
     task = Task()
     t0 = time.perf_counter()
-    train = load_windows(args.data, task, where_of("train", args.level, None), args.max_train, 0)
-    test = load_windows(args.data, task, where_of("test", args.level, None), args.max_test, 1)
+    kept = WindowCache(Layout(args.data).predict_windows, windows_key(args.data))  # predict's
+    train = load_windows(args.data, task, where_of("train", args.level, None), args.max_train, 0,
+                         cache=kept)  # fmt: skip
+    test = load_windows(args.data, task, where_of("test", args.level, None), args.max_test, 1,
+                        cache=kept)  # fmt: skip
     load_s = time.perf_counter() - t0
     rows = []
     runs = [(name, None) for name in args.model] + [("mlp", v) for v in args.mlp]

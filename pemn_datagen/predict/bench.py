@@ -57,6 +57,10 @@ KINDS = ("pemn", "ippo", "mappo", "mfpo", "rule")
 #: the personality-input ablation, each against ``mlp`` (same seed and batches): trained on
 #: the first training traffic only
 ALPHA_VARIANTS = ("mlp+alpha", "mlp+infer")
+#: other forecasters of the same inputs, heads and budget, each against ``mlp`` (same seed)
+ARCHITECTURES = ("attn",)
+#: the models trained from a seed (one per ``--seeds``); the others are fitted once
+SEEDED = ("mlp", *ALPHA_VARIANTS, *ARCHITECTURES)
 
 
 PROBE_TITLE = (
@@ -223,7 +227,7 @@ def benchmark(
         for name in models:
             if traffic != traffics[0] and (name in UNTRAINED or name in ALPHA_VARIANTS):
                 continue  # the same forecast whatever it is trained on; the first only
-            for seed in seeds if name.startswith("mlp") else seeds[:1]:
+            for seed in seeds if name in SEEDED else seeds[:1]:
                 model = MODELS[name](max(KS))
                 if hasattr(model, "epochs"):
                     model.epochs = epochs
@@ -262,7 +266,8 @@ def benchmark(
     # paired by seed on the same test windows: the alpha inputs (on the first traffic), and
     # every two training traffics (the later listed minus the earlier)
     first = traffics[0]
-    pairs = [((v, first), ("mlp", first), f"{v} - mlp", first) for v in ALPHA_VARIANTS]
+    pairs = [((v, first), ("mlp", first), f"{v} - mlp", first)
+             for v in (*ALPHA_VARIANTS, *ARCHITECTURES)]  # fmt: skip
     trained = [m for m in models if m not in UNTRAINED and m not in ALPHA_VARIANTS]
     pairs += [((name, tb), (name, ta), f"{name} - {name}", f"{tb} - {ta}")
               for i, ta in enumerate(traffics) for tb in traffics[i + 1:]
@@ -299,7 +304,9 @@ def benchmark(
                             "filter": jsonable(test_wheres[n])} for n, t in test_sets.items()},
               "task": vars(task), "alpha_inference": inferred,
               "levels": list(levels or []), "policy": policy, "within_m": within_m,
-              "train_policy": train_policy or policy, "traffics": list(traffics),
+              # each traffic's own cars: a policy traffic's replace --train-policy's
+              "train_policy": {t: w.get("policy") for t, w in wheres.items()},
+              "traffics": list(traffics),
               "train_filters": {t: jsonable(w) for t, w in wheres.items()},
               "examples": examples,
               "seconds": time.perf_counter() - t0, "epochs": epochs}  # fmt: skip

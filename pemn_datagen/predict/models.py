@@ -19,7 +19,14 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["MODELS", "ConstantVelocity", "MultiModalMLP", "NearestNeighbour", "Windows"]
+__all__ = [
+    "MODELS",
+    "AgentMapAttention",
+    "ConstantVelocity",
+    "MultiModalMLP",
+    "NearestNeighbour",
+    "Windows",
+]
 
 POS_SCALE = 10.0  # [m] positions, distances and speeds are divided by this for the MLP
 
@@ -188,7 +195,7 @@ class MultiModalMLP:
         labels = torch.from_numpy(_alpha_labels(train))  # (B, 1 + N), NaN: unknown
         F = y.shape[1]
         torch.manual_seed(seed)
-        self._make_net(x.shape[1], F, labels.shape[1])
+        self._make_net(x.shape[1], F, labels.shape[1], **self._sizes(train))
         opt = torch.optim.Adam(self._modules().parameters(), lr=self.lr, fused=True)
         gen = torch.Generator().manual_seed(seed)
         trunk, head = self.net[:-1], self.net[-1]
@@ -220,16 +227,18 @@ class MultiModalMLP:
                 opt.step()
         self.windows_per_s = self.epochs * len(x) / (time.perf_counter() - t0)
 
-    def _make_net(self, inputs: int, F: int, cars: int = 0) -> None:
-        self.shape = {"inputs": int(inputs), "future": int(F), "cars": int(cars)}
-        self.net = nn.Sequential(
-            nn.Linear(inputs, self.hidden), nn.ReLU(),
-            nn.Linear(self.hidden, self.hidden), nn.ReLU(),
-            nn.Linear(self.hidden, self.modes * (F * 2 + 1)),
-        )  # fmt: skip
+    def _make_net(self, inputs: int, F: int, cars: int = 0, **sizes: int) -> None:
+        self.shape = {"inputs": int(inputs), "future": int(F), "cars": int(cars), **sizes}
+        self.net = nn.Sequential(*self._trunk(inputs, **sizes),
+                                 nn.Linear(self.hidden, self.modes * (F * 2 + 1)))  # fmt: skip
         # made after the forecaster, so that its weights are those of the same seed's mlp
         self.alpha_head = nn.Linear(self.hidden, cars) if self.infer else None
         self.parameters = sum(p.numel() for p in self._modules().parameters())
+
+    def _trunk(self, inputs: int, **sizes: int) -> list[nn.Module]:
+        """The layers from :func:`mlp_inputs` to the last hidden layer (``hidden`` wide)."""
+        return [nn.Linear(inputs, self.hidden), nn.ReLU(),
+                nn.Linear(self.hidden, self.hidden), nn.ReLU()]  # fmt: skip
 
     def _modules(self) -> nn.Module:
         """What is trained and saved: the forecaster, and the alpha head where it infers."""
@@ -247,10 +256,16 @@ class MultiModalMLP:
     def load(self, folder: Path) -> None:
         """The network :meth:`save` wrote (loaded with ``weights_only``)."""
         meta = json.loads((folder / "model.json").read_text())
-        self._make_net(meta["inputs"], meta["future"], meta.get("cars", 0))
+        sizes = {k: int(meta[k]) for k in ("history", "map_points", "map_polylines", "obstacles")
+                 if k in meta}  # fmt: skip
+        self._make_net(meta["inputs"], meta["future"], meta.get("cars", 0), **sizes)
         state = torch.load(folder / "model.pt", weights_only=True)
         self._modules().load_state_dict(state)
         self.windows_per_s = float(meta["windows_per_s"])
+
+    def _sizes(self, w: Windows) -> dict[str, int]:
+        """What the trunk needs of the windows' shapes beyond the input width (none)."""
+        return {}
 
     def _heads(self, out: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor]:
         out = out.view(len(out), self.modes, F * 2 + 1)
@@ -274,6 +289,76 @@ class MultiModalMLP:
         return torch.sigmoid(self.alpha_head(self.net[:-1](x))).double().numpy()
 
 
+class AgentMapAttention(MultiModalMLP):
+    """The MLP's forecaster (the same inputs, heads, loss and schedule) with another trunk:
+    every car, map piece and obstacle is one token (each kind encoded by its own two-layer
+    network, plus a learned type vector), the focal car's token attends over all the
+    present ones (:class:`~torch.nn.MultiheadAttention`, ``heads`` heads, empty slots
+    masked), and the focal token with what it gathered goes through one ``hidden``-wide
+    layer to the heads. A car's token reads its history (positions and velocities), which
+    steps are present, and its alpha with its known flag (zero unless ``personality``)."""
+
+    def __init__(self, modes: int = 6, personality: bool = False, width: int = 64,
+                 heads: int = 4, **kw):  # fmt: skip
+        super().__init__(modes, personality, **kw)
+        self.width, self.heads = width, heads
+        self.name = self.name.replace("mlp", "attn", 1)
+
+    def _sizes(self, w: Windows) -> dict[str, int]:
+        return {"history": int(w.history.shape[1]), "map_polylines": int(w.map_polylines.shape[1]),
+                "map_points": int(w.map_polylines.shape[2]),
+                "obstacles": int(w.obstacles.shape[1])}  # fmt: skip
+
+    def _trunk(self, inputs: int, **sizes: int) -> list[nn.Module]:
+        return [_TokenTrunk(inputs=inputs, width=self.width, heads=self.heads,
+                            hidden=self.hidden, **sizes), nn.ReLU()]  # fmt: skip
+
+
+class _TokenTrunk(nn.Module):
+    """:class:`AgentMapAttention`'s trunk, reading the flat :func:`mlp_inputs` vector."""
+
+    def __init__(self, inputs: int, history: int, map_polylines: int, map_points: int,
+                 obstacles: int, width: int, heads: int, hidden: int):  # fmt: skip
+        super().__init__()
+        H, M, P, O = history, map_polylines, map_points, obstacles
+        # mlp_inputs' layout: own history (H*4); neighbours' (N*H*4) and their steps (N*H);
+        # map pieces (M*P*2) and their points (M*P); obstacles (O*8) and which (O); then
+        # the 1 + N alphas and their known flags
+        N = (inputs - H * 4 - M * P * 3 - O * 9 - 2) // (H * 5 + 2)
+        if H * 4 + N * H * 5 + M * P * 3 + O * 9 + 2 * (1 + N) != inputs:
+            raise ValueError(f"{inputs} inputs do not split into history {H}, map {M}x{P}, "
+                             f"obstacles {O}")  # fmt: skip
+        self.sizes = (H, N, M, P, O)
+
+        def enc(n: int) -> nn.Module:
+            return nn.Sequential(nn.Linear(n, width), nn.ReLU(), nn.Linear(width, width))
+
+        self.car, self.piece, self.box = enc(H * 5 + 2), enc(P * 3), enc(9)
+        self.kind = nn.Parameter(torch.zeros(4, width))  # focal, other car, map, obstacle
+        self.attend = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.out = nn.Linear(2 * width, hidden)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        H, N, M, P, O = self.sizes
+        B = len(x)
+        parts = torch.split(x, [H * 4, N * H * 4, N * H, M * P * 2, M * P, O * 8, O, 1 + N, 1 + N],
+                            dim=1)  # fmt: skip
+        own, others, others_ok, pieces, points_ok, boxes, boxes_ok, alpha, known = parts
+        hist = torch.cat([own.view(B, 1, H * 4), others.view(B, N, H * 4)], 1)  # (B, 1+N, 4H)
+        ok = torch.cat([torch.ones(B, 1, H, dtype=x.dtype), others_ok.view(B, N, H)], 1)
+        cars = self.car(torch.cat([hist, ok, alpha[..., None], known[..., None]], -1))
+        pts = points_ok.view(B, M, P)
+        maps = self.piece(torch.cat([pieces.view(B, M, P * 2), pts], -1))
+        obs = self.box(torch.cat([boxes.view(B, O, 8), boxes_ok[..., None]], -1))
+        kinds = torch.cat([self.kind[:1], self.kind[1:2].expand(N, -1),
+                           self.kind[2:3].expand(M, -1), self.kind[3:4].expand(O, -1)])  # fmt: skip
+        tokens = torch.cat([cars, maps, obs], 1) + kinds  # (B, T, width)
+        present = torch.cat([ok.amax(-1), pts.amax(-1), boxes_ok], 1) > 0  # (B, T)
+        gathered, _ = self.attend(tokens[:, :1], tokens, tokens, key_padding_mask=~present,
+                                  need_weights=False)  # fmt: skip
+        return self.out(torch.cat([tokens[:, 0], gathered[:, 0]], -1))
+
+
 def _alpha_labels(w: Windows) -> np.ndarray:
     """(B, 1 + N) float32: the focal car's alpha, then each neighbour slot's; NaN where a car
     has none (a baseline policy) or the slot is empty."""
@@ -287,5 +372,6 @@ MODELS = {
     "mlp": lambda k: MultiModalMLP(k, personality=False),
     "mlp+alpha": lambda k: MultiModalMLP(k, personality=True),
     "mlp+infer": lambda k: MultiModalMLP(k, infer=True),
+    "attn": lambda k: AgentMapAttention(k),
 }
 """Each model's name as ``predict --model`` takes it, and how it is made for K modes."""

@@ -376,6 +376,7 @@ def test_cross_traffic_scores_every_model_on_every_test_set(drives):
                              max_test=800, traffics=("all", "rule"),
                              tests=("rule", "all"))  # fmt: skip
     assert set(record["tests"]) == {"rule", "all"}
+    assert record["train_policy"] == {"all": None, "rule": ["rule"]}  # each traffic's cars
     assert {(r["model"], r["train"], r["test"]) for r in rows if r["slice"] == "all"} == {
         ("cv", "all", "rule"), ("cv", "all", "all"), ("mlp", "all", "rule"),
         ("mlp", "all", "all"), ("mlp", "rule", "rule"), ("mlp", "rule", "all"),
