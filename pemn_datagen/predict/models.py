@@ -207,16 +207,17 @@ class MultiModalMLP:
                 for g in opt.param_groups:
                     g["lr"] = 0.5 * self.lr * (1.0 + math.cos(math.pi * step / steps))
                 step += 1
-                hid = trunk(x[idx])
+                yb = y.index_select(0, idx)
+                hid = trunk(x.index_select(0, idx))
                 traj, logits = self._heads(head(hid), F)
-                traj = traj + base[idx, None]
-                dist = torch.linalg.norm(traj - y[idx, None], dim=-1).mean(-1)  # (b, K)
+                traj = traj + base.index_select(0, idx)[:, None]
+                dist = torch.linalg.norm(traj - yb[:, None], dim=-1).mean(-1)  # (b, K)
                 win = dist.argmin(dim=1)
                 rows = torch.arange(len(idx))
-                loss = nn.functional.smooth_l1_loss(traj[rows, win], y[idx], beta=0.1)
+                loss = nn.functional.smooth_l1_loss(traj[rows, win], yb, beta=0.1)
                 loss = loss + 0.1 * nn.functional.cross_entropy(logits, win)
                 if self.infer:
-                    lab = labels[idx]
+                    lab = labels.index_select(0, idx)
                     known = ~torch.isnan(lab)
                     if known.any():
                         guess = torch.sigmoid(self.alpha_head(hid))

@@ -460,3 +460,34 @@ def test_the_extreme_alpha_slices_split_the_windows(bench):
 def test_task_defaults_are_argoverse_like():
     t = Task()
     assert (t.history, t.future) == (20, 30)  # 2 s and 3 s at 10 Hz
+
+
+def test_the_attention_forecaster_learns_round_trips_and_ignores_the_neighbours_order(
+    drives, tmp_path
+):
+    from pemn_datagen.predict.models import AgentMapAttention
+    from pemn_datagen.predict.task import load_windows, where_of
+
+    train = load_windows(drives, Task(), where_of("train", None, None), 3_000, 0)
+    test = load_windows(drives, Task(), where_of("test", None, None), 800, 1)
+    attn = AgentMapAttention(6, epochs=8)
+    attn.fit(train, 0)
+    assert attn.windows_per_s > 0 and 0 < attn.parameters < 318_000
+    pred, prob = attn.predict(test)
+    assert pred.shape == (len(test), 6, 30, 2) and np.allclose(prob.sum(1), 1.0)
+    cv = ConstantVelocity(1)
+    fde = {n: forecast_metrics(*m.predict(test), test.future, k)["min_fde"].mean()
+           for n, m, k in (("attn", attn, 6), ("cv", cv, 1))}  # fmt: skip
+    assert fde["attn"] < fde["cv"], fde
+    # saved and loaded: the same forecasts
+    attn.save(tmp_path)
+    again = AgentMapAttention(6)
+    again.load(tmp_path)
+    assert np.array_equal(again.predict(test)[0], pred)
+    # the other cars are a set: their slots' order changes nothing
+    order = [2, 0, 1]
+    swapped = test.take(np.arange(len(test)))
+    swapped.neighbours = test.neighbours[:, order]
+    swapped.neighbours_valid = test.neighbours_valid[:, order]
+    swapped.neighbours_alpha = test.neighbours_alpha[:, order]
+    assert np.allclose(attn.predict(swapped)[0], pred, atol=1e-4)
