@@ -1268,10 +1268,12 @@ def predict(
         typer.Option(
             "--model",
             "-m",
-            help="Models (repeatable): cv, cv-k, nn, mlp, mlp+alpha, mlp+infer; default all",
+            help="Models (repeatable): cv, cv-k, nn, mlp, mlp+alpha, mlp+infer, attn; default all",
         ),  # fmt: skip
     ] = None,
-    seeds: Annotated[int, typer.Option(min=1, help="Training seeds of the MLPs: 0, 1, ...")] = 1,
+    seeds: Annotated[
+        int, typer.Option(min=1, help="Training seeds of the networks (mlp*, attn): 0, 1, ...")
+    ] = 1,
     policy: Annotated[
         str | None,
         typer.Option(help="Only the windows of cars of this policy (pemn, rule, ...); default all"),
@@ -1328,7 +1330,8 @@ def predict(
     minFDE, miss rate (FDE > 2 m) and brier-minFDE at K = 1 and 6, each with a 95 % interval
     clustered by episode, overall and per slice (level, interacting or free, alpha). The
     paired rows "mlp+alpha - mlp" give the effect of the cars' personality as an input
-    ("mlp+infer - mlp": of learning to infer it) and the smallest effect the run could
+    ("mlp+infer - mlp": of learning to infer it; "attn - mlp": of an attention trunk over
+    the cars and map pieces in place of the MLP's) and the smallest effect the run could
     detect (mde); "mlp - mlp" rows, of the training traffic. With counterfactual scenes,
     each model is probed on them: does its forecast move with the other car's alpha as the
     driving does (slope 1: as far; 0: not at all)?

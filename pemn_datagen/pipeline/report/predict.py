@@ -279,9 +279,10 @@ def predict_section(root: Path, out: Path | None = None, written: set[str] | Non
     if diff:
         parts.append(_differences(
             diff, [("paired", lambda r: r["model"]), ("metric", lambda r: r["metric"])],
-            "predict-paired", "The alpha input's paired effect: the same network, seed and "
-            "test windows with and without every car's true alpha (mlp+alpha) or with a "
-            "second head that learns to infer it (mlp+infer, given no alpha).",
+            "predict-paired", "Paired effects on the same seed and test windows: every car's "
+            "true alpha as an input (mlp+alpha), a second head that learns to infer it "
+            "(mlp+infer, given no alpha), and the attention trunk in place of the MLP's "
+            "(attn: the same inputs, heads and training windows).",
         ))  # fmt: skip
     inferred = [r for r in record.get("alpha_inference") or [] if isinstance(r, dict)]
     if inferred:
