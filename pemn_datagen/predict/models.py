@@ -203,21 +203,24 @@ class MultiModalMLP:
         step = 0
         t0 = time.perf_counter()
         for _ in range(self.epochs):
-            for idx in torch.randperm(len(x), generator=gen).split(self.batch):
+            # the epoch's order gathered once: each batch is then a slice of it
+            perm = torch.randperm(len(x), generator=gen)
+            xs, ys, bs, ls = (t.index_select(0, perm) for t in (x, y, base, labels))
+            for lo in range(0, len(x), self.batch):
                 for g in opt.param_groups:
                     g["lr"] = 0.5 * self.lr * (1.0 + math.cos(math.pi * step / steps))
                 step += 1
-                yb = y.index_select(0, idx)
-                hid = trunk(x.index_select(0, idx))
+                yb = ys[lo : lo + self.batch]
+                hid = trunk(xs[lo : lo + self.batch])
                 traj, logits = self._heads(head(hid), F)
-                traj = traj + base.index_select(0, idx)[:, None]
+                traj = traj + bs[lo : lo + self.batch, None]
                 dist = torch.linalg.norm(traj - yb[:, None], dim=-1).mean(-1)  # (b, K)
                 win = dist.argmin(dim=1)
-                rows = torch.arange(len(idx))
+                rows = torch.arange(len(yb))
                 loss = nn.functional.smooth_l1_loss(traj[rows, win], yb, beta=0.1)
                 loss = loss + 0.1 * nn.functional.cross_entropy(logits, win)
                 if self.infer:
-                    lab = labels.index_select(0, idx)
+                    lab = ls[lo : lo + self.batch]
                     known = ~torch.isnan(lab)
                     if known.any():
                         guess = torch.sigmoid(self.alpha_head(hid))
