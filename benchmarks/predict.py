@@ -2,15 +2,15 @@
 
     python benchmarks/predict.py DATA [--level L ...] [--max-train 50000] [--max-test 20000]
                                  [--epochs 20] [--seeds 1] [--model NAME ...] [--json PATH]
-                                 [--mlp THREADS:BATCH[:LR] ...]
+                                 [--mlp THREADS:BATCH[:LR] ...] [--threads 1]
 
 Loads the train and test windows once (from ``DATA/predict/windows`` where ``pemn-datagen
 predict`` kept them, else from the shards, then kept there), then fits and scores each
 reference model in turn, and prints a table: parameters, fit and predict seconds, training
 windows per second (the networks), minFDE at K = 1 and 6 on the test windows, and the
-process's peak memory. The models train on one torch thread (``pemn-datagen predict
---threads 1``; the command's default is 2), on the CPU kernels torch reports (``cpu
-capability``; force AVX2 with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also
+process's peak memory. The models train on ``--threads`` torch threads (default 1, as
+``pemn-datagen predict --threads 1``; the command's default is 2), on the CPU kernels
+torch reports (``cpu capability``; force AVX2 with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also
 trains the plain MLP with each torch thread count and batch size, side by side in the one
 run (the step size scaled with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
 """
@@ -45,6 +45,7 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--model", nargs="*", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--mlp", nargs="*", default=[], metavar="THREADS:BATCH[:LR]")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of --model's networks")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = Task()
@@ -62,7 +63,7 @@ def main() -> int:
             model = MODELS[name](6)
             if hasattr(model, "epochs"):
                 model.epochs = args.epochs
-            threads, label = 1, name
+            threads, label = args.threads, name
             if setting is not None:
                 parts = setting.split(":")
                 threads, batch = int(parts[0]), int(parts[1])
@@ -87,8 +88,8 @@ def main() -> int:
     print(
         f"{args.data}: {len(train):,} train and {len(test):,} test windows, loaded in "
         f"{load_s:.1f} s; torch {torch.__version__}, cpu capability "
-        f"{torch.backends.cpu.get_cpu_capability()}, 1 thread unless --mlp says; peak RSS "
-        f"{peak_mb:,.0f} MB"
+        f"{torch.backends.cpu.get_cpu_capability()}, {args.threads} thread(s) unless --mlp "
+        f"says; peak RSS {peak_mb:,.0f} MB"
     )
     print(
         f"{'model':<20} {'seed':>4} {'params':>9} {'fit s':>7} {'pred s':>7} "
