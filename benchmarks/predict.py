@@ -10,9 +10,10 @@ reference model in turn, and prints a table: parameters, fit and predict seconds
 windows per second (the networks), minFDE at K = 1 and 6 on the test windows, and the
 process's peak memory. The models train on ``--threads`` torch threads (default 1, as
 ``pemn-datagen predict --threads 1``; the command's default is 2), on the CPU kernels
-torch reports (``cpu capability``; force AVX2 with ``ATEN_CPU_CAPABILITY=avx2``). ``--mlp 1:256 2:1024`` also
-trains the plain MLP with each torch thread count and batch size, side by side in the one
-run (the step size scaled with the batch, lr x batch / 256, unless given: ``2:1024:0.002``).
+torch reports (``cpu capability``; force AVX2 with ``ATEN_CPU_CAPABILITY=avx2``).
+``--mlp 1:256 2:1024`` also trains the plain MLP with each torch thread count and batch
+size, side by side in the one run (the step size scaled with the batch, lr x batch / 256,
+unless given: ``2:1024:0.002``).
 """
 
 from __future__ import annotations
