@@ -373,6 +373,7 @@ def car_features(
     cars = _cars(ds, splits)
     if levels:
         cars = cars.filter(pl.col("level").is_in(list(levels)))
+    cars = cars.rechunk()  # one chunk (not one a file read): each file filters it
     styles = _Styles()
     if cars.is_empty():
         return cars, styles
