@@ -163,15 +163,18 @@ def _map_features(path: Path) -> tuple[dict, dict]:
 
 def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance from points (N,) to convex quadrilaterals (N, 4, 2) (0 inside)."""
-    a = poly
-    b = np.roll(poly, -1, axis=1)
-    ab = b - a
-    ap = np.stack([px, py], -1)[:, None, :] - a
-    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    d = np.hypot(*(ap - t[..., None] * ab).transpose(2, 0, 1)).min(1)
-    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
-    inside = (cross >= 0).all(1) | (cross <= 0).all(1)
-    return np.where(inside, 0.0, d)
+    xs, ys = np.ascontiguousarray(poly[..., 0].T), np.ascontiguousarray(poly[..., 1].T)
+    for k in range(4):  # the edge from corner k to the next
+        abx, aby = xs[(k + 1) % 4] - xs[k], ys[(k + 1) % 4] - ys[k]
+        apx, apy = px - xs[k], py - ys[k]
+        t = np.clip((apx * abx + apy * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+        dk = np.hypot(apx - t * abx, apy - t * aby)
+        cross = abx * apy - aby * apx
+        if k == 0:
+            d, left, right = dk, cross >= 0, cross <= 0
+        else:
+            d, left, right = np.minimum(d, dk), left & (cross >= 0), right & (cross <= 0)
+    return np.where(left | right, 0.0, d)
 
 
 def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.DataFrame:
