@@ -177,75 +177,117 @@ def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) ->
     return np.where(left | right, 0.0, d)
 
 
+def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
+    """For rows keyed (episode, step, agent): the number of cars at each row's step (its own
+    included), each row's first other car there (the one of the lowest agent id but its own;
+    meaningless where it is alone), and for k = 1 ... (the most cars at a step) - 1 the rows
+    with a k-th other car at their step and that car's rows (the others in order of agent
+    id after the row's own, wrapping round)."""
+    order = np.lexsort((agent, step, ep))
+    e, s = ep[order], step[order]
+    new = np.r_[True, (e[1:] != e[:-1]) | (s[1:] != s[:-1])]
+    starts = np.flatnonzero(new)
+    sizes = np.diff(np.r_[starts, len(order)])
+    g = np.cumsum(new) - 1
+    start, size = starts[g], sizes[g]
+    pos = np.arange(len(order)) - start
+    count = np.empty(len(order), np.int64)
+    count[order] = size
+    first = np.empty(len(order), np.int64)
+    first[order] = order[np.minimum(start + (pos == 0), len(order) - 1)]
+    pairs = []
+    for k in range(1, int(sizes.max(initial=1))):
+        m = size > k
+        pairs.append((order[m], order[(start + (pos + k) % size)[m]]))
+    return count, first, pairs
+
+
+def _f64(s: pl.Series) -> np.ndarray:
+    """A float column as float64 (NaN where null)."""
+    return (s.fill_null(np.nan) if s.null_count() else s).to_numpy().astype(np.float64)
+
+
 def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.DataFrame:
-    """The valid steps of one steps file (``maps``: its shard's maps file), for ``cars`` (its
-    labelled cars), with each car's
-    per-step quantities: the other car's distance and time-to-collision, the clearance to
-    the road edge and (when ``obstacles``) the distance to the nearest object (the other
+    """The valid steps of one steps file (``maps``: its shard's maps file) at which two or
+    more cars of ``cars``' episodes drive, for ``cars`` (its labelled cars), by episode, agent
+    and step, with each car's per-step quantities: the least distance and time-to-collision
+    to the other cars (``other_distance``, ``ttc``, ``ttc_s`` capped), the clearance to the
+    road edge and (when ``obstacles``) the distance to the nearest object (the first other
     car's box or an obstacle's, from this car's centre)."""
     ids = cars["episode_id"].unique()
     st = (
         pl.read_parquet(path, columns=list(STEP_COLUMNS), hive_partitioning=False)
         .filter(pl.col("episode_id").is_in(ids.implode()) & pl.col("valid"))
         .drop("valid")
-        .sort("episode_id", "agent_id", "step")
     )
-    other = st.select(
-        "episode_id", "step", pl.col("agent_id").alias("other_id"),
-        *[pl.col(c).alias(f"o_{c}") for c in ("x", "y", "yaw", "vx", "vy", "length", "width")],
-    )  # fmt: skip
-    pairs = st.join(other, on=["episode_id", "step"], how="left").filter(
-        pl.col("other_id").is_null() | (pl.col("other_id") != pl.col("agent_id"))
-    )
-    f64 = {c: pairs[c].fill_null(np.nan).to_numpy().astype(np.float64) for c in pairs.columns
-           if c not in ("episode_id", "step", "agent_id", "other_id")}  # fmt: skip
-    me = tuple(f64[c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
-    you = tuple(f64["o_" + c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
-    has = np.isfinite(f64["o_x"])
-    ttc = np.where(has, time_to_collision(me, you), np.inf)
-    dist = np.where(has, np.hypot(f64["o_x"] - f64["x"], f64["o_y"] - f64["y"]), np.inf)
-    pairs = pairs.with_columns(
-        pl.Series("ttc", ttc), pl.Series("other_distance", dist)
-    ).group_by(["episode_id", "agent_id", "step"], maintain_order=True).agg(
-        pl.all().exclude("ttc", "other_distance", "other_id").first(),
-        pl.col("ttc").min(), pl.col("other_distance").min(),
-    )  # fmt: skip
+    ep = st["episode_id"].rank("dense").to_numpy()  # in the order of the episode ids
+    step, agent = st["step"].to_numpy(), st["agent_id"].to_numpy()
+    order = np.lexsort((step, agent, ep))  # by episode, agent, step
+    ep, agent = ep[order], agent[order]
+    count, first, others = _others(ep, step[order], agent)
+    names = ("x", "y", "yaw", "vx", "vy", "length", "width")
+    car = {c: _f64(st[c])[order] for c in names}
+    ttc, dist = np.full(len(st), np.inf), np.full(len(st), np.inf)
+    for k, (i, j) in enumerate(others):
+        me, you = tuple(car[c][i] for c in names), tuple(car[c][j] for c in names)
+        has = np.isfinite(you[0])
+        t = np.where(has, time_to_collision(me, you), np.inf)
+        d = np.where(has, np.hypot(you[0] - me[0], you[1] - me[1]), np.inf)
+        # the least over the others, NaN only where all are (as polars' min)
+        ttc[i], dist[i] = (t, d) if k == 0 else (np.fmin(ttc[i], t), np.fmin(dist[i], d))
+    keep = np.flatnonzero(count > 1)  # a car alone at a step has no other car: left out
+    rows = order[keep]
+    ep, agent, ttc, dist, first = ep[keep], agent[keep], ttc[keep], dist[keep], first[keep]
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    bounds = np.r_[starts, len(ep)]
+    eids = st["episode_id"].gather(rows[starts]).to_list()
     # clearance to the road edge: half width at the car's centreline station minus |d| and
     # its own half width (heading ignored)
-    roles = cars.select("episode_id", "agent_id", "role", "road_length_m")
-    pairs = pairs.join(roles, on=["episode_id", "agent_id"], how="left").sort(
-        "episode_id", "agent_id", "step"
-    )
+    left = np.zeros(len(rows), bool)
+    road = np.full(len(rows), np.nan, np.float32)
+    run = {eid: (a, b) for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True)}
+    for eid, a_id, role, length in cars.select(
+        "episode_id", "agent_id", "role", "road_length_m"
+    ).iter_rows():  # fmt: skip
+        if eid in run:
+            a, b = run[eid]
+            lo, hi = a + np.searchsorted(agent[a:b], [a_id, a_id + 1])
+            left[lo:hi], road[lo:hi] = role == "left", np.nan if length is None else length
+    s_own = st["s"].to_numpy()[rows].astype(np.float64)
+    s_c = np.where(left, s_own, road - s_own)
     edges, obs = _map_features(maps)
-    eid = pairs["episode_id"].to_numpy()
-    s_own = pairs["s"].to_numpy().astype(np.float64)
-    s_c = np.where(pairs["role"].to_numpy() == "left", s_own,
-                   pairs["road_length_m"].to_numpy() - s_own)  # fmt: skip
-    hw = np.full(len(pairs), np.nan)
-    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-    bounds = np.r_[starts, len(eid)]
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        e = edges.get(eid[a])
+    hw = np.full(len(rows), np.nan)
+    for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True):
+        e = edges.get(eid)
         if e is not None:
             hw[a:b] = np.interp(s_c[a:b], e[0], e[1])
-    clear = hw - np.abs(pairs["d"].to_numpy()) - 0.5 * pairs["width"].to_numpy()
-    pairs = pairs.with_columns(pl.Series("edge_clearance_m", clear))
+    clear = hw - np.abs(st["d"].to_numpy()[rows]) - 0.5 * st["width"].to_numpy()[rows]
+    new = [pl.Series("ttc", ttc), pl.Series("other_distance", dist),
+           pl.Series("edge_clearance_m", clear),
+           pl.lit(pl.Series("ttc", ttc)).clip(upper_bound=TTC_CAP_S).alias("ttc_s")]  # fmt: skip
     if obstacles:
-        near = pairs["other_distance"].to_numpy().astype(np.float64).copy()
-        px, py = pairs["x"].to_numpy().astype(np.float64), pairs["y"].to_numpy().astype(float)
-        has = np.isfinite(pairs["o_x"].fill_null(np.nan).to_numpy())
+        near = dist.copy()
+        px, py = car["x"][keep], car["y"][keep]
+        has = np.isfinite(car["x"][first])
         if has.any():
-            o = {c: pairs["o_" + c].to_numpy()[has].astype(np.float64)
-                 for c in ("x", "y", "yaw", "length", "width")}  # fmt: skip
-            box = box_corners(np.column_stack([o[c] for c in ("x", "y", "yaw", "length", "width")]))
+            o = first[has]
+            pose = ("x", "y", "yaw", "length", "width")
+            box = box_corners(np.column_stack([car[c][o] for c in pose]))
             near[has] = _point_polygon_distance(px[has], py[has], box)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            corners = obs.get(eid[a])
-            for poly in corners if corners is not None else ():
-                quad = np.broadcast_to(poly, (b - a, 4, 2))
-                near[a:b] = np.minimum(near[a:b], _point_polygon_distance(px[a:b], py[a:b], quad))
-        pairs = pairs.with_columns(pl.Series("nearest_object_m", near))
-    return pairs.with_columns(pl.col("ttc").clip(upper_bound=TTC_CAP_S).alias("ttc_s"))
+        # each episode's obstacles, padded to the most in the file: the j-th obstacle of
+        # every row's episode at once
+        quads = [obs.get(eid, np.zeros((0, 4, 2))) for eid in eids]
+        n_obs = np.array([len(q) for q in quads], np.int64)
+        if n_obs.any():
+            pad = np.zeros((len(quads), int(n_obs.max()), 4, 2))
+            for r, q in enumerate(quads):
+                pad[r, : len(q)] = q
+            of = np.repeat(np.arange(len(quads)), np.diff(bounds))
+            for j in range(pad.shape[1]):
+                m = np.flatnonzero(n_obs[of] > j)
+                near[m] = np.minimum(near[m], _point_polygon_distance(px[m], py[m], pad[of[m], j]))
+        new.append(pl.Series("nearest_object_m", near))
+    return st[rows].with_columns(*new)
 
 
 # ============================================================================ features
