@@ -143,10 +143,18 @@ def _map_features(path: Path) -> tuple[dict, dict]:
     (P,) each, and its obstacles' corners, (O, 4, 2)."""
     maps = pl.read_parquet(path, columns=["episode_id", "kind", "side", "xs", "ys"],
                            hive_partitioning=False)  # fmt: skip
+    xs, ys = maps["xs"].to_arrow(), maps["ys"].to_arrow()
+    n = np.asarray(xs.value_lengths())
+    if not np.array_equal(n, np.asarray(ys.value_lengths())):
+        raise DatasetError(path, "a map feature has more xs than ys, or fewer")
+    ends = np.cumsum(n)
+    flat = [v.flatten().to_numpy(zero_copy_only=False).astype(np.float64) for v in (xs, ys)]
     lines: dict[str, dict] = {}
     boxes: dict[str, list] = {}
-    for eid, kind, side, xs, ys in maps.iter_rows():
-        pts = np.column_stack([xs, ys]).astype(np.float64)
+    rows = zip(maps["episode_id"].to_list(), maps["kind"].to_list(), maps["side"].to_list(),
+               ends - n, ends, strict=True)  # fmt: skip
+    for eid, kind, side, a, b in rows:
+        pts = np.column_stack([flat[0][a:b], flat[1][a:b]])
         if kind == "obstacle":
             boxes.setdefault(eid, []).append(pts[:4])
         else:
