@@ -365,16 +365,16 @@ class _Styles:
         self.sums: dict[tuple, list[float]] = {}
 
     def add(self, st: pl.DataFrame, cars: pl.DataFrame) -> None:
-        lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha")
-        st = st.join(lab, on=["episode_id", "agent_id"]).with_columns(
+        lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha").with_columns(
             (pl.col("episode_id").str.extract(r"(\d+)$").cast(pl.Int64) % 2).alias("half")
         )
+        names = [name for name in STEP_FEATURES if name in st.columns]
+        st = st.select("episode_id", "agent_id", *names).join(lab, on=["episode_id", "agent_id"])
         for (level, policy, alpha, half), g in st.group_by(
             ["level", "policy", "alpha", "half"], maintain_order=True
         ):
-            for name, (_, (lo, hi)) in STEP_FEATURES.items():
-                if name not in g.columns:
-                    continue
+            for name in names:
+                lo, hi = STEP_FEATURES[name][1]
                 v = g[name].to_numpy().astype(np.float64)
                 v = v[np.isfinite(v)]
                 key = (level, policy, alpha, name)
