@@ -38,7 +38,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Callable, Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from os import PathLike
 from pathlib import Path
 
@@ -98,6 +101,9 @@ SPEED_FEATURES: tuple[str, ...] = tuple(
 ) + ("time_to_finish_s",)
 INTERACTION_FEATURES: tuple[str, ...] = tuple(f for f in CAR_FEATURES if f not in SPEED_FEATURES)
 LABELLED_POLICIES = ("pemn", "rule")
+#: :func:`car_features` reads the steps files in two processes from this many files on (a
+#: process takes seconds to start)
+POOL_FILES = 64
 STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx", "vy", "accel",
                 "yaw_rate", "length", "width", "s", "d", "valid")  # fmt: skip
 
@@ -365,11 +371,18 @@ class _Styles:
         self.sums: dict[tuple, list[float]] = {}
 
     def add(self, st: pl.DataFrame, cars: pl.DataFrame) -> None:
+        self.merge(self.counted(st, cars))
+
+    @staticmethod
+    def counted(st: pl.DataFrame, cars: pl.DataFrame) -> list[tuple]:
+        """What :meth:`add` adds of the steps ``st`` of ``cars``, in its order: (key, half,
+        histogram, sum, count) of each key (level, policy, alpha, feature)."""
         lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha").with_columns(
             (pl.col("episode_id").str.extract(r"(\d+)$").cast(pl.Int64) % 2).alias("half")
         )
         names = [name for name in STEP_FEATURES if name in st.columns]
         st = st.select("episode_id", "agent_id", *names).join(lab, on=["episode_id", "agent_id"])
+        out = []
         for (level, policy, alpha, half), g in st.group_by(
             ["level", "policy", "alpha", "half"], maintain_order=True
         ):
@@ -377,12 +390,17 @@ class _Styles:
                 lo, hi = STEP_FEATURES[name][1]
                 v = g[name].to_numpy().astype(np.float64)
                 v = v[np.isfinite(v)]
-                key = (level, policy, alpha, name)
                 h = np.histogram(np.clip(v, lo, hi), bins=BINS, range=(lo, hi))[0]
-                self.counts[key + (half,)] = self.counts.get(key + (half,), 0) + h
-                tot = self.sums.setdefault(key, [0.0, 0])
-                tot[0] += float(v.sum())
-                tot[1] += len(v)
+                out.append(((level, policy, alpha, name), half, h, float(v.sum()), len(v)))
+        return out
+
+    def merge(self, counted: list[tuple]) -> None:
+        """Add :meth:`counted`'s histograms and sums."""
+        for key, half, h, total, n in counted:
+            self.counts[key + (half,)] = self.counts.get(key + (half,), 0) + h
+            tot = self.sums.setdefault(key, [0.0, 0])
+            tot[0] += total
+            tot[1] += n
 
     def report(self, level: int, policy: str, classes: list[float]) -> dict:
         out: dict = {}
@@ -410,17 +428,47 @@ class _Styles:
         return out
 
 
+def _file_features(path: Path, maps: Path, cars: pl.DataFrame, styled: bool) -> tuple:
+    """One steps file's part of :func:`car_features`: its ``cars`` with their features, and
+    (when ``styled``) its :meth:`_Styles.counted`."""
+    st = _steps(path, maps, cars, obstacles=styled)
+    return _aggregate(st, cars), _Styles.counted(st, cars) if styled else []
+
+
+@contextmanager
+def _pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
+    """``workers`` spawned processes, each with its share of the cores for polars (unless
+    ``POLARS_MAX_THREADS`` says), queued work cancelled when the block ends; None (this
+    process) for one."""
+    if workers <= 1:
+        yield None
+        return
+    import multiprocessing as mp
+
+    from ..rl.workers import environ
+
+    threads = os.environ.get("POLARS_MAX_THREADS") or str(max(1, (os.cpu_count() or 1) // workers))
+    with environ({"POLARS_MAX_THREADS": threads}):  # the processes start on the first submits
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        try:
+            yield pool
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
 def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
     on_progress: Callable[[int, int, str], None] | None = None,
-    levels: Sequence[int] | None = None,
+    levels: Sequence[int] | None = None, workers: int | None = None,
 ) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
     """One row per labelled car and episode of ``splits`` (and of ``levels``, all when None)
     with its :data:`CAR_FEATURES`, level, split, policy and alpha; and the per-step
-    histograms of the cars of ``styles_of``. Reads one steps file at a time (memory: one
-    shard), only those of ``levels``, and calls ``on_progress(done, total, file name)``
-    after each."""
+    histograms of the cars of ``styles_of``. Reads the steps files of ``levels`` one at a
+    time in each of ``workers`` processes (memory: a shard each; None: 2 where there are
+    :data:`POOL_FILES` files or more and two cores, else 1, this process), adds them up in
+    the files' order (the same result for any ``workers``), and calls ``on_progress(done,
+    total, file name)`` after each."""
     root = Path(root)
     ds = Dataset(root, schema=False)
     cars = _cars(ds, splits)
@@ -434,24 +482,33 @@ def car_features(
     parts = []
     files = ds.checked_files("steps", levels or None)
     listed_maps = set(ds.checked_files("maps"))
-    for done, path in enumerate(files, 1):
-        if on_progress:
-            on_progress(done, len(files), path.name)
-        ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)["episode_id"]
-        split = split_of.get(ids[0]) if len(ids) else None
-        if split is None:
-            continue  # a shard without labelled cars (a baseline's, or another split's)
-        mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
-        level = level_of_data_folder(path.parent.name)
-        if level is None:
-            raise DatasetError(path, f"listed in {MANIFEST} outside a level-<L> folder")
-        maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
-        if maps not in listed_maps:
-            raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
-        st = _steps(path, maps, mine, obstacles=split in styles_of)
-        parts.append(_aggregate(st, mine))
-        if split in styles_of:
-            styles.add(st, mine)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1) if len(files) >= POOL_FILES else 1
+    with _pool(workers) as pool:
+        todo = []  # (file name, its _file_features arguments, or their future; None: skipped)
+        for path in files:
+            ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)
+            ids = ids["episode_id"]
+            split = split_of.get(ids[0]) if len(ids) else None
+            if split is None:  # a shard without labelled cars (a baseline's, or another split's)
+                todo.append((path.name, None))
+                continue
+            mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
+            level = level_of_data_folder(path.parent.name)
+            if level is None:
+                raise DatasetError(path, f"listed in {MANIFEST} outside a level-<L> folder")
+            maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
+            if maps not in listed_maps:
+                raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
+            job = (path, maps, mine, split in styles_of)
+            todo.append((path.name, job if pool is None else pool.submit(_file_features, *job)))
+        for done, (name, job) in enumerate(todo, 1):
+            if job is not None:
+                part, counted = _file_features(*job) if pool is None else job.result()
+                parts.append(part)
+                styles.merge(counted)
+            if on_progress:
+                on_progress(done, len(todo), name)
     out = pl.concat(parts) if parts else cars.clear()
     return out.sort("level", "policy", "episode_id", "agent_id"), styles
 

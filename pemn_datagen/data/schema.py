@@ -60,6 +60,9 @@ class DatasetError(Exception):
         self.message = message
         super().__init__(f"{self.path}: {message}")
 
+    def __reduce__(self):  # as it was made (a worker process's error reaches its pool's owner)
+        return type(self), (self.path, self.message)
+
 
 def _f(name: str, type_: pa.DataType, unit: str, description: str, null: bool = False):
     meta = {b"unit": unit.encode(), b"description": description.encode()}

@@ -82,6 +82,17 @@ def test_car_features_one_row_per_labelled_car(rule_built):
     assert per_episode["gave_way"].max() <= 1
 
 
+def test_car_features_the_same_in_worker_processes(rule_built):
+    """Two worker processes give what one process does, bit for bit (the files' parts are
+    added up in the files' order)."""
+    one, styles_one = car_features(rule_built, workers=1)
+    two, styles_two = car_features(rule_built, workers=2)
+    assert one.equals(two, null_equal=True)
+    assert styles_one.sums == styles_two.sums
+    assert styles_one.counts.keys() == styles_two.counts.keys()
+    assert all(np.array_equal(h, styles_two.counts[k]) for k, h in styles_one.counts.items())
+
+
 def test_rule_drivers_are_told_apart(rule_built):
     rep = diversity(rule_built)
     assert set(rep["levels"]) == {"1", "3"}
