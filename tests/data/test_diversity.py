@@ -16,6 +16,7 @@ from pemn_datagen.data.diversity import (
     INTERACTION_FEATURES,
     SPEED_FEATURES,
     STEP_FEATURES,
+    _others,
     car_features,
     diversity,
     js_divergence,
@@ -91,6 +92,18 @@ def test_car_features_the_same_in_worker_processes(rule_built):
     assert styles_one.sums == styles_two.sums
     assert styles_one.counts.keys() == styles_two.counts.keys()
     assert all(np.array_equal(h, styles_two.counts[k]) for k, h in styles_one.counts.items())
+
+
+def test_each_car_meets_every_other_at_its_step():
+    """Rows (episode, step, agent): three cars at one step, one alone, two at another."""
+    ep, step, agent = np.array([0, 0, 0, 0, 1, 1]), np.zeros(6, int), np.array([0, 0, 1, 2, 0, 1])
+    step[1] = 1
+    count, first, pairs = _others(ep, step, agent)
+    assert count.tolist() == [3, 1, 3, 3, 2, 2]
+    assert first[[0, 2, 3, 4, 5]].tolist() == [2, 0, 0, 5, 4]  # the lowest other agent id
+    met = sorted((int(i), int(j)) for k in pairs for i, j in zip(*k, strict=True))
+    assert len(pairs) == 2
+    assert met == [(0, 2), (0, 3), (2, 0), (2, 3), (3, 0), (3, 2), (4, 5), (5, 4)]
 
 
 def test_rule_drivers_are_told_apart(rule_built):
