@@ -195,8 +195,8 @@ def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
     """For rows keyed (episode, step, agent): the number of cars at each row's step (its own
     included), each row's first other car there (the one of the lowest agent id but its own;
     meaningless where it is alone), and for k = 1 ... (the most cars at a step) - 1 the rows
-    with a k-th other car at their step and that car's rows (the others in order of agent
-    id after the row's own, wrapping round)."""
+    with a car k places after theirs at their step (in order of agent id) and that car's rows:
+    every two cars at a step once."""
     order = np.lexsort((agent, step, ep))
     e, s = ep[order], step[order]
     new = np.r_[True, (e[1:] != e[:-1]) | (s[1:] != s[:-1])]
@@ -211,8 +211,8 @@ def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
     first[order] = order[np.minimum(start + (pos == 0), len(order) - 1)]
     pairs = []
     for k in range(1, int(sizes.max(initial=1))):
-        m = size > k
-        pairs.append((order[m], order[(start + (pos + k) % size)[m]]))
+        m = pos + k < size
+        pairs.append((order[m], order[(start + pos + k)[m]]))
     return count, first, pairs
 
 
@@ -241,14 +241,16 @@ def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.Da
     count, first, others = _others(ep, step[order], agent)
     names = ("x", "y", "yaw", "vx", "vy", "length", "width")
     car = {c: _f64(st[c])[order] for c in names}
-    ttc, dist = np.full(len(st), np.inf), np.full(len(st), np.inf)
-    for k, (i, j) in enumerate(others):
+    # the least over the others, NaN only where all are (as polars' min); each two cars once:
+    # their time-to-collision and distance are the same either way round, bit for bit
+    ttc, dist = np.full(len(st), np.nan), np.full(len(st), np.nan)
+    for i, j in others:
         me, you = tuple(car[c][i] for c in names), tuple(car[c][j] for c in names)
-        has = np.isfinite(you[0])
-        t = np.where(has, time_to_collision(me, you), np.inf)
-        d = np.where(has, np.hypot(you[0] - me[0], you[1] - me[1]), np.inf)
-        # the least over the others, NaN only where all are (as polars' min)
-        ttc[i], dist[i] = (t, d) if k == 0 else (np.fmin(ttc[i], t), np.fmin(dist[i], d))
+        t, d = time_to_collision(me, you), np.hypot(you[0] - me[0], you[1] - me[1])
+        for rows, other in ((i, j), (j, i)):
+            has = np.isfinite(car["x"][other])
+            ttc[rows] = np.fmin(ttc[rows], np.where(has, t, np.inf))
+            dist[rows] = np.fmin(dist[rows], np.where(has, d, np.inf))
     keep = np.flatnonzero(count > 1)  # a car alone at a step has no other car: left out
     rows = order[keep]
     ep, agent, ttc, dist, first = ep[keep], agent[keep], ttc[keep], dist[keep], first[keep]

@@ -102,8 +102,7 @@ def test_each_car_meets_every_other_at_its_step():
     assert count.tolist() == [3, 1, 3, 3, 2, 2]
     assert first[[0, 2, 3, 4, 5]].tolist() == [2, 0, 0, 5, 4]  # the lowest other agent id
     met = sorted((int(i), int(j)) for k in pairs for i, j in zip(*k, strict=True))
-    assert len(pairs) == 2
-    assert met == [(0, 2), (0, 3), (2, 0), (2, 3), (3, 0), (3, 2), (4, 5), (5, 4)]
+    assert len(pairs) == 2 and met == [(0, 2), (0, 3), (2, 3), (4, 5)]  # each two once
 
 
 def test_rule_drivers_are_told_apart(rule_built):
