@@ -38,7 +38,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Callable, Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from os import PathLike
 from pathlib import Path
 
@@ -98,6 +101,9 @@ SPEED_FEATURES: tuple[str, ...] = tuple(
 ) + ("time_to_finish_s",)
 INTERACTION_FEATURES: tuple[str, ...] = tuple(f for f in CAR_FEATURES if f not in SPEED_FEATURES)
 LABELLED_POLICIES = ("pemn", "rule")
+#: :func:`car_features` reads the steps files in two processes from this many files on (a
+#: process takes seconds to start)
+POOL_FILES = 64
 STEP_COLUMNS = ("episode_id", "step", "agent_id", "x", "y", "yaw", "speed", "vx", "vy", "accel",
                 "yaw_rate", "length", "width", "s", "d", "valid")  # fmt: skip
 
@@ -143,10 +149,18 @@ def _map_features(path: Path) -> tuple[dict, dict]:
     (P,) each, and its obstacles' corners, (O, 4, 2)."""
     maps = pl.read_parquet(path, columns=["episode_id", "kind", "side", "xs", "ys"],
                            hive_partitioning=False)  # fmt: skip
+    xs, ys = maps["xs"].to_arrow(), maps["ys"].to_arrow()
+    n = np.asarray(xs.value_lengths())
+    if not np.array_equal(n, np.asarray(ys.value_lengths())):
+        raise DatasetError(path, "a map feature has more xs than ys, or fewer")
+    ends = np.cumsum(n)
+    flat = [v.flatten().to_numpy(zero_copy_only=False).astype(np.float64) for v in (xs, ys)]
     lines: dict[str, dict] = {}
     boxes: dict[str, list] = {}
-    for eid, kind, side, xs, ys in maps.iter_rows():
-        pts = np.column_stack([xs, ys]).astype(np.float64)
+    rows = zip(maps["episode_id"].to_list(), maps["kind"].to_list(), maps["side"].to_list(),
+               ends - n, ends, strict=True)  # fmt: skip
+    for eid, kind, side, a, b in rows:
+        pts = np.column_stack([flat[0][a:b], flat[1][a:b]])
         if kind == "obstacle":
             boxes.setdefault(eid, []).append(pts[:4])
         else:
@@ -163,86 +177,133 @@ def _map_features(path: Path) -> tuple[dict, dict]:
 
 def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance from points (N,) to convex quadrilaterals (N, 4, 2) (0 inside)."""
-    a = poly
-    b = np.roll(poly, -1, axis=1)
-    ab = b - a
-    ap = np.stack([px, py], -1)[:, None, :] - a
-    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    d = np.hypot(*(ap - t[..., None] * ab).transpose(2, 0, 1)).min(1)
-    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
-    inside = (cross >= 0).all(1) | (cross <= 0).all(1)
-    return np.where(inside, 0.0, d)
+    xs, ys = np.ascontiguousarray(poly[..., 0].T), np.ascontiguousarray(poly[..., 1].T)
+    for k in range(4):  # the edge from corner k to the next
+        abx, aby = xs[(k + 1) % 4] - xs[k], ys[(k + 1) % 4] - ys[k]
+        apx, apy = px - xs[k], py - ys[k]
+        t = np.clip((apx * abx + apy * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+        dk = np.hypot(apx - t * abx, apy - t * aby)
+        cross = abx * apy - aby * apx
+        if k == 0:
+            d, left, right = dk, cross >= 0, cross <= 0
+        else:
+            d, left, right = np.minimum(d, dk), left & (cross >= 0), right & (cross <= 0)
+    return np.where(left | right, 0.0, d)
+
+
+def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
+    """For rows keyed (episode, step, agent): the number of cars at each row's step (its own
+    included), each row's first other car there (the one of the lowest agent id but its own;
+    meaningless where it is alone), and for k = 1 ... (the most cars at a step) - 1 the rows
+    with a car k places after theirs at their step (in order of agent id) and that car's rows:
+    every two cars at a step once."""
+    order = np.lexsort((agent, step, ep))
+    e, s = ep[order], step[order]
+    new = np.r_[True, (e[1:] != e[:-1]) | (s[1:] != s[:-1])]
+    starts = np.flatnonzero(new)
+    sizes = np.diff(np.r_[starts, len(order)])
+    g = np.cumsum(new) - 1
+    start, size = starts[g], sizes[g]
+    pos = np.arange(len(order)) - start
+    count = np.empty(len(order), np.int64)
+    count[order] = size
+    first = np.empty(len(order), np.int64)
+    first[order] = order[np.minimum(start + (pos == 0), len(order) - 1)]
+    pairs = []
+    for k in range(1, int(sizes.max(initial=1))):
+        m = pos + k < size
+        pairs.append((order[m], order[(start + pos + k)[m]]))
+    return count, first, pairs
+
+
+def _f64(s: pl.Series) -> np.ndarray:
+    """A float column as float64 (NaN where null)."""
+    return (s.fill_null(np.nan) if s.null_count() else s).to_numpy().astype(np.float64)
 
 
 def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.DataFrame:
-    """The valid steps of one steps file (``maps``: its shard's maps file), for ``cars`` (its
-    labelled cars), with each car's
-    per-step quantities: the other car's distance and time-to-collision, the clearance to
-    the road edge and (when ``obstacles``) the distance to the nearest object (the other
+    """The valid steps of one steps file (``maps``: its shard's maps file) at which two or
+    more cars of ``cars``' episodes drive, for ``cars`` (its labelled cars), by episode, agent
+    and step, with each car's per-step quantities: the least distance and time-to-collision
+    to the other cars (``other_distance``, ``ttc``, ``ttc_s`` capped), the clearance to the
+    road edge and (when ``obstacles``) the distance to the nearest object (the first other
     car's box or an obstacle's, from this car's centre)."""
     ids = cars["episode_id"].unique()
     st = (
         pl.read_parquet(path, columns=list(STEP_COLUMNS), hive_partitioning=False)
         .filter(pl.col("episode_id").is_in(ids.implode()) & pl.col("valid"))
         .drop("valid")
-        .sort("episode_id", "agent_id", "step")
     )
-    other = st.select(
-        "episode_id", "step", pl.col("agent_id").alias("other_id"),
-        *[pl.col(c).alias(f"o_{c}") for c in ("x", "y", "yaw", "vx", "vy", "length", "width")],
-    )  # fmt: skip
-    pairs = st.join(other, on=["episode_id", "step"], how="left").filter(
-        pl.col("other_id").is_null() | (pl.col("other_id") != pl.col("agent_id"))
-    )
-    f64 = {c: pairs[c].fill_null(np.nan).to_numpy().astype(np.float64) for c in pairs.columns
-           if c not in ("episode_id", "step", "agent_id", "other_id")}  # fmt: skip
-    me = tuple(f64[c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
-    you = tuple(f64["o_" + c] for c in ("x", "y", "yaw", "vx", "vy", "length", "width"))
-    has = np.isfinite(f64["o_x"])
-    ttc = np.where(has, time_to_collision(me, you), np.inf)
-    dist = np.where(has, np.hypot(f64["o_x"] - f64["x"], f64["o_y"] - f64["y"]), np.inf)
-    pairs = pairs.with_columns(
-        pl.Series("ttc", ttc), pl.Series("other_distance", dist)
-    ).group_by(["episode_id", "agent_id", "step"], maintain_order=True).agg(
-        pl.all().exclude("ttc", "other_distance", "other_id").first(),
-        pl.col("ttc").min(), pl.col("other_distance").min(),
-    )  # fmt: skip
+    ep = st["episode_id"].rank("dense").to_numpy()  # in the order of the episode ids
+    step, agent = st["step"].to_numpy(), st["agent_id"].to_numpy()
+    order = np.lexsort((step, agent, ep))  # by episode, agent, step
+    ep, agent = ep[order], agent[order]
+    count, first, others = _others(ep, step[order], agent)
+    names = ("x", "y", "yaw", "vx", "vy", "length", "width")
+    car = {c: _f64(st[c])[order] for c in names}
+    # the least over the others, NaN only where all are (as polars' min); each two cars once:
+    # their time-to-collision and distance are the same either way round, bit for bit
+    ttc, dist = np.full(len(st), np.nan), np.full(len(st), np.nan)
+    for i, j in others:
+        me, you = tuple(car[c][i] for c in names), tuple(car[c][j] for c in names)
+        t, d = time_to_collision(me, you), np.hypot(you[0] - me[0], you[1] - me[1])
+        for rows, other in ((i, j), (j, i)):
+            has = np.isfinite(car["x"][other])
+            ttc[rows] = np.fmin(ttc[rows], np.where(has, t, np.inf))
+            dist[rows] = np.fmin(dist[rows], np.where(has, d, np.inf))
+    keep = np.flatnonzero(count > 1)  # a car alone at a step has no other car: left out
+    rows = order[keep]
+    ep, agent, ttc, dist, first = ep[keep], agent[keep], ttc[keep], dist[keep], first[keep]
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    bounds = np.r_[starts, len(ep)]
+    eids = st["episode_id"].gather(rows[starts]).to_list()
     # clearance to the road edge: half width at the car's centreline station minus |d| and
     # its own half width (heading ignored)
-    roles = cars.select("episode_id", "agent_id", "role", "road_length_m")
-    pairs = pairs.join(roles, on=["episode_id", "agent_id"], how="left").sort(
-        "episode_id", "agent_id", "step"
-    )
+    left = np.zeros(len(rows), bool)
+    road = np.full(len(rows), np.nan, np.float32)
+    run = {eid: (a, b) for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True)}
+    for eid, a_id, role, length in cars.select(
+        "episode_id", "agent_id", "role", "road_length_m"
+    ).iter_rows():  # fmt: skip
+        if eid in run:
+            a, b = run[eid]
+            lo, hi = a + np.searchsorted(agent[a:b], [a_id, a_id + 1])
+            left[lo:hi], road[lo:hi] = role == "left", np.nan if length is None else length
+    s_own = st["s"].to_numpy()[rows].astype(np.float64)
+    s_c = np.where(left, s_own, road - s_own)
     edges, obs = _map_features(maps)
-    eid = pairs["episode_id"].to_numpy()
-    s_own = pairs["s"].to_numpy().astype(np.float64)
-    s_c = np.where(pairs["role"].to_numpy() == "left", s_own,
-                   pairs["road_length_m"].to_numpy() - s_own)  # fmt: skip
-    hw = np.full(len(pairs), np.nan)
-    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-    bounds = np.r_[starts, len(eid)]
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        e = edges.get(eid[a])
+    hw = np.full(len(rows), np.nan)
+    for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True):
+        e = edges.get(eid)
         if e is not None:
             hw[a:b] = np.interp(s_c[a:b], e[0], e[1])
-    clear = hw - np.abs(pairs["d"].to_numpy()) - 0.5 * pairs["width"].to_numpy()
-    pairs = pairs.with_columns(pl.Series("edge_clearance_m", clear))
+    clear = hw - np.abs(st["d"].to_numpy()[rows]) - 0.5 * st["width"].to_numpy()[rows]
+    new = [pl.Series("ttc", ttc), pl.Series("other_distance", dist),
+           pl.Series("edge_clearance_m", clear),
+           pl.lit(pl.Series("ttc", ttc)).clip(upper_bound=TTC_CAP_S).alias("ttc_s")]  # fmt: skip
     if obstacles:
-        near = pairs["other_distance"].to_numpy().astype(np.float64).copy()
-        px, py = pairs["x"].to_numpy().astype(np.float64), pairs["y"].to_numpy().astype(float)
-        has = np.isfinite(pairs["o_x"].fill_null(np.nan).to_numpy())
+        near = dist.copy()
+        px, py = car["x"][keep], car["y"][keep]
+        has = np.isfinite(car["x"][first])
         if has.any():
-            o = {c: pairs["o_" + c].to_numpy()[has].astype(np.float64)
-                 for c in ("x", "y", "yaw", "length", "width")}  # fmt: skip
-            box = box_corners(np.column_stack([o[c] for c in ("x", "y", "yaw", "length", "width")]))
+            o = first[has]
+            pose = ("x", "y", "yaw", "length", "width")
+            box = box_corners(np.column_stack([car[c][o] for c in pose]))
             near[has] = _point_polygon_distance(px[has], py[has], box)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            corners = obs.get(eid[a])
-            for poly in corners if corners is not None else ():
-                quad = np.broadcast_to(poly, (b - a, 4, 2))
-                near[a:b] = np.minimum(near[a:b], _point_polygon_distance(px[a:b], py[a:b], quad))
-        pairs = pairs.with_columns(pl.Series("nearest_object_m", near))
-    return pairs.with_columns(pl.col("ttc").clip(upper_bound=TTC_CAP_S).alias("ttc_s"))
+        # each episode's obstacles, padded to the most in the file: the j-th obstacle of
+        # every row's episode at once
+        quads = [obs.get(eid, np.zeros((0, 4, 2))) for eid in eids]
+        n_obs = np.array([len(q) for q in quads], np.int64)
+        if n_obs.any():
+            pad = np.zeros((len(quads), int(n_obs.max()), 4, 2))
+            for r, q in enumerate(quads):
+                pad[r, : len(q)] = q
+            of = np.repeat(np.arange(len(quads)), np.diff(bounds))
+            for j in range(pad.shape[1]):
+                m = np.flatnonzero(n_obs[of] > j)
+                near[m] = np.minimum(near[m], _point_polygon_distance(px[m], py[m], pad[of[m], j]))
+        new.append(pl.Series("nearest_object_m", near))
+    return st[rows].with_columns(*new)
 
 
 # ============================================================================ features
@@ -312,24 +373,36 @@ class _Styles:
         self.sums: dict[tuple, list[float]] = {}
 
     def add(self, st: pl.DataFrame, cars: pl.DataFrame) -> None:
-        lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha")
-        st = st.join(lab, on=["episode_id", "agent_id"]).with_columns(
+        self.merge(self.counted(st, cars))
+
+    @staticmethod
+    def counted(st: pl.DataFrame, cars: pl.DataFrame) -> list[tuple]:
+        """What :meth:`add` adds of the steps ``st`` of ``cars``, in its order: (key, half,
+        histogram, sum, count) of each key (level, policy, alpha, feature)."""
+        lab = cars.select("episode_id", "agent_id", "level", "policy", "alpha").with_columns(
             (pl.col("episode_id").str.extract(r"(\d+)$").cast(pl.Int64) % 2).alias("half")
         )
+        names = [name for name in STEP_FEATURES if name in st.columns]
+        st = st.select("episode_id", "agent_id", *names).join(lab, on=["episode_id", "agent_id"])
+        out = []
         for (level, policy, alpha, half), g in st.group_by(
             ["level", "policy", "alpha", "half"], maintain_order=True
         ):
-            for name, (_, (lo, hi)) in STEP_FEATURES.items():
-                if name not in g.columns:
-                    continue
+            for name in names:
+                lo, hi = STEP_FEATURES[name][1]
                 v = g[name].to_numpy().astype(np.float64)
                 v = v[np.isfinite(v)]
-                key = (level, policy, alpha, name)
                 h = np.histogram(np.clip(v, lo, hi), bins=BINS, range=(lo, hi))[0]
-                self.counts[key + (half,)] = self.counts.get(key + (half,), 0) + h
-                tot = self.sums.setdefault(key, [0.0, 0])
-                tot[0] += float(v.sum())
-                tot[1] += len(v)
+                out.append(((level, policy, alpha, name), half, h, float(v.sum()), len(v)))
+        return out
+
+    def merge(self, counted: list[tuple]) -> None:
+        """Add :meth:`counted`'s histograms and sums."""
+        for key, half, h, total, n in counted:
+            self.counts[key + (half,)] = self.counts.get(key + (half,), 0) + h
+            tot = self.sums.setdefault(key, [0.0, 0])
+            tot[0] += total
+            tot[1] += n
 
     def report(self, level: int, policy: str, classes: list[float]) -> dict:
         out: dict = {}
@@ -357,22 +430,53 @@ class _Styles:
         return out
 
 
+def _file_features(path: Path, maps: Path, cars: pl.DataFrame, styled: bool) -> tuple:
+    """One steps file's part of :func:`car_features`: its ``cars`` with their features, and
+    (when ``styled``) its :meth:`_Styles.counted`."""
+    st = _steps(path, maps, cars, obstacles=styled)
+    return _aggregate(st, cars), _Styles.counted(st, cars) if styled else []
+
+
+@contextmanager
+def _pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
+    """``workers`` spawned processes, each with its share of the cores for polars (unless
+    ``POLARS_MAX_THREADS`` says), queued work cancelled when the block ends; None (this
+    process) for one."""
+    if workers <= 1:
+        yield None
+        return
+    import multiprocessing as mp
+
+    from ..rl.workers import environ
+
+    threads = os.environ.get("POLARS_MAX_THREADS") or str(max(1, (os.cpu_count() or 1) // workers))
+    with environ({"POLARS_MAX_THREADS": threads}):  # the processes start on the first submits
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        try:
+            yield pool
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
 def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
     on_progress: Callable[[int, int, str], None] | None = None,
-    levels: Sequence[int] | None = None,
+    levels: Sequence[int] | None = None, workers: int | None = None,
 ) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
     """One row per labelled car and episode of ``splits`` (and of ``levels``, all when None)
     with its :data:`CAR_FEATURES`, level, split, policy and alpha; and the per-step
-    histograms of the cars of ``styles_of``. Reads one steps file at a time (memory: one
-    shard), only those of ``levels``, and calls ``on_progress(done, total, file name)``
-    after each."""
+    histograms of the cars of ``styles_of``. Reads the steps files of ``levels`` one at a
+    time in each of ``workers`` processes (memory: a shard each; None: 2 where there are
+    :data:`POOL_FILES` files or more and two cores, else 1, this process), adds them up in
+    the files' order (the same result for any ``workers``), and calls ``on_progress(done,
+    total, file name)`` after each."""
     root = Path(root)
     ds = Dataset(root, schema=False)
     cars = _cars(ds, splits)
     if levels:
         cars = cars.filter(pl.col("level").is_in(list(levels)))
+    cars = cars.rechunk()  # one chunk (not one a file read): each file filters it
     styles = _Styles()
     if cars.is_empty():
         return cars, styles
@@ -380,24 +484,33 @@ def car_features(
     parts = []
     files = ds.checked_files("steps", levels or None)
     listed_maps = set(ds.checked_files("maps"))
-    for done, path in enumerate(files, 1):
-        if on_progress:
-            on_progress(done, len(files), path.name)
-        ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)["episode_id"]
-        split = split_of.get(ids[0]) if len(ids) else None
-        if split is None:
-            continue  # a shard without labelled cars (a baseline's, or another split's)
-        mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
-        level = level_of_data_folder(path.parent.name)
-        if level is None:
-            raise DatasetError(path, f"listed in {MANIFEST} outside a level-<L> folder")
-        maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
-        if maps not in listed_maps:
-            raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
-        st = _steps(path, maps, mine, obstacles=split in styles_of)
-        parts.append(_aggregate(st, mine))
-        if split in styles_of:
-            styles.add(st, mine)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1) if len(files) >= POOL_FILES else 1
+    with _pool(workers) as pool:
+        todo = []  # (file name, its _file_features arguments, or their future; None: skipped)
+        for path in files:
+            ids = pl.read_parquet(path, columns=["episode_id"], hive_partitioning=False)
+            ids = ids["episode_id"]
+            split = split_of.get(ids[0]) if len(ids) else None
+            if split is None:  # a shard without labelled cars (a baseline's, or another split's)
+                todo.append((path.name, None))
+                continue
+            mine = cars.filter(pl.col("episode_id").is_in(ids.unique().implode()))
+            level = level_of_data_folder(path.parent.name)
+            if level is None:
+                raise DatasetError(path, f"listed in {MANIFEST} outside a level-<L> folder")
+            maps = ds.paths.shard_file("maps", level, path.stem)  # the shard's maps file
+            if maps not in listed_maps:
+                raise DatasetError(maps, f"not listed in {MANIFEST}, beside its steps file {path}")
+            job = (path, maps, mine, split in styles_of)
+            todo.append((path.name, job if pool is None else pool.submit(_file_features, *job)))
+        for done, (name, job) in enumerate(todo, 1):
+            if job is not None:
+                part, counted = _file_features(*job) if pool is None else job.result()
+                parts.append(part)
+                styles.merge(counted)
+            if on_progress:
+                on_progress(done, len(todo), name)
     out = pl.concat(parts) if parts else cars.clear()
     return out.sort("level", "policy", "episode_id", "agent_id"), styles
 
