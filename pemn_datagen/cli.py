@@ -880,7 +880,9 @@ def diversity(
 
     _user_file("--json", json_out)
     with _progress(every=20) as progress:
-        report = measure(root, level, lambda d, n, name: progress("diversity", d, n, name))
+        report = measure(
+            root, level, lambda d, n, name: progress("diversity", d, n, name), workers=None
+        )
     rows = summary_rows(report)
     if not rows:
         _fail(f"{root}: no cars with a personality (policies pemn, rule) to measure")

@@ -462,15 +462,17 @@ def car_features(
     root: str | PathLike[str], splits: Sequence[str] = ("train", "test"),
     styles_of: Sequence[str] = ("test",),
     on_progress: Callable[[int, int, str], None] | None = None,
-    levels: Sequence[int] | None = None, workers: int | None = None,
+    levels: Sequence[int] | None = None, workers: int | None = 1,
 ) -> tuple[pl.DataFrame, _Styles]:  # fmt: skip
     """One row per labelled car and episode of ``splits`` (and of ``levels``, all when None)
     with its :data:`CAR_FEATURES`, level, split, policy and alpha; and the per-step
     histograms of the cars of ``styles_of``. Reads the steps files of ``levels`` one at a
-    time in each of ``workers`` processes (memory: a shard each; None: 2 where there are
-    :data:`POOL_FILES` files or more and two cores, else 1, this process), adds them up in
+    time in each of ``workers`` processes (memory: a shard each; 1: this process; None: 2
+    where there are :data:`POOL_FILES` files or more and two cores, else 1), adds them up in
     the files' order (the same result for any ``workers``), and calls ``on_progress(done,
-    total, file name)`` after each."""
+    total, file name)`` after each. More than one worker spawns processes, which import the
+    caller's main module: a script must then guard its work with ``if __name__ ==
+    "__main__":`` (the command line does)."""
     root = Path(root)
     ds = Dataset(root, schema=False)
     cars = _cars(ds, splits)
@@ -615,16 +617,18 @@ def rates(cars: pl.DataFrame, classes: list[float]) -> dict:
 # ============================================================================ the report
 def diversity(
     root: str | PathLike[str], levels: Sequence[int] | None = None,
-    on_progress: Callable[[int, int, str], None] | None = None,
+    on_progress: Callable[[int, int, str], None] | None = None, workers: int | None = 1,
 ) -> dict:  # fmt: skip
     """The diversity report of a dataset (see the module docstring), as plain data:
     ``{"levels": {"<level>": {"<policy>": {"recoverability", "styles", "rates"}}},
     "paired": paired.paired_effects(...)}``;
-    ``on_progress(done, total, file name)`` as it reads the steps files. A table file that
-    cannot be read is :class:`DatasetError` naming it."""
+    ``on_progress(done, total, file name)`` as it reads the steps files; ``workers`` as
+    :func:`car_features` takes it (the same report for any). A table file that cannot be
+    read is :class:`DatasetError` naming it."""
     ds = Dataset(root, schema=False)
     with naming_unreadable(lambda: [f for t in TABLES for f in ds.files(t)]):
-        cars, styles = car_features(root, on_progress=on_progress, levels=levels)
+        cars, styles = car_features(root, on_progress=on_progress, levels=levels,
+                                    workers=workers)  # fmt: skip
         effects = paired_effects(root, levels)
     out: dict = {
         "car_features": list(CAR_FEATURES),

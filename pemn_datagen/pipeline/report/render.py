@@ -213,7 +213,7 @@ def _diversity(root: Path, out: Path, on_progress: Progress | None = None) -> di
     if isinstance(kept, dict) and kept.get("data_key") == key:
         return kept
     step = on_progress and (lambda d, n, name: on_progress(d, n, f"diversity: {name}"))
-    return diversity(root, on_progress=step)
+    return diversity(root, on_progress=step, workers=None)  # two processes on a large dataset
 
 
 def render_report(root: Path, on_progress: Progress | None = None) -> Path:
