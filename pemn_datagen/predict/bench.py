@@ -142,10 +142,11 @@ def benchmark(
     Every trained network is kept in ``cache`` (default ``DIR/predict/models``; None: not
     kept), one folder per model, keyed by what it was trained on (the model, its seed and
     epochs, the task, the training filter and window count, the dataset's files and the
-    package version): a rerun loads it instead of training, and gives the same rows. The
-    windows the run reads (training draws, test sets, the probe's scenes) and their counts
-    are kept beside them (default ``DIR/predict/windows``, else ``cache/windows``;
-    :mod:`.cache`), so that a rerun indexes no shard.
+    sha256 of the models' and the task's code): a rerun loads it instead of training, and
+    gives the same rows. The windows the run reads (training draws, test sets, the probe's
+    scenes), their counts and every model's scores are kept beside them (default
+    ``DIR/predict/windows``, else ``cache/windows``; :mod:`.cache`), so that a rerun indexes
+    no shard and forecasts nothing.
     ``policy``: the cars whose windows are used (None: every car of the dataset);
     ``train_policy``: other cars to train the grid traffics on, else ``policy``'s.
     ``traffics``: the training traffics (:data:`TRAFFICS`), each trained on the same number

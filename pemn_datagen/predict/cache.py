@@ -5,9 +5,11 @@ gathering the shards again, and loads a model's scores instead of forecasting ag
 
 Every entry is named by a content key of what it holds (the task, the loader filter, the
 draw) and of where it came from: the dataset's files (path and sha256 of every manifest
-entry) and the code that makes windows (the sha256 of every module of the loaders' package
-and of the task's).
-Another dataset, or a changed loader, misses the cache instead of reading stale windows.
+entry) and the code that makes and scores them (the sha256 of every module of the
+benchmark, whose constants such as the Ks, the miss threshold and the probe's lead are
+among them, of the loaders' package, and of the data schema, dataset and manifest
+modules). Another dataset, or changed code, misses the cache instead of reading stale
+windows or scores.
 An entry is written whole or not at all (a temp file renamed into place); a damaged one is
 read as a miss and written again.
 """
@@ -29,7 +31,7 @@ __all__ = ["WindowCache", "windows_key"]
 
 
 def windows_key(root: str | os.PathLike[str]) -> str:
-    """The dataset's files and the windows' code as a content key."""
+    """The dataset's files and the code of the windows and their scores as a content key."""
     from ..data import loaders
     from ..data.dataset import Dataset
     from ..io import sha256_file
@@ -37,8 +39,11 @@ def windows_key(root: str | os.PathLike[str]) -> str:
 
     files = sorted((str(e.get("path")), str(e.get("sha256")))
                    for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
-    modules = sorted(Path(loaders.__file__).parent.glob("*.py")) + [Path(task.__file__)]
-    code = [(m.name, sha256_file(m)) for m in modules]
+    here = Path(task.__file__).parent  # the benchmark's own modules: task, models, metrics,
+    data = Path(loaders.__file__).parent.parent  # probe, examples, bench; and the loaders'
+    modules = [*sorted(here.glob("*.py")), *sorted((data / "loaders").glob("*.py")),
+               *(data / m for m in ("schema.py", "dataset.py", "manifest.py"))]  # fmt: skip
+    code = [(str(m.relative_to(data.parent)), sha256_file(m)) for m in modules]
     return content_key({"files": files, "code": code})
 
 
