@@ -447,7 +447,7 @@ def _pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
         return
     import multiprocessing as mp
 
-    from ..rl.workers import environ
+    from ..io import environ
 
     threads = os.environ.get("POLARS_MAX_THREADS") or str(max(1, (os.cpu_count() or 1) // workers))
     with environ({"POLARS_MAX_THREADS": threads}):  # the processes start on the first submits

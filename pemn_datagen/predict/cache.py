@@ -35,11 +35,10 @@ def windows_key(root: str | os.PathLike[str]) -> str:
     from ..data import loaders
     from ..data.dataset import Dataset
     from ..io import sha256_file
-    from . import task
 
     files = sorted((str(e.get("path")), str(e.get("sha256")))
                    for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
-    here = Path(task.__file__).parent  # the benchmark's own modules: task, models, metrics,
+    here = Path(__file__).parent  # the benchmark's own modules: task, models, metrics,
     data = Path(loaders.__file__).parent.parent  # probe, examples, bench; and the loaders'
     modules = [*sorted(here.glob("*.py")), *sorted((data / "loaders").glob("*.py")),
                *(data / m for m in ("schema.py", "dataset.py", "manifest.py"))]  # fmt: skip

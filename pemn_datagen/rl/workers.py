@@ -8,6 +8,8 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 
+from ..io import environ
+
 
 def limit_threads(n: int) -> None:
     """torch's and numba's thread counts in this process (numba's at most the team it
@@ -54,22 +56,6 @@ def ray_env(threads: int) -> dict[str, str]:
     (passive unless set: see ``pemn_datagen.cli.main``), which a node started with ``ray
     start`` in another shell would not have."""
     return worker_env(threads) | {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
-
-
-@contextmanager
-def environ(env: dict[str, str]) -> Iterator[None]:
-    """``os.environ`` updated with ``env`` inside the block (child processes started in it
-    inherit it), restored after."""
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @contextmanager

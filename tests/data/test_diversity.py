@@ -202,7 +202,7 @@ def test_report_reuses_the_measurement_of_the_same_data(rule_built, monkeypatch)
     assert div.data_key(rule_built, [3]) != kept["data_key"]
     calls = []
 
-    def measure(root, levels=None, on_progress=None):
+    def measure(root, levels=None, on_progress=None, workers=1):
         calls.append(root)
         return kept
 
