@@ -491,3 +491,17 @@ def test_the_attention_forecaster_learns_round_trips_and_ignores_the_neighbours_
     swapped.neighbours_valid = test.neighbours_valid[:, order]
     swapped.neighbours_alpha = test.neighbours_alpha[:, order]
     assert np.allclose(attn.predict(swapped)[0], pred, atol=1e-4)
+
+
+@pytest.mark.parametrize("module", ["predict/metrics.py", "predict/bench.py", "predict/probe.py",
+                                    "predict/examples.py", "data/loaders/windows.py",
+                                    "data/schema.py"])  # fmt: skip
+def test_the_kept_windows_and_scores_miss_when_their_code_changes(drives, monkeypatch, module):
+    from pemn_datagen import io
+    from pemn_datagen.predict.cache import windows_key
+
+    before = windows_key(drives)
+    real = io.sha256_file
+    monkeypatch.setattr(io, "sha256_file", lambda p: "edited" if str(p).endswith(module)
+                        else real(p))  # fmt: skip
+    assert windows_key(drives) != before
