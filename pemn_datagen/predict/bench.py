@@ -29,7 +29,7 @@ import torch
 
 from ..io import atomic_dir, atomic_write_text, content_key, is_temp
 from ..layout import Layout
-from .cache import WindowCache, windows_key
+from .cache import WindowCache, manifest_files, windows_key
 from .examples import example_windows
 from .metrics import METRICS, clustered_mean, forecast_metrics
 from .models import MODELS
@@ -422,14 +422,11 @@ def _data_key(root: str | os.PathLike[str]) -> str:
     """The dataset's files (path and sha256 of every manifest entry) and the code that
     makes and trains a model (the sha256 of the windows' and the models' modules), as a
     content key: a model trained on other data or by other code is not reused."""
-    from ..data.dataset import Dataset
     from ..io import sha256_file
     from . import models, task
 
-    files = sorted((str(e.get("path")), str(e.get("sha256")))
-                   for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
     code = [sha256_file(m.__file__) for m in (models, task)]
-    return content_key({"files": files, "code": code})
+    return content_key({"files": manifest_files(root), "code": code})
 
 
 def _recipe(model: Any) -> dict[str, Any]:

@@ -27,17 +27,24 @@ import numpy as np
 
 from ..io import atomic_output, atomic_write_text, content_key
 
-__all__ = ["WindowCache", "windows_key"]
+__all__ = ["WindowCache", "manifest_files", "windows_key"]
+
+
+def manifest_files(root: str | os.PathLike[str]) -> list[tuple[str, str]]:
+    """(path, sha256) of every file the dataset's manifest lists, sorted: what a cached
+    result was computed from."""
+    from ..data.dataset import Dataset
+
+    return sorted((str(e.get("path")), str(e.get("sha256")))
+                  for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
 
 
 def windows_key(root: str | os.PathLike[str]) -> str:
     """The dataset's files and the code of the windows and their scores as a content key."""
     from ..data import loaders
-    from ..data.dataset import Dataset
     from ..io import sha256_file
 
-    files = sorted((str(e.get("path")), str(e.get("sha256")))
-                   for e in Dataset(root, schema=False).entries if isinstance(e, dict))  # fmt: skip
+    files = manifest_files(root)
     here = Path(__file__).parent  # the benchmark's own modules: task, models, metrics,
     data = Path(loaders.__file__).parent.parent  # probe, examples, bench; and the loaders'
     modules = [*sorted(here.glob("*.py")), *sorted((data / "loaders").glob("*.py")),
@@ -53,8 +60,6 @@ class WindowCache:
     def __init__(self, folder: str | os.PathLike[str] | None, data: str):
         self.folder = None if folder is None else Path(folder)
         self.data = data
-        self.hits = 0
-        self.misses = 0
 
     def _path(self, kind: str, what: dict[str, Any], suffix: str) -> Path | None:
         if self.folder is None:
@@ -72,12 +77,10 @@ class WindowCache:
         if path is not None and path.is_file():
             try:
                 got = json.loads(path.read_text())["value"]
-                self.hits += 1
                 return got
             except (OSError, ValueError, KeyError, TypeError):
                 pass  # damaged: made again and replaced
         got = make()
-        self.misses += 1
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             text = json.dumps({"value": got, "what": what}, allow_nan=True) + "\n"
@@ -95,12 +98,10 @@ class WindowCache:
             try:
                 with np.load(path, allow_pickle=False) as z:
                     got = {k: z[k] for k in z.files}
-                self.hits += 1
                 return got
             except (OSError, ValueError, zipfile.BadZipFile, EOFError):
                 pass  # damaged: made again and replaced
         got = make()
-        self.misses += 1
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_output(path, durable=False) as tmp, open(tmp, "wb") as f:

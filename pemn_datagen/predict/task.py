@@ -50,8 +50,15 @@ def count_windows(
     if cache is not None:
         what = {"task": vars(task), "where": jsonable(where)}
         return cache.count(what, lambda: count_windows(root, task, where, view))
-    return len(view() if callable(view) else view if view is not None
-               else _dataset(root, task, where))  # fmt: skip
+    return len(_view(root, task, where, view))
+
+
+def _view(root: str | os.PathLike[str], task: Task, where: Mapping[str, Any],
+          view: TrajectoryWindows | ViewMaker | None) -> TrajectoryWindows:  # fmt: skip
+    """The loader of ``where``: the one given, the one ``view`` builds, or a new one."""
+    if view is None:
+        return _dataset(root, task, where)
+    return view() if callable(view) else view
 
 
 def jsonable(where: Mapping[str, Any]) -> dict[str, Any]:
@@ -107,7 +114,7 @@ def load_windows(
         }
         return from_arrays(cache.arrays(what, lambda: to_arrays(
             load_windows(root, task, where, max_windows, seed, chunk, index, view))))  # fmt: skip
-    ds = view() if callable(view) else view if view is not None else _dataset(root, task, where)
+    ds = _view(root, task, where, view)
     n = len(ds)
     if index is None:
         index = np.arange(n)
