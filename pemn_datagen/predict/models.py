@@ -201,6 +201,7 @@ class MultiModalMLP:
         trunk, head = self.net[:-1], self.net[-1]
         steps = self.epochs * -(-len(x) // self.batch)
         step = 0
+        rows = torch.arange(self.batch)
         t0 = time.perf_counter()
         for _ in range(self.epochs):
             # the epoch's order gathered once: each batch is then a slice of it
@@ -214,10 +215,8 @@ class MultiModalMLP:
                 hid = trunk(xs[lo : lo + self.batch])
                 traj, logits = self._heads(head(hid), F)
                 traj = traj + bs[lo : lo + self.batch, None]
-                dist = torch.linalg.norm(traj - yb[:, None], dim=-1).mean(-1)  # (b, K)
-                win = dist.argmin(dim=1)
-                rows = torch.arange(len(yb))
-                loss = nn.functional.smooth_l1_loss(traj[rows, win], yb, beta=0.1)
+                win = _closest_mode(traj, yb)
+                loss = nn.functional.smooth_l1_loss(traj[rows[: len(yb)], win], yb, beta=0.1)
                 loss = loss + 0.1 * nn.functional.cross_entropy(logits, win)
                 if self.infer:
                     lab = ls[lo : lo + self.batch]
@@ -361,6 +360,17 @@ class _TokenTrunk(nn.Module):
         gathered, _ = self.attend(tokens[:, :1], tokens, tokens, key_padding_mask=~present,
                                   need_weights=False)  # fmt: skip
         return self.out(torch.cat([tokens[:, 0], gathered[:, 0]], -1))
+
+
+@torch.no_grad()
+def _closest_mode(traj: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """(b,) the mode of ``traj`` (b, K, F, 2) whose mean displacement from ``future`` (b, F, 2)
+    is lowest: the winner the loss trains. Outside autograd (the choice has no gradient),
+    and the displacement's length as one fused multiply-add and a square root, a third of
+    the time ``torch.linalg.norm`` takes over a last axis of two."""
+    d = traj - future[:, None]
+    dx, dy = d[..., 0], d[..., 1]
+    return torch.addcmul(dx * dx, dy, dy).sqrt_().mean(-1).argmin(dim=1)
 
 
 def _alpha_labels(w: Windows) -> np.ndarray:
