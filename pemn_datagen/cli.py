@@ -1145,8 +1145,18 @@ def ego_eval(
         typer.Option("--level", "-l", help="Level(s); default the paper's 1, 3, 6 in the spec"),
     ] = None,
     mode: Annotated[
-        list[str] | None, typer.Option(help="Ego training mode(s): replay, reactive (default both)")
+        list[str] | None,
+        typer.Option(
+            help="Ego training mode(s): replay, reactive (default replay; both with --full)"
+        ),
     ] = None,
+    full: Annotated[
+        bool,
+        typer.Option(
+            "--full",
+            help="The full study: egos of both modes, replay and reactive (twice the egos)",
+        ),
+    ] = False,
     traffic: Annotated[
         list[str] | None,
         typer.Option(help="What egos train against (default: grid, 0.4, rule, each baseline)"),
@@ -1195,7 +1205,8 @@ def ego_eval(
     and the cross-play view on held-out partners.
 
     Trains what is missing (the self-play baselines of every seed, and an ego per mode,
-    training traffic and seed; finished jobs are reused), then drives each, and each
+    training traffic and seed: replay egos, trained on the recorded traffic, unless --mode
+    or --full says; finished jobs are reused), then drives each, and each
     seed's warm start untrained (the control), against every personality and baseline
     traffic on held-out maps: success (Wilson interval of the
     pooled episodes, t interval over seeds), safety, efficiency. Then the cross-play view:
@@ -1229,7 +1240,11 @@ def ego_eval(
         if g not in HELD_OUT:
             _fail(f"--held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)} or none")
     _user_file("--out", out, ".md", ".json")  # checked before the study, not after it
-    modes = [_mode(m) for m in mode] if mode else list(MODES)
+    if full and mode:
+        _fail("--full and --mode: --full trains both modes; give one or the other")
+    # the default trains against the recorded traffic (the dataset's use); --full adds the
+    # population driving reactively
+    modes = [_mode(m) for m in mode] if mode else list(MODES) if full else ["replay"]
     if level:
         levels = _levels(s, level)
     else:

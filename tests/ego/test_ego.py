@@ -554,10 +554,14 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     assert {r["group"] for r in rows} == {"grid", "baselines", "erratic", "mixed"}
     assert all(r["episodes"] == "2" and r["seeds"] == "1" for r in rows)
     assert {r["evaluation"] for r in rows} == {"ordinary"}
-    # the same jobs on a harder evaluation: said in every row and in the title
+    r = run("eval", dataset.name, "--level", "1", "--full", "--mode", "replay")
+    assert r.exit_code == 2 and "--full and --mode" in r.output
+    # the same jobs on a harder evaluation: said in every row and in the title; with no
+    # --mode, replay egos only (the default; --full adds the reactive ones)
     r = run("eval", dataset.name, "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
-            "--train-seed", "0", "--traffic", "grid", "--mode", "replay", "--held-out", "none",
+            "--train-seed", "0", "--traffic", "grid", "--held-out", "none",
             "--eval-set", HARDER[0], "--out", str(tmp_path / "harder.csv"))  # fmt: skip
+    assert json.loads((tmp_path / "harder.json").read_text())["modes"] == ["replay"]
     assert r.exit_code == 0, r.output
     assert f"(Table 1 protocol), evaluation eval-set {HARDER[0]}" in r.stdout
     with (tmp_path / "harder.csv").open() as f:
