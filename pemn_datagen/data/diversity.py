@@ -193,9 +193,9 @@ def _point_polygon_distance(px: np.ndarray, py: np.ndarray, poly: np.ndarray) ->
 
 def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
     """For rows keyed (episode, step, agent): the number of cars at each row's step (its own
-    included), each row's first other car there (the one of the lowest agent id but its own;
-    meaningless where it is alone), and for k = 1 ... (the most cars at a step) - 1 the rows
-    with a car k places after theirs at their step (in order of agent id) and that car's rows:
+    included), each row's first other car there (the row of the lowest agent id but its own;
+    -1 where it is alone), and for k = 1 ... (the most cars at a step) - 1 the rows with a
+    car k places after theirs at their step (in order of agent id) and that car's rows:
     every two cars at a step once."""
     order = np.lexsort((agent, step, ep))
     e, s = ep[order], step[order]
@@ -208,7 +208,7 @@ def _others(ep: np.ndarray, step: np.ndarray, agent: np.ndarray) -> tuple:
     count = np.empty(len(order), np.int64)
     count[order] = size
     first = np.empty(len(order), np.int64)
-    first[order] = order[np.minimum(start + (pos == 0), len(order) - 1)]
+    first[order] = np.where(size > 1, order[np.minimum(start + (pos == 0), len(order) - 1)], -1)
     pairs = []
     for k in range(1, int(sizes.max(initial=1))):
         m = pos + k < size
@@ -222,12 +222,14 @@ def _f64(s: pl.Series) -> np.ndarray:
 
 
 def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.DataFrame:
-    """The valid steps of one steps file (``maps``: its shard's maps file) at which two or
-    more cars of ``cars``' episodes drive, for ``cars`` (its labelled cars), by episode, agent
-    and step, with each car's per-step quantities: the least distance and time-to-collision
-    to the other cars (``other_distance``, ``ttc``, ``ttc_s`` capped), the clearance to the
-    road edge and (when ``obstacles``) the distance to the nearest object (the first other
-    car's box or an obstacle's, from this car's centre)."""
+    """Every valid step of one steps file (``maps``: its shard's maps file) of ``cars``'
+    episodes (``cars``: its labelled cars), by episode, agent and step, with each car's
+    per-step quantities: the least distance and time-to-collision to the other cars at the
+    step (``other_distance``, ``ttc``, ``ttc_s`` capped; null where the car is alone at its
+    step), the clearance to the road edge and (when ``obstacles``) the distance to the
+    nearest object, from this car's centre: the nearer of the box of its first other car at
+    the step (the one of the lowest agent id; with three or more cars the others' boxes are
+    not looked at) and the episode's obstacles (+inf where there is neither)."""
     ids = cars["episode_id"].unique()
     st = (
         pl.read_parquet(path, columns=list(STEP_COLUMNS), hive_partitioning=False)
@@ -251,16 +253,14 @@ def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.Da
             has = np.isfinite(car["x"][other])
             ttc[rows] = np.fmin(ttc[rows], np.where(has, t, np.inf))
             dist[rows] = np.fmin(dist[rows], np.where(has, d, np.inf))
-    keep = np.flatnonzero(count > 1)  # a car alone at a step has no other car: left out
-    rows = order[keep]
-    ep, agent, ttc, dist, first = ep[keep], agent[keep], ttc[keep], dist[keep], first[keep]
+    alone = count == 1  # no other car at the step: its ttc and distance stay NaN (null)
     starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
     bounds = np.r_[starts, len(ep)]
-    eids = st["episode_id"].gather(rows[starts]).to_list()
+    eids = st["episode_id"].gather(order[starts]).to_list()
     # clearance to the road edge: half width at the car's centreline station minus |d| and
     # its own half width (heading ignored)
-    left = np.zeros(len(rows), bool)
-    road = np.full(len(rows), np.nan, np.float32)
+    left = np.zeros(len(order), bool)
+    road = np.full(len(order), np.nan, np.float32)
     run = {eid: (a, b) for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True)}
     for eid, a_id, role, length in cars.select(
         "episode_id", "agent_id", "role", "road_length_m"
@@ -269,22 +269,23 @@ def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.Da
             a, b = run[eid]
             lo, hi = a + np.searchsorted(agent[a:b], [a_id, a_id + 1])
             left[lo:hi], road[lo:hi] = role == "left", np.nan if length is None else length
-    s_own = st["s"].to_numpy()[rows].astype(np.float64)
+    s_own = st["s"].to_numpy()[order].astype(np.float64)
     s_c = np.where(left, s_own, road - s_own)
     edges, obs = _map_features(maps)
-    hw = np.full(len(rows), np.nan)
+    hw = np.full(len(order), np.nan)
     for eid, a, b in zip(eids, bounds[:-1], bounds[1:], strict=True):
         e = edges.get(eid)
         if e is not None:
             hw[a:b] = np.interp(s_c[a:b], e[0], e[1])
-    clear = hw - np.abs(st["d"].to_numpy()[rows]) - 0.5 * st["width"].to_numpy()[rows]
-    new = [pl.Series("ttc", ttc), pl.Series("other_distance", dist),
+    clear = hw - np.abs(st["d"].to_numpy()[order]) - 0.5 * st["width"].to_numpy()[order]
+    ttc_null = pl.Series("ttc", ttc, nan_to_null=True)  # polars' min and quantile skip nulls
+    new = [ttc_null, pl.Series("other_distance", dist, nan_to_null=True),
            pl.Series("edge_clearance_m", clear),
-           pl.lit(pl.Series("ttc", ttc)).clip(upper_bound=TTC_CAP_S).alias("ttc_s")]  # fmt: skip
+           pl.lit(ttc_null).clip(upper_bound=TTC_CAP_S).alias("ttc_s")]  # fmt: skip
     if obstacles:
-        near = dist.copy()
-        px, py = car["x"][keep], car["y"][keep]
-        has = np.isfinite(car["x"][first])
+        near = np.where(alone, np.inf, dist)  # np.minimum below would keep a NaN
+        px, py = car["x"], car["y"]
+        has = ~alone & np.isfinite(car["x"][first])
         if has.any():
             o = first[has]
             pose = ("x", "y", "yaw", "length", "width")
@@ -303,12 +304,14 @@ def _steps(path: Path, maps: Path, cars: pl.DataFrame, obstacles: bool) -> pl.Da
                 m = np.flatnonzero(n_obs[of] > j)
                 near[m] = np.minimum(near[m], _point_polygon_distance(px[m], py[m], pad[of[m], j]))
         new.append(pl.Series("nearest_object_m", near))
-    return st[rows].with_columns(*new)
+    return st[order].with_columns(*new)
 
 
 # ============================================================================ features
 def _aggregate(st: pl.DataFrame, cars: pl.DataFrame) -> pl.DataFrame:
-    """``cars`` with their :data:`CAR_FEATURES`, from their valid steps ``st``."""
+    """``cars`` with their :data:`CAR_FEATURES`, from all their valid steps ``st`` (those
+    alone at their step included: the distance and time-to-collision features are of the
+    steps with another car, and ``ttc_below_3s`` is a share of all the car's steps)."""
     dt = float(cars["dt"][0])
     st = st.with_columns(
         (pl.col("accel").diff().over("episode_id", "agent_id") / dt).abs().alias("jerk_abs"),
@@ -335,7 +338,7 @@ def _aggregate(st: pl.DataFrame, cars: pl.DataFrame) -> pl.DataFrame:
         pl.col("other_distance").min().alias("other_distance_min"),
         pl.col("other_distance").quantile(0.1).alias("other_distance_p10"),
         pl.col("ttc_s").min().alias("ttc_min"),
-        (pl.col("ttc_s") < 3.0).mean().alias("ttc_below_3s"),
+        (pl.col("ttc_s") < 3.0).fill_null(False).mean().alias("ttc_below_3s"),  # of all steps
     )  # fmt: skip
     cars = cars.join(agg, on=["episode_id", "agent_id"], how="inner")
     horizon = pl.col("num_steps") * pl.col("dt")
@@ -358,7 +361,11 @@ def _aggregate(st: pl.DataFrame, cars: pl.DataFrame) -> pl.DataFrame:
     return (
         cars.with_columns(pl.col(list(CAR_FEATURES)).cast(pl.Float64))
         .with_columns(finite)
-        .with_columns(pl.col("other_distance_min", "other_distance_p10").fill_null(100.0))
+        # a car never at a step with another: far from it, never on a collision course
+        .with_columns(
+            pl.col("other_distance_min", "other_distance_p10").fill_null(100.0),
+            pl.col("ttc_min").fill_null(TTC_CAP_S),
+        )
         .with_columns(pl.col(list(CAR_FEATURES)).fill_null(0.0))
     )
 
