@@ -79,6 +79,13 @@ def test_car_features_one_row_per_labelled_car(rule_built):
     assert np.isfinite(feats).all()
     # the cars drive; a car that gives way is one of the two of its episode
     assert cars["speed_mean"].median() > 2.0
+    # each car's mean speed over every valid step of its own, alone at the step or not
+    steps = pl.read_parquet(rule_built / "steps", hive_partitioning=False,
+                            columns=["episode_id", "agent_id", "speed", "valid"])  # fmt: skip
+    mean = steps.filter("valid").group_by("episode_id", "agent_id").agg(pl.col("speed").mean())
+    both = cars.join(mean, on=["episode_id", "agent_id"])
+    assert len(both) == len(cars)
+    np.testing.assert_allclose(both["speed_mean"], both["speed"], rtol=1e-5)
     per_episode = cars.group_by("episode_id").agg(pl.col("gave_way").sum())
     assert per_episode["gave_way"].max() <= 1
 
@@ -100,9 +107,92 @@ def test_each_car_meets_every_other_at_its_step():
     step[1] = 1
     count, first, pairs = _others(ep, step, agent)
     assert count.tolist() == [3, 1, 3, 3, 2, 2]
-    assert first[[0, 2, 3, 4, 5]].tolist() == [2, 0, 0, 5, 4]  # the lowest other agent id
+    assert first.tolist() == [2, -1, 0, 0, 5, 4]  # the lowest other agent id; -1: alone
     met = sorted((int(i), int(j)) for k in pairs for i, j in zip(*k, strict=True))
     assert len(pairs) == 2 and met == [(0, 2), (0, 3), (2, 3), (4, 5)]  # each two once
+
+
+def _lone_files(tmp_path: Path) -> tuple[Path, Path, pl.DataFrame]:
+    """A steps file, its maps file and its labelled cars, on a straight road (x along it, 7 m
+    wide) with one obstacle 40 m ahead of car 0 in episode 0: in episode 0 car 1 finishes
+    after 5 steps while car 0 drives 5 more, at 3 m/s instead of 1 (the two cars 6 m apart,
+    nose to nose, 1 s from touching); in episode 1 car 1 enters after car 0 has finished."""
+    rows = []
+    for ep, (steps0, steps1) in enumerate([(range(10), range(5)), (range(5), range(5, 10))]):
+        for t in range(10):
+            for agent, steps in enumerate((steps0, steps1)):
+                rows.append({
+                    "episode_id": f"L1-test-rule-0.0-1.0-000{ep:03d}", "step": t,
+                    "agent_id": agent, "x": 20.0 + 6.0 * agent, "y": 0.0,
+                    "yaw": np.pi * agent, "speed": 1.0 + 2.0 * (t >= 5),
+                    "vx": 1.0 - 2.0 * agent, "vy": 0.0, "accel": 0.0, "yaw_rate": 0.0,
+                    "length": 4.0, "width": 2.0, "s": 20.0, "d": 0.0, "valid": t in steps,
+                })  # fmt: skip
+    steps = tmp_path / "steps.parquet"
+    pl.DataFrame(rows).write_parquet(steps)
+    line = np.linspace(0.0, 100.0, 51).tolist()
+    maps = []
+    for ep in range(2):
+        eid = f"L1-test-rule-0.0-1.0-000{ep:03d}"
+        maps += [{"episode_id": eid, "kind": "centerline", "side": None, "xs": line,
+                  "ys": [0.0] * 51},
+                 {"episode_id": eid, "kind": "road_edge", "side": 1, "xs": line,
+                  "ys": [3.5] * 51}]  # fmt: skip
+    maps.append({"episode_id": "L1-test-rule-0.0-1.0-000000", "kind": "obstacle", "side": -1,
+                 "xs": [60.0, 65.0, 65.0, 60.0], "ys": [-1.0, -1.0, 1.0, 1.0]})  # fmt: skip
+    map_file = tmp_path / "maps.parquet"
+    pl.DataFrame(maps, schema_overrides={"side": pl.Int8}).write_parquet(map_file)
+    cars = pl.DataFrame({
+        "episode_id": [f"L1-test-rule-0.0-1.0-000{ep:03d}" for ep in (0, 0, 1, 1)],
+        "agent_id": [0, 1, 0, 1], "role": ["left", "right"] * 2, "alpha": [0.0, 1.0] * 2,
+        "policy": ["rule"] * 4, "outcome": ["goal"] * 4, "outcome_step": [9, 4, 4, 9],
+        "present": [True] * 4, "level": [1] * 4, "split": ["test"] * 4, "dt": [0.1] * 4,
+        "num_steps": [10] * 4, "road_length_m": [100.0] * 4, "yielder": [-1] * 4,
+        "yield_s": [None] * 4, "time_to_pass_s": [None] * 4,
+    }, schema_overrides={"yield_s": pl.Float32, "time_to_pass_s": pl.Float32})  # fmt: skip
+    return steps, map_file, cars
+
+
+def test_every_valid_step_counts_a_car_alone_included(tmp_path):
+    """A car's features are of all its valid steps, those at which it drives alone included;
+    a car never at a step with another still has its row."""
+    from pemn_datagen.data.diversity import _file_features, _steps
+
+    steps, maps, cars = _lone_files(tmp_path)
+    st = _steps(steps, maps, cars, obstacles=True)
+    assert len(st) == 10 + 5 + 5 + 5  # every valid step of every car
+    feats, counted = _file_features(steps, maps, cars, styled=True)
+    assert len(feats) == 4  # the two cars that never meet included
+    got = {(int(r["episode_id"][-1]), r["agent_id"]): r for r in feats.iter_rows(named=True)}
+    # car 0 of episode 0: five steps at 1 m/s beside car 1, five at 3 m/s alone
+    lone = got[(0, 0)]
+    assert lone["speed_mean"] == pytest.approx(2.0) and lone["speed_p90"] == pytest.approx(3.0)
+    assert lone["ttc_below_3s"] == pytest.approx(0.5)  # 5 steps under 3 s of its 10
+    assert lone["ttc_min"] == pytest.approx(1.0) and lone["other_distance_min"] == 6.0
+    assert got[(0, 1)]["ttc_below_3s"] == pytest.approx(1.0)
+    for agent in (0, 1):  # never beside another car: far from it, never on a collision course
+        never = got[(1, agent)]
+        assert never["speed_mean"] == pytest.approx(1.0 + 2.0 * agent)
+        assert never["other_distance_min"] == never["other_distance_p10"] == 100.0
+        assert never["ttc_min"] == 10.0 and never["ttc_below_3s"] == 0.0
+    assert np.isfinite(feats.select(CAR_FEATURES).to_numpy()).all()
+    # alone at its step: no other car's distance or time-to-collision (null), the nearest
+    # object the obstacle (not another car's box), none at all (+inf) in episode 1
+    ep0 = st.filter(pl.col("episode_id").str.ends_with("000") & (pl.col("agent_id") == 0))
+    alone = ep0["step"] >= 5
+    assert ep0.filter(alone)["ttc"].null_count() == ep0.filter(alone)["ttc_s"].null_count() == 5
+    assert ep0.filter(alone)["other_distance"].null_count() == 5
+    assert ep0.filter(alone)["nearest_object_m"].to_list() == pytest.approx([40.0] * 5)
+    assert ep0.filter(~alone)["nearest_object_m"].to_list() == pytest.approx([4.0] * 5)
+    ep1 = st.filter(pl.col("episode_id").str.ends_with("001"))
+    assert np.isinf(ep1["nearest_object_m"].to_numpy()).all()
+    # the styles count every valid step of a finite value: speed all 25, time-to-collision
+    # the 10 beside another car, the nearest object the 15 of episode 0
+    n = {}
+    for (_level, _policy, _alpha, name), _half, h, _total, k in counted:
+        assert h.sum() == k
+        n[name] = n.get(name, 0) + k
+    assert n["speed"] == 25 and n["ttc_s"] == 10 and n["nearest_object_m"] == 15
 
 
 def test_rule_drivers_are_told_apart(rule_built):
