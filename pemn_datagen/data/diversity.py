@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from ..io import sha256_file
 from ..layout import TABLES, level_of_data_folder
 from ..scenario import box_corners
 from ..stats import wilson
@@ -701,15 +702,20 @@ def learned_vs_rule(cars: pl.DataFrame) -> dict:
 
 def data_key(root: str | PathLike[str], levels: Sequence[int] | None = None) -> str:
     """What a diversity report measured: a digest of the manifest's entries (path and
-    sha256) of the tables it reads, of ``levels`` (all when none) and of the package
-    version. A report whose ``data_key`` matches is the same measurement, so the HTML
-    report reuses it."""
+    sha256) of the tables it reads, of ``levels`` (all when none), of the package version
+    and of the measurement's code (the sha256 of this module and of :mod:`.paired`). A
+    report whose ``data_key`` matches is the same measurement, so the HTML report reuses
+    it."""
+    from . import paired
+
     entries = Dataset(root, schema=False).entries
     read = sorted(
         (str(e.get("path")), str(e.get("sha256")))
         for e in entries
         if isinstance(e, dict) and str(e.get("path", "")).startswith(tuple(f"{t}/" for t in TABLES))
     )
-    what = {"version": package_version(), "levels": sorted(levels or []), "files": read}
+    code = [sha256_file(m) for m in (__file__, paired.__file__)]
+    what = {"version": package_version(), "code": code, "levels": sorted(levels or []),
+            "files": read}  # fmt: skip
     blob = json.dumps(what, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()

@@ -302,3 +302,6 @@ def test_report_reuses_the_measurement_of_the_same_data(rule_built, monkeypatch)
     path.write_text(json.dumps({**kept, "data_key": "other data"}))
     render_report(rule_built)
     assert len(calls) == 1 and json.loads(path.read_text()) == kept
+    # other measuring code: not the same measurement
+    monkeypatch.setattr(div, "sha256_file", lambda path: "other code")
+    assert div.data_key(rule_built) != kept["data_key"]
