@@ -27,7 +27,9 @@ recoverability of alpha from all features and from interaction features alone (c
 1/6), how far a learned car is from a rule-driver car of its alpha (balanced accuracy,
 interaction features), and the paired change in giving way when one car's alpha goes from
 0 to 1 (counterfactual scenes). Results go to ``<out>/results.json``; a rerun reuses every
-finished build.
+finished measurement, named by the resolved spec, the grid's size and the measuring code
+(``diversity``, ``paired``, ``pipeline.checks``): with other measuring code an arm is built
+again from its cached population jobs (the generation only) and measured again.
 """
 
 from __future__ import annotations
@@ -43,7 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from pemn_datagen.config import load_spec
-from pemn_datagen.io import content_key
+from pemn_datagen.data import diversity, paired
+from pemn_datagen.io import content_key, sha256_file
+from pemn_datagen.pipeline import checks
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "specs" / "level1-6.yaml"
@@ -61,6 +65,7 @@ RECIPES = {
     "reward-anchor": ["training.bc_prior.strength=0"],
     "reward-decay": ["training.bc_prior.strength=0", "training.bc_anchor_decay_agent_steps={half}"],
 }
+MEASURING = (diversity.__file__, paired.__file__, checks.__file__)  # diversity's and grid's
 PRIOR = {"recipe": "prior", "reward": "blind", "reward-anchor": "blind", "reward-decay": "blind"}
 
 
@@ -71,8 +76,10 @@ def build(spec: Path, out: Path, level: int, seed: int, recipe: str, budget: int
     arm = [x.format(half=budget // 2) for x in RECIPES[recipe]]
     sets = [*COMMON, *arm, f"training.seed={seed}",
             f"training.budget_agent_steps={budget}"]  # fmt: skip
-    # the measurement's name holds what it measured: the resolved spec and the grid's size
-    key = content_key({"spec": load_spec(spec, sets).spec_hash(), "grid": grid_episodes})
+    # the measurement's name holds what it measured: the resolved spec, the grid's size and
+    # the measuring code (a measurement of other code is made again, from the cached jobs)
+    key = content_key({"spec": load_spec(spec, sets).spec_hash(), "grid": grid_episodes,
+                       "code": [sha256_file(m) for m in MEASURING]})  # fmt: skip
     report = out / f"L{level}-seed{seed}-{recipe}@{budget}-{key}.json"
     if report.is_file():
         return json.loads(report.read_text())
