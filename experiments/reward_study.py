@@ -28,8 +28,9 @@ recoverability of alpha from all features and from interaction features alone (c
 interaction features), and the paired change in giving way when one car's alpha goes from
 0 to 1 (counterfactual scenes). Results go to ``<out>/results.json``; a rerun reuses every
 finished measurement, named by the resolved spec, the grid's size and the measuring code
-(``diversity``, ``paired``, ``pipeline.checks``): with other measuring code an arm is built
-again from its cached population jobs (the generation only) and measured again.
+(``data.diversity``, ``data.paired``, ``data.record``, ``pipeline.checks``,
+``rl.evaluate``): with other measuring code an arm is built again from its cached
+population jobs (the generation only) and measured again.
 """
 
 from __future__ import annotations
@@ -44,10 +45,13 @@ from pathlib import Path
 
 import numpy as np
 
+import pemn_datagen.data.diversity as diversity_measure
+import pemn_datagen.data.paired as paired_measure
+import pemn_datagen.data.record as record_measure
+import pemn_datagen.pipeline.checks as grid_measure
+import pemn_datagen.rl.evaluate as grid_rollouts
 from pemn_datagen.config import load_spec
-from pemn_datagen.data import diversity, paired
 from pemn_datagen.io import content_key, sha256_file
-from pemn_datagen.pipeline import checks
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "specs" / "level1-6.yaml"
@@ -65,7 +69,9 @@ RECIPES = {
     "reward-anchor": ["training.bc_prior.strength=0"],
     "reward-decay": ["training.bc_prior.strength=0", "training.bc_anchor_decay_agent_steps={half}"],
 }
-MEASURING = (diversity.__file__, paired.__file__, checks.__file__)  # diversity's and grid's
+# the modules of the two measurements (diversity's and grid's), by their sha256 in the key
+MEASURING = tuple(m.__file__ for m in (diversity_measure, paired_measure, record_measure,
+                                       grid_measure, grid_rollouts))  # fmt: skip
 PRIOR = {"recipe": "prior", "reward": "blind", "reward-anchor": "blind", "reward-decay": "blind"}
 
 

@@ -1234,14 +1234,14 @@ def ego_eval(
         write_table,
     )
 
+    if full and mode:
+        _fail("--full and --mode: --full trains both modes; give one or the other")
     s = _ego_spec(dataset, set_)
     groups = list(DEFAULT_HELD_OUT) if not held_out else [g for g in held_out if g != "none"]
     for g in groups:
         if g not in HELD_OUT:
             _fail(f"--held-out: unknown partner group {g!r}; use {', '.join(HELD_OUT)} or none")
     _user_file("--out", out, ".md", ".json")  # checked before the study, not after it
-    if full and mode:
-        _fail("--full and --mode: --full trains both modes; give one or the other")
     # the default trains against the recorded traffic (the dataset's use); --full adds the
     # population driving reactively
     modes = [_mode(m) for m in mode] if mode else list(MODES) if full else ["replay"]

@@ -52,6 +52,7 @@ from ..io import sha256_file
 from ..layout import TABLES, level_of_data_folder
 from ..scenario import box_corners
 from ..stats import wilson
+from . import paired, record
 from .dataset import Dataset
 from .manifest import MANIFEST, DatasetError, package_version
 from .paired import paired_effects
@@ -374,7 +375,9 @@ def _aggregate(st: pl.DataFrame, cars: pl.DataFrame) -> pl.DataFrame:
 class _Styles:
     """Per-step histograms of :data:`STEP_FEATURES`, accumulated file by file, for each
     (level, policy, alpha) and each half of its episodes (by the parity of the episode's
-    number: the noise floor compares the halves)."""
+    number: the noise floor compares the halves). A step with nothing to measure is not
+    counted in that feature's histogram: no other car at the step for the time-to-collision,
+    neither another car nor an obstacle for the nearest object."""
 
     def __init__(self):
         self.counts: dict[tuple, np.ndarray] = {}
@@ -703,18 +706,17 @@ def learned_vs_rule(cars: pl.DataFrame) -> dict:
 def data_key(root: str | PathLike[str], levels: Sequence[int] | None = None) -> str:
     """What a diversity report measured: a digest of the manifest's entries (path and
     sha256) of the tables it reads, of ``levels`` (all when none), of the package version
-    and of the measurement's code (the sha256 of this module and of :mod:`.paired`). A
-    report whose ``data_key`` matches is the same measurement, so the HTML report reuses
-    it."""
-    from . import paired
-
+    and of the measurement's code (the sha256 of this module, of :mod:`.paired` and of
+    :mod:`.record`, whose time-to-collision it uses; not of the helpers further down, such
+    as :mod:`pemn_datagen.stats`). A report whose ``data_key`` matches is the same
+    measurement, so the HTML report reuses it."""
     entries = Dataset(root, schema=False).entries
     read = sorted(
         (str(e.get("path")), str(e.get("sha256")))
         for e in entries
         if isinstance(e, dict) and str(e.get("path", "")).startswith(tuple(f"{t}/" for t in TABLES))
     )
-    code = [sha256_file(m) for m in (__file__, paired.__file__)]
+    code = [sha256_file(m) for m in (__file__, paired.__file__, record.__file__)]
     what = {"version": package_version(), "code": code, "levels": sorted(levels or []),
             "files": read}  # fmt: skip
     blob = json.dumps(what, separators=(",", ":"))

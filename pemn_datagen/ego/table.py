@@ -322,7 +322,7 @@ def comparisons(rows: Sequence[dict], delta: float = 0.05) -> list[dict]:
     egos of its mode, the self-play baselines and the untrained warm start),
     paired by training seed (the same warm start and maps): the mean difference of
     :func:`held_out_seed_means` with its t interval, the paired t test's p, Holm's p over
-    the level's comparisons (both modes), the probability of improvement P(ours > it) over
+    the level's comparisons (every mode studied), the probability of improvement P(ours > it) over
     the held-out cells (seeds x partners) with its paired stratified bootstrap interval,
     the differences' standard deviation, the seeds needed to detect ``delta`` at 80 %
     power (:func:`~pemn_datagen.stats.seeds_needed`) and the smallest difference the study's

@@ -561,8 +561,8 @@ def test_cli_ego(dataset, study, tmp_path, monkeypatch):
     r = run("eval", dataset.name, "--level", "1", "--episodes", "2", "--budget", str(BUDGET),
             "--train-seed", "0", "--traffic", "grid", "--held-out", "none",
             "--eval-set", HARDER[0], "--out", str(tmp_path / "harder.csv"))  # fmt: skip
-    assert json.loads((tmp_path / "harder.json").read_text())["modes"] == ["replay"]
     assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "harder.json").read_text())["modes"] == ["replay"]
     assert f"(Table 1 protocol), evaluation eval-set {HARDER[0]}" in r.stdout
     with (tmp_path / "harder.csv").open() as f:
         assert {r["evaluation"] for r in csv.DictReader(f)} == {f"eval-set {HARDER[0]}"}
