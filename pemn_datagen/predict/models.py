@@ -366,7 +366,7 @@ class _TokenTrunk(nn.Module):
 def _closest_mode(traj: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     """(b,) the mode of ``traj`` (b, K, F, 2) whose mean displacement from ``future`` (b, F, 2)
     is lowest: the winner the loss trains. Outside autograd (the choice has no gradient),
-    and the displacement's length as one fused multiply-add and a square root, a third of
+    and the displacement's length as one fused multiply-add and a square root, a fifth of
     the time ``torch.linalg.norm`` takes over a last axis of two."""
     d = traj - future[:, None]
     dx, dy = d[..., 0], d[..., 1]
